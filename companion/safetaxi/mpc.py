@@ -1,0 +1,359 @@
+"""Decentralized D-CBF MPC (SAFE-TAXI Sec. III-D, eq. (mpc)) and its solver.
+
+Problem, for one aircraft with prediction horizon N:
+
+    min_u  sum_{l=0}^{N-1} ||x_l - xbar_l||_Q^2 + ||u_l - u_{l-1}||_R^2  +  ||x_N - xbar_N||_P^2
+    s.t.   x_0 = x(k),  x_{l+1} = f(x_l, u_l)                            (eq. (1))
+           |phi_l| <= phi_max,  |beta_l| <= beta_max,  v_min <= v_{l+1} <= v_max
+           h(x_{l+1}, o_{j,l+1}) - (1 - gamma) h(x_l, o_{j,l}) >= 0   for every obstacle j, l = 1..N-1
+           h(x, o) = ||p - o||^2 - (r_j + d_safe)^2
+
+u_{-1} is the input applied at the previous step. The D-CBF index range is the
+paper's, l = 1..N-1 (see ``model.DCBF_FIRST_STEP`` for why not l = 0). Terminal ingredients: P = Q
+and Gamma_i = { x : v_min <= v <= v_max }, the state constraint set itself.
+Why: a stopping terminal set (v_N = 0) would make the D-CBF problem
+infeasible whenever a moving obstacle is near, and the D-CBF constraints,
+not the terminal set, carry the safety argument (forward invariance of each
+C^j); N = 15 at 0.1 s covers a full stop from v_max at beta_max (1 s).
+
+Solver: sequential quadratic programming on the single-shooting problem (same
+optimum as the multiple-shooting one: the dynamics are eliminated exactly).
+Each iteration evaluates X and dX/du in compiled code, builds the exact
+Hessian of the Lagrangian (Gauss-Newton part plus the curvature of the
+dynamics weighted by the cost residuals and the D-CBF multipliers), falls back
+to the Gauss-Newton Hessian when that is not positive definite, solves the QP
+with DAQP (dual active set), and steps with an l1-merit backtracking line
+search. Converged when every constraint holds to ``feas_tol`` and either the
+QP step is below ``tol`` or the stationarity residual (grad + A^T lambda =
+-H d with the QP's multipliers) is below ``kkt_tol``: a KKT point of the
+problem above, the same optimum IPOPT finds
+(checked in tests and in ``safetaxi bench mpc``). Warm start: the previous plan
+shifted by one step, with its multipliers.
+
+Safe when the solver is not: see ``MpcController.control``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from enum import Enum
+
+import daqp
+import numpy as np
+from scipy.linalg.lapack import dpotrf as _dpotrf
+
+from .model import DCBF_FIRST_STEP, dcbf
+from .mpc_functions import ParamLayout, mpc_functions
+
+_INF = 1e30  # DAQP's infinity
+_FAR = 1e6  # m: where unused obstacle slots sit (their rows are not passed to the QP)
+_RHO = 10.0  # weight of the active-set augmentation, relative to the Hessian's largest diagonal entry
+_QP_PRIMAL_TOL = 1e-10  # DAQP's default (1e-6) would leave constraints violated beyond feas_tol
+
+
+@dataclass(frozen=True)
+class MpcParams:
+    dt: float = 0.1
+    horizon: int = 15
+    gamma: float = 0.1
+    d_safe: float = 0.35  # m, measured from the aircraft's reference point: includes its own radius
+    q: tuple[float, float, float, float] = (10.0, 10.0, 5.0, 5.0)
+    r: tuple[float, float] = (0.01, 0.1)
+    p: tuple[float, float, float, float] | None = None  # terminal weight; None -> Q
+    phi_max: float = math.pi / 6  # rad
+    beta_max: float = 1.0  # m/s^2
+    v_min: float = 0.0  # m/s: taxiing aircraft do not reverse
+    v_max: float = 1.0  # m/s
+    max_iter: int = 30
+    tol: float = 1e-6  # QP step infinity norm at convergence (rad, m/s^2)
+    kkt_tol: float = 1e-6  # stationarity residual at convergence, relative to 1 + |grad|_inf
+    feas_tol: float = 1e-7  # constraint violation at convergence (m^2 for D-CBF, m/s for v)
+    deadline_s: float | None = None  # wall-clock budget per solve; None: no budget
+
+
+class Status(str, Enum):
+    OPTIMAL = "optimal"
+    MAX_ITER = "max_iter"
+    DEADLINE = "deadline"
+    INFEASIBLE = "infeasible"
+    ERROR = "error"
+
+
+@dataclass
+class SolveResult:
+    status: Status
+    u: np.ndarray  # (N, 2) plan
+    x: np.ndarray  # (N+1, 4) predicted states
+    iterations: int
+    solve_ms: float
+    cost: float
+    multipliers: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (m, N - DCBF_FIRST_STEP)
+
+    @property
+    def ok(self) -> bool:
+        return self.status is Status.OPTIMAL
+
+
+class DcbfMpc:
+    """One aircraft's D-CBF MPC solver. Not thread-safe: it owns evaluation buffers.
+
+    ``capacity``: the most obstacles one solve takes (the compiled code has a
+    slot for each); beyond it the nearest ``capacity`` are kept and the rest
+    counted in ``truncated`` (they cannot reach the aircraft within a horizon
+    when the capacity exceeds the bodies within v_max * N * dt plus their own
+    travel).
+    """
+
+    def __init__(self, params: MpcParams, length: float, capacity: int = 8) -> None:
+        if length <= 0:
+            raise ValueError("aircraft length must be > 0")
+        if capacity < 0:
+            raise ValueError("capacity must be >= 0")
+        self.params = params
+        self.length = float(length)
+        self.capacity = int(capacity)
+        self.truncated = 0
+        n = params.horizon
+        self._layout = ParamLayout(n, self.capacity)
+        self._sl = self._layout.slices
+        self._qp, self._merit = mpc_functions(n, self.capacity)
+        self._u = np.zeros(2 * n)
+        self._par = np.zeros(self._layout.size)
+        self._nc = n - DCBF_FIRST_STEP  # D-CBF constraints per obstacle
+        self._mu = np.zeros(self.capacity * self._nc)
+        self._cost = np.zeros(1)
+        self._grad = np.zeros(2 * n)
+        self._X = np.zeros(4 * (n + 1))
+        self._JT = np.zeros((2 * n, 4 * (n + 1)))
+        self._omega = np.zeros(4 * (n + 1))
+        self._curv = np.zeros((2 * n, 2 * n))
+        self._viol = np.zeros(1)
+        self._m_cost = np.zeros(1)
+        self._m_viol = np.zeros(1)
+        self._bufs = []
+        self._eval_qp = self._bind(
+            self._qp,
+            [self._u, self._par, self._mu],
+            [self._cost, self._grad, self._X, self._JT, self._omega, self._curv, self._viol],
+        )
+        self._eval_merit = self._bind(self._merit, [self._u, self._par], [self._m_cost, self._m_viol])
+        q = np.asarray(params.q, float)
+        p = q if params.p is None else np.asarray(params.p, float)
+        wd = np.vstack([np.tile(q, (n, 1)), p])  # (N+1, 4) stage weights, terminal last
+        r = np.asarray(params.r, float)
+        rb = np.tile(r, n)
+        sl = self._sl
+        self._par[sl["length"]] = self.length
+        self._par[sl["dt"]] = params.dt
+        self._par[sl["gamma"]] = params.gamma
+        self._par[sl["wd"]] = wd.ravel()
+        self._par[sl["rb"]] = rb
+        self._par[sl["v_min"]] = params.v_min
+        self._par[sl["v_max"]] = params.v_max
+        self._par[sl["obs"]] = _FAR
+        # sum ||u_l - u_{l-1}||_R^2 = (D u - d)^T diag(rb) (D u - d): its Hessian is constant.
+        dmat = np.eye(2 * n) - np.eye(2 * n, k=-2)
+        self._hess_r = 2.0 * dmat.T @ (rb[:, None] * dmat)
+        self._lb = np.tile([-params.phi_max, -params.beta_max], n)
+        self._ub = -self._lb
+        self._warm_u: np.ndarray | None = None
+        self._warm_mu: np.ndarray | None = None
+
+    def _bind(self, fn, ins, outs):
+        buf, ev = fn.buffer()
+        for i, a in enumerate(ins):
+            buf.set_arg(i, memoryview(a.reshape(-1)))
+        for i, a in enumerate(outs):
+            buf.set_res(i, memoryview(a.reshape(-1)))
+        self._bufs.append(buf)  # the evaluator reads through buf: keep it alive
+        return ev
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. after a restart or a new reference)."""
+        self._warm_u = None
+        self._warm_mu = None
+
+    def _select(self, x0, obstacles, radii):
+        m = obstacles.shape[0]
+        if m <= self.capacity:
+            return obstacles, radii
+        self.truncated += 1
+        nearest = np.argsort(np.linalg.norm(obstacles[:, 0] - x0[:2], axis=1))[: self.capacity]
+        return obstacles[nearest], radii[nearest]
+
+    def solve(
+        self,
+        x0: np.ndarray,
+        xref: np.ndarray,
+        u_prev: np.ndarray,
+        obstacles: np.ndarray,
+        radii: np.ndarray,
+        deadline_s: float | None = ...,  # type: ignore[assignment]
+        max_iter: int | None = None,
+    ) -> SolveResult:
+        """Solve from state x0 tracking xref (N+1, 4) around predicted obstacles (m, N+1, 2).
+
+        ``radii`` are the obstacles' r_j; the constraint radius is r_j + d_safe.
+        Never raises for numerical trouble: the status says what happened.
+        """
+        t_start = time.perf_counter()
+        p = self.params
+        n = p.horizon
+        sl = self._sl
+        budget = p.deadline_s if deadline_s is ... else deadline_s
+        iters_cap = p.max_iter if max_iter is None else max_iter
+        x0 = np.asarray(x0, dtype=float).copy()
+        xref = np.asarray(xref, dtype=float)
+        obstacles, radii = self._select(
+            x0, np.asarray(obstacles, dtype=float).reshape(-1, n + 1, 2), np.asarray(radii, dtype=float).reshape(-1)
+        )
+        m = obstacles.shape[0]
+        # Heading: put theta_0 on the reference's branch so the cost sees the true angle error.
+        x0[2] = xref[0, 2] + math.remainder(x0[2] - xref[0, 2], 2 * math.pi)
+        par = self._par
+        par[sl["x0"]] = x0
+        par[sl["xref"]] = xref.ravel()
+        par[sl["u_prev"]] = u_prev
+        obs_view = par[sl["obs"]].reshape(self.capacity, n + 1, 2)
+        obs_view[:m] = obstacles
+        obs_view[m:] = _FAR
+        rad2 = (radii + p.d_safe) ** 2
+        par[sl["rad2"]][:m] = rad2
+        par[sl["rad2"]][m:] = 0.0
+
+        u = self._initial_guess(m)
+        mu = self._mu
+        mu[:] = 0.0
+        nc = self._nc
+        if self._warm_mu is not None and self._warm_mu.shape == (m, nc):
+            mu[: m * nc] = self._warm_mu.ravel()
+        nu = 10.0  # l1 merit penalty, raised with the multipliers
+        status = Status.MAX_ITER
+        n_rows = n + m * nc
+        sense = np.zeros(2 * n + n_rows, dtype=np.int32)
+        upper_cbf = np.full(m * nc, _INF)
+        jt = self._JT.reshape(2 * n, n + 1, 4)
+        xs = self._X.reshape(n + 1, 4)
+        active = np.zeros(2 * n + n_rows, dtype=bool)  # the last QP's active set
+        it = 0
+        try:
+            for it in range(1, iters_cap + 1):
+                if budget is not None and time.perf_counter() - t_start > budget:
+                    status = Status.DEADLINE
+                    break
+                self._u[:] = u
+                self._eval_qp()
+                cost = float(self._cost[0])
+                viol = float(self._viol[0])
+                grad = self._grad
+                v = xs[1:, 3]
+                # Rows: v_1..v_N, then D-CBF rows 2 (p_{l+1}-o_{l+1})^T dp_{l+1}/du - (1-g) 2 (p_l-o_l)^T dp_l/du.
+                # daqp: the first 2N bounds are simple bounds on d; lam holds bounds, v rows, D-CBF rows.
+                a_mat = np.empty((n_rows, 2 * n))
+                a_mat[:n] = jt[:, 1:, 3].T
+                lower = np.empty(2 * n + n_rows)
+                upper = np.empty(2 * n + n_rows)
+                upper[: 2 * n] = self._ub - u
+                lower[: 2 * n] = self._lb - u
+                upper[2 * n: 3 * n] = p.v_max - v
+                lower[2 * n: 3 * n] = p.v_min - v
+                if m:
+                    diff = xs[None, :, :2] - obstacles  # (m, N+1, 2)
+                    h = np.einsum("mls,mls->ml", diff, diff) - rad2[:, None]
+                    c = dcbf(h, p.gamma)
+                    dh = np.matmul(diff.transpose(1, 0, 2), jt[:, :, :2].transpose(1, 2, 0))  # (N+1, m, 2N)
+                    dc = 2.0 * dcbf(dh.transpose(1, 2, 0), p.gamma)  # (m, 2N, nc)
+                    a_mat[n:] = dc.transpose(0, 2, 1).reshape(m * nc, 2 * n)
+                    upper[3 * n:] = upper_cbf
+                    lower[3 * n:] = -c.ravel()
+                hess = (self._JT * self._omega) @ self._JT.T + self._hess_r + self._curv
+                hess = _convexify(hess, a_mat, active)
+                d, _, flag, info = daqp.solve(hess, grad, a_mat, upper, lower, sense, primal_tol=_QP_PRIMAL_TOL)
+                if flag != 1:
+                    status = Status.INFEASIBLE if flag == -1 else Status.ERROR
+                    break
+                lam = info["lam"]
+                active = lam != 0.0
+                mu_qp = -lam[3 * n:]
+                # KKT at u with the QP's multipliers: stationarity residual grad + A^T lam = -H d.
+                small_step = float(np.max(np.abs(d))) <= p.tol
+                stationary = float(np.max(np.abs(hess @ d))) <= p.kkt_tol * (1.0 + float(np.max(np.abs(grad))))
+                if viol <= p.feas_tol and (small_step or stationary):
+                    mu[: m * nc] = mu_qp
+                    status = Status.OPTIMAL
+                    break
+                # l1 merit line search.
+                nu = max(nu, 1.1 * float(np.max(np.abs(lam[2 * n:]))) + 1.0)
+                merit0 = cost + nu * viol
+                slope = min(float(grad @ d) - nu * viol, 0.0)
+                alpha = 1.0
+                for _ in range(12):
+                    u_try = np.clip(u + alpha * d, self._lb, self._ub)
+                    self._u[:] = u_try
+                    self._eval_merit()
+                    if self._m_cost[0] + nu * self._m_viol[0] <= merit0 + 1e-4 * alpha * slope + 1e-12 * max(1.0, abs(merit0)):
+                        break
+                    alpha *= 0.5
+                u = u_try
+                mu[: m * nc] += alpha * (mu_qp - mu[: m * nc])
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError, RuntimeError):
+            status = Status.ERROR
+        self._u[:] = u
+        self._eval_qp()  # predicted states and cost of the plan returned
+        if status is Status.OPTIMAL:
+            self._warm_u = u.copy()
+            self._warm_mu = mu[: m * nc].reshape(m, nc).copy()
+        else:
+            self.reset()
+        return SolveResult(
+            status=status,
+            u=u.reshape(n, 2).copy(),
+            x=xs.copy(),
+            iterations=it,
+            solve_ms=(time.perf_counter() - t_start) * 1e3,
+            cost=float(self._cost[0]),
+            multipliers=mu[: m * nc].reshape(m, nc).copy(),
+        )
+
+    def _initial_guess(self, m: int) -> np.ndarray:
+        if self._warm_u is None:
+            return np.zeros(2 * self.params.horizon)
+        u = np.empty_like(self._warm_u)
+        u[:-2] = self._warm_u[2:]
+        u[-2:] = self._warm_u[-2:]
+        if self._warm_mu is not None and self._warm_mu.shape[0] == m:
+            mu = np.empty_like(self._warm_mu)
+            mu[:, :-1] = self._warm_mu[:, 1:]
+            mu[:, -1] = self._warm_mu[:, -1]
+            self._warm_mu = mu
+        return u
+
+
+def _convexify(hess: np.ndarray, a_mat: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """A positive-definite QP Hessian that keeps the exact one's step where it can.
+
+    The exact Lagrangian Hessian is often indefinite only across directions the
+    active constraints pin (e.g. rudder x throttle cross terms once v = 0 is
+    active), while the reduced Hessian on their null space is positive definite.
+    Adding rho * (sum of a a^T over the previous QP's active constraints) leaves
+    the QP step unchanged while that active set holds, so the exact-Hessian step
+    and its fast local convergence survive. Otherwise the eigenvalues are
+    mirrored (|lambda|) and floored: dropping the second-order terms instead
+    (Gauss-Newton) converges only linearly when tracking residuals are large.
+    """
+    _, info = _dpotrf(hess)
+    if info == 0:
+        return hess
+    n = hess.shape[0]
+    if active.any():
+        scale = max(1.0, float(np.max(np.abs(np.diag(hess)))))
+        rows = a_mat[active[n:]]
+        aug = hess + _RHO * scale * (rows.T @ rows)
+        aug[np.diag_indices(n)] += _RHO * scale * active[:n]
+        _, info = _dpotrf(aug)
+        if info == 0:
+            return aug
+    lam, vec = np.linalg.eigh(hess)
+    lam = np.maximum(np.abs(lam), 1e-6 * max(1.0, float(np.max(np.abs(lam)))))
+    return (vec * lam) @ vec.T

@@ -1,0 +1,105 @@
+"""Conflict-aware reference trajectories (SAFE-TAXI Sec. III-C).
+
+The reference is split into geometry and timing, the usual way to make a
+polynomial reference followable by a car-like vehicle:
+
+* geometry: the route (the global planner's waypoints, corners rounded to a
+  radius the aircraft can turn; ``planner.route_of``), parametrised by arc
+  length s;
+* timing: the along-route position s(t) is a minimum-snap polynomial
+  (N_p = 8, r = 4; ``minsnap.min_snap``) through timing knots (s_k, t_k),
+  at rest at both ends. The knots are the zone entries and exits, with the
+  resolved slot times as boundary conditions, plus one every ``KNOT_SPACING``
+  metres carrying the ETA timing law, so the speed profile stays close to the
+  operating speed instead of bulging between sparse knots.
+
+State references [px, py, theta, v] sampled every dt: position on the route
+at s(t), heading = route tangent at s(t) (defined even at rest, so no heading
+swings at low speed), v = ds/dt. Should the polynomial dip backwards between
+knots, s is kept monotone (a taxiing aircraft does not reverse) and v clipped
+at 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .minsnap import min_snap
+from .route import Route, eta
+
+KNOT_SPACING = 0.5  # m between timing knots along a route
+_MIN_GAP = 0.05  # m: a knot this close to another one is dropped
+
+
+@dataclass(frozen=True)
+class Reference:
+    """State references x_bar sampled at t0 + k dt, held at the ends (at rest)."""
+
+    t0: float
+    dt: float
+    states: np.ndarray  # (K, 4)
+
+    @property
+    def t_end(self) -> float:
+        return self.t0 + (len(self.states) - 1) * self.dt
+
+    def window(self, t: float, steps: int) -> np.ndarray:
+        """x_bar at t, t + dt, ..., t + steps dt -> (steps + 1, 4)."""
+        k = int(round((t - self.t0) / self.dt)) + np.arange(steps + 1)
+        out = self.states[np.clip(k, 0, len(self.states) - 1)].copy()
+        out[(k < 0) | (k >= len(self.states)), 3] = 0.0
+        return out
+
+
+@dataclass(frozen=True)
+class ZoneTiming:
+    """A conflict zone on a route: arc lengths of entry and exit, and the time delay to apply."""
+
+    s_in: float
+    s_out: float
+    delay: float = 0.0
+
+
+def timing_knots(
+    route: Route, speed: float, accel: float, t_start: float, zones: list[ZoneTiming]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Knots (s_k, t_k) of the timing law along a route.
+
+    Times are the ETAs (``route.eta``, plus the time to stop at the goal)
+    pushed back by each zone's delay: knots at or after a zone's entry take the
+    full delay, knots before it a share that grows with their arc length since
+    the previous zone along a smoothstep (3f^2 - 2f^3), so the aircraft slows
+    down smoothly instead of hurrying and waiting and is back at its operating
+    speed when it enters the zone.
+    """
+    s_all = [0.0, route.length]
+    extra = [z.s_in for z in zones] + [z.s_out for z in zones] + list(np.arange(KNOT_SPACING, route.length, KNOT_SPACING))
+    for s in extra:
+        if min(abs(s - x) for x in s_all) > _MIN_GAP:
+            s_all.append(s)
+    s_all = np.array(sorted(s_all))
+    times = eta(s_all, speed, accel, t_start)
+    times[-1] += speed / (2 * accel)  # decelerate to rest at the goal
+    shift = np.zeros_like(s_all)
+    anchor_s, anchor_d = 0.0, 0.0
+    for z in sorted(zones, key=lambda z: z.s_in):
+        total = anchor_d + z.delay
+        span = max(z.s_in - anchor_s, 1e-9)
+        ramp = (s_all > anchor_s) & (s_all < z.s_in)
+        f = (s_all[ramp] - anchor_s) / span
+        shift[ramp] = anchor_d + z.delay * f * f * (3.0 - 2.0 * f)
+        shift[s_all >= z.s_in - 1e-9] = total
+        anchor_s, anchor_d = z.s_in, total
+    return s_all, times + shift
+
+
+def route_reference(route: Route, s_knots: np.ndarray, t_knots: np.ndarray, dt: float) -> Reference:
+    """Minimum-snap timing through the knots, at rest at both ends, sampled every dt on the route."""
+    poly = min_snap(np.asarray(s_knots, float)[:, None], np.asarray(t_knots, float))
+    n = int(np.floor((t_knots[-1] - t_knots[0]) / dt + 1e-9)) + 1
+    t = t_knots[0] + dt * np.arange(n)
+    s = np.maximum.accumulate(np.clip(poly.evaluate(t)[:, 0], 0.0, route.length))
+    v = np.maximum(poly.evaluate(t, 1)[:, 0], 0.0)
+    states = np.column_stack([route.points_at(s), route.headings_at(s), v])
+    return Reference(float(t_knots[0]), dt, states)

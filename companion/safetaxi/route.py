@@ -1,0 +1,154 @@
+"""Route geometry and ETA-based slots (SAFE-TAXI Sec. III-B inputs).
+
+A route is the polyline through an aircraft's waypoints (ENU, m). The ETA at
+arc length s assumes the aircraft leaves at rest, accelerates at ``accel``
+(m/s^2) to its operating speed and holds it:
+
+    eta(s) = t0 + s / speed + speed / (2 accel)     (s >= speed^2 / (2 accel))
+    eta(s) = t0 + sqrt(2 s / accel)                 (otherwise)
+
+An intersection's conflict zone is the disc (center, radius); the slot
+[T~in, T~out] is the ETA of the route's first entry into and first exit from it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Route:
+    points: np.ndarray  # (K, 2)
+
+    def __post_init__(self) -> None:
+        pts = np.asarray(self.points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 2:
+            raise ValueError("a route needs at least two [x, y] waypoints")
+        if np.any(np.linalg.norm(np.diff(pts, axis=0), axis=1) <= 1e-9):
+            raise ValueError("consecutive waypoints must be distinct")
+        object.__setattr__(self, "points", pts)
+
+    @property
+    def arclength(self) -> np.ndarray:
+        """Cumulative arc length at each waypoint (K,)."""
+        return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.points, axis=0), axis=1))])
+
+    @property
+    def length(self) -> float:
+        return float(self.arclength[-1])
+
+    def point_at(self, s: float) -> np.ndarray:
+        cum = self.arclength
+        s = float(np.clip(s, 0.0, cum[-1]))
+        i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+        frac = (s - cum[i]) / (cum[i + 1] - cum[i])
+        return self.points[i] + frac * (self.points[i + 1] - self.points[i])
+
+    def points_at(self, s: np.ndarray) -> np.ndarray:
+        """Positions at arc lengths s (clamped to the route) -> (len(s), 2)."""
+        cum = self.arclength
+        s = np.clip(np.asarray(s, dtype=float), 0.0, cum[-1])
+        return np.column_stack([np.interp(s, cum, self.points[:, 0]), np.interp(s, cum, self.points[:, 1])])
+
+    def headings_at(self, s: np.ndarray) -> np.ndarray:
+        """Tangent heading (rad, unwrapped) at arc lengths s, interpolated between segment midpoints."""
+        cum = self.arclength
+        d = np.diff(self.points, axis=0)
+        seg_heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        mid = 0.5 * (cum[:-1] + cum[1:])
+        return np.interp(np.asarray(s, dtype=float), mid, seg_heading)
+
+    def project(self, p: np.ndarray) -> float:
+        """Arc length of the closest point of the route to p."""
+        best_d, best_s = np.inf, 0.0
+        cum = self.arclength
+        for i in range(len(self.points) - 1):
+            a, b = self.points[i], self.points[i + 1]
+            ab = b - a
+            f = float(np.clip(np.dot(p - a, ab) / np.dot(ab, ab), 0.0, 1.0))
+            d = float(np.linalg.norm(a + f * ab - p))
+            if d < best_d:
+                best_d, best_s = d, cum[i] + f * (cum[i + 1] - cum[i])
+        return best_s
+
+    def rounded(self, radius: float, step: float = 0.1) -> "Route":
+        """The route with every corner replaced by a circular arc of ``radius`` (m), sampled every ``step``.
+
+        A global planner's polyline has corners no taxiing aircraft can follow
+        (its turn radius is at least L / tan(phi_max)); polynomials through the
+        sharp corner also ring, and at low reference speeds that ringing swings
+        the reference heading. Arcs are shrunk where segments are too short.
+        """
+        pts = self.points
+        out = [pts[0]]
+        for k in range(1, len(pts) - 1):
+            a, b, c = pts[k - 1], pts[k], pts[k + 1]
+            u1 = (b - a) / np.linalg.norm(b - a)
+            u2 = (c - b) / np.linalg.norm(c - b)
+            turn = float(np.arctan2(u1[0] * u2[1] - u1[1] * u2[0], float(np.dot(u1, u2))))
+            if abs(turn) < 1e-6:
+                out.append(b)
+                continue
+            room = 0.5 * min(np.linalg.norm(b - a), np.linalg.norm(c - b))
+            r = min(radius, room / np.tan(abs(turn) / 2))
+            tangent = r * np.tan(abs(turn) / 2)
+            start = b - tangent * u1
+            normal = np.sign(turn) * np.array([-u1[1], u1[0]])
+            centre = start + r * normal
+            n_arc = max(2, int(np.ceil(r * abs(turn) / step)))
+            for f in np.linspace(0.0, 1.0, n_arc + 1):
+                ang = f * turn
+                rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+                out.append(centre + rot @ (start - centre))
+        out.append(pts[-1])
+        cleaned = [out[0]]
+        for p in out[1:]:
+            if np.linalg.norm(p - cleaned[-1]) > 1e-6:
+                cleaned.append(p)
+        return Route(np.array(cleaned))
+
+    def between(self, s0: float, s1: float) -> "Route":
+        """The part of the route from arc length s0 to s1."""
+        cum = self.arclength
+        inner = [p for p, s in zip(self.points, cum) if s0 + 1e-6 < s < s1 - 1e-6]
+        return Route(np.array([self.point_at(s0), *inner, self.point_at(s1)]))
+
+    def zone_crossing(self, center: np.ndarray, radius: float) -> tuple[float, float] | None:
+        """Arc lengths (s_in, s_out) of the first entry into and exit from a disc, or None."""
+        cum = self.arclength
+        c = np.asarray(center, dtype=float)
+        s_in = 0.0 if np.linalg.norm(self.points[0] - c) <= radius else None
+        for i in range(len(self.points) - 1):
+            a, b = self.points[i], self.points[i + 1]
+            d = b - a
+            seg_len = cum[i + 1] - cum[i]
+            # |a + f d - c|^2 = radius^2, f in [0, 1]
+            qa = float(np.dot(d, d))
+            qb = 2.0 * float(np.dot(d, a - c))
+            qc = float(np.dot(a - c, a - c)) - radius * radius
+            disc = qb * qb - 4 * qa * qc
+            if disc < 0:
+                continue
+            root = np.sqrt(disc)
+            for f in sorted(((-qb - root) / (2 * qa), (-qb + root) / (2 * qa))):
+                if not 0.0 <= f <= 1.0:
+                    continue
+                s = cum[i] + f * seg_len
+                inside_after = np.linalg.norm(a + min(f + 1e-6, 1.0) * d - c) < radius
+                if s_in is None and inside_after:
+                    s_in = s
+                elif s_in is not None and not inside_after and s > s_in:
+                    return s_in, s
+        if s_in is not None:
+            return s_in, float(cum[-1])
+        return None
+
+
+def eta(s: float | np.ndarray, speed: float, accel: float, t0: float = 0.0) -> np.ndarray:
+    """ETA at arc length s from rest (trapezoidal start, see module doc)."""
+    s = np.asarray(s, dtype=float)
+    s_acc = speed * speed / (2 * accel)
+    cruise = s / speed + speed / (2 * accel)
+    ramp = np.sqrt(2 * np.maximum(s, 0.0) / accel)
+    return t0 + np.where(s >= s_acc, cruise, ramp)

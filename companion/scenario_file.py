@@ -1,0 +1,20 @@
+"""Read a scenario TOML file into the core's ``Scenario`` (the only I/O of scenarios)."""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from .safetaxi.scenario import Scenario, ScenarioError, parse_scenario
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    source = str(path)
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ScenarioError(source, "(file)", "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(source, "(file)", f"cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(source, "(toml)", f"not valid TOML: {exc}") from None
+    return parse_scenario(data, source)
