@@ -222,12 +222,43 @@ class DcbfMpc:
         par[sl["rad2"]][:m] = rad2
         par[sl["rad2"]][m:] = 0.0
 
-        u = self._initial_guess(m)
+        nc = self._nc
         mu = self._mu
         mu[:] = 0.0
-        nc = self._nc
         if self._warm_mu is not None and self._warm_mu.shape == (m, nc):
             mu[: m * nc] = self._warm_mu.ravel()
+        u = self._initial_guess(m)
+        status, u, it = self._sqp(u, obstacles, rad2, t_start, budget, iters_cap)
+        if status is Status.INFEASIBLE and it == 1:
+            # The QP linearised at the guess had no solution; that says little about
+            # the problem. Start once more from braking, which keeps the D-CBF rows
+            # feasible whenever stopping can.
+            mu[:] = 0.0
+            status, u, it2 = self._sqp(self._brake_guess(x0), obstacles, rad2, t_start, budget, iters_cap - 1)
+            it += it2
+        self._u[:] = u
+        self._eval_qp()  # predicted states and cost of the plan returned
+        xs = self._X.reshape(n + 1, 4)
+        if status is Status.OPTIMAL:
+            self._warm_u = u.copy()
+            self._warm_mu = mu[: m * nc].reshape(m, nc).copy()
+        else:
+            self.reset()
+        return SolveResult(
+            status=status,
+            u=u.reshape(n, 2).copy(),
+            x=xs.copy(),
+            iterations=it,
+            solve_ms=(time.perf_counter() - t_start) * 1e3,
+            cost=float(self._cost[0]),
+            multipliers=mu[: m * nc].reshape(m, nc).copy(),
+        )
+
+    def _sqp(self, u, obstacles, rad2, t_start, budget, iters_cap):
+        """SQP iterations from u; multipliers in self._mu. Returns (status, u, iterations)."""
+        p = self.params
+        n, nc, m = p.horizon, self._nc, obstacles.shape[0]
+        mu = self._mu
         nu = 10.0  # l1 merit penalty, raised with the multipliers
         status = Status.MAX_ITER
         n_rows = n + m * nc
@@ -299,22 +330,18 @@ class DcbfMpc:
                 mu[: m * nc] += alpha * (mu_qp - mu[: m * nc])
         except (np.linalg.LinAlgError, ValueError, FloatingPointError, RuntimeError):
             status = Status.ERROR
-        self._u[:] = u
-        self._eval_qp()  # predicted states and cost of the plan returned
-        if status is Status.OPTIMAL:
-            self._warm_u = u.copy()
-            self._warm_mu = mu[: m * nc].reshape(m, nc).copy()
-        else:
-            self.reset()
-        return SolveResult(
-            status=status,
-            u=u.reshape(n, 2).copy(),
-            x=xs.copy(),
-            iterations=it,
-            solve_ms=(time.perf_counter() - t_start) * 1e3,
-            cost=float(self._cost[0]),
-            multipliers=mu[: m * nc].reshape(m, nc).copy(),
-        )
+        return status, u, it
+
+    def _brake_guess(self, x0: np.ndarray) -> np.ndarray:
+        """Inputs that stop as fast as the limits allow, rudder centred."""
+        p = self.params
+        u = np.zeros(2 * p.horizon)
+        v = float(x0[3])
+        for k in range(p.horizon):
+            beta = -min(p.beta_max, max(v - p.v_min, 0.0) / p.dt)
+            u[2 * k + 1] = beta
+            v += p.dt * beta
+        return u
 
     def _initial_guess(self, m: int) -> np.ndarray:
         if self._warm_u is None:

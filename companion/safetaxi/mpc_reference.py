@@ -5,7 +5,7 @@ All three solve exactly the problem stated in the docstring of ``companion.safet
     min  sum_{l=0}^{N-1} ||x_l - xbar_l||_Q^2 + ||u_l - u_{l-1}||_R^2  +  ||x_N - xbar_N||_P^2
     s.t. x_0 = x(k),  x_{l+1} = x_l + dt [v cos th, v sin th, v/L tan phi, beta]
          |phi_l| <= phi_max, |beta_l| <= beta_max, v_min <= v_{l+1} <= v_max       (l = 0..N-1)
-         h(x_{l+1}, o_{j,l+1}) - (1 - gamma) h(x_l, o_{j,l}) >= 0                  (l = 0..N-1, all j)
+         h(x_{l+1}, o_{j,l+1}) - (1 - gamma) h(x_l, o_{j,l}) >= 0                  (l = 1..N-1, all j; model.DCBF_FIRST_STEP)
          h(x, o) = ||p - o||^2 - (r_j + d_safe)^2
 
 with u_{-1} = u_prev, P = Q unless ``MpcParams.p`` is set, and theta_0 first moved by a
@@ -80,6 +80,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from .model import DCBF_FIRST_STEP, dcbf
 from .mpc import MpcParams
 
 __all__ = [
@@ -144,12 +145,12 @@ def objective(params: MpcParams, xs: np.ndarray, u: np.ndarray, xref: np.ndarray
 
 
 def dcbf_values(params: MpcParams, xs: np.ndarray, obstacles: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """D-CBF constraint values (m, N): h(x_{l+1}, o_{l+1}) - (1 - gamma) h(x_l, o_l); safe when >= 0."""
+    """D-CBF constraint values (m, N - DCBF_FIRST_STEP): h(x_{l+1}, o_{l+1}) - (1 - gamma) h(x_l, o_l); safe when >= 0."""
     obstacles = np.asarray(obstacles, dtype=float).reshape(-1, xs.shape[0], 2)
     rad2 = (np.asarray(radii, dtype=float).reshape(-1) + params.d_safe) ** 2
     d = xs[None, :, :2] - obstacles
     h = np.sum(d * d, axis=2) - rad2[:, None]
-    return h[:, 1:] - (1.0 - params.gamma) * h[:, :-1]
+    return dcbf(h, params.gamma)
 
 
 def _prepare(params: MpcParams, m: int, x0, xref, u_prev, obstacles, radii):
@@ -227,7 +228,7 @@ class IpoptReference:
             g_rows.append(xs[l + 1] - _f(xs[l], us[l], dt, self.length))
             lbg += [0.0] * 4
             ubg += [0.0] * 4
-            for j in range(m):
+            for j in range(m if l >= DCBF_FIRST_STEP else 0):
                 o_l = obs[:, j * (n + 1) + l]
                 o_n = obs[:, j * (n + 1) + l + 1]
                 g_rows.append(_h(xs[l + 1], o_n, rad2[j]) - (1 - g) * _h(xs[l], o_l, rad2[j]))
@@ -304,7 +305,7 @@ class OptiIpoptDefault:
         opti.subject_to(opti.bounded(params.v_min, X[3, 1:], params.v_max))
         for j in range(m):
             rad2 = (self._rad[j] + params.d_safe) ** 2
-            for l in range(n):
+            for l in range(DCBF_FIRST_STEP, n):
                 opti.subject_to(
                     _h(X[:, l + 1], self._obs[j][:, l + 1], rad2) - (1 - g) * _h(X[:, l], self._obs[j][:, l], rad2) >= 0
                 )
@@ -368,7 +369,7 @@ class FatropWarm:
             rows.append(s[l + 1] - ca.vertcat(x_next, u[l]))  # gap closing: s_{k+1} - F(s_k, u_k)
             lbg += [0.0] * ns
             ubg += [0.0] * ns
-            for j in range(m):
+            for j in range(m if l >= DCBF_FIRST_STEP else 0):
                 o_l = obs[:, j * (n + 1) + l]
                 o_n = obs[:, j * (n + 1) + l + 1]
                 rows.append(_h(x_next, o_n, rad2[j]) - (1 - g) * _h(x_l, o_l, rad2[j]))
@@ -386,7 +387,7 @@ class FatropWarm:
             "N": n,
             "nx": [ns] * (n + 1),
             "nu": [2] * n + [0],
-            "ng": [m] * n + [0],
+            "ng": [m if l >= DCBF_FIRST_STEP else 0 for l in range(n)] + [0],
             "fatrop": {"tol": tol, "print_level": 0, "mu_init": mu_init, "max_iter": 200},
         }
         self._solver = ca.nlpsol("fatrop_warm", "fatrop", {"x": ca.vertcat(*w), "p": par, "f": cost, "g": ca.vertcat(*rows)}, opts)

@@ -1,0 +1,81 @@
+"""The ``safetaxi`` command line (typer).
+
+Subcommands: ``simulate`` (the paper's comparison), ``bench`` (committed
+benchmarks). Later issues add ``companion``, ``hil`` and ``soc``; each imports its
+package lazily so the flight install needs none of the others.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(
+    no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False, help="SAFE-TAXI: multi-UAS safe auto-taxiing."
+)
+bench_app = typer.Typer(help="Committed benchmarks (figures for the README).")
+app.add_typer(bench_app, name="bench")
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def simulate(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    method: str = typer.Option("all", help="safetaxi | wait-and-go | naive | all"),
+    as_json: bool = typer.Option(False, "--json", help="one JSON object per method, one per line"),
+    plot: Optional[Path] = typer.Option(None, help="write PNG figures into this directory"),
+) -> None:
+    """Closed-loop simulation of a scenario with one or all methods."""
+    from companion.safetaxi.closed_loop import METHODS
+    from companion.safetaxi.scenario import ScenarioError
+    from companion.scenario_file import load_scenario
+
+    from .simulate import run_methods, table
+
+    methods = list(METHODS) if method == "all" else [method]
+    if any(m not in METHODS for m in methods):
+        _fail(f"--method must be one of {', '.join(METHODS)} or all, got {method!r}")
+    try:
+        sc = load_scenario(scenario)
+    except ScenarioError as exc:
+        _fail(str(exc))
+    results = run_methods(sc, methods, progress=sys.stderr.isatty())
+    if as_json:
+        for r in results:
+            typer.echo(json.dumps(r.summary()))
+    else:
+        typer.echo(table(results))
+    if plot is not None:
+        from .plots import write_plots
+
+        for path in write_plots(sc, results, plot):
+            typer.echo(f"wrote {path}", err=True)
+
+
+@bench_app.callback(invoke_without_command=True)
+def bench(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+) -> None:
+    """The core benchmark: every MPC solve of the paper scenario, and the planner."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from .bench_core import run
+
+    report = run()
+    typer.echo(json.dumps(report, indent=2) if as_json else report["text"])
+
+
+def main() -> None:  # pragma: no cover - console entry
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
