@@ -97,8 +97,8 @@ def timing_knots(
 def route_reference(route: Route, s_knots: np.ndarray, t_knots: np.ndarray, dt: float) -> Reference:
     """Minimum-snap timing through the knots, at rest at both ends, sampled every dt on the route."""
     poly = min_snap(np.asarray(s_knots, float)[:, None], np.asarray(t_knots, float))
-    n = int(np.floor((t_knots[-1] - t_knots[0]) / dt + 1e-9)) + 1
-    t = t_knots[0] + dt * np.arange(n)
+    n = int(np.ceil((t_knots[-1] - t_knots[0]) / dt - 1e-9)) + 1
+    t = np.minimum(t_knots[0] + dt * np.arange(n), t_knots[-1])  # the last sample is the goal, at rest
     s = np.maximum.accumulate(np.clip(poly.evaluate(t)[:, 0], 0.0, route.length))
     v = np.maximum(poly.evaluate(t, 1)[:, 0], 0.0)
     states = np.column_stack([route.points_at(s), route.headings_at(s), v])

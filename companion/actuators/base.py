@@ -1,0 +1,174 @@
+"""Actuator buses (python-can style): one abstract interface, one module per backend.
+
+Every backend takes normalised commands::
+
+    throttle  0..1     (0 = idle / motor off)
+    rudder   -1..1     (+1 = full left, i.e. positive phi / CCW; see
+                        :mod:`companion.calibration`)
+
+:meth:`ActuatorBus.send` clamps both into range and raises ``ValueError`` on
+NaN (a NaN command is a bug upstream: send :meth:`ActuatorBus.send_safe`
+instead). :meth:`ActuatorBus.send_safe` = throttle idle (0), rudder neutral
+(0). Sending after :meth:`ActuatorBus.close` raises :class:`ActuatorError`; so
+does an I/O failure of the backend (the runtime treats it as a failsafe
+condition).
+
+None of the backends has a timer of its own: the caller sends at its control
+rate (10 Hz). Receivers have their own timeouts (PPM converter: failsafe
+after 1.0 s without a valid packet; ArduPilot RC override: RC_OVERRIDE_TIME,
+default 3 s), so send at >= 2 Hz even when the command does not change.
+
+URLs (:func:`open_actuators`)::
+
+    ppm:/dev/ttyACM0?baud=57600&mode=2000          companion.actuators.ppm
+    mavlink-rc:?sysid=1&compid=1&throttle=3&rudder=4&rudder_sign=-1
+                                                   companion.actuators.mavlink_rc
+                                                   (needs connection=<pymavlink conn>)
+    dronecan:virtual:CHANNEL?node=N&esc=0&actuator=0
+    dronecan:udp_multicast:239.74.163.2?node=N     companion.actuators.dronecan
+    null:                                          NullActuators (records, sends nothing)
+"""
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import Any, Optional
+from urllib.parse import parse_qs
+
+__all__ = [
+    "ActuatorBus",
+    "ActuatorError",
+    "NullActuators",
+    "open_actuators",
+    "parse_query",
+    "clamp_command",
+]
+
+
+class ActuatorError(RuntimeError):
+    """The backend could not deliver a command (closed, I/O error)."""
+
+
+def clamp_command(throttle: float, rudder: float) -> tuple[float, float]:
+    """Clamp to throttle 0..1, rudder -1..1; ``ValueError`` on NaN."""
+    t, r = float(throttle), float(rudder)
+    if math.isnan(t) or math.isnan(r):
+        raise ValueError(f"NaN actuator command (throttle={t!r}, rudder={r!r})")
+    return min(1.0, max(0.0, t)), min(1.0, max(-1.0, r))
+
+
+class ActuatorBus(ABC):
+    """Abstract actuator bus. Subclasses implement :meth:`_send` and :meth:`_close`."""
+
+    #: the URL scheme this backend serves (for messages)
+    scheme = ""
+
+    def __init__(self) -> None:
+        self.commands_sent = 0
+        self.last_command: Optional[tuple[float, float]] = None
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def send(self, throttle: float, rudder: float) -> None:
+        """Send one command (clamped; see module docstring)."""
+        if self._closed:
+            raise ActuatorError(f"{type(self).__name__} is closed")
+        t, r = clamp_command(throttle, rudder)
+        self._send(t, r)
+        self.commands_sent += 1
+        self.last_command = (t, r)
+
+    def send_safe(self) -> None:
+        """Throttle idle (0), rudder neutral (0)."""
+        self.send(0.0, 0.0)
+
+    def close(self) -> None:
+        """Release the bus (idempotent). Does not send anything by itself unless the
+        backend documents it; call :meth:`send_safe` first."""
+        if self._closed:
+            return
+        self._closed = True
+        self._close()
+
+    @abstractmethod
+    def _send(self, throttle: float, rudder: float) -> None:
+        """Deliver a clamped command."""
+
+    def _close(self) -> None:
+        pass
+
+    def __enter__(self) -> "ActuatorBus":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class NullActuators(ActuatorBus):
+    """Sends nothing; keeps every command in :attr:`history` (dry runs, tests)."""
+
+    scheme = "null"
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.history: list[tuple[float, float]] = []
+
+    def _send(self, throttle: float, rudder: float) -> None:
+        self.history.append((throttle, rudder))
+
+
+def parse_query(url: str, query: str, allowed: dict[str, type]) -> dict[str, Any]:
+    """Parse ``a=1&b=x`` with per-key types; ``ValueError`` naming the URL on any problem."""
+    out: dict[str, Any] = {}
+    try:
+        pairs = parse_qs(query, keep_blank_values=True, strict_parsing=bool(query))
+    except ValueError:
+        raise ValueError(f"actuator URL {url!r}: malformed query {query!r}") from None
+    for key, vals in pairs.items():
+        if key not in allowed:
+            raise ValueError(f"actuator URL {url!r}: unknown option {key!r} "
+                             f"(allowed: {', '.join(sorted(allowed)) or 'none'})")
+        if len(vals) != 1:
+            raise ValueError(f"actuator URL {url!r}: option {key!r} given more than once")
+        typ = allowed[key]
+        try:
+            out[key] = typ(vals[0])
+        except (TypeError, ValueError):
+            raise ValueError(f"actuator URL {url!r}: option {key}={vals[0]!r} is not a valid "
+                             f"{typ.__name__}") from None
+    return out
+
+
+def open_actuators(url: str, **deps: Any) -> ActuatorBus:
+    """Open the actuator backend named by ``url`` (see module docstring).
+
+    ``deps`` are handed to the backend: ``serial=`` (an open pyserial-like
+    object) for ``ppm:``, ``connection=`` (pymavlink connection, required) for
+    ``mavlink-rc:``, ``bus=`` (an open python-can bus) for ``dronecan:``.
+    Raises ``ValueError`` naming the URL for a malformed or unknown URL.
+    """
+    if not isinstance(url, str) or ":" not in url:
+        raise ValueError(f"actuator URL {url!r}: expected 'scheme:...' "
+                         "(ppm:, mavlink-rc:, dronecan:, null:)")
+    scheme = url.split(":", 1)[0].lower()
+    if scheme == "ppm":
+        from companion.actuators.ppm import PpmActuators
+        return PpmActuators.from_url(url, **deps)
+    if scheme == "mavlink-rc":
+        from companion.actuators.mavlink_rc import MavlinkRcActuators
+        return MavlinkRcActuators.from_url(url, **deps)
+    if scheme == "dronecan":
+        from companion.actuators.dronecan import DroneCanActuators
+        return DroneCanActuators.from_url(url, **deps)
+    if scheme == "null":
+        rest = url.split(":", 1)[1]
+        if rest.strip("/"):
+            raise ValueError(f"actuator URL {url!r}: 'null:' takes no arguments")
+        if deps:
+            raise ValueError(f"actuator URL {url!r}: unexpected arguments {sorted(deps)}")
+        return NullActuators()
+    raise ValueError(f"actuator URL {url!r}: unknown scheme {scheme!r} "
+                     "(expected ppm:, mavlink-rc:, dronecan: or null:)")

@@ -1,0 +1,289 @@
+"""Qualisys motion capture client (Qualisys' own ``qtm_rt`` SDK, asyncio).
+
+URL: ``qtm://HOST[:PORT]?body=NAME[&frames=allframes|frequency:N][&version=1.25][&timeout=5]``
+(port default 22223, QTM's little-endian RT port; ``frames`` default
+``allframes``; ``body`` = the own aircraft's rigid-body name, required).
+
+Flow (:class:`QtmClient`)::
+
+    client = QtmClient(parse_mocap_url(url), estimator, clock=clock)
+    await client.connect()   # qtm_rt.connect + getparameters 6d -> body names
+    await client.start()     # streamframes <frames> 6d; every packet -> estimator
+    ...
+    await client.close()     # streamframes stop + disconnect
+
+Each 6D packet: the QTM timestamp (us) -> seconds; for every body of the
+parameters XML (same order as in the component): position mm, rotation from
+the nine column-major floats (``R = np.array(m).reshape(3, 3).T``), NaN when
+occluded -> ``rotation=None`` -> :meth:`StateEstimator.update`
+(which rejects and counts it). Bodies the estimator does not know (not the
+own body, not a configured obstacle) are ignored and counted in
+``ignored_bodies`` (once per name at connect time, and per sample in the
+estimator's ``ignored``).
+
+Time base. QTM timestamps are QTM's clock (microseconds since its measurement
+started), not the companion's. With ``clock`` given, samples are re-stamped
+into that clock: ``t = t_qtm + offset`` with ``offset = min over packets of
+(clock.now() - t_qtm)`` (the smallest observed latency; so dt between samples
+is QTM's exact dt, and ``estimator.age(clock.now())`` is the true staleness plus
+the minimum transport latency). A QTM timestamp going backwards (a new
+measurement in QTM) resets the offset (``timestamp_resets``). Without
+``clock``, raw QTM seconds are handed over.
+
+The module imports nothing from ``hil``; tests use
+``hil.emulators.qtm_server.QtmServer``.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from typing import Any, Callable, Optional
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+
+from companion.estimator import StateEstimator
+
+LOG = logging.getLogger(__name__)
+
+__all__ = ["MocapUrl", "MocapError", "QtmClient", "parse_mocap_url", "body_names_from_xml"]
+
+DEFAULT_PORT = 22223
+
+
+class MocapError(RuntimeError):
+    """Cannot connect / QTM refused / own body not defined."""
+
+
+@dataclass(frozen=True)
+class MocapUrl:
+    host: str
+    port: int = DEFAULT_PORT
+    body: str = ""
+    frames: str = "allframes"
+    version: str = "1.25"
+    timeout: float = 5.0
+
+
+def parse_mocap_url(url: str) -> MocapUrl:
+    """Parse ``qtm://HOST:PORT?body=NAME&frames=...``; ``ValueError`` naming the problem."""
+    try:
+        u = urlsplit(url)
+    except ValueError as e:
+        raise ValueError(f"mocap URL {url!r}: {e}") from None
+    if u.scheme != "qtm":
+        raise ValueError(f"mocap URL {url!r}: scheme must be qtm://")
+    if not u.hostname:
+        raise ValueError(f"mocap URL {url!r}: missing host")
+    try:
+        port = u.port if u.port is not None else DEFAULT_PORT
+    except ValueError:
+        raise ValueError(f"mocap URL {url!r}: bad port") from None
+    if not 1 <= port <= 65535:
+        raise ValueError(f"mocap URL {url!r}: port {port} out of range")
+    if u.path not in ("", "/"):
+        raise ValueError(f"mocap URL {url!r}: unexpected path {u.path!r}")
+    q = parse_qs(u.query, keep_blank_values=True)
+    allowed = {"body", "frames", "version", "timeout"}
+    bad = set(q) - allowed
+    if bad:
+        raise ValueError(f"mocap URL {url!r}: unknown option(s) {sorted(bad)} (allowed: {sorted(allowed)})")
+    for k, v in q.items():
+        if len(v) != 1:
+            raise ValueError(f"mocap URL {url!r}: option {k!r} given more than once")
+    body = q.get("body", [""])[0].strip()
+    if not body:
+        raise ValueError(f"mocap URL {url!r}: missing body=NAME (the aircraft's rigid body)")
+    frames = q.get("frames", ["allframes"])[0].strip().lower()
+    if frames != "allframes":
+        kind, _, n = frames.partition(":")
+        try:
+            ok = kind in ("frequency", "frequencydivisor") and float(n) > 0
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(f"mocap URL {url!r}: frames must be allframes, frequency:N or "
+                             f"frequencydivisor:N, got {frames!r}")
+    version = q.get("version", ["1.25"])[0]
+    try:
+        major, minor = (int(x) for x in version.split("."))
+    except ValueError:
+        raise ValueError(f"mocap URL {url!r}: bad version {version!r}") from None
+    if (major, minor) < (1, 8):
+        raise ValueError(f"mocap URL {url!r}: qtm_rt needs protocol version >= 1.8")
+    try:
+        timeout = float(q.get("timeout", ["5"])[0])
+    except ValueError:
+        raise ValueError(f"mocap URL {url!r}: bad timeout") from None
+    if not timeout > 0:
+        raise ValueError(f"mocap URL {url!r}: timeout must be > 0")
+    return MocapUrl(u.hostname, port, body, frames, f"{major}.{minor}", timeout)
+
+
+def body_names_from_xml(xml: Any) -> list[str]:
+    """6D body names in component order from a QTM parameters document (bytes or str)."""
+    root = ET.fromstring(xml)
+    return [(e.text or "").strip() for e in root.findall("*/Body/Name")]
+
+
+def rotation_from_matrix9(m: Any) -> Optional[np.ndarray]:
+    """QTM's nine column-major floats -> 3x3 ``R[row][col]``; ``None`` if any is NaN."""
+    r = np.asarray(m, dtype=float).reshape(3, 3).T
+    if not np.all(np.isfinite(r)):
+        return None
+    return r
+
+
+class QtmClient:
+    """Streams 6D frames from QTM into a :class:`StateEstimator` (see module docstring).
+
+    ``on_frame(t, frame_number)`` (optional) is called after each frame has
+    been handed to the estimator, e.g. to wake the control loop.
+    """
+
+    def __init__(
+        self,
+        url: MocapUrl | str,
+        estimator: StateEstimator,
+        *,
+        clock: Any = None,
+        on_frame: Optional[Callable[[float, int], None]] = None,
+        on_disconnect: Optional[Callable[[Optional[BaseException]], None]] = None,
+    ) -> None:
+        self.url = parse_mocap_url(url) if isinstance(url, str) else url
+        if self.url.body != estimator.own_body:
+            raise ValueError(f"mocap body {self.url.body!r} != estimator own body {estimator.own_body!r}")
+        self.estimator = estimator
+        self.clock = clock
+        self.on_frame = on_frame
+        self._on_disconnect_cb = on_disconnect
+        self.conn: Any = None
+        self.body_names: list[str] = []
+        self.ignored_bodies: set[str] = set()
+        self.streaming = False
+        self.connected = False
+        self.disconnects = 0
+        self.frames = 0
+        self.samples_accepted = 0
+        self.samples_rejected = 0
+        self.callback_errors = 0
+        self.timestamp_resets = 0
+        self.last_frame_number: Optional[int] = None
+        self.last_qtm_time: Optional[float] = None
+        self.offset: Optional[float] = None
+
+    # ------------------------------------------------------------ lifecycle
+    async def connect(self) -> list[str]:
+        """Connect and read the 6D body names; ``MocapError`` on failure."""
+        import qtm_rt
+
+        u = self.url
+        conn = await qtm_rt.connect(u.host, port=u.port, version=u.version,
+                                    on_disconnect=self._disconnected, timeout=u.timeout)
+        if conn is None:
+            raise MocapError(f"cannot connect to QTM at {u.host}:{u.port} (protocol {u.version})")
+        self.conn = conn
+        self.connected = True
+        try:
+            xml = await asyncio.wait_for(conn.get_parameters(parameters=["6d"]), u.timeout)
+            names = body_names_from_xml(xml)
+        except Exception as e:
+            await self.close()
+            raise MocapError(f"QTM at {u.host}:{u.port}: cannot read 6D parameters: {e}") from e
+        if u.body not in names:
+            await self.close()
+            raise MocapError(f"QTM at {u.host}:{u.port}: body {u.body!r} not defined "
+                             f"(6D bodies: {names})")
+        self.body_names = names
+        known = self.estimator.known_bodies
+        self.ignored_bodies = {n for n in names if n not in known}
+        missing = sorted(set(self.estimator.tracks) - set(names))
+        if missing:
+            LOG.warning("configured obstacle bodies not defined in QTM: %s", missing)
+        return names
+
+    async def start(self) -> None:
+        """Start streaming 6D frames (``MocapError`` if QTM refuses)."""
+        if self.conn is None:
+            raise MocapError("not connected")
+        try:
+            await self.conn.stream_frames(components=["6d"], frames=self.url.frames,
+                                          on_packet=self._on_packet)
+        except Exception as e:
+            raise MocapError(f"QTM refused streamframes: {e}") from e
+        self.streaming = True
+
+    async def stop(self) -> None:
+        if self.conn is not None and self.streaming and self.connected:
+            try:
+                await asyncio.wait_for(self.conn.stream_frames_stop(), self.url.timeout)
+            except Exception:  # disconnected meanwhile
+                pass
+        self.streaming = False
+
+    async def close(self) -> None:
+        await self.stop()
+        conn, self.conn = self.conn, None
+        if conn is not None and conn.has_transport():
+            conn.disconnect()
+        self.connected = False
+
+    async def __aenter__(self) -> "QtmClient":
+        await self.connect()
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    def _disconnected(self, exc: Optional[BaseException]) -> None:
+        self.connected = False
+        self.streaming = False
+        self.disconnects += 1
+        if self._on_disconnect_cb is not None:
+            self._on_disconnect_cb(exc)
+
+    # ------------------------------------------------------------ data
+    def _time(self, t_qtm: float) -> float:
+        if self.last_qtm_time is not None and t_qtm < self.last_qtm_time:
+            self.timestamp_resets += 1
+            self.offset = None
+        self.last_qtm_time = t_qtm
+        if self.clock is None:
+            return t_qtm
+        lat = float(self.clock.now()) - t_qtm
+        if self.offset is None or lat < self.offset:
+            self.offset = lat
+        return t_qtm + self.offset
+
+    def _on_packet(self, packet: Any) -> None:
+        try:
+            self.handle_packet(packet)
+        except Exception:  # never let one bad packet kill the SDK's protocol
+            self.callback_errors += 1
+            LOG.exception("error handling a QTM packet")
+
+    def handle_packet(self, packet: Any) -> None:
+        """Process one ``qtm_rt`` packet (public for replay / tests)."""
+        got = packet.get_6d()
+        if got is None or got[0] is None:
+            return
+        _info, bodies = got
+        t = self._time(packet.timestamp / 1e6)
+        self.frames += 1
+        self.last_frame_number = packet.framenumber
+        est = self.estimator
+        for name, (pos, rot) in zip(self.body_names, bodies):
+            position = (pos.x, pos.y, pos.z)
+            r = rotation_from_matrix9(rot.matrix)
+            if r is None or not all(math.isfinite(v) for v in position):
+                r = None
+            if est.update(name, t, position, r):
+                self.samples_accepted += 1
+            elif name in est.known_bodies:
+                self.samples_rejected += 1
+        if self.on_frame is not None:
+            self.on_frame(t, packet.framenumber)

@@ -1,0 +1,364 @@
+"""The taxi state machine (pure: no I/O; every method takes ``now`` on the
+configured clock) and the clearance -> reference helper.
+
+States (telemetry ``NAMED_VALUE_FLOAT state`` = the code in brackets)
+---------------------------------------------------------------------
+``waiting_for_mocap`` (0)  no fresh own pose
+``ready`` (1)              pose OK, no clearance: clearance requests go out
+``cleared`` (2)            a valid clearance is held; awaiting the operator's
+                           approval or the route's start time (slot)
+``taxiing`` (3)            following the cleared route
+``holding`` (4)            stopped by HOLD, ABORT or a restart; waits for RESUME
+``arrived`` (5)            reached the last waypoint
+``failsafe`` (6)           stopped by a failsafe cause (latched)
+
+The state is derived, by priority: failsafe latched > held > arrived >
+taxiing / cleared (clearance held) > ready (pose OK) > waiting_for_mocap. The
+aircraft moves only in ``taxiing``; in every other state the runtime sends the
+safe command.
+
+Which standard MAVLink message means what (see :mod:`companion.mavlink.dialect`)
+------------------------------------------------------------------------------
+* clearance request, companion -> SOC: ``COMMAND_LONG``
+  ``MAV_CMD_ARM_AUTHORIZATION_REQUEST`` (3001), param1 = our system id; sent
+  in ``ready`` and in ``cleared`` without approval, repeated every
+  ``request_interval_s`` until answered.
+* **approval**, SOC -> companion: ``COMMAND_ACK`` with ``command`` = 3001 and
+  ``result`` = ``MAV_RESULT_ACCEPTED``, signed, from the SOC's system id,
+  while one of our requests is outstanding. It approves the clearance held
+  when it arrives or, if none is held yet, the first clearance accepted within
+  its validity (``result_param2`` seconds; 0 -> ``approval_validity_s``).
+  ``TEMPORARILY_REJECTED`` / ``DENIED`` are reported (STATUSTEXT) and the
+  request is repeated later. An ACK with no request outstanding is ignored.
+  Each clearance needs its own approval: a new upload replaces the old one
+  and stops the aircraft until it is approved.
+* clearance upload: the mission protocol (``MissionReceiver``,
+  ``ClearanceCodec``); a clearance that does not decode or validate (route
+  off the map, slot in the past, ...) is refused with ``MISSION_ACK`` error +
+  STATUSTEXT and changes nothing here.
+* HOLD ``DO_PAUSE_CONTINUE(0)``: always ``ACCEPTED``; stop now, keep the
+  clearance and its approval.
+* RESUME ``DO_PAUSE_CONTINUE(1)``: clears a hold or a latched failsafe:
+  ``ACCEPTED``; ``TEMPORARILY_REJECTED`` while a failsafe cause is still
+  active; ``ACCEPTED`` (no-op) while taxiing; ``DENIED`` otherwise (nothing to
+  resume; a RESUME never stands in for the approval of a clearance).
+* ABORT ``COMPONENT_ARM_DISARM(0)`` / ``DO_FLIGHTTERMINATION(1)``: always
+  ``ACCEPTED``; stop, void the clearance and its approval, hold. After the
+  operator's RESUME the aircraft is ``ready`` and requests a new clearance.
+
+Restart: the runtime leaves a marker file while it runs; when it starts and
+finds one (the previous run did not stop cleanly), the machine comes up
+``holding`` (reason ``restart``). Nothing of a previous clearance or approval
+is kept, so it never moves again without a fresh clearance and approval.
+
+Timing: the reference's time runs on the clock while taxiing and stands still
+while stopped after the start (hold, failsafe, a replaced clearance), so the
+aircraft continues where it stopped instead of racing to catch up; an
+approval arriving after the route's start time shifts the timing the same
+way. Both are reported (the slot times then no longer hold: the SOC sees it).
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+from .mavlink.clearance import TaxiClearance
+from .mavlink.dialect import TaxiCommand, mavlink
+from .safetaxi.planner import TURN_RADIUS_FACTOR
+from .safetaxi.reference import Reference, route_reference, timing_knots
+from .safetaxi.route import Route, eta
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+DENIED = mavlink.MAV_RESULT_DENIED
+IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
+
+
+class TaxiState(str, enum.Enum):
+    WAITING_FOR_MOCAP = "waiting_for_mocap"
+    READY = "ready"
+    CLEARED = "cleared"
+    TAXIING = "taxiing"
+    HOLDING = "holding"
+    ARRIVED = "arrived"
+    FAILSAFE = "failsafe"
+
+    @property
+    def code(self) -> int:
+        return _CODES[self]
+
+
+_CODES = {s: i for i, s in enumerate(TaxiState)}
+
+
+@dataclass(frozen=True)
+class Event:
+    severity: int  # MAV_SEVERITY_*
+    text: str
+
+
+@dataclass(frozen=True)
+class PlannedRoute:
+    """A clearance turned into what the controller follows (clock seconds)."""
+
+    clearance: TaxiClearance
+    reference: Reference
+    route: Route
+    t_start: float  # clock time of the first waypoint's planned time
+    t_end: float  # clock time the reference comes to rest at the goal
+    goal: np.ndarray  # (2,)
+
+
+# ----------------------------------------------------- clearance -> reference
+def clearance_route(clearance: TaxiClearance, *, length: float, phi_max: float) -> Route:
+    """The cleared waypoints with corners rounded as ``planner.route_of`` does."""
+    pts = np.array([[w.east, w.north] for w in clearance.waypoints], float)
+    keep = [0] + [i for i in range(1, len(pts)) if np.linalg.norm(pts[i] - pts[i - 1]) > 1e-6]
+    return Route(pts[keep]).rounded(TURN_RADIUS_FACTOR * length / math.tan(phi_max))
+
+
+def clearance_reference(clearance: TaxiClearance, *, length: float, phi_max: float, speed: float,
+                        accel: float, dt: float, clock_offset: float = 0.0) -> PlannedRoute:
+    """Reference for a clearance, with the core's code.
+
+    Geometry: the waypoints, corners rounded (:func:`clearance_route`).
+    Timing: ``reference.timing_knots`` gives the ETA-law knots (s_k, t_k) at
+    ``speed`` / ``accel``; they are then warped, piecewise linearly in ETA
+    time, so that the knot at each waypoint's arc length falls on its planned
+    time (``epoch + t_i``, Unix seconds, minus ``clock_offset`` = Unix time -
+    clock time); ``reference.route_reference`` fits the minimum-snap timing
+    through them. The slots are not used for timing: the SOC derived the
+    planned times from its resolved slots.
+    """
+    route = clearance_route(clearance, length=length, phi_max=phi_max)
+    planned = np.array([clearance.epoch + w.t - clock_offset for w in clearance.waypoints], float)
+    s_wp = np.array([route.project(np.array([w.east, w.north])) for w in clearance.waypoints])
+    s_wp[0], s_wp[-1] = 0.0, route.length
+    s_wp = np.maximum.accumulate(s_wp)
+    # keep strictly increasing (arc, time) pairs for the warp
+    keep = [0]
+    for i in range(1, len(s_wp)):
+        if s_wp[i] > s_wp[keep[-1]] + 1e-6 and planned[i] > planned[keep[-1]]:
+            keep.append(i)
+    if keep[-1] != len(s_wp) - 1:
+        keep[-1] = len(s_wp) - 1
+    s_wp, planned = s_wp[keep], planned[keep]
+    s_k, t_eta = timing_knots(route, speed, accel, 0.0, [])
+    eta_wp = eta(s_wp, speed, accel, 0.0)
+    eta_wp[-1] = t_eta[-1]  # the goal knot includes the stop
+    t_k = np.interp(t_eta, eta_wp, planned)
+    # beyond the ends of the warp: keep ETA spacing
+    t_k = np.where(t_eta > eta_wp[-1], planned[-1] + (t_eta - eta_wp[-1]), t_k)
+    ok = np.concatenate([[True], np.diff(t_k) > 1e-6])
+    s_k, t_k = s_k[ok], t_k[ok]
+    ref = route_reference(route, s_k, t_k, dt)
+    return PlannedRoute(clearance, ref, route, float(t_k[0]), float(ref.t_end),
+                        route.points[-1].copy())
+
+
+# ---------------------------------------------------------------- machine
+class TaxiStateMachine:
+    def __init__(self, *, system_id: int, request_interval_s: float = 5.0,
+                 approval_validity_s: float = 60.0, restarted: bool = False, now: float = 0.0) -> None:
+        self.system_id = int(system_id)
+        self.request_interval_s = float(request_interval_s)
+        self.approval_validity_s = float(approval_validity_s)
+        self.plan: PlannedRoute | None = None
+        self.approved = False
+        self.held = bool(restarted)
+        self.hold_reason: str | None = "restart" if restarted else None
+        self.arrived = False
+        self.mocap_ok = False
+        self.latched: set[str] = set()
+        self.active_causes: frozenset[str] = frozenset()
+        self.events: list[Event] = []
+        self.requests_sent = 0
+        self._request_outstanding = False
+        self._last_request: float | None = None
+        self._pending_approval_until: float | None = None
+        self._started = False  # taxiing began on the current plan
+        self._ref_offset = 0.0
+        self._paused_since: float | None = None
+        self._state = self._derive()
+        self._last_now = now
+        if restarted:
+            self._event(mavlink.MAV_SEVERITY_WARNING, "restart: holding, needs new clearance")
+
+    # ------------------------------------------------------------- helpers
+    def _event(self, severity: int, text: str) -> None:
+        self.events.append(Event(severity, text))
+
+    def drain_events(self) -> list[Event]:
+        out, self.events = self.events, []
+        return out
+
+    def _derive(self) -> TaxiState:
+        if self.latched:
+            return TaxiState.FAILSAFE
+        if self.held:
+            return TaxiState.HOLDING
+        if self.plan is not None:
+            if self.arrived:
+                return TaxiState.ARRIVED
+            if self.approved and self.mocap_ok and self._due(self._last_now_or(0.0)):
+                return TaxiState.TAXIING
+            return TaxiState.CLEARED
+        return TaxiState.READY if self.mocap_ok else TaxiState.WAITING_FOR_MOCAP
+
+    def _last_now_or(self, default: float) -> float:
+        return getattr(self, "_last_now", default)
+
+    def _due(self, now: float) -> bool:
+        return self.plan is not None and (self._started or now >= self.plan.t_start - 1e-9)
+
+    @property
+    def state(self) -> TaxiState:
+        return self._state
+
+    @property
+    def moving(self) -> bool:
+        return self._state is TaxiState.TAXIING
+
+    def reference_time(self, now: float) -> float:
+        """Time to look the reference up at (the clock minus time spent stopped)."""
+        return now - self._ref_offset
+
+    def _refresh(self, now: float, why: str = "") -> None:
+        self._last_now = now
+        old = self._state
+        new = self._derive()
+        if new is old:
+            return
+        if new is TaxiState.TAXIING:
+            if not self._started:
+                self._started = True
+                late = now - self.plan.t_start if self.plan is not None else 0.0
+                self._ref_offset = max(0.0, late)
+                if late > 0.5:
+                    self._event(mavlink.MAV_SEVERITY_WARNING, f"started {late:.1f} s late: timing shifted")
+            elif self._paused_since is not None:
+                self._ref_offset += now - self._paused_since
+            self._paused_since = None
+        elif old is TaxiState.TAXIING:
+            self._paused_since = now
+        self._state = new
+        sev = mavlink.MAV_SEVERITY_CRITICAL if new is TaxiState.FAILSAFE else mavlink.MAV_SEVERITY_NOTICE
+        self._event(sev, f"{new.value}" + (f": {why}" if why else ""))
+
+    # ------------------------------------------------------------- inputs
+    def update(self, now: float, *, mocap_ok: bool, causes: Iterable[str] = (),
+               at_goal: bool = False) -> TaxiState:
+        """Periodic update (every control step)."""
+        self.mocap_ok = bool(mocap_ok)
+        self.active_causes = frozenset(causes)
+        why = ""
+        if self.active_causes and self.plan is not None and not self.arrived:
+            new = set(self.active_causes) - self.latched
+            if new:
+                self.latched |= new
+                why = ", ".join(sorted(new))
+        if self._pending_approval_until is not None and now > self._pending_approval_until:
+            self._pending_approval_until = None
+            self._event(mavlink.MAV_SEVERITY_WARNING, "approval expired before a clearance came")
+        if at_goal and self._state is TaxiState.TAXIING:
+            self.arrived = True
+            why = why or "goal reached"
+        self._refresh(now, why)
+        return self._state
+
+    def request_due(self, now: float) -> bool:
+        """Whether to send a clearance request now (call once per step; it
+        records the send when it says yes)."""
+        wants = (not self.latched and not self.held and self.mocap_ok and not self.arrived
+                 and not self.approved and self._pending_approval_until is None)
+        if not wants:
+            return False
+        if self._last_request is not None and now - self._last_request < self.request_interval_s:
+            return False
+        self._last_request = now
+        self._request_outstanding = True
+        self.requests_sent += 1
+        return True
+
+    def on_clearance_ack(self, result: int, validity_s: float, now: float) -> None:
+        """COMMAND_ACK(3001) from the SOC."""
+        if not self._request_outstanding:
+            self._event(mavlink.MAV_SEVERITY_WARNING, "clearance ACK without a request: ignored")
+            return
+        if result == IN_PROGRESS:
+            return
+        self._request_outstanding = False
+        if result == ACCEPTED:
+            if self.plan is not None and not self.approved and not self.arrived:
+                self.approved = True
+                self._event(mavlink.MAV_SEVERITY_NOTICE, f"clearance {self.plan.clearance.clearance_id} approved")
+            else:
+                v = validity_s if validity_s > 0 else self.approval_validity_s
+                self._pending_approval_until = now + v
+                self._event(mavlink.MAV_SEVERITY_INFO, f"approval received, awaiting clearance ({v:.0f} s)")
+        else:
+            name = {TEMPORARILY_REJECTED: "temporarily rejected", DENIED: "denied"}.get(result, f"result {result}")
+            self._event(mavlink.MAV_SEVERITY_WARNING, f"clearance request {name}")
+        self._refresh(now)
+
+    def on_clearance(self, plan: PlannedRoute, now: float) -> None:
+        """A clearance passed decoding and validation (the MISSION_ACK is ACCEPTED)."""
+        was_moving = self._state is TaxiState.TAXIING
+        self.plan = plan
+        self.arrived = False
+        self._started = False
+        self._ref_offset = 0.0
+        self._paused_since = None
+        cid = plan.clearance.clearance_id
+        if self._pending_approval_until is not None and now <= self._pending_approval_until:
+            self.approved = True
+            self._pending_approval_until = None
+            self._event(mavlink.MAV_SEVERITY_NOTICE, f"clearance {cid} received, approved")
+        else:
+            self.approved = False
+            self._last_request = None  # ask for approval at once
+            self._event(mavlink.MAV_SEVERITY_NOTICE,
+                        f"clearance {cid} received{': stopping, ' if was_moving else ', '}awaiting approval")
+        self._refresh(now)
+
+    def on_command(self, kind: TaxiCommand, now: float) -> tuple[int, str]:
+        """HOLD / RESUME / ABORT; returns (MAV_RESULT, reason text)."""
+        if kind is TaxiCommand.HOLD:
+            self.held, self.hold_reason = True, "hold"
+            self._refresh(now, "operator hold")
+            return ACCEPTED, "holding"
+        if kind is TaxiCommand.ABORT:
+            self.held, self.hold_reason = True, "abort"
+            self.plan, self.approved, self.arrived = None, False, False
+            self._pending_approval_until = None
+            self._request_outstanding = False
+            self._started = False
+            self._refresh(now, "abort: clearance void")
+            return ACCEPTED, "aborted"
+        if kind is TaxiCommand.RESUME:
+            if self.latched:
+                if self.active_causes:
+                    return TEMPORARILY_REJECTED, "failsafe active: " + ", ".join(sorted(self.active_causes))
+                cleared = ", ".join(sorted(self.latched))
+                self.latched.clear()
+                self.held, self.hold_reason = False, None
+                self._refresh(now, f"resumed after {cleared}")
+                return ACCEPTED, "resumed"
+            if self.held:
+                self.held, self.hold_reason = False, None
+                self._refresh(now, "operator resume")
+                return ACCEPTED, "resumed"
+            if self._state is TaxiState.TAXIING:
+                return ACCEPTED, "already taxiing"
+            if self._state is TaxiState.CLEARED and not self.approved:
+                return DENIED, "clearance not approved"
+            return DENIED, "nothing to resume"
+        return DENIED, f"{kind.value} is not a command for the aircraft"
+
+
+__all__ = ["TaxiState", "Event", "PlannedRoute", "clearance_route", "clearance_reference",
+           "TaxiStateMachine", "ACCEPTED", "TEMPORARILY_REJECTED", "DENIED"]

@@ -1,0 +1,103 @@
+"""Closed loop on the paper scenario: Table I's findings, and outcome detection."""
+import json
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from companion.safetaxi.closed_loop import simulate
+from companion.safetaxi.scenario import parse_scenario
+from companion.scenario_file import load_scenario
+
+from .test_scenario import PAPER
+
+
+@pytest.fixture(scope="module")
+def results():
+    sc = load_scenario(PAPER)
+    return {m: simulate(sc, m) for m in ("safetaxi", "wait-and-go", "naive")}
+
+
+def test_table_one_ordering(results):
+    st, wg, nv = results["safetaxi"], results["wait-and-go"], results["naive"]
+    assert nv.outcome == "deadlock"
+    assert wg.outcome == "completed"
+    assert st.outcome == "completed"
+    assert st.comp_time_s < wg.comp_time_s
+    assert st.avg_acc_var <= (1 - 0.37) * wg.avg_acc_var
+    for r in results.values():
+        assert r.collisions == 0 and min(r.min_clearance) >= 0
+    assert min(st.min_h) >= 0  # every D-CBF value at every step
+    # SAFE-TAXI passes in the planned order
+    assert st.passing_order == st.planned_order
+
+
+def test_safetaxi_solver_never_falls_back_on_the_paper_scenario(results):
+    st = results["safetaxi"]
+    assert not st.events
+    assert all(s == "mpc" for tr in st.traces.values() for s in tr.source)
+
+
+def test_metrics_definitions(results):
+    st = results["safetaxi"]
+    arrivals = [tr.arrival_s for tr in st.traces.values()]
+    assert st.comp_time_s == max(arrivals)
+    tr = st.traces["nv2"]
+    t = np.array(tr.t)
+    v = np.array(tr.x)[:, 3]
+    acc = np.diff(v) / st.dt
+    expected = np.var(acc[(t[:-1] >= 0) & (t[:-1] < tr.arrival_s)])
+    assert st.acc_vars["nv2"] == pytest.approx(expected)
+    assert st.avg_acc_var == pytest.approx(np.mean(list(st.acc_vars.values())))
+
+
+def _tiny(**over):
+    data = tomllib.loads(PAPER.read_text())
+    data["aircraft"] = data["aircraft"][:1]
+    data["obstacle"] = []
+    for k, v in over.items():
+        section, key = k.split("__")
+        data[section][key] = v
+    return parse_scenario(data, "tiny")
+
+
+def test_timeout_detected():
+    r = simulate(_tiny(scenario__max_time=3.0), "safetaxi")
+    assert r.outcome == "timeout" and r.comp_time_s is None
+
+
+def test_collision_detected():
+    data = tomllib.loads(PAPER.read_text())
+    data["aircraft"] = data["aircraft"][:1]
+    # A cart driving straight at the aircraft faster than it can give way (no reversing).
+    data["obstacle"] = [{"id": "rogue", "position": [-2.5, 0.0], "velocity": [-0.6, 0.0], "radius": 0.2}]
+    r = simulate(parse_scenario(data, "rogue"), "safetaxi")
+    assert r.outcome == "collision" and r.collisions == 1 and min(r.min_clearance) < 0
+
+
+def test_cli_json_fields():
+    done = subprocess.run(
+        [sys.executable, "-m", "safetaxi_cli.main", "simulate", str(PAPER), "--method", "safetaxi", "--json"],
+        capture_output=True, text=True, check=True,
+    )
+    lines = done.stdout.strip().splitlines()
+    assert len(lines) == 1
+    out = json.loads(lines[0])
+    for key in ("scenario", "method", "outcome", "comp_time_s", "avg_acc_var", "min_clearance_m", "min_cbf_h",
+                "collisions", "passing_order", "solve_ms", "aircraft"):
+        assert key in out
+    assert out["method"] == "safetaxi" and out["outcome"] == "completed"
+    assert set(out["solve_ms"]) == {"median", "p99", "max"}
+    assert {a["id"] for a in out["aircraft"]} == {"nv1", "nv2", "nv3", "nv4"}
+
+
+def test_cli_plots(tmp_path):
+    subprocess.run(
+        [sys.executable, "-m", "safetaxi_cli.main", "simulate", str(PAPER), "--method", "safetaxi", "--plot", str(tmp_path)],
+        capture_output=True, text=True, check=True,
+    )
+    names = {p.name for p in tmp_path.glob("*.png")}
+    assert {"trajectories.png", "slots.png", "graphs.png", "profiles_safetaxi.png", "min_distance.png"} <= names
+    assert all(p.stat().st_size > 10_000 for p in tmp_path.glob("*.png"))
