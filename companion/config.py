@@ -98,6 +98,7 @@ from urllib.parse import parse_qs, urlsplit
 from .mavlink.clearance import GeoReference, MapBounds
 from .mavlink.signing import KeyFileError, load_key
 from .mavlink.url import LinkUrl, parse_link_url
+from .mocap import MocapUrl, parse_mocap_url
 from .safetaxi.mpc import MpcParams
 
 
@@ -120,42 +121,6 @@ class AircraftConfig:
     speed: float = 0.4
     accel: float = 0.5
     goal_tolerance: float = 0.3
-
-
-@dataclass(frozen=True)
-class MocapUrl:
-    host: str
-    port: int
-    body: str
-    frames: str = "allframes"  # qtm_rt stream_frames(frames=...)
-
-    @classmethod
-    def parse(cls, url: str) -> "MocapUrl":
-        u = urlsplit(url)
-        if u.scheme != "qtm":
-            raise ValueError(f"mocap URL {url!r} must start with qtm://")
-        if not u.hostname:
-            raise ValueError(f"mocap URL {url!r} has no host")
-        try:
-            port = u.port or 22223
-        except ValueError:
-            raise ValueError(f"mocap URL {url!r} has a bad port") from None
-        q = parse_qs(u.query, keep_blank_values=True)
-        unknown = sorted(set(q) - {"body", "frames", "frequency"})
-        if unknown:
-            raise ValueError(f"mocap URL {url!r}: unknown parameter(s) {', '.join(unknown)}")
-        body = (q.get("body") or [""])[0].strip()
-        if not body:
-            raise ValueError(f"mocap URL {url!r} needs ?body=NAME (our own rigid body)")
-        frames = "allframes"
-        if "frequency" in q:
-            f = q["frequency"][0]
-            if not f.isdigit() or int(f) <= 0:
-                raise ValueError(f"mocap URL {url!r}: frequency {f!r} must be a positive integer")
-            frames = f"frequency:{int(f)}"
-        elif "frames" in q:
-            frames = q["frames"][0]
-        return cls(u.hostname, int(port), body, frames)
 
 
 @dataclass(frozen=True)
@@ -267,6 +232,8 @@ class _Reader:
         return ConfigError(self.path, key, problem)
 
     def section(self, doc: Mapping[str, Any], name: str, allowed: set[str] | None) -> dict[str, Any]:
+        if name in _REQUIRED_SECTIONS and name not in doc:
+            raise self.fail(name, f"missing section [{name}]")
         sec = doc.get(name, {})
         if not isinstance(sec, dict):
             raise self.fail(name, f"must be a table [{name}], got {type(sec).__name__}")
@@ -317,28 +284,24 @@ class _Reader:
 
 
 def _actuator_url_problem(url: str) -> str | None:
-    """None if the actuator URL looks right (the backends re-check when opening)."""
-    try:  # the backend package's own parser, when it has one
-        from .actuators import base as _abase  # type: ignore[attr-defined]
-
-        parse = getattr(_abase, "parse_actuator_url", None) or getattr(_abase, "parse_url", None)
-        if parse is not None:
-            parse(url)
-            return None
-    except ImportError:
-        pass
-    except Exception as exc:  # the backend's verdict
-        return str(exc)
+    """None if the actuator URL parses (the backend re-checks the rest when opening)."""
     scheme, sep, rest = url.partition(":")
-    if not sep or scheme not in ("ppm", "mavlink-rc", "dronecan"):
-        return f"{url!r}: unsupported actuator URL (use ppm:/dev/ttyX?baud=N, mavlink-rc: or dronecan:...)"
-    if scheme == "ppm":
-        dev = rest[2:] if rest.startswith("//") else rest
-        dev = dev.split("?", 1)[0]
-        if not dev.startswith("/"):
-            return f"{url!r}: ppm needs an absolute device path, e.g. ppm:/dev/ttyACM0?baud=57600"
-    if scheme == "dronecan" and not rest:
-        return f"{url!r}: dronecan needs an interface, e.g. dronecan:virtual:0?node=10"
+    scheme = scheme.lower()
+    if not sep or scheme not in ("ppm", "mavlink-rc", "dronecan", "null"):
+        return f"{url!r}: unsupported actuator URL (use ppm:/dev/ttyX?baud=N, mavlink-rc:, dronecan:... or null:)"
+    try:
+        if scheme == "ppm":
+            from .actuators.ppm import parse_ppm_url
+
+            opts = parse_ppm_url(url)
+            if not str(opts["device"]).startswith("/"):
+                return f"{url!r}: ppm needs an absolute device path, e.g. ppm:/dev/ttyACM0?baud=57600"
+        elif scheme == "dronecan" and not rest:
+            return f"{url!r}: dronecan needs an interface, e.g. dronecan:virtual:0?node=10"
+        elif scheme == "null" and rest.strip("/"):
+            return f"{url!r}: 'null:' takes no arguments"
+    except ValueError as exc:
+        return str(exc)
     return None
 
 
@@ -370,9 +333,6 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
     for name in doc:
         if name not in _SECTIONS:
             raise r.fail(name, f"unknown section (known: {', '.join(_SECTIONS)})")
-    for name in _REQUIRED_SECTIONS:
-        if name not in doc:
-            raise r.fail(name, f"missing section [{name}]")
 
     # [aircraft]
     s = r.section(doc, "aircraft", {f.name for f in fields(AircraftConfig)})
@@ -404,7 +364,7 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
     except ValueError as exc:
         raise r.fail("links.soc", str(exc)) from None
     try:
-        mocap = MocapUrl.parse(r.string(s, "links", "mocap").strip())
+        mocap = parse_mocap_url(r.string(s, "links", "mocap").strip())
     except ValueError as exc:
         raise r.fail("links.mocap", str(exc)) from None
     act = r.string(s, "links", "actuators").strip()

@@ -3,7 +3,9 @@
 ``FlightLog(dir, max_bytes, clock)`` writes ``<dir>/<name>-0000.mcap``, then,
 once a file reaches ``max_bytes``, ``<name>-0001.mcap`` and so on (an index
 already on disk is never overwritten: a restarted companion continues with
-the next free number). Every file is a complete MCAP of its own (header,
+the next free number). The size checked before each message is the file's
+size on disk plus the *uncompressed* bytes of the open chunk, so files end
+at or a little under ``max_bytes`` (plus the summary written at rotation). Every file is a complete MCAP of its own (header,
 schemas and channels repeated, summary, footer after :meth:`FlightLog.close`
 or rotation).
 

@@ -70,6 +70,7 @@ class MavLink:
         self.received = 0
         self.sent = 0
         self.send_errors = 0
+        self.truncated = 0  # datagrams that ended inside a packet (UDP)
 
     def open(self) -> None:
         self.conn = self.url.open(source_system=self.system_id, source_component=COMP_ONBOARD_COMPUTER)
@@ -84,11 +85,65 @@ class MavLink:
         except (OSError, ValueError, AttributeError):
             return None
 
+    @property
+    def datagrams(self) -> bool:
+        return self.url.scheme in ("udpin", "udpout")
+
+    def _reset_parser(self) -> None:
+        mav = self.conn.mav
+        if mav.buf_len() > 0:
+            self.truncated += 1
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+
+    def _receive_datagrams(self) -> list[Any]:
+        """UDP: every datagram is parsed on its own. A MAVLink packet never spans
+        datagrams, so a truncated packet at the end of one (garbage) must not
+        swallow the start of the next (a real command)."""
+        out: list[Any] = []
+        for _ in range(MAX_MESSAGES_PER_DRAIN):
+            try:
+                data = self.conn.recv()
+            except Exception as exc:
+                self.errors += 1
+                if self.errors <= 10 or self.errors % 100 == 0:
+                    log.warning("link %s: receive error (%d so far): %r", self.name, self.errors, exc)
+                break
+            if not data:
+                break
+            self._reset_parser()
+            msgs: list[Any] = []
+            try:
+                m = self.conn.mav.parse_char(data)
+                while m is not None:
+                    msgs.append(m)
+                    m = self.conn.mav.parse_char(b"")
+            except Exception as exc:  # a parser error must not stop the program
+                self.errors += 1
+                if self.errors <= 10 or self.errors % 100 == 0:
+                    log.warning("link %s: parse error (%d so far): %r", self.name, self.errors, exc)
+            self._reset_parser()
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    self.bad_data += 1
+                    continue
+                try:
+                    self.conn.post_message(m)
+                except Exception:
+                    pass
+                self.received += 1
+                out.append(m)
+        return out
+
     def receive(self) -> list[Any]:
         """Every message waiting (BAD_DATA filtered out and counted); never raises."""
         out: list[Any] = []
         if self.conn is None:
             return out
+        if self.datagrams:
+            return self._receive_datagrams()
         for _ in range(MAX_MESSAGES_PER_DRAIN):
             try:
                 msg = self.conn.recv_msg()

@@ -73,6 +73,21 @@ def bench(
     typer.echo(json.dumps(report, indent=2) if as_json else report["text"])
 
 
+@bench_app.command("mpc")
+def bench_mpc(
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    plot: Optional[Path] = typer.Option(Path("out/bench"), help="directory for the scaling plot (PNG)"),
+) -> None:
+    """The real-time D-CBF MPC: ours vs CasADi Opti + IPOPT defaults and fatrop, and the scaling table."""
+    from .bench_mpc import run, scaling_plot
+
+    report = run()
+    if plot is not None:
+        report["plot"] = str(scaling_plot(report, plot))
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
 def main() -> None:  # pragma: no cover - console entry
     app()
 

@@ -24,9 +24,10 @@ dynamics weighted by the cost residuals and the D-CBF multipliers), falls back
 to the Gauss-Newton Hessian when that is not positive definite, solves the QP
 with DAQP (dual active set), and steps with an l1-merit backtracking line
 search. Converged when every constraint holds to ``feas_tol`` and either the
-QP step is below ``tol`` or the stationarity residual (grad + A^T lambda =
--H d with the QP's multipliers) is below ``kkt_tol``: a KKT point of the
-problem above, the same optimum IPOPT finds
+QP step is below ``tol``, or the stationarity residual (grad + A^T lambda =
+-H d with the QP's multipliers) is below ``kkt_tol``, or a full step below
+``accept_step`` was just taken on an unchanged active set (Newton's quadratic
+convergence: the next step would be O(|d|^2)): a KKT point of the problem above, the same optimum IPOPT finds
 (checked in tests and in ``safetaxi bench mpc``). Warm start: the previous plan
 shifted by one step, with its multipliers.
 
@@ -43,7 +44,7 @@ import daqp
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf
 
-from .model import DCBF_FIRST_STEP, dcbf
+from .model import DCBF_FIRST_STEP
 from .mpc_functions import ParamLayout, mpc_functions
 
 _INF = 1e30  # DAQP's infinity
@@ -67,6 +68,7 @@ class MpcParams:
     v_max: float = 1.0  # m/s
     max_iter: int = 30
     tol: float = 1e-6  # QP step infinity norm at convergence (rad, m/s^2)
+    accept_step: float = 1e-4  # a full step this small on a settled active set ends the iteration (rad, m/s^2)
     kkt_tol: float = 1e-6  # stationarity residual at convergence, relative to 1 + |grad|_inf
     feas_tol: float = 1e-7  # constraint violation at convergence (m^2 for D-CBF, m/s for v)
     deadline_s: float | None = None  # wall-clock budget per solve; None: no budget
@@ -115,12 +117,12 @@ class DcbfMpc:
         self.capacity = int(capacity)
         self.truncated = 0
         n = params.horizon
+        self._nc = n - DCBF_FIRST_STEP  # D-CBF constraints per obstacle
         self._layout = ParamLayout(n, self.capacity)
         self._sl = self._layout.slices
         self._qp, self._merit = mpc_functions(n, self.capacity)
         self._u = np.zeros(2 * n)
         self._par = np.zeros(self._layout.size)
-        self._nc = n - DCBF_FIRST_STEP  # D-CBF constraints per obstacle
         self._mu = np.zeros(self.capacity * self._nc)
         self._cost = np.zeros(1)
         self._grad = np.zeros(2 * n)
@@ -129,13 +131,16 @@ class DcbfMpc:
         self._omega = np.zeros(4 * (n + 1))
         self._curv = np.zeros((2 * n, 2 * n))
         self._viol = np.zeros(1)
+        self._a = np.zeros((n + self.capacity * self._nc, 2 * n))
+        self._lba = np.zeros(n + self.capacity * self._nc)
+        self._uba_v = np.zeros(n)
         self._m_cost = np.zeros(1)
         self._m_viol = np.zeros(1)
         self._bufs = []
         self._eval_qp = self._bind(
             self._qp,
             [self._u, self._par, self._mu],
-            [self._cost, self._grad, self._X, self._JT, self._omega, self._curv, self._viol],
+            [self._cost, self._grad, self._X, self._JT, self._omega, self._curv, self._viol, self._a, self._lba, self._uba_v],
         )
         self._eval_merit = self._bind(self._merit, [self._u, self._par], [self._m_cost, self._m_viol])
         q = np.asarray(params.q, float)
@@ -155,10 +160,13 @@ class DcbfMpc:
         # sum ||u_l - u_{l-1}||_R^2 = (D u - d)^T diag(rb) (D u - d): its Hessian is constant.
         dmat = np.eye(2 * n) - np.eye(2 * n, k=-2)
         self._hess_r = 2.0 * dmat.T @ (rb[:, None] * dmat)
+        self._gn_weights = 2.0 * wd.ravel()
         self._lb = np.tile([-params.phi_max, -params.beta_max], n)
         self._ub = -self._lb
         self._warm_u: np.ndarray | None = None
         self._warm_mu: np.ndarray | None = None
+        self._warm_active: np.ndarray | None = None
+        self._last_active = np.zeros(0, dtype=bool)
 
     def _bind(self, fn, ins, outs):
         buf, ev = fn.buffer()
@@ -173,6 +181,7 @@ class DcbfMpc:
         """Forget the warm start (e.g. after a restart or a new reference)."""
         self._warm_u = None
         self._warm_mu = None
+        self._warm_active = None
 
     def _select(self, x0, obstacles, radii):
         m = obstacles.shape[0]
@@ -228,13 +237,14 @@ class DcbfMpc:
         if self._warm_mu is not None and self._warm_mu.shape == (m, nc):
             mu[: m * nc] = self._warm_mu.ravel()
         u = self._initial_guess(m)
-        status, u, it = self._sqp(u, obstacles, rad2, t_start, budget, iters_cap)
+        status, u, it = self._sqp(u, self._shifted_active(m), m, t_start, budget, iters_cap)
         if status is Status.INFEASIBLE and it == 1:
             # The QP linearised at the guess had no solution; that says little about
             # the problem. Start once more from braking, which keeps the D-CBF rows
             # feasible whenever stopping can.
             mu[:] = 0.0
-            status, u, it2 = self._sqp(self._brake_guess(x0), obstacles, rad2, t_start, budget, iters_cap - 1)
+            none = np.zeros(3 * n + m * nc, dtype=bool)
+            status, u, it2 = self._sqp(self._brake_guess(x0), none, m, t_start, budget, iters_cap - 1)
             it += it2
         self._u[:] = u
         self._eval_qp()  # predicted states and cost of the plan returned
@@ -242,6 +252,7 @@ class DcbfMpc:
         if status is Status.OPTIMAL:
             self._warm_u = u.copy()
             self._warm_mu = mu[: m * nc].reshape(m, nc).copy()
+            self._warm_active = self._last_active
         else:
             self.reset()
         return SolveResult(
@@ -254,19 +265,21 @@ class DcbfMpc:
             multipliers=mu[: m * nc].reshape(m, nc).copy(),
         )
 
-    def _sqp(self, u, obstacles, rad2, t_start, budget, iters_cap):
-        """SQP iterations from u; multipliers in self._mu. Returns (status, u, iterations)."""
+    def _sqp(self, u, active, m, t_start, budget, iters_cap):
+        """SQP iterations from u and a guess of the active set; multipliers in self._mu.
+
+        Returns (status, u, iterations); the last QP's active set is left in
+        ``self._last_active``.
+        """
         p = self.params
-        n, nc, m = p.horizon, self._nc, obstacles.shape[0]
+        n, nc = p.horizon, self._nc
         mu = self._mu
         nu = 10.0  # l1 merit penalty, raised with the multipliers
         status = Status.MAX_ITER
         n_rows = n + m * nc
         sense = np.zeros(2 * n + n_rows, dtype=np.int32)
-        upper_cbf = np.full(m * nc, _INF)
-        jt = self._JT.reshape(2 * n, n + 1, 4)
-        xs = self._X.reshape(n + 1, 4)
-        active = np.zeros(2 * n + n_rows, dtype=bool)  # the last QP's active set
+        lower = np.empty(2 * n + n_rows)
+        upper = np.full(2 * n + n_rows, _INF)  # D-CBF rows: no upper bound
         it = 0
         try:
             for it in range(1, iters_cap + 1):
@@ -278,49 +291,39 @@ class DcbfMpc:
                 cost = float(self._cost[0])
                 viol = float(self._viol[0])
                 grad = self._grad
-                v = xs[1:, 3]
-                # Rows: v_1..v_N, then D-CBF rows 2 (p_{l+1}-o_{l+1})^T dp_{l+1}/du - (1-g) 2 (p_l-o_l)^T dp_l/du.
-                # daqp: the first 2N bounds are simple bounds on d; lam holds bounds, v rows, D-CBF rows.
-                a_mat = np.empty((n_rows, 2 * n))
-                a_mat[:n] = jt[:, 1:, 3].T
-                lower = np.empty(2 * n + n_rows)
-                upper = np.empty(2 * n + n_rows)
+                a_mat = self._a[:n_rows]
                 upper[: 2 * n] = self._ub - u
                 lower[: 2 * n] = self._lb - u
-                upper[2 * n: 3 * n] = p.v_max - v
-                lower[2 * n: 3 * n] = p.v_min - v
-                if m:
-                    diff = xs[None, :, :2] - obstacles  # (m, N+1, 2)
-                    h = np.einsum("mls,mls->ml", diff, diff) - rad2[:, None]
-                    c = dcbf(h, p.gamma)
-                    dh = np.matmul(diff.transpose(1, 0, 2), jt[:, :, :2].transpose(1, 2, 0))  # (N+1, m, 2N)
-                    dc = 2.0 * dcbf(dh.transpose(1, 2, 0), p.gamma)  # (m, 2N, nc)
-                    a_mat[n:] = dc.transpose(0, 2, 1).reshape(m * nc, 2 * n)
-                    upper[3 * n:] = upper_cbf
-                    lower[3 * n:] = -c.ravel()
+                upper[2 * n: 3 * n] = self._uba_v
+                lower[2 * n:] = self._lba[:n_rows]
                 hess = (self._JT * self._omega) @ self._JT.T + self._hess_r + self._curv
-                hess = _convexify(hess, a_mat, active)
+                hess = _convexify(hess, a_mat, active, self._JT, self._gn_weights, self._hess_r)
+                sense[:] = active  # DAQP_WARM (1): start DAQP from the last active set
                 d, _, flag, info = daqp.solve(hess, grad, a_mat, upper, lower, sense, primal_tol=_QP_PRIMAL_TOL)
                 if flag != 1:
                     status = Status.INFEASIBLE if flag == -1 else Status.ERROR
                     break
                 lam = info["lam"]
-                active = lam != 0.0
+                new_active = lam != 0.0
+                settled = not (new_active != active).any()
+                active = new_active
                 mu_qp = -lam[3 * n:]
                 # KKT at u with the QP's multipliers: stationarity residual grad + A^T lam = -H d.
-                small_step = float(np.max(np.abs(d))) <= p.tol
-                stationary = float(np.max(np.abs(hess @ d))) <= p.kkt_tol * (1.0 + float(np.max(np.abs(grad))))
-                if viol <= p.feas_tol and (small_step or stationary):
+                step_norm = float(np.abs(d).max())
+                converged = step_norm <= p.tol or (
+                    step_norm <= 1e-2 and float(np.abs(hess @ d).max()) <= p.kkt_tol * (1.0 + float(np.abs(grad).max()))
+                )
+                if viol <= p.feas_tol and converged:
                     mu[: m * nc] = mu_qp
                     status = Status.OPTIMAL
                     break
                 # l1 merit line search.
-                nu = max(nu, 1.1 * float(np.max(np.abs(lam[2 * n:]))) + 1.0)
+                nu = max(nu, 1.1 * float(np.abs(lam[2 * n:]).max()) + 1.0)
                 merit0 = cost + nu * viol
                 slope = min(float(grad @ d) - nu * viol, 0.0)
                 alpha = 1.0
                 for _ in range(12):
-                    u_try = np.clip(u + alpha * d, self._lb, self._ub)
+                    u_try = np.minimum(np.maximum(u + alpha * d, self._lb), self._ub)
                     self._u[:] = u_try
                     self._eval_merit()
                     if self._m_cost[0] + nu * self._m_viol[0] <= merit0 + 1e-4 * alpha * slope + 1e-12 * max(1.0, abs(merit0)):
@@ -328,9 +331,29 @@ class DcbfMpc:
                     alpha *= 0.5
                 u = u_try
                 mu[: m * nc] += alpha * (mu_qp - mu[: m * nc])
+                # A full step this small on an unchanged active set is inside the region of
+                # quadratic convergence: the next step would be O(|d|^2), far below tol.
+                if alpha == 1.0 and settled and step_norm <= p.accept_step and self._m_viol[0] <= p.feas_tol:
+                    status = Status.OPTIMAL
+                    break
         except (np.linalg.LinAlgError, ValueError, FloatingPointError, RuntimeError):
             status = Status.ERROR
+        self._last_active = active
         return status, u, it
+
+    def _shifted_active(self, m: int) -> np.ndarray:
+        """The last solve's active set moved one stage on (bounds, speed rows, D-CBF rows)."""
+        n, nc = self.params.horizon, self._nc
+        out = np.zeros(3 * n + m * nc, dtype=bool)
+        prev = self._warm_active
+        if prev is None or prev.size != out.size:
+            return out
+        out[: 2 * n - 2] = prev[2: 2 * n]
+        out[2 * n: 3 * n - 1] = prev[2 * n + 1: 3 * n]
+        if m:
+            rows = prev[3 * n:].reshape(m, nc)
+            out[3 * n:].reshape(m, nc)[:, :-1] = rows[:, 1:]
+        return out
 
     def _brake_guess(self, x0: np.ndarray) -> np.ndarray:
         """Inputs that stop as fast as the limits allow, rudder centred."""
@@ -357,7 +380,7 @@ class DcbfMpc:
         return u
 
 
-def _convexify(hess: np.ndarray, a_mat: np.ndarray, active: np.ndarray) -> np.ndarray:
+def _convexify(hess, a_mat, active, jt, gn_weights, hess_r) -> np.ndarray:
     """A positive-definite QP Hessian that keeps the exact one's step where it can.
 
     The exact Lagrangian Hessian is often indefinite only across directions the
@@ -365,22 +388,20 @@ def _convexify(hess: np.ndarray, a_mat: np.ndarray, active: np.ndarray) -> np.nd
     active), while the reduced Hessian on their null space is positive definite.
     Adding rho * (sum of a a^T over the previous QP's active constraints) leaves
     the QP step unchanged while that active set holds, so the exact-Hessian step
-    and its fast local convergence survive. Otherwise the eigenvalues are
-    mirrored (|lambda|) and floored: dropping the second-order terms instead
-    (Gauss-Newton) converges only linearly when tracking residuals are large.
+    and its fast local convergence survive. Failing that (no active set yet, or
+    a reduced Hessian that is not positive definite), the Gauss-Newton Hessian
+    J^T diag(2 W) J + R-part, positive definite by the input-increment weights.
     """
     _, info = _dpotrf(hess)
     if info == 0:
         return hess
     n = hess.shape[0]
     if active.any():
-        scale = max(1.0, float(np.max(np.abs(np.diag(hess)))))
+        scale = max(1.0, float(np.abs(np.diag(hess)).max()))
         rows = a_mat[active[n:]]
         aug = hess + _RHO * scale * (rows.T @ rows)
         aug[np.diag_indices(n)] += _RHO * scale * active[:n]
         _, info = _dpotrf(aug)
         if info == 0:
             return aug
-    lam, vec = np.linalg.eigh(hess)
-    lam = np.maximum(np.abs(lam), 1e-6 * max(1.0, float(np.max(np.abs(lam)))))
-    return (vec * lam) @ vec.T
+    return (jt * gn_weights) @ jt.T + hess_r

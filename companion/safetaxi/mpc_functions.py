@@ -4,13 +4,14 @@ Single shooting: the decision variable is the input sequence
 u = [phi_0, beta_0, ..., phi_{N-1}, beta_{N-1}] and the states follow from
 eq. (1). Two functions carry everything the SQP iteration needs:
 
-* ``qp(u, par, mu) -> (cost, grad, X, JT, omega, curv, viol)``: what the QP
-  in the step d at u needs. X = [x_0 .. x_N], JT = (dX/du)^T; the exact
-  Hessian of the Lagrangian cost - mu^T c (mu: D-CBF multipliers) is
-  JT diag(omega) JT^T + curv + the constant input-increment part. The dense
-  products (that Hessian, the D-CBF rows 2 (p_l - o_l)^T dp_l/du) are formed
-  with BLAS by the solver: they are cheap there and would bloat the generated
-  code, whose size (and compile time) then stays nearly flat in the capacity.
+* ``qp(u, par, mu) -> (cost, grad, X, JT, omega, curv, viol, A, lbA, ubA_v)``:
+  what the QP in the step d at u needs. X = [x_0 .. x_N], JT = (dX/du)^T; the
+  exact Hessian of the Lagrangian cost - mu^T c (mu: D-CBF multipliers) is
+  JT diag(omega) JT^T + curv + the constant input-increment part, a dense
+  product the solver forms with BLAS (expanded here it would bloat the
+  generated code). A holds the constraint rows (speeds v_1..v_N, then the
+  D-CBF rows obstacle by obstacle), lbA their lower bounds, ubA_v the speed
+  rows' upper bounds (the D-CBF rows have none).
 * ``merit(u, par) -> (cost, viol)`` for the line search; viol is the l1 norm
   of the constraint violation.
 
@@ -115,12 +116,26 @@ def _symbolic(layout: ParamLayout) -> tuple[ca.Function, ca.Function]:
     curv = curv_f(u, par, ca.vec(w))  # w evaluated at u, not differentiated
     jx = ca.jacobian(ca.vec(big_x), u)
     grad = ca.gradient(cost, u)
+    # Constraint rows of the QP, built from J's rows (structural zeros of the causal
+    # dynamics keep this small): speeds v_1..v_N, then per obstacle the D-CBF rows
+    # 2 (p_{l+1} - o)^T dp_{l+1}/du - (1 - gamma) 2 (p_l - o)^T dp_l/du.
+    rows = [jx[4 * l + 3, :] for l in range(1, n + 1)]
+    lower = [v_min - speeds]
+    for j in range(m):
+        dj = big_x[:2, :] - obs[:, j * (n + 1):(j + 1) * (n + 1)]
+        dh = [2 * (dj[0, l] * jx[4 * l, :] + dj[1, l] * jx[4 * l + 1, :]) for l in range(n + 1)]
+        rows += [dh[l + 1] - (1 - gamma) * dh[l] for l in range(DCBF_FIRST_STEP, n)]
+    if cbf:
+        lower.append(-c)
+    a_rows = ca.vertcat(*rows)
     name = f"n{n}_m{m}"
-    # dX/du in CasADi's column-major layout reads as (dX/du)^T in numpy's row-major one.
+    # A matrix M^T in CasADi's column-major layout reads as M in numpy's row-major one:
+    # dX/du is read as (dX/du)^T, the rows' transpose as the rows.
     qp = ca.Function(
         f"safetaxi_qp_{name}",
         [u, par, mu],
-        [cost, grad, ca.vec(big_x), ca.densify(jx), ca.vec(omega), ca.densify(curv), viol],
+        [cost, grad, ca.vec(big_x), ca.densify(jx), ca.vec(omega), ca.densify(curv), viol,
+         ca.densify(a_rows.T), ca.vertcat(*lower), v_max - speeds],
     )
     merit = ca.Function(f"safetaxi_merit_{name}", [u, par], [cost, viol])
     return qp, merit

@@ -223,7 +223,6 @@ def test_hard_problem_reference_solves():
     _check_feasible(_HARD, ref.u)
 
 
-@pytest.mark.xfail(reason="DcbfMpc cold start: linearized QP infeasible at u = 0 (no elastic mode); IPOPT solves it", strict=False)
 def test_hard_problem_dcbf_mpc_cold_start(dcbf_solver):
     dcbf_solver.reset()
     res = dcbf_solver.solve(*_HARD[:5])

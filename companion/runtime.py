@@ -1,0 +1,726 @@
+"""The companion's event loop: mocap -> estimator -> taxi logic -> MPC -> runtime
+assurance -> calibration -> actuators, with the FC and SOC MAVLink links.
+
+One :class:`Companion` per process. All decisions happen in :meth:`Companion.step`
+(``now`` on the configured clock), in a fixed order:
+
+1. MAVLink input: every waiting message of the FC link, then of the SOC link
+   (mocap samples have already reached the estimator through the ``qtm_rt``
+   client's callbacks);
+2. the control step, when due (every ``controller.dt`` = 0.1 s): failsafe
+   causes, taxi state, clearance request, then either the MPC command
+   (checked by runtime assurance, mapped by the calibration) or the safe
+   command; every step sends one actuator command;
+3. ODOMETRY to the FC, telemetry to the SOC, heartbeats (1 Hz), STATUSTEXT
+   for events; signing-state persistence; flight-log flush.
+
+Clocks (``[clock] source``):
+
+* ``monotonic``: wall time; the loop wakes on mocap frames, on MAVLink input
+  and at least every 10 ms, and runs ``step(clock.now())``.
+* ``lockstep://HOST:PORT``: :mod:`companion.lockstep`. The clock moves only
+  on TICKs; each TICK lets the asyncio loop deliver pending mocap bytes, runs
+  one ``step`` at the TICK's time, then answers DONE. Simulation time is on the
+  Unix time scale, so clearance times compare with it directly.
+
+Stopping: SIGTERM / SIGINT -> the safe command is sent, a STATUSTEXT goes to
+the SOC, the links persist their signing state, the flight log is closed,
+the restart marker is removed; exit status 0.
+
+Restart marker: ``<state dir>/<aircraft id>.running`` exists while the
+process runs; found at start-up, it means the previous run did not stop
+cleanly (crash, kill, power loss) and the taxi state machine comes up holding.
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import os
+import signal
+import socket
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .calibration import Calibration
+from .clock import MonotonicClock
+from .config import CompanionConfig
+from .estimator import StateEstimator
+from .failsafe import ACTUATOR, Body, FailsafeMonitor, RuntimeAssurance
+from .lockstep import DoneFlag, Kind, LockstepError, SimClock, decode, encode_done
+from .links import (FcStatus, MavLink, StatusText, attitude, command_ack, global_position_int,
+                    heartbeat, local_position_ned, named_value_float, odometry)
+from .mavlink.clearance import ClearanceCodec, ClearanceError, TaxiClearance
+from .mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, TaxiCommand,
+                              classify_command, clearance_request_command, mavlink)
+from .mavlink.mission_transfer import MissionReceiver
+from .mavlink.signing import SigningStateStore, fc_link_whitelist
+from .safetaxi.controller import MpcController
+from .safetaxi.model import predict_constant_velocity
+from .taxi import PlannedRoute, TaxiState, TaxiStateMachine, clearance_reference
+
+log = logging.getLogger("companion")
+
+MONOTONIC_POLL_S = 0.01
+HEARTBEAT_PERIOD_S = 1.0
+MOCAP_RETRY_S = 1.0
+ARRIVED_SPEED = 0.05  # m/s
+
+
+def clearance_plan(cfg: CompanionConfig, clearance: TaxiClearance, clock_offset: float) -> PlannedRoute:
+    """The reference for a clearance with this aircraft's parameters."""
+    p = cfg.controller.params
+    return clearance_reference(clearance, length=cfg.aircraft.length, phi_max=p.phi_max,
+                               speed=min(cfg.aircraft.speed, p.v_max), accel=cfg.aircraft.accel,
+                               dt=p.dt, clock_offset=clock_offset)
+
+
+class Companion:
+    def __init__(self, cfg: CompanionConfig, *, clock: Any = None) -> None:
+        self.cfg = cfg
+        a = cfg.aircraft
+        self.lockstep = cfg.clock.lockstep
+        if clock is not None:
+            self.clock = clock
+        else:
+            self.clock = SimClock() if self.lockstep else MonotonicClock()
+        #: Unix time = clock time + unix_offset (lockstep time is Unix time already)
+        self.unix_offset = 0.0 if self.lockstep else time.time() - self.clock.now()
+        self.params = cfg.controller.params
+        self.dt = self.params.dt
+        self.estimator = StateEstimator(cfg.links.mocap.body, dict(cfg.obstacles))
+        self.calibration = Calibration(offset=cfg.calibration.throttle_offset,
+                                       gain_v=cfg.calibration.gain_v, gain_a=cfg.calibration.gain_a,
+                                       rudder_travel_rad=cfg.calibration.rudder_travel_rad,
+                                       rudder_sign=cfg.calibration.rudder_sign, dt=self.dt)
+        self.controller = MpcController(self.params, a.length, cfg.controller.capacity)
+        fs = cfg.failsafe
+        self.ra = RuntimeAssurance(length=a.length, radius=a.radius, dt=self.dt,
+                                   beta_max=self.params.beta_max, horizon_s=fs.ra_horizon_s,
+                                   margin=fs.ra_margin_m)
+        self.codec = ClearanceCodec(cfg.geo, cfg.map)
+        self.status = StatusText()
+        self.events: Counter[str] = Counter()
+        self.marker = cfg.signing.state_file.parent / f"{a.id}.running"
+        self.restarted = self.marker.exists()
+        # set in start()
+        self.fc: MavLink | None = None
+        self.soc: MavLink | None = None
+        self.fc_status = FcStatus(cfg.links.fc_system_id)
+        self.actuators: Any = None
+        self.flightlog: Any = None
+        self.mocap: Any = None
+        self.monitor: FailsafeMonitor | None = None
+        self.taxi: TaxiStateMachine | None = None
+        self.receiver: MissionReceiver | None = None
+        self.t_start = 0.0
+        self._next_control: float | None = None
+        self._next_telemetry = 0.0
+        self._next_heartbeat = 0.0
+        self._next_odometry = 0.0
+        self._next_signing = 0.0
+        self.last_solve_ms = math.nan
+        self.last_min_h = math.nan
+        self.last_source = ""
+        self.last_command = (0.0, 0.0)
+        self.control_steps = 0
+        self._last_rejected = 0
+        self._last_reject_text = -math.inf
+        self._stop: asyncio.Event | None = None
+        self._wake: asyncio.Event | None = None
+        self._closed = False
+        self._started_ok = False
+
+    # =============================================================== set-up
+    def start(self) -> None:
+        """Open everything except mocap (asyncio: :meth:`run`)."""
+        cfg = self.cfg
+        now = self.clock.now()
+        self.t_start = now
+        self.marker.parent.mkdir(parents=True, exist_ok=True)
+        self.marker.write_text(f"{os.getpid()}\n")
+        try:
+            from .flightlog import FlightLog
+
+            self.flightlog = FlightLog(cfg.log.dir, cfg.log.max_bytes, self.clock, name=cfg.aircraft.id)
+        except ImportError:
+            self.flightlog = None
+        store = SigningStateStore(cfg.signing.state_file)
+        sysid = cfg.aircraft.system_id
+        if cfg.links.fc is not None:
+            self.fc = MavLink("fc", cfg.links.fc, system_id=sysid, key=cfg.signing.key,
+                              state_store=store, whitelist=fc_link_whitelist(cfg.links.fc_system_id))
+            self.fc.open()
+        self.soc = MavLink("soc", cfg.links.soc, system_id=sysid, key=cfg.signing.key,
+                           state_store=store, whitelist=())
+        self.soc.open()
+        from .actuators import open_actuators
+
+        deps = {"connection": self.fc.conn} if cfg.links.actuators.lower().startswith("mavlink-rc") else {}
+        self.actuators = open_actuators(cfg.links.actuators, **deps)
+        self.actuators.send_safe()
+        self.monitor = FailsafeMonitor.from_config(cfg.failsafe, start=now, fc_enabled=self.fc is not None)
+        self.taxi = TaxiStateMachine(system_id=sysid, request_interval_s=cfg.taxi.request_interval_s,
+                                     approval_validity_s=cfg.taxi.approval_validity_s,
+                                     restarted=self.restarted, now=now)
+        self.receiver = MissionReceiver(own_system=sysid, own_component=COMP_ONBOARD_COMPUTER,
+                                        validator=self._validate_clearance, on_accept=self._on_clearance)
+        from .mocap import QtmClient
+
+        self.mocap = QtmClient(cfg.links.mocap, self.estimator, clock=self.clock, on_frame=self._on_frame)
+        self._warm_up()
+        self._started_ok = True
+        self._log_text(f"companion {cfg.aircraft.id} (system {sysid}) started"
+                       + (" after an unclean stop: holding" if self.restarted else ""), "info")
+
+    def _warm_up(self) -> None:
+        """One solve before the loop, so the first real step meets its deadline."""
+        n = self.params.horizon
+        x = np.zeros(4)
+        xref = np.zeros((n + 1, 4))
+        try:
+            self.controller.control(x, xref, np.zeros((0, n + 1, 2)), np.zeros(0))
+        except Exception:
+            log.exception("controller warm-up failed")
+        self.controller = MpcController(self.params, self.cfg.aircraft.length, self.cfg.controller.capacity)
+
+    # ============================================================ helpers
+    def unix_now(self, now: float | None = None) -> float:
+        return (self.clock.now() if now is None else now) + self.unix_offset
+
+    def _boot_ms(self, now: float) -> int:
+        return max(0, int((now - self.t_start) * 1000))
+
+    def _log(self, topic: str, obj: Any, now: float | None = None) -> None:
+        if self.flightlog is None:
+            return
+        try:
+            self.flightlog.log(topic, obj, now)
+        except Exception:
+            self.events["flightlog_errors"] += 1
+            if self.events["flightlog_errors"] <= 3:
+                log.exception("flight log write failed")
+
+    def _log_text(self, text: str, level: str = "info", now: float | None = None) -> None:
+        getattr(log, "warning" if level == "warning" else "error" if level == "error" else "info")(text)
+        if self.flightlog is not None:
+            try:
+                self.flightlog.log_text("/events", text, level, now)
+            except Exception:
+                self.events["flightlog_errors"] += 1
+
+    def _send(self, link: MavLink | None, msg: Any, now: float) -> None:
+        if link is None:
+            return
+        if link.send(msg) and self.flightlog is not None:
+            try:
+                self.flightlog.log_mavlink(f"/mavlink/{link.name}/out", msg, now, "out")
+            except Exception:
+                self.events["flightlog_errors"] += 1
+
+    def statustext(self, severity: int, text: str, now: float) -> None:
+        level = ("error" if severity <= mavlink.MAV_SEVERITY_ERROR else
+                 "warning" if severity <= mavlink.MAV_SEVERITY_WARNING else "info")
+        self._log_text(text, level, now)
+        for m in self.status.build(severity, text):
+            self._send(self.soc, m, now)
+
+    def _flush_taxi_events(self, now: float) -> None:
+        assert self.taxi is not None
+        for ev in self.taxi.drain_events():
+            self.statustext(ev.severity, ev.text, now)
+
+    # ===================================================== clearance upload
+    def _validate_clearance(self, items: list[Any]) -> PlannedRoute:
+        now = self.clock.now()
+        unix = self.unix_now(now)
+        c = self.codec.decode(items, now=unix, expected_aircraft_id=self.cfg.aircraft.system_id)
+        if c.epoch + c.waypoints[-1].t <= unix:
+            raise ClearanceError(None, f"route ended {unix - c.epoch - c.waypoints[-1].t:.1f} s ago (in the past)")
+        try:
+            return clearance_plan(self.cfg, c, self.unix_offset)
+        except ValueError as exc:
+            raise ClearanceError(None, f"cannot build a reference: {exc}") from None
+
+    def _on_clearance(self, items: list[Any], plan: PlannedRoute) -> None:
+        assert self.taxi is not None
+        now = self.clock.now()
+        c = plan.clearance
+        self._log("/clearance", {"clearance_id": c.clearance_id, "epoch": c.epoch,
+                                 "waypoints": [[w.east, w.north, w.t] for w in c.waypoints],
+                                 "slots": [[s.intersection_id, s.t_in, s.t_out] for s in c.slots],
+                                 "t_start": plan.t_start, "t_end": plan.t_end}, now)
+        self.taxi.on_clearance(plan, now)
+
+    # ============================================================== inputs
+    def _on_frame(self, t: float, frame_number: int) -> None:
+        if self._wake is not None and not self.lockstep:
+            self._wake.set()
+
+    def _handle_fc(self, msg: Any, now: float) -> None:
+        assert self.monitor is not None
+        if msg.get_type() == "HEARTBEAT":
+            if self.fc_status.on_heartbeat(msg, now):
+                if self.fc_status.signed:
+                    self.monitor.fc_heartbeat(now)
+                for text in self.fc_status.changes:
+                    self.statustext(mavlink.MAV_SEVERITY_NOTICE, text, now)
+                self.fc_status.changes.clear()
+
+    def _handle_soc(self, msg: Any, now: float) -> None:
+        assert self.monitor is not None and self.taxi is not None and self.receiver is not None
+        mtype = msg.get_type()
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        soc_sys = self.cfg.links.soc_system_id
+        sysid = self.cfg.aircraft.system_id
+        if mtype == "HEARTBEAT":
+            if src[0] == soc_sys:
+                self.monitor.soc_heartbeat(now)
+            return
+        if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            if int(msg.target_system) not in (0, sysid) or int(msg.target_component) not in (0, COMP_ONBOARD_COMPUTER):
+                return
+            self._on_command(msg, src, now)
+            return
+        if mtype == "COMMAND_ACK":
+            if int(msg.command) == CMD_CLEARANCE_REQUEST and src[0] == soc_sys \
+                    and int(getattr(msg, "target_system", 0)) in (0, sysid):
+                self.taxi.on_clearance_ack(int(msg.result), float(msg.result_param2), now)
+                self._flush_taxi_events(now)
+            return
+        if mtype.startswith("MISSION_"):
+            before = (self.receiver.uploads_accepted, self.receiver.uploads_rejected)
+            try:
+                out = self.receiver.handle(msg, now)
+            except Exception as exc:  # malformed field values
+                self.events["mission_errors"] += 1
+                log.warning("mission message %s rejected: %r", mtype, exc)
+                return
+            for m in out:
+                self._send(self.soc, m, now)
+            if self.receiver.uploads_rejected != before[1]:
+                self.events["clearances_rejected"] += 1
+                self.statustext(mavlink.MAV_SEVERITY_WARNING,
+                                f"clearance rejected: {self.receiver.last_error}", now)
+            self._flush_taxi_events(now)
+
+    def _on_command(self, msg: Any, src: tuple[int, int], now: float) -> None:
+        assert self.taxi is not None
+        cmd = int(msg.command)
+        kind = classify_command(msg)
+        if kind is None or kind.kind is TaxiCommand.CLEARANCE_REQUEST:
+            result = mavlink.MAV_RESULT_UNSUPPORTED if kind is None else mavlink.MAV_RESULT_DENIED
+            if cmd in (mavlink.MAV_CMD_DO_PAUSE_CONTINUE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                       mavlink.MAV_CMD_DO_FLIGHTTERMINATION):
+                result = mavlink.MAV_RESULT_DENIED  # ours, but invalid parameters
+            self._send(self.soc, command_ack(cmd, result, *src), now)
+            return
+        result, text = self.taxi.on_command(kind.kind, now)
+        self._send(self.soc, command_ack(cmd, result, *src), now)
+        self.events[f"cmd_{kind.kind.value}"] += 1
+        self._log("/commands", {"command": kind.kind.value, "result": result, "text": text,
+                                "from": list(src)}, now)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"{kind.kind.value} refused: {text}", now)
+        if not self.taxi.moving:
+            self._send_safe(now)  # obeyed at once, not at the next control step
+        self._flush_taxi_events(now)
+
+    # ============================================================ the step
+    def step(self, now: float) -> None:
+        """Process inputs and run everything due at ``now`` (see module text)."""
+        for link, handler in ((self.fc, self._handle_fc), (self.soc, self._handle_soc)):
+            if link is None:
+                continue
+            for msg in link.receive():
+                if self.flightlog is not None:
+                    try:
+                        self.flightlog.log_mavlink(f"/mavlink/{link.name}/in", msg, now, "in")
+                    except Exception:
+                        self.events["flightlog_errors"] += 1
+                try:
+                    handler(msg, now)
+                except Exception:  # out-of-range fields etc.: keep running, keep state
+                    self.events["handler_errors"] += 1
+                    log.exception("error handling %s on link %s", msg.get_type(), link.name)
+        assert self.receiver is not None
+        for m in self.receiver.poll(now):
+            self._send(self.soc, m, now)
+        if self._next_control is None:
+            self._next_control = now
+        if now >= self._next_control - 1e-9:
+            self.control_step(now)
+            # the next step on the dt grid after now (no burst after a stall)
+            k = math.floor((now - self._next_control) / self.dt + 1e-9) + 1
+            self._next_control += k * self.dt
+        self._periodic(now)
+
+    def _mocap_ok(self, now: float) -> tuple[bool, float]:
+        age = self.estimator.age(now) if self.estimator.has_state else math.inf
+        return age <= self.cfg.failsafe.mocap_timeout_s, age
+
+    def _send_safe(self, now: float) -> None:
+        try:
+            self.actuators.send_safe()
+            self.last_command = (0.0, 0.0)
+            self._log("/actuators", {"throttle": 0.0, "rudder": 0.0, "safe": True}, now)
+        except Exception as exc:
+            assert self.monitor is not None
+            self.monitor.actuator_failed()
+            self.events["actuator_errors"] += 1
+            if self.events["actuator_errors"] <= 3:
+                log.error("actuator send failed: %s", exc)
+
+    def control_step(self, now: float) -> None:
+        assert self.taxi is not None and self.monitor is not None
+        t0 = time.perf_counter()
+        self.control_steps += 1
+        ok, age = self._mocap_ok(now)
+        causes = self.monitor.causes(now, age)
+        at_goal = False
+        plan = self.taxi.plan
+        if plan is not None and self.taxi.moving and ok:
+            x = self.estimator.state()
+            at_goal = (float(np.hypot(*(x[:2] - plan.goal))) <= self.cfg.aircraft.goal_tolerance
+                       and self.taxi.reference_time(now) >= plan.t_end - self.dt
+                       and abs(float(x[3])) < ARRIVED_SPEED)
+        self.taxi.update(now, mocap_ok=ok, causes=causes, at_goal=at_goal)
+        if self.taxi.request_due(now):
+            self._send(self.soc, clearance_request_command(self.cfg.aircraft.system_id,
+                                                           self.cfg.links.soc_system_id), now)
+        self._flush_taxi_events(now)
+        if not self.taxi.moving:
+            self.monitor.idle()
+            self._send_safe(now)
+            self.last_source = ""
+            return
+        self._drive(now, t0)
+
+    def _drive(self, now: float, t0: float) -> None:
+        assert self.taxi is not None and self.monitor is not None and self.taxi.plan is not None
+        n = self.params.horizon
+        x = np.asarray(self.estimator.state(), float)
+        obstacles = self.estimator.obstacles(now, max_age=self.cfg.failsafe.mocap_timeout_s * 3)
+        xref = self.taxi.plan.reference.window(self.taxi.reference_time(now), n)
+        if obstacles:
+            obs = np.array([predict_constant_velocity(o.position, o.velocity, n, self.dt) for o in obstacles])
+            radii = np.array([o.radius for o in obstacles], float)
+        else:
+            obs, radii = np.zeros((0, n + 1, 2)), np.zeros(0)
+        try:
+            cmd = self.controller.control(x, xref, obs, radii, deadline_s=self.cfg.controller.deadline_s)
+            u, source, solve_ms = cmd.u, cmd.source, float(cmd.result.solve_ms)
+            plan_x = cmd.result.x
+        except Exception:
+            log.exception("controller raised")
+            u, source, solve_ms, plan_x = self.controller.brake(x), "brake", math.nan, None
+        bodies = [Body(o.name, o.position, o.velocity, o.radius) for o in obstacles]
+        verdict = self.ra.check(x, u, bodies)
+        if not verdict.safe:
+            self.events["ra_brake"] += 1
+            if self.events["ra_brake"] == 1 or self.events["ra_brake"] % 20 == 0:
+                self.statustext(mavlink.MAV_SEVERITY_WARNING,
+                                f"RA brake: {verdict.body} in {verdict.t_hit:.1f}s", now)
+        u = verdict.u
+        try:
+            throttle, rudder = self.calibration.to_actuators(float(u[0]), float(u[1]), float(x[3]))
+        except ValueError:
+            throttle, rudder = 0.0, 0.0
+        try:
+            self.actuators.send(throttle, rudder)
+            self.last_command = (throttle, rudder)
+        except Exception as exc:
+            self.monitor.actuator_failed()
+            self.events["actuator_errors"] += 1
+            log.error("actuator send failed: %s", exc)
+        if len(obstacles):
+            d2 = np.sum((x[None, :2] - obs[:, 0, :]) ** 2, axis=1) - (radii + self.params.d_safe) ** 2
+            self.last_min_h = float(np.min(d2))
+        else:
+            self.last_min_h = math.nan
+        self.last_solve_ms, self.last_source = solve_ms, source
+        if source != "mpc":
+            self.events[f"fallback_{source}"] += 1
+        step_s = time.perf_counter() - t0
+        raised = self.monitor.control_step(source, step_s)
+        self._log("/controller", {"x": x, "xref0": xref[0], "u": u, "source": source,
+                                  "solve_ms": solve_ms, "step_ms": step_s * 1000,
+                                  "min_h": self.last_min_h, "ra_safe": verdict.safe,
+                                  "ra_min_clearance": verdict.min_clearance,
+                                  "plan": plan_x, "obstacles": [o.name for o in obstacles]}, now)
+        self._log("/actuators", {"throttle": throttle, "rudder": rudder, "safe": False}, now)
+        if raised:
+            ok, age = self._mocap_ok(now)
+            self.taxi.update(now, mocap_ok=ok, causes=self.monitor.causes(now, age))
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL,
+                            "safe stop: " + ", ".join(sorted(raised)), now)
+            self._flush_taxi_events(now)
+            self._send_safe(now)
+
+    # ============================================================ periodic
+    def _periodic(self, now: float) -> None:
+        assert self.taxi is not None
+        st = self.taxi.state
+        have = self.estimator.has_state
+        if have and self.fc is not None and now >= self._next_odometry:
+            self._next_odometry = now + 1.0 / self.cfg.telemetry.odometry_hz
+            ok, _age = self._mocap_ok(now)
+            if ok:
+                x = self.estimator.state()
+                self._send(self.fc, odometry(int(self.unix_now(now) * 1e6), x,
+                                             self.estimator.own.velocity), now)
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + HEARTBEAT_PERIOD_S
+            hb = heartbeat(st.code, moving=self.taxi.moving, failsafe=st is TaxiState.FAILSAFE)
+            self._send(self.soc, hb, now)
+            self._send(self.fc, hb, now)
+        if now >= self._next_telemetry:
+            self._next_telemetry = now + 1.0 / self.cfg.telemetry.rate_hz
+            self._telemetry(now)
+        self._rejections(now)
+        if now >= self._next_signing:
+            self._next_signing = now + 1.0
+            for link in (self.fc, self.soc):
+                if link is not None:
+                    link.policy.advance_clock(time.time())
+                    link.maybe_persist(now)
+        if self.flightlog is not None:
+            try:
+                self.flightlog.maybe_flush(now)
+            except Exception:
+                self.events["flightlog_errors"] += 1
+
+    def rejected_total(self) -> int:
+        return sum(l.policy.stats.total_rejected for l in (self.fc, self.soc) if l is not None)
+
+    def _rejections(self, now: float) -> None:
+        total = self.rejected_total()
+        if total == self._last_rejected:
+            return
+        new = total - self._last_rejected
+        self._last_rejected = total
+        stats = {l.name: l.policy.stats.as_dict() for l in (self.fc, self.soc) if l is not None}
+        self._log("/signing", {"rejected_total": total, "links": stats}, now)
+        if now - self._last_reject_text >= 1.0:
+            self._last_reject_text = now
+            last = next((l.policy.stats.last_rejection for l in (self.soc, self.fc)
+                         if l is not None and l.policy.stats.last_rejection is not None), None)
+            what = f" last: {last.message} {last.reason.value}" if last is not None else ""
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"rejected {new} packet(s), {total} total;{what}", now)
+
+    def _telemetry(self, now: float) -> None:
+        assert self.taxi is not None
+        ms = self._boot_ms(now)
+        if self.estimator.has_state:
+            x = self.estimator.state()
+            vel = self.estimator.own.velocity
+            self._send(self.soc, global_position_int(ms, self.cfg.geo, x, vel), now)
+            self._send(self.soc, local_position_ned(ms, x, vel), now)
+            self._send(self.soc, attitude(ms, float(x[2])), now)
+            lat, lon = self.cfg.geo.to_geodetic(float(x[0]), float(x[1]))
+            if self.flightlog is not None:
+                try:
+                    self.flightlog.log_location("/location", lat, lon, self.cfg.geo.h0, now)
+                    poses = [(float(x[0]), float(x[1]), float(x[2]))]
+                    poses += [(float(o.position[0]), float(o.position[1]), 0.0)
+                              for o in self.estimator.obstacles(now)]
+                    self.flightlog.log_poses("/poses", poses, now)
+                except Exception:
+                    self.events["flightlog_errors"] += 1
+        fallbacks = sum(v for k, v in self.events.items() if k.startswith("fallback_"))
+        values = {"state": float(self.taxi.state.code), "solve_ms": self.last_solve_ms,
+                  "min_h": self.last_min_h, "fallbacks": float(fallbacks),
+                  "sig_rej": float(self.rejected_total()), "ra_brakes": float(self.events["ra_brake"])}
+        for name, v in values.items():
+            self._send(self.soc, named_value_float(ms, name, v), now)
+        self._log("/status", {"state": self.taxi.state.value, "causes": sorted(self.taxi.active_causes),
+                              "latched": sorted(self.taxi.latched), **values,
+                              "fc_armed": self.fc_status.armed, "fc_mode": self.fc_status.mode,
+                              "mocap_dropouts": self.estimator.dropouts}, now)
+
+    # ============================================================ asyncio
+    async def _mocap_task(self) -> None:
+        from .mocap import MocapError
+
+        if self.lockstep:
+            # the client maps QTM time onto the clock by the smallest observed
+            # latency: it must not see a clock that has not been set yet
+            while not self.clock.started:
+                await asyncio.sleep(0.01)
+        warned = False
+        while True:
+            if not self.mocap.connected:
+                try:
+                    await self.mocap.connect()
+                    await self.mocap.start()
+                    self._log_text(f"mocap connected: bodies {self.mocap.body_names}")
+                    warned = False
+                except (MocapError, OSError, asyncio.TimeoutError) as exc:
+                    if not warned:
+                        self._log_text(f"mocap: {exc}; retrying every {MOCAP_RETRY_S:.0f} s", "warning")
+                        warned = True
+                    try:
+                        await self.mocap.close()
+                    except Exception:
+                        pass
+                except Exception:
+                    log.exception("mocap client failed")
+            await asyncio.sleep(MOCAP_RETRY_S)
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        self._wake = asyncio.Event()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                loop.add_signal_handler(sig, self._stop.set)
+            except (NotImplementedError, RuntimeError):
+                pass
+        mocap = asyncio.ensure_future(self._mocap_task())
+        try:
+            if self.lockstep:
+                await self._run_lockstep(loop)
+            else:
+                await self._run_monotonic(loop)
+        finally:
+            mocap.cancel()
+            try:
+                await mocap
+            except (asyncio.CancelledError, Exception):
+                pass
+            await self.shutdown()
+        return 0
+
+    async def _run_monotonic(self, loop: asyncio.AbstractEventLoop) -> None:
+        assert self._stop is not None and self._wake is not None
+        fds = [l.fileno() for l in (self.fc, self.soc) if l is not None]
+        for fd in fds:
+            if fd is not None:
+                try:
+                    loop.add_reader(fd, self._wake.set)
+                except (OSError, ValueError, NotImplementedError):
+                    pass
+        try:
+            while not self._stop.is_set():
+                try:
+                    await asyncio.wait_for(self._wake.wait(), MONOTONIC_POLL_S)
+                except asyncio.TimeoutError:
+                    pass
+                self._wake.clear()
+                self.step(self.clock.now())
+        finally:
+            for fd in fds:
+                if fd is not None:
+                    try:
+                        loop.remove_reader(fd)
+                    except Exception:
+                        pass
+
+    async def _run_lockstep(self, loop: asyncio.AbstractEventLoop) -> None:
+        assert self._stop is not None
+        host, port = self.cfg.clock.lockstep_host, self.cfg.clock.lockstep_port
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind((host, port))
+        sock.setblocking(False)
+        self.lockstep_port = sock.getsockname()[1]
+        queue: asyncio.Queue = asyncio.Queue()
+
+        def readable() -> None:
+            while True:
+                try:
+                    data, addr = sock.recvfrom(256)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:
+                    return
+                queue.put_nowait((data, addr))
+
+        loop.add_reader(sock.fileno(), readable)
+        self.bad_ticks = 0
+        clock: SimClock = self.clock  # type: ignore[assignment]
+        try:
+            while not self._stop.is_set():
+                get = asyncio.ensure_future(queue.get())
+                stop = asyncio.ensure_future(self._stop.wait())
+                done, _ = await asyncio.wait({get, stop}, return_when=asyncio.FIRST_COMPLETED)
+                if get not in done:
+                    get.cancel()
+                    break
+                stop.cancel()
+                data, addr = get.result()
+                try:
+                    msg = decode(data)
+                except LockstepError:
+                    self.bad_ticks += 1
+                    continue
+                if msg.kind is not Kind.TICK:
+                    self.bad_ticks += 1
+                    continue
+                flag = clock.accept(msg)
+                if flag is DoneFlag.PROCESSED:
+                    for _ in range(4):  # let the qtm_rt protocol deliver what is in its socket
+                        await asyncio.sleep(0)
+                    self.step(clock.now())
+                try:
+                    sock.sendto(encode_done(msg.seq, msg.t_us, flag), addr)
+                except OSError as exc:
+                    log.warning("lockstep: cannot answer DONE: %s", exc)
+        finally:
+            loop.remove_reader(sock.fileno())
+            sock.close()
+
+    async def shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        now = self.clock.now()
+        if self.actuators is not None:
+            try:
+                self.actuators.send_safe()
+            except Exception as exc:
+                log.error("final safe command failed: %s", exc)
+        try:
+            self.statustext(mavlink.MAV_SEVERITY_NOTICE, "companion stopping: safe command sent", now)
+        except Exception:
+            pass
+        if self.mocap is not None:
+            try:
+                await asyncio.wait_for(self.mocap.close(), 2.0)
+            except Exception:
+                pass
+        if self.actuators is not None:
+            try:
+                self.actuators.close()
+            except Exception:
+                pass
+        for link in (self.fc, self.soc):
+            if link is not None:
+                link.close()
+        self._log_text("companion stopped", "info", now)
+        if self.flightlog is not None:
+            try:
+                self.flightlog.close()
+            except Exception:
+                log.exception("flight log close failed")
+        if self._started_ok:  # a failed start keeps a crashed run's marker
+            try:
+                self.marker.unlink()
+            except FileNotFoundError:
+                pass
+
+
+async def run_companion(cfg: CompanionConfig) -> int:
+    comp = Companion(cfg)
+    try:
+        comp.start()
+    except BaseException:
+        await comp.shutdown()
+        raise
+    return await comp.run()
+
+
+__all__ = ["Companion", "run_companion", "clearance_plan"]

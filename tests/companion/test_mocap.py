@@ -1,0 +1,158 @@
+"""companion.mocap against the QTM RT emulator, through Qualisys' real qtm_rt SDK."""
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+
+import numpy as np
+import pytest
+
+pytest.importorskip("qtm_rt")
+
+from companion.clock import ManualClock  # noqa: E402
+from companion.estimator import StateEstimator  # noqa: E402
+from companion.mocap import MocapError, QtmClient, parse_mocap_url  # noqa: E402
+from hil.emulators.qtm_server import QtmServer  # noqa: E402
+
+TIMEOUT = 10.0
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, TIMEOUT))
+
+
+def yaw(psi):
+    c, s = math.cos(psi), math.sin(psi)
+    return [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+
+
+async def until(pred, attempts=400):
+    """Bounded polling: let the event loop move bytes until pred() holds."""
+    for _ in range(attempts):
+        if pred():
+            return True
+        await asyncio.sleep(0.005)
+    return pred()
+
+
+def test_url_parsing():
+    u = parse_mocap_url("qtm://10.0.0.5?body=cub1")
+    assert (u.host, u.port, u.body, u.frames, u.version) == ("10.0.0.5", 22223, "cub1", "allframes", "1.25")
+    u = parse_mocap_url("qtm://h:1234?body=cub%201&frames=frequency:50&version=1.21&timeout=2")
+    assert (u.port, u.body, u.frames, u.version, u.timeout) == (1234, "cub 1", "frequency:50", "1.21", 2.0)
+    for bad, match in [("tcp://h?body=a", "scheme"), ("qtm://?body=a", "host"),
+                       ("qtm://h", "body"), ("qtm://h?body=a&frames=some", "frames"),
+                       ("qtm://h?body=a&x=1", "unknown"), ("qtm://h?body=a&version=1.2", "1.8"),
+                       ("qtm://h:99999?body=a", "port")]:
+        with pytest.raises(ValueError, match=match):
+            parse_mocap_url(bad)
+
+
+def test_streams_into_estimator():
+    async def main():
+        srv = QtmServer("127.0.0.1", 0, ["cub1", "obs1", "stranger"])
+        await srv.start()
+        clock = ManualClock(100.0)
+        est = StateEstimator("cub1", {"obs1": 0.25})
+        frames_seen = []
+        client = QtmClient(f"qtm://127.0.0.1:{srv.port}?body=cub1", est, clock=clock,
+                           on_frame=lambda t, fn: frames_seen.append((t, fn)))
+        try:
+            names = await client.connect()
+            assert names == ["cub1", "obs1", "stranger"]
+            assert client.ignored_bodies == {"stranger"}
+            await client.start()
+            assert await until(lambda: srv.streaming_client_count == 1)
+            psi, v = 0.5, 0.5
+            for k in range(60):
+                t = k * 0.01
+                pos = (1000 * v * t * math.cos(psi), 1000 * v * t * math.sin(psi), 50.0)
+                poses = {
+                    "cub1": None if 20 <= k < 26 else (pos, yaw(psi)),
+                    "obs1": ((2000.0 - 100.0 * t, 500.0, 0.0), yaw(math.pi)),
+                    "stranger": ((0.0, 0.0, 0.0), yaw(0.0)),
+                }
+                clock.set(100.0 + 5.0 + t + 0.002)  # receipt 2 ms after the frame
+                srv.publish(k + 1, int(round(t * 1e6)), poses)
+                assert await until(lambda: client.frames == k + 1)
+            assert [fn for _, fn in frames_seen] == list(range(1, 61))
+            # the QTM time base is mapped into the companion clock (offset = min latency)
+            assert client.offset == pytest.approx(105.002)
+            assert frames_seen[-1][0] == pytest.approx(105.002 + 0.59)
+            assert est.age(clock.now()) == pytest.approx(0.0, abs=1e-9)
+            s = est.state()
+            t_end = 0.59
+            assert s[0] == pytest.approx(v * t_end * math.cos(psi), abs=0.002)
+            assert s[1] == pytest.approx(v * t_end * math.sin(psi), abs=0.002)
+            assert s[2] == pytest.approx(psi, abs=1e-4)  # column-major handled (else -psi)
+            assert s[3] == pytest.approx(v, abs=0.03)
+            assert est.own.invalid_samples == 6 and est.dropouts == 1
+            assert est.longest_gap_s == pytest.approx(0.07)
+            assert client.samples_rejected == 6
+            assert est.ignored == {"stranger": 60}
+            (o,) = est.obstacles(clock.now())
+            assert o.name == "obs1" and o.radius == 0.25
+            assert o.position == pytest.approx([2.0 - 0.1 * t_end, 0.5], abs=0.002)
+            assert o.velocity == pytest.approx([-0.1, 0.0], abs=0.02)
+            assert client.callback_errors == 0
+            # QTM goes away: disconnect noticed, estimate holds and ages
+            await srv.stop()
+            assert await until(lambda: not client.connected)
+            assert client.disconnects == 1
+            clock.advance(0.5)
+            assert est.age(clock.now()) == pytest.approx(0.5)
+            assert np.all(np.isfinite(est.state()))
+        finally:
+            await client.close()
+            await srv.stop()
+
+    run(main())
+
+
+def test_raw_qtm_time_without_clock_and_frequency_option():
+    async def main():
+        srv = QtmServer("127.0.0.1", 0, ["cub1"], frequency_hz=100.0)
+        await srv.start()
+        est = StateEstimator("cub1")
+        client = QtmClient(f"qtm://127.0.0.1:{srv.port}?body=cub1&frames=frequency:50", est)
+        try:
+            await client.connect()
+            await client.start()
+            for k in range(10):
+                srv.publish(k + 1, 1_000_000 + k * 10_000, {"cub1": ((0.0, 0.0, 0.0), yaw(0.1))})
+            assert await until(lambda: client.frames >= 5)
+            assert await until(lambda: client.last_frame_number == 9)
+            assert client.frames == 5  # every 2nd frame
+            assert est.own.t_last == pytest.approx(1.08)
+        finally:
+            await client.close()
+            await srv.stop()
+
+    run(main())
+
+
+def test_unknown_own_body_and_unreachable_server():
+    async def main():
+        srv = QtmServer("127.0.0.1", 0, ["other"])
+        await srv.start()
+        try:
+            client = QtmClient(f"qtm://127.0.0.1:{srv.port}?body=cub1", StateEstimator("cub1"))
+            with pytest.raises(MocapError, match="not defined"):
+                await client.connect()
+            assert not client.connected
+            assert await until(lambda: srv.client_count == 0)
+        finally:
+            await srv.stop()
+        # a port nobody listens on
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        s.close()
+        client = QtmClient(f"qtm://127.0.0.1:{port}?body=cub1&timeout=1", StateEstimator("cub1"))
+        with pytest.raises(MocapError, match="cannot connect"):
+            await client.connect()
+
+    run(main())
+    with pytest.raises(ValueError):
+        QtmClient("qtm://h?body=a", StateEstimator("b"))

@@ -1,0 +1,183 @@
+"""The taxi state machine and the clearance -> reference helper (pure, ManualClock times)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.mavlink.clearance import TaxiClearance, Waypoint
+from companion.mavlink.dialect import TaxiCommand, mavlink
+from companion.taxi import (ACCEPTED, DENIED, TEMPORARILY_REJECTED, TaxiState, TaxiStateMachine,
+                            clearance_reference)
+
+EPOCH = 1_700_000_000.0
+WPS = (Waypoint(0, 0, 1.0), Waypoint(4.0, 0, 12.0), Waypoint(4.0, 3.0, 21.0))
+
+
+def plan(cid: int = 5, wps=WPS):
+    return clearance_reference(TaxiClearance(1, cid, EPOCH, wps), length=0.5, phi_max=np.pi / 6,
+                               speed=0.4, accel=0.5, dt=0.1)
+
+
+def machine(**kw) -> TaxiStateMachine:
+    return TaxiStateMachine(system_id=1, request_interval_s=5.0, **kw)
+
+
+def ready(m: TaxiStateMachine, t: float) -> None:
+    m.update(t, mocap_ok=True)
+
+
+def test_reference_follows_planned_times():
+    p = plan()
+    ref = p.reference
+    assert p.t_start == pytest.approx(EPOCH + 1.0)
+    for w in WPS:
+        x = ref.window(EPOCH + w.t, 0)[0]
+        on_route = p.route.points_at([p.route.project(np.array([w.east, w.north]))])[0]  # corners rounded
+        assert np.hypot(*(x[:2] - on_route)) < 0.05
+    assert ref.window(EPOCH + 0.5, 0)[0][3] == 0.0  # before the slot: at rest at the start
+    assert np.allclose(ref.states[-1, :2], [4.0, 3.0], atol=1e-6) and ref.states[-1, 3] == pytest.approx(0, abs=1e-6)
+    assert np.all(np.diff(ref.states[:, 3]) < 0.1 + 1e-9)  # |accel| <= 1 m/s^2 at dt 0.1
+
+
+def test_waiting_ready_request_cleared_approval_taxiing():
+    m = machine(now=0.0)
+    assert m.state is TaxiState.WAITING_FOR_MOCAP
+    assert not m.request_due(0.0)  # no pose, no request
+    ready(m, EPOCH)
+    assert m.state is TaxiState.READY
+    assert m.request_due(EPOCH) and not m.request_due(EPOCH + 1) and m.request_due(EPOCH + 5)
+    m.on_clearance(plan(), EPOCH + 0.2)
+    assert m.state is TaxiState.CLEARED and not m.moving
+    m.update(EPOCH + 3.0, mocap_ok=True)
+    assert m.state is TaxiState.CLEARED  # never moves without approval, slot or not
+    assert m.request_due(EPOCH + 3.0)  # asks for approval at once after a new clearance
+    m.on_clearance_ack(ACCEPTED, 60, EPOCH + 3.1)
+    assert m.state is TaxiState.TAXIING and m.moving
+    # approval came 2.1 s after the start time: the reference timing shifts, no racing
+    assert m.reference_time(EPOCH + 3.1) == pytest.approx(EPOCH + 1.0)
+
+
+def test_approval_before_upload_and_slot_wait():
+    m = machine()
+    ready(m, EPOCH - 10)
+    assert m.request_due(EPOCH - 10)
+    m.on_clearance_ack(ACCEPTED, 30, EPOCH - 9)
+    assert m.state is TaxiState.READY
+    m.on_clearance(plan(), EPOCH - 5)
+    assert m.approved and m.state is TaxiState.CLEARED  # approved, awaiting the slot
+    m.update(EPOCH + 0.9, mocap_ok=True)
+    assert m.state is TaxiState.CLEARED
+    m.update(EPOCH + 1.0, mocap_ok=True)
+    assert m.state is TaxiState.TAXIING
+    assert m.reference_time(EPOCH + 1.0) == pytest.approx(EPOCH + 1.0)
+
+
+def test_ack_without_request_and_expired_approval_and_rejections():
+    m = machine()
+    ready(m, EPOCH)
+    m.on_clearance_ack(ACCEPTED, 60, EPOCH)  # nothing outstanding: ignored
+    assert not m.approved and m._pending_approval_until is None
+    assert m.request_due(EPOCH)
+    m.on_clearance_ack(TEMPORARILY_REJECTED, 4, EPOCH + 0.1)
+    assert any("temporarily rejected" in e.text for e in m.drain_events())
+    assert m.request_due(EPOCH + 5.1)
+    m.on_clearance_ack(ACCEPTED, 2, EPOCH + 5.2)
+    m.update(EPOCH + 8, mocap_ok=True)  # validity over before any clearance came
+    m.on_clearance(plan(), EPOCH + 8)
+    assert not m.approved and m.state is TaxiState.CLEARED
+
+
+def taxiing() -> TaxiStateMachine:
+    m = machine()
+    ready(m, EPOCH)
+    m.request_due(EPOCH)
+    m.on_clearance(plan(), EPOCH)
+    m.on_clearance_ack(ACCEPTED, 60, EPOCH + 0.5)
+    m.update(EPOCH + 1.0, mocap_ok=True)
+    assert m.state is TaxiState.TAXIING
+    return m
+
+
+def test_hold_resume_keeps_timing():
+    m = taxiing()
+    assert m.on_command(TaxiCommand.HOLD, EPOCH + 3.0) == (ACCEPTED, "holding")
+    assert m.state is TaxiState.HOLDING and not m.moving
+    m.update(EPOCH + 5.0, mocap_ok=True)
+    assert m.state is TaxiState.HOLDING
+    assert m.on_command(TaxiCommand.RESUME, EPOCH + 5.0)[0] == ACCEPTED
+    assert m.state is TaxiState.TAXIING
+    assert m.reference_time(EPOCH + 5.0) == pytest.approx(EPOCH + 3.0)  # 2 s held: reference paused
+    assert m.on_command(TaxiCommand.RESUME, EPOCH + 5.1)[0] == ACCEPTED  # already taxiing
+
+
+def test_resume_never_approves():
+    m = machine()
+    ready(m, EPOCH)
+    m.on_clearance(plan(), EPOCH)
+    assert m.on_command(TaxiCommand.RESUME, EPOCH + 2)[0] == DENIED
+    assert m.state is TaxiState.CLEARED
+    ready(machine(), EPOCH)
+    assert machine().on_command(TaxiCommand.RESUME, EPOCH)[0] == DENIED
+
+
+def test_abort_voids_clearance_and_needs_new_one():
+    m = taxiing()
+    assert m.on_command(TaxiCommand.ABORT, EPOCH + 2)[0] == ACCEPTED
+    assert m.state is TaxiState.HOLDING and m.plan is None and not m.approved
+    assert not m.request_due(EPOCH + 2)
+    assert m.on_command(TaxiCommand.RESUME, EPOCH + 3)[0] == ACCEPTED
+    assert m.state is TaxiState.READY and m.request_due(EPOCH + 3)
+
+
+def test_failsafe_latches_until_cleared_and_resumed():
+    m = taxiing()
+    m.update(EPOCH + 2, mocap_ok=False, causes={"mocap_stale"})
+    assert m.state is TaxiState.FAILSAFE
+    assert any(e.severity == mavlink.MAV_SEVERITY_CRITICAL and "mocap_stale" in e.text for e in m.drain_events())
+    assert m.on_command(TaxiCommand.RESUME, EPOCH + 2.1)[0] == TEMPORARILY_REJECTED
+    m.update(EPOCH + 3, mocap_ok=True, causes=())
+    assert m.state is TaxiState.FAILSAFE  # cause gone, still latched
+    assert m.on_command(TaxiCommand.RESUME, EPOCH + 3.1)[0] == ACCEPTED
+    assert m.state is TaxiState.TAXIING
+
+
+def test_soc_lost_then_back_needs_resume():
+    m = taxiing()
+    m.update(EPOCH + 2, mocap_ok=True, causes={"soc_lost"})
+    assert m.state is TaxiState.FAILSAFE
+    m.update(EPOCH + 6, mocap_ok=True, causes=())
+    assert m.state is TaxiState.FAILSAFE
+    m.on_command(TaxiCommand.RESUME, EPOCH + 6)
+    assert m.moving
+
+
+def test_new_clearance_revokes_approval():
+    m = taxiing()
+    m.on_clearance(plan(cid=6), EPOCH + 2)
+    assert m.state is TaxiState.CLEARED and not m.approved
+    assert m.request_due(EPOCH + 2)
+    m.on_clearance_ack(ACCEPTED, 60, EPOCH + 2.5)
+    assert m.moving
+
+
+def test_arrival():
+    m = taxiing()
+    m.update(EPOCH + 25, mocap_ok=True, at_goal=True)
+    assert m.state is TaxiState.ARRIVED and not m.request_due(EPOCH + 25)
+    m.update(EPOCH + 26, mocap_ok=True, causes={"soc_lost"})
+    assert m.state is TaxiState.ARRIVED  # arrived: nothing to latch
+
+
+def test_restart_comes_up_holding():
+    m = machine(restarted=True)
+    ready(m, EPOCH)
+    assert m.state is TaxiState.HOLDING and m.hold_reason == "restart"
+    assert not m.request_due(EPOCH)
+    assert any("restart" in e.text for e in m.drain_events())
+    assert m.on_command(TaxiCommand.RESUME, EPOCH)[0] == ACCEPTED
+    assert m.state is TaxiState.READY and not m.approved and m.plan is None
+
+
+def test_state_codes_are_stable():
+    assert [s.code for s in TaxiState] == list(range(7))
+    assert TaxiState.TAXIING.code == 3 and TaxiState.FAILSAFE.code == 6
