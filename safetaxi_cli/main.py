@@ -1,8 +1,8 @@
 """The ``safetaxi`` command line (typer).
 
-Subcommands: ``simulate`` (the paper's comparison), ``bench`` (committed
-benchmarks). Later issues add ``companion``, ``hil`` and ``soc``; each imports its
-package lazily so the flight install needs none of the others.
+Subcommands: ``simulate`` (the paper's comparison), ``companion`` (the flight
+program), ``bench`` (committed benchmarks). Each imports its package lazily so
+the flight install needs none of the others.
 """
 from __future__ import annotations
 
@@ -59,6 +59,17 @@ def simulate(
             typer.echo(f"wrote {path}", err=True)
 
 
+@app.command()
+def companion(
+    config: Path = typer.Option(..., "--config", help="the aircraft's companion TOML configuration"),
+    check: bool = typer.Option(False, "--check", help="validate the configuration and exit"),
+) -> None:
+    """The companion program (one per aircraft): the same entry point as ``python -m companion``."""
+    from companion.__main__ import main as companion_main
+
+    raise typer.Exit(companion_main(["--config", str(config)] + (["--check"] if check else [])))
+
+
 @bench_app.callback(invoke_without_command=True)
 def bench(
     ctx: typer.Context,
@@ -84,6 +95,16 @@ def bench_mpc(
     report = run()
     if plot is not None:
         report["plot"] = str(scaling_plot(report, plot))
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
+@bench_app.command("companion")
+def bench_companion(as_json: bool = typer.Option(False, "--json", help="machine-readable output")) -> None:
+    """The companion process: mocap-in to actuator-out latency, CPU, RSS, start-up."""
+    from .bench_companion import run
+
+    report = run()
     text = report.pop("text")
     typer.echo(json.dumps(report, indent=2) if as_json else text)
 

@@ -47,6 +47,7 @@ from scipy.linalg.lapack import dpotrf as _dpotrf
 from .model import DCBF_FIRST_STEP
 from .mpc_functions import ParamLayout, mpc_functions
 
+SLOT_STEP = 4
 _INF = 1e30  # DAQP's infinity
 _FAR = 1e6  # m: where unused obstacle slots sit (their rows are not passed to the QP)
 _RHO = 10.0  # weight of the active-set augmentation, relative to the Hessian's largest diagonal entry
@@ -115,15 +116,18 @@ class DcbfMpc:
         self.params = params
         self.length = float(length)
         self.capacity = int(capacity)
+        # Compiled slots come in multiples of SLOT_STEP so a handful of cached builds
+        # serve every capacity (unused slots are sliced off the QP).
+        slots = max(SLOT_STEP, SLOT_STEP * math.ceil(self.capacity / SLOT_STEP))
         self.truncated = 0
         n = params.horizon
         self._nc = n - DCBF_FIRST_STEP  # D-CBF constraints per obstacle
-        self._layout = ParamLayout(n, self.capacity)
+        self._layout = ParamLayout(n, slots)
         self._sl = self._layout.slices
-        self._qp, self._merit = mpc_functions(n, self.capacity)
+        self._qp, self._merit = mpc_functions(n, slots)
         self._u = np.zeros(2 * n)
         self._par = np.zeros(self._layout.size)
-        self._mu = np.zeros(self.capacity * self._nc)
+        self._mu = np.zeros(slots * self._nc)
         self._cost = np.zeros(1)
         self._grad = np.zeros(2 * n)
         self._X = np.zeros(4 * (n + 1))
@@ -131,8 +135,8 @@ class DcbfMpc:
         self._omega = np.zeros(4 * (n + 1))
         self._curv = np.zeros((2 * n, 2 * n))
         self._viol = np.zeros(1)
-        self._a = np.zeros((n + self.capacity * self._nc, 2 * n))
-        self._lba = np.zeros(n + self.capacity * self._nc)
+        self._a = np.zeros((n + slots * self._nc, 2 * n))
+        self._lba = np.zeros(n + slots * self._nc)
         self._uba_v = np.zeros(n)
         self._m_cost = np.zeros(1)
         self._m_viol = np.zeros(1)
@@ -224,7 +228,7 @@ class DcbfMpc:
         par[sl["x0"]] = x0
         par[sl["xref"]] = xref.ravel()
         par[sl["u_prev"]] = u_prev
-        obs_view = par[sl["obs"]].reshape(self.capacity, n + 1, 2)
+        obs_view = par[sl["obs"]].reshape(self._layout.capacity, n + 1, 2)
         obs_view[:m] = obstacles
         obs_view[m:] = _FAR
         rad2 = (radii + p.d_safe) ** 2

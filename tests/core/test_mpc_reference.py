@@ -224,6 +224,9 @@ def test_hard_problem_reference_solves():
 
 
 def test_hard_problem_dcbf_mpc_cold_start(dcbf_solver):
+    # The QP linearised at u = 0 is infeasible here; the braking-guess retry finds the optimum.
     dcbf_solver.reset()
     res = dcbf_solver.solve(*_HARD[:5])
     assert res.ok, res.status
+    ref = IpoptReference(PARAMS, LENGTH, 4).solve(*_HARD[:5])
+    assert abs(res.cost - ref.cost) <= 1e-6 * (1 + abs(ref.cost))

@@ -46,7 +46,7 @@ typedef struct {
     double *hess, *hess0, *chol, *wjt, *d, *lam, *lo, *up, *u_try, *mu_qp, *hd, *u_eval;
     signed char *new_active;
     /* QP work */
-    double *Jt, *R, *x, *z, *dv, *r, *uact, *np_vec;
+    double *Jt, *R, *x, *z, *dv, *r, *uact, *np_vec, *AT, *ax, *az, *inv_norm;
     int *act_idx;            /* active constraint index (0..ncon-1) */
     signed char *act_side;   /* +1 upper, -1 lower, per active position */
     signed char *side_of;    /* per constraint: 0 inactive, +1/-1 active side */
@@ -65,13 +65,27 @@ static int finite_all(const double *v, int len) {
     return 1;
 }
 
+/* Dot product with four partial sums: breaks the add latency chain (no -ffast-math needed). */
+static inline double dot(const double *a, const double *b, int len) {
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    int k = 0;
+    for (; k + 4 <= len; k += 4) {
+        s0 += a[k] * b[k];
+        s1 += a[k + 1] * b[k + 1];
+        s2 += a[k + 2] * b[k + 2];
+        s3 += a[k + 3] * b[k + 3];
+    }
+    for (; k < len; k++) s0 += a[k] * b[k];
+    return (s0 + s1) + (s2 + s3);
+}
+
 void sqp_free(void *handle) {
     sqp_t *s = (sqp_t *)handle;
     if (!s) return;
     double **bufs[] = {&s->lb, &s->ub, &s->hess_r, &s->gn_w, &s->cw, &s->grad, &s->X, &s->JT, &s->omega,
                        &s->curv, &s->A, &s->lba, &s->uba_v, &s->hess, &s->hess0, &s->chol, &s->wjt, &s->d,
                        &s->lam, &s->lo, &s->up, &s->u_try, &s->mu_qp, &s->hd, &s->u_eval, &s->Jt, &s->R,
-                       &s->x, &s->z, &s->dv, &s->r, &s->uact, &s->np_vec};
+                       &s->x, &s->z, &s->dv, &s->r, &s->uact, &s->np_vec, &s->AT, &s->ax, &s->az, &s->inv_norm};
     for (size_t i = 0; i < sizeof(bufs) / sizeof(bufs[0]); i++) free(*bufs[i]);
     free(s->new_active);
     free(s->act_idx);
@@ -139,6 +153,10 @@ void *sqp_new(int n, int cap, void *fqp, void *fmerit, int sz_w, const double *s
     ALLOC(s->r, nv);
     ALLOC(s->uact, nv);
     ALLOC(s->np_vec, nv);
+    ALLOC(s->AT, nv * nr);
+    ALLOC(s->ax, ncon);
+    ALLOC(s->az, ncon);
+    ALLOC(s->inv_norm, ncon);
     ALLOC(s->new_active, ncon);
     ALLOC(s->act_idx, nv);
     ALLOC(s->act_side, nv);
@@ -220,9 +238,7 @@ static void weighted_gram(sqp_t *s, const double *w, const double *add, double *
         int start_a = 4 * (a / 2 + 1);
         for (int b = 0; b <= a; b++) {
             const double *jb = s->JT + (size_t)b * nx;
-            double t = 0.0;
-            for (int c = start_a; c < nx; c++) t += wa[c] * jb[c];
-            t += add[(size_t)a * nv + b];
+            double t = dot(wa + start_a, jb + start_a, nx - start_a) + add[(size_t)a * nv + b];
             out[(size_t)a * nv + b] = t;
             out[(size_t)b * nv + a] = t;
         }
@@ -238,22 +254,18 @@ static void weighted_gram(sqp_t *s, const double *w, const double *add, double *
  * negative at active lower bounds, positive at active upper bounds), active sides in s->side_of.
  * warm: previous active set (non-zero = active), used to prefer those constraints. */
 
-static double con_value(const sqp_t *s, int c, const double *x) {
+/* Constraint values ax (x for the bounds, A x for the rows) of the vector x, with A^T in s->AT. */
+static void con_values(const sqp_t *s, int nr, const double *x, double *ax) {
     int nv = s->nv;
-    if (c < nv) return x[c];
-    const double *a = s->A + (size_t)(c - nv) * nv;
-    double t = 0.0;
-    for (int k = 0; k < nv; k++) t += a[k] * x[k];
-    return t;
-}
-
-static double con_norm2(const sqp_t *s, int c) {
-    int nv = s->nv;
-    if (c < nv) return 1.0;
-    const double *a = s->A + (size_t)(c - nv) * nv;
-    double t = 0.0;
-    for (int k = 0; k < nv; k++) t += a[k] * a[k];
-    return t;
+    double *rows = ax + nv;
+    for (int i = 0; i < nv; i++) ax[i] = x[i];
+    for (int r = 0; r < nr; r++) rows[r] = 0.0;
+    for (int k = 0; k < nv; k++) {
+        double xk = x[k];
+        if (xk == 0.0) continue;
+        const double *atk = s->AT + (size_t)k * nr;
+        for (int r = 0; r < nr; r++) rows[r] += xk * atk[r];
+    }
 }
 
 /* dv = J^T n_p for the normal of constraint c on side (lower: +a, upper: -a) */
@@ -265,20 +277,23 @@ static void jt_times_normal(sqp_t *s, int c, int side, double *dv) {
         return;
     }
     const double *a = s->A + (size_t)(c - nv) * nv;
-    for (int j = 0; j < nv; j++) {
-        const double *jr = s->Jt + (size_t)j * nv;
-        double t = 0.0;
-        for (int k = 0; k < nv; k++) t += jr[k] * a[k];
-        dv[j] = sg * t;
-    }
+    for (int j = 0; j < nv; j++) dv[j] = sg * dot(s->Jt + (size_t)j * nv, a, nv);
 }
 
-static void rotate_rows(double *a, double *b, int len, double c, double sn) {
+static void rotate_rows(double *restrict a, double *restrict b, int len, double c, double sn) {
     for (int k = 0; k < len; k++) {
         double x = a[k], y = b[k];
         a[k] = c * x + sn * y;
         b[k] = -sn * x + c * y;
     }
+}
+
+/* Givens rotation (c, sn) taking (a, b) to (h, 0), h = |(a, b)| (no overflow concern at these scales). */
+static inline double givens(double a, double b, double *c, double *sn) {
+    double h = sqrt(a * a + b * b);
+    *c = a / h;
+    *sn = b / h;
+    return h;
 }
 
 /* Adds the constraint whose transformed normal is dv (= J^T n_p) at position q. */
@@ -287,9 +302,8 @@ static void qp_add(sqp_t *s, int q, double *dv) {
     for (int j = nv - 1; j > q; j--) {
         double a = dv[j - 1], b = dv[j];
         if (b == 0.0) continue;
-        double h = hypot(a, b);
-        double c = a / h, sn = b / h;
-        dv[j - 1] = h;
+        double c, sn;
+        dv[j - 1] = givens(a, b, &c, &sn);
         dv[j] = 0.0;
         rotate_rows(s->Jt + (size_t)(j - 1) * nv, s->Jt + (size_t)j * nv, nv, c, sn);
     }
@@ -313,8 +327,8 @@ static void qp_drop(sqp_t *s, int k, int q) {
     for (int j = k; j < q - 1; j++) {
         double a = R[(size_t)j * nv + j], b = R[(size_t)(j + 1) * nv + j];
         if (b == 0.0) continue;
-        double h = hypot(a, b);
-        double c = a / h, sn = b / h;
+        double c, sn;
+        givens(a, b, &c, &sn);
         for (int l = j; l < q - 1; l++) {
             double x = R[(size_t)j * nv + l], y = R[(size_t)(j + 1) * nv + l];
             R[(size_t)j * nv + l] = c * x + sn * y;
@@ -328,74 +342,77 @@ static void qp_drop(sqp_t *s, int k, int q) {
 static int qp_solve(sqp_t *s, int nr, const double *g, const signed char *warm) {
     int nv = s->nv, ncon = nv + nr;
     double *Jt = s->Jt, *x = s->x, *z = s->z, *dv = s->dv, *r = s->r, *uact = s->uact;
+    double *ax = s->ax, *az = s->az, *inv_norm = s->inv_norm;
     const double *L = s->chol;
     double tol = s->qp_tol;
+    /* A^T (for A x as axpys) and the rows' inverse norms (to rank violations). */
+    for (int rr = 0; rr < nr; rr++) {
+        const double *a = s->A + (size_t)rr * nv;
+        for (int k = 0; k < nv; k++) s->AT[(size_t)k * nr + rr] = a[k];
+        double nn = dot(a, a, nv);
+        inv_norm[nv + rr] = nn > 0.0 ? 1.0 / sqrt(nn) : 1.0;
+    }
+    for (int i = 0; i < nv; i++) inv_norm[i] = 1.0;
     /* Jt = L^{-1} (so that J = L^{-T}); x = -J J^T g. */
     memset(Jt, 0, sizeof(double) * nv * nv);
-    for (int c = 0; c < nv; c++) {
-        /* column c of L^{-1}: solve L y = e_c */
-        for (int i = c; i < nv; i++) {
-            double t = (i == c) ? 1.0 : 0.0;
-            const double *li = L + (size_t)i * nv;
-            for (int k = c; k < i; k++) t -= li[k] * Jt[(size_t)k * nv + c];
-            Jt[(size_t)i * nv + c] = t / li[i];
+    for (int i = 0; i < nv; i++) {
+        /* row i of L^{-1}: (L^{-1})_{ic} = (delta_ic - sum_{c<=k<i} L_ik (L^{-1})_{kc}) / L_ii */
+        const double *li = L + (size_t)i * nv;
+        double *ji = Jt + (size_t)i * nv;
+        for (int k = 0; k < i; k++) {
+            double lik = li[k];
+            if (lik == 0.0) continue;
+            const double *jk = Jt + (size_t)k * nv;
+            for (int c = 0; c <= k; c++) ji[c] -= lik * jk[c];
         }
+        ji[i] += 1.0;
+        double inv = 1.0 / li[i];
+        for (int c = 0; c <= i; c++) ji[c] *= inv;
     }
-    for (int j = 0; j < nv; j++) {
-        const double *jr = Jt + (size_t)j * nv;
-        double t = 0.0;
-        for (int k = 0; k < nv; k++) t += jr[k] * g[k];
-        dv[j] = t;
-    }
+    for (int j = 0; j < nv; j++) dv[j] = dot(Jt + (size_t)j * nv, g, nv);
     for (int k = 0; k < nv; k++) x[k] = 0.0;
     for (int j = 0; j < nv; j++) {
         const double *jr = Jt + (size_t)j * nv;
-        for (int k = 0; k < nv; k++) x[k] -= jr[k] * dv[j];
+        double dj = dv[j];
+        for (int k = 0; k < nv; k++) x[k] -= jr[k] * dj;
     }
+    con_values(s, nr, x, ax);
     memset(s->side_of, 0, (size_t)ncon);
     int q = 0;
     int budget = 20 * (ncon + nv) + 100;
     s->qp_iters = 0;
     for (;;) {
-        /* Step 1: the most violated constraint, those of the warm set first. */
+        /* Step 1: the most violated constraint (relative to its norm), those of the warm set first. */
         int p = -1, p_side = 0, p_warm = 0;
         double p_score = 0.0;
         for (int c = 0; c < ncon; c++) {
-            if (s->side_of[c]) continue;
-            double val = con_value(s, c, x);
+            double val = ax[c];
             double sl_lo = val - s->lo[c];
-            double sl_up = s->up[c] < BIG ? s->up[c] - val : 1.0;
+            double sl_up = s->up[c] - val; /* up = BIG (1e30) for none: never the smaller */
             double sl = sl_lo < sl_up ? sl_lo : sl_up;
-            if (!(sl >= -tol)) {
-                if (isnan(sl)) return QP_ERROR;
-                int side = sl_lo < sl_up ? -1 : 1;
-                int w = warm && warm[c];
-                double score = sl / sqrt(con_norm2(s, c));
-                if (p < 0 || (w && !p_warm) || (w == p_warm && score < p_score)) {
-                    p = c;
-                    p_side = side;
-                    p_warm = w;
-                    p_score = score;
-                }
+            if (sl >= -tol || s->side_of[c]) continue;
+            if (isnan(sl)) return QP_ERROR;
+            int w = warm && warm[c];
+            double score = sl * inv_norm[c];
+            if (p < 0 || (w && !p_warm) || (w == p_warm && score < p_score)) {
+                p = c;
+                p_side = sl_lo < sl_up ? -1 : 1;
+                p_warm = w;
+                p_score = score;
             }
         }
         if (p < 0) break;
         double u_plus = 0.0;
+        double sg = p_side > 0 ? -1.0 : 1.0;
         double b = p_side > 0 ? -s->up[p] : s->lo[p];
         for (;;) {
             if (++s->qp_iters > budget) return QP_ERROR;
-            double slack = (p_side > 0 ? -1.0 : 1.0) * con_value(s, p, x) - b;
+            double slack = sg * ax[p] - b;
             jt_times_normal(s, p, p_side, dv);
             double dd = 0.0, dd2 = 0.0;
-            for (int j = 0; j < nv; j++) dd += dv[j] * dv[j];
+            for (int j = 0; j < q; j++) dd += dv[j] * dv[j];
             for (int j = q; j < nv; j++) dd2 += dv[j] * dv[j];
-            /* z = J2 d2 */
-            for (int k = 0; k < nv; k++) z[k] = 0.0;
-            for (int j = q; j < nv; j++) {
-                const double *jr = Jt + (size_t)j * nv;
-                double dj = dv[j];
-                for (int k = 0; k < nv; k++) z[k] += jr[k] * dj;
-            }
+            dd += dd2;
             /* r = R^{-1} d1 */
             for (int i = q - 1; i >= 0; i--) {
                 double t = dv[i];
@@ -421,12 +438,22 @@ static int qp_solve(sqp_t *s, int nr, const double *g, const signed char *warm) 
                 /* dual step only, then drop */
                 for (int j = 0; j < q; j++) uact[j] -= t1 * r[j];
                 u_plus += t1;
+                uact[kdrop] = 0.0;
                 qp_drop(s, kdrop, q);
                 q--;
                 continue;
             }
             double t = t2 <= t1 ? t2 : t1;
+            /* primal step along z = J2 d2; constraint values follow */
+            for (int k = 0; k < nv; k++) z[k] = 0.0;
+            for (int j = q; j < nv; j++) {
+                const double *jr = Jt + (size_t)j * nv;
+                double dj = dv[j];
+                for (int k = 0; k < nv; k++) z[k] += jr[k] * dj;
+            }
             for (int k = 0; k < nv; k++) x[k] += t * z[k];
+            con_values(s, nr, z, az);
+            for (int c = 0; c < ncon; c++) ax[c] += t * az[c];
             for (int j = 0; j < q; j++) uact[j] -= t * r[j];
             u_plus += t;
             if (t2 <= t1) {
