@@ -5,7 +5,8 @@ straight reference at 0.5 m/s through a slalom of obstacles (alternating sides,
 0.35-0.65 m off the centre line (the D-CBF margin is 0.55 m), every other one drifting away at 0.05 m/s), so
 D-CBF constraints are active along the way. 200 steps of 0.1 s.
 
-* ours: ``DcbfMpc`` in closed loop; every solve is re-solved by the IPOPT
+* ours: ``NativeDcbfMpc`` (and, for comparison, the same loop in Python,
+  ``DcbfMpc``) in closed loop; every solve is re-solved by the IPOPT
   reference (tol 1e-10) and compared: |J - J_ref| <= 1e-6 (1 + |J_ref|) and
   ||u - u_ref||_inf <= 1e-3 count as the same optimum;
 * baselines, side by side on the very same sequence of problems: CasADi Opti +
@@ -24,7 +25,8 @@ import numpy as np
 
 from companion.safetaxi.controller import MpcController
 from companion.safetaxi.model import barrier, predict_constant_velocity, step
-from companion.safetaxi.mpc import MpcParams
+from companion.safetaxi.mpc import DcbfMpc, MpcParams
+from companion.safetaxi.mpc_native import NativeDcbfMpc
 from companion.safetaxi.mpc_reference import FatropWarm, IpoptReference, OptiIpoptDefault
 
 from .bench_core import machine
@@ -54,9 +56,13 @@ def slalom(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return pos, vel, np.full(m, 0.2)
 
 
-def closed_loop(params: MpcParams, m: int, capacity: int | None = None) -> tuple[list[Problem], list, float]:
+IMPLEMENTATIONS = {"native": NativeDcbfMpc, "python": DcbfMpc}
+
+
+def closed_loop(params: MpcParams, m: int, implementation: str = "native") -> tuple[list[Problem], list, float]:
     """Runs ours in closed loop; returns the problems it saw, its results and the minimum h."""
-    ctrl = MpcController(params, LENGTH, capacity=max(m, 1) if capacity is None else capacity)
+    ctrl = MpcController(params, LENGTH, capacity=m)
+    ctrl.solver = IMPLEMENTATIONS[implementation](params, LENGTH, m)
     n = params.horizon
     pos, vel, radii = slalom(m)
     x = np.array([0.0, 0.0, 0.0, SPEED])
@@ -109,16 +115,17 @@ def baseline(solver, problems: list[Problem]) -> dict:
     return _stats(ms, ok)
 
 
-def run(quick: bool = False) -> dict:
+def run() -> dict:
     params = MpcParams()
     m = 5
     problems, results, min_h = closed_loop(params, m)
     ours = _stats([c.result.solve_ms for c in results], [c.result.ok for c in results])
     check = verify(params, m, problems, results)
-    base_problems = problems[:60] if quick else problems
+    _, py_results, _ = closed_loop(params, m, "python")
+    python = _stats([c.result.solve_ms for c in py_results], [c.result.ok for c in py_results])
     baselines = {
-        "ipopt_default": baseline(OptiIpoptDefault(params, LENGTH, m), base_problems),
-        "fatrop_warm": baseline(FatropWarm(params, LENGTH, m), base_problems),
+        "ipopt_default": baseline(OptiIpoptDefault(params, LENGTH, m), problems),
+        "fatrop_warm": baseline(FatropWarm(params, LENGTH, m), problems),
     }
     for b in baselines.values():
         b["median_ratio"] = b["median_ms"] / ours["median_ms"]
@@ -134,7 +141,10 @@ def run(quick: bool = False) -> dict:
         "obstacles": m,
         "horizon": params.horizon,
         "steps": STEPS,
+        "iterations": {"median": float(np.median([c.result.iterations for c in results])),
+                       "max": int(max(c.result.iterations for c in results))},
         "reference_check": check,
+        "python_implementation": python,
         "baselines": baselines,
         "scaling": scaling,
         "machine": machine(),
@@ -148,8 +158,10 @@ def _text(r: dict) -> str:
     lines = [
         f"machine: {r['machine']}",
         f"D-CBF MPC, closed loop, N = {r['horizon']}, {r['obstacles']} obstacles, {r['steps']} steps",
-        f"  ours          median {r['median_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms  max {r['max_ms']:.3f} ms  "
-        f"success {r['success_rate']:.1%}  min h {r['min_h']:.4f}",
+        f"  ours (native) median {r['median_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms  max {r['max_ms']:.3f} ms  "
+        f"success {r['success_rate']:.1%}  min h {r['min_h']:.4f}  iterations median {r['iterations']['median']:.0f} max {r['iterations']['max']}",
+        f"  ours (python) median {r['python_implementation']['median_ms']:.3f} ms  p99 {r['python_implementation']['p99_ms']:.3f} ms  "
+        f"max {r['python_implementation']['max_ms']:.3f} ms  (the same SQP loop in Python: the reference implementation)",
         f"  same optimum as IPOPT (tol 1e-10): {c['same_optimum']}/{c['of']} "
         f"(|dJ|/(1+|J|) <= {COST_RTOL:g}, |du| <= {U_TOL:g}; worst {c['max_cost_rel_diff']:.1e}, {c['max_u_diff']:.1e})",
     ]

@@ -10,7 +10,9 @@ Every control step returns a command that is safe to send:
 3. ``brake``: otherwise, maximum deceleration (never below standstill) with
    the rudder centred, which holds the heading of the kinematic model.
 
-Each fallback is counted by cause; the next step tries the solver again.
+Each fallback is counted by cause; the next step tries the solver again. The
+solver is the compiled ``mpc_native.NativeDcbfMpc`` where a C compiler is
+available, else the Python ``mpc.DcbfMpc`` (same problem, same optimum).
 """
 from __future__ import annotations
 
@@ -20,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .model import dcbf, rollout
-from .mpc import DcbfMpc, MpcParams, SolveResult, Status
+from .mpc import MpcParams, SolveResult, Status
+from .mpc_native import make_solver
 
 
 @dataclass
@@ -34,7 +37,7 @@ class MpcController:
     def __init__(self, params: MpcParams, length: float, capacity: int = 8) -> None:
         self.params = params
         self.length = length
-        self.solver = DcbfMpc(params, length, capacity)
+        self.solver = make_solver(params, length, capacity)
         self.events: Counter[str] = Counter()
         self._plan: np.ndarray | None = None  # last converged plan (N, 2)
         self._plan_age = 0

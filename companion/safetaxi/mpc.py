@@ -98,17 +98,25 @@ class SolveResult:
         return self.status is Status.OPTIMAL
 
 
-class DcbfMpc:
-    """One aircraft's D-CBF MPC solver. Not thread-safe: it owns evaluation buffers.
+def compiled_slots(capacity: int) -> int:
+    """Obstacle slots compiled for a capacity: multiples of SLOT_STEP, so a handful of
+    cached builds serve every capacity (unused slots are sliced off the QP)."""
+    return max(SLOT_STEP, SLOT_STEP * math.ceil(max(capacity, 0) / SLOT_STEP))
+
+
+class SolverBase:
+    """What every implementation of the D-CBF MPC solver shares: the parameter vector
+    (``mpc_functions.ParamLayout``), the obstacle selection, the warm start (plan,
+    multipliers and active set, shifted one stage per call) and the bounds.
 
     ``capacity``: the most obstacles one solve takes (the compiled code has a
     slot for each); beyond it the nearest ``capacity`` are kept and the rest
     counted in ``truncated`` (they cannot reach the aircraft within a horizon
     when the capacity exceeds the bodies within v_max * N * dt plus their own
-    travel).
+    travel). ``slots`` (>= capacity) is the compiled size.
     """
 
-    def __init__(self, params: MpcParams, length: float, capacity: int = 8) -> None:
+    def __init__(self, params: MpcParams, length: float, capacity: int, slots: int) -> None:
         if length <= 0:
             raise ValueError("aircraft length must be > 0")
         if capacity < 0:
@@ -116,17 +124,118 @@ class DcbfMpc:
         self.params = params
         self.length = float(length)
         self.capacity = int(capacity)
-        # Compiled slots come in multiples of SLOT_STEP so a handful of cached builds
-        # serve every capacity (unused slots are sliced off the QP).
-        slots = max(SLOT_STEP, SLOT_STEP * math.ceil(self.capacity / SLOT_STEP))
         self.truncated = 0
         n = params.horizon
         self._nc = n - DCBF_FIRST_STEP  # D-CBF constraints per obstacle
         self._layout = ParamLayout(n, slots)
-        self._sl = self._layout.slices
+        self._sl = sl = self._layout.slices
+        self._par = np.zeros(self._layout.size)
+        q = np.asarray(params.q, float)
+        p = q if params.p is None else np.asarray(params.p, float)
+        wd = np.vstack([np.tile(q, (n, 1)), p])  # (N+1, 4) stage weights, terminal last
+        rb = np.tile(np.asarray(params.r, float), n)
+        self._par[sl["length"]] = self.length
+        self._par[sl["dt"]] = params.dt
+        self._par[sl["gamma"]] = params.gamma
+        self._par[sl["wd"]] = wd.ravel()
+        self._par[sl["rb"]] = rb
+        self._par[sl["v_min"]] = params.v_min
+        self._par[sl["v_max"]] = params.v_max
+        self._par[sl["obs"]] = _FAR
+        self._obs_view = self._par[sl["obs"]].reshape(slots, n + 1, 2)
+        # sum ||u_l - u_{l-1}||_R^2 = (D u - d)^T diag(rb) (D u - d): its Hessian is constant.
+        dmat = np.eye(2 * n) - np.eye(2 * n, k=-2)
+        self._hess_r = 2.0 * dmat.T @ (rb[:, None] * dmat)
+        self._gn_weights = 2.0 * wd.ravel()
+        self._lb = np.tile([-params.phi_max, -params.beta_max], n)
+        self._ub = -self._lb
+        self._warm_u: np.ndarray | None = None
+        self._warm_mu: np.ndarray | None = None
+        self._warm_active: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. after a restart or a new reference)."""
+        self._warm_u = None
+        self._warm_mu = None
+        self._warm_active = None
+
+    def _prepare(self, x0, xref, u_prev, obstacles, radii) -> tuple[np.ndarray, int]:
+        """Fills the parameter vector for one solve; returns (x0 on the reference's heading branch, m)."""
+        p = self.params
+        n = p.horizon
+        sl = self._sl
+        x0 = np.array(x0, dtype=float)
+        xref = np.asarray(xref, dtype=float)
+        obstacles = np.asarray(obstacles, dtype=float).reshape(-1, n + 1, 2)
+        radii = np.asarray(radii, dtype=float).reshape(-1)
+        if obstacles.shape[0] > self.capacity:
+            self.truncated += 1
+            nearest = np.argsort(np.linalg.norm(obstacles[:, 0] - x0[:2], axis=1))[: self.capacity]
+            obstacles, radii = obstacles[nearest], radii[nearest]
+        m = obstacles.shape[0]
+        # Heading: put theta_0 on the reference's branch so the cost sees the true angle error.
+        x0[2] = xref[0, 2] + math.remainder(x0[2] - xref[0, 2], 2 * math.pi)
+        par = self._par
+        par[sl["x0"]] = x0
+        par[sl["xref"]] = xref.ravel()
+        par[sl["u_prev"]] = u_prev
+        self._obs_view[:m] = obstacles
+        self._obs_view[m:] = _FAR
+        rad2 = par[sl["rad2"]]
+        rad2[:m] = (radii + p.d_safe) ** 2
+        rad2[m:] = 0.0
+        return x0, m
+
+    def _warm_multipliers(self, m: int) -> np.ndarray:
+        nc = self._nc
+        if self._warm_mu is not None and self._warm_mu.shape == (m, nc):
+            return self._warm_mu.ravel()
+        return np.zeros(m * nc)
+
+    def _initial_guess(self) -> np.ndarray:
+        """The last plan shifted by one step, its last input repeated (zeros without one)."""
+        if self._warm_u is None:
+            return np.zeros(2 * self.params.horizon)
+        u = np.empty_like(self._warm_u)
+        u[:-2] = self._warm_u[2:]
+        u[-2:] = self._warm_u[-2:]
+        return u
+
+    def _shifted_active(self, m: int) -> np.ndarray:
+        """The last solve's active set moved one stage on (bounds, speed rows, D-CBF rows)."""
+        n, nc = self.params.horizon, self._nc
+        out = np.zeros(3 * n + m * nc, dtype=bool)
+        prev = self._warm_active
+        if prev is None or prev.size != out.size:
+            return out
+        out[: 2 * n - 2] = prev[2: 2 * n]
+        out[2 * n: 3 * n - 1] = prev[2 * n + 1: 3 * n]
+        if m:
+            rows = prev[3 * n:].reshape(m, nc)
+            out[3 * n:].reshape(m, nc)[:, :-1] = rows[:, 1:]
+        return out
+
+    def _keep_warm(self, status: "Status", u: np.ndarray, mu: np.ndarray, active: np.ndarray) -> None:
+        if status is Status.OPTIMAL:
+            self._warm_u = u.copy()
+            self._warm_mu = mu.copy()
+            self._warm_active = active.astype(bool)
+        else:
+            self.reset()
+
+
+class DcbfMpc(SolverBase):
+    """One aircraft's D-CBF MPC solver, SQP loop in Python (the reference implementation;
+    ``mpc_native.NativeDcbfMpc`` runs the same loop in C). Not thread-safe: it owns
+    evaluation buffers.
+    """
+
+    def __init__(self, params: MpcParams, length: float, capacity: int = 8) -> None:
+        slots = compiled_slots(capacity)
+        super().__init__(params, length, capacity, slots)
+        n = params.horizon
         self._qp, self._merit = mpc_functions(n, slots)
         self._u = np.zeros(2 * n)
-        self._par = np.zeros(self._layout.size)
         self._mu = np.zeros(slots * self._nc)
         self._cost = np.zeros(1)
         self._grad = np.zeros(2 * n)
@@ -147,29 +256,6 @@ class DcbfMpc:
             [self._cost, self._grad, self._X, self._JT, self._omega, self._curv, self._viol, self._a, self._lba, self._uba_v],
         )
         self._eval_merit = self._bind(self._merit, [self._u, self._par], [self._m_cost, self._m_viol])
-        q = np.asarray(params.q, float)
-        p = q if params.p is None else np.asarray(params.p, float)
-        wd = np.vstack([np.tile(q, (n, 1)), p])  # (N+1, 4) stage weights, terminal last
-        r = np.asarray(params.r, float)
-        rb = np.tile(r, n)
-        sl = self._sl
-        self._par[sl["length"]] = self.length
-        self._par[sl["dt"]] = params.dt
-        self._par[sl["gamma"]] = params.gamma
-        self._par[sl["wd"]] = wd.ravel()
-        self._par[sl["rb"]] = rb
-        self._par[sl["v_min"]] = params.v_min
-        self._par[sl["v_max"]] = params.v_max
-        self._par[sl["obs"]] = _FAR
-        # sum ||u_l - u_{l-1}||_R^2 = (D u - d)^T diag(rb) (D u - d): its Hessian is constant.
-        dmat = np.eye(2 * n) - np.eye(2 * n, k=-2)
-        self._hess_r = 2.0 * dmat.T @ (rb[:, None] * dmat)
-        self._gn_weights = 2.0 * wd.ravel()
-        self._lb = np.tile([-params.phi_max, -params.beta_max], n)
-        self._ub = -self._lb
-        self._warm_u: np.ndarray | None = None
-        self._warm_mu: np.ndarray | None = None
-        self._warm_active: np.ndarray | None = None
         self._last_active = np.zeros(0, dtype=bool)
 
     def _bind(self, fn, ins, outs):
@@ -180,20 +266,6 @@ class DcbfMpc:
             buf.set_res(i, memoryview(a.reshape(-1)))
         self._bufs.append(buf)  # the evaluator reads through buf: keep it alive
         return ev
-
-    def reset(self) -> None:
-        """Forget the warm start (e.g. after a restart or a new reference)."""
-        self._warm_u = None
-        self._warm_mu = None
-        self._warm_active = None
-
-    def _select(self, x0, obstacles, radii):
-        m = obstacles.shape[0]
-        if m <= self.capacity:
-            return obstacles, radii
-        self.truncated += 1
-        nearest = np.argsort(np.linalg.norm(obstacles[:, 0] - x0[:2], axis=1))[: self.capacity]
-        return obstacles[nearest], radii[nearest]
 
     def solve(
         self,
@@ -212,35 +284,14 @@ class DcbfMpc:
         """
         t_start = time.perf_counter()
         p = self.params
-        n = p.horizon
-        sl = self._sl
+        n, nc = p.horizon, self._nc
         budget = p.deadline_s if deadline_s is ... else deadline_s
         iters_cap = p.max_iter if max_iter is None else max_iter
-        x0 = np.asarray(x0, dtype=float).copy()
-        xref = np.asarray(xref, dtype=float)
-        obstacles, radii = self._select(
-            x0, np.asarray(obstacles, dtype=float).reshape(-1, n + 1, 2), np.asarray(radii, dtype=float).reshape(-1)
-        )
-        m = obstacles.shape[0]
-        # Heading: put theta_0 on the reference's branch so the cost sees the true angle error.
-        x0[2] = xref[0, 2] + math.remainder(x0[2] - xref[0, 2], 2 * math.pi)
-        par = self._par
-        par[sl["x0"]] = x0
-        par[sl["xref"]] = xref.ravel()
-        par[sl["u_prev"]] = u_prev
-        obs_view = par[sl["obs"]].reshape(self._layout.capacity, n + 1, 2)
-        obs_view[:m] = obstacles
-        obs_view[m:] = _FAR
-        rad2 = (radii + p.d_safe) ** 2
-        par[sl["rad2"]][:m] = rad2
-        par[sl["rad2"]][m:] = 0.0
-
-        nc = self._nc
+        x0, m = self._prepare(x0, xref, u_prev, obstacles, radii)
         mu = self._mu
         mu[:] = 0.0
-        if self._warm_mu is not None and self._warm_mu.shape == (m, nc):
-            mu[: m * nc] = self._warm_mu.ravel()
-        u = self._initial_guess(m)
+        mu[: m * nc] = self._warm_multipliers(m)
+        u = self._initial_guess()
         status, u, it = self._sqp(u, self._shifted_active(m), m, t_start, budget, iters_cap)
         if status is Status.INFEASIBLE and it == 1:
             # The QP linearised at the guess had no solution; that says little about
@@ -253,12 +304,7 @@ class DcbfMpc:
         self._u[:] = u
         self._eval_qp()  # predicted states and cost of the plan returned
         xs = self._X.reshape(n + 1, 4)
-        if status is Status.OPTIMAL:
-            self._warm_u = u.copy()
-            self._warm_mu = mu[: m * nc].reshape(m, nc).copy()
-            self._warm_active = self._last_active
-        else:
-            self.reset()
+        self._keep_warm(status, u, mu[: m * nc].reshape(m, nc), self._last_active)
         return SolveResult(
             status=status,
             u=u.reshape(n, 2).copy(),
@@ -345,20 +391,6 @@ class DcbfMpc:
         self._last_active = active
         return status, u, it
 
-    def _shifted_active(self, m: int) -> np.ndarray:
-        """The last solve's active set moved one stage on (bounds, speed rows, D-CBF rows)."""
-        n, nc = self.params.horizon, self._nc
-        out = np.zeros(3 * n + m * nc, dtype=bool)
-        prev = self._warm_active
-        if prev is None or prev.size != out.size:
-            return out
-        out[: 2 * n - 2] = prev[2: 2 * n]
-        out[2 * n: 3 * n - 1] = prev[2 * n + 1: 3 * n]
-        if m:
-            rows = prev[3 * n:].reshape(m, nc)
-            out[3 * n:].reshape(m, nc)[:, :-1] = rows[:, 1:]
-        return out
-
     def _brake_guess(self, x0: np.ndarray) -> np.ndarray:
         """Inputs that stop as fast as the limits allow, rudder centred."""
         p = self.params
@@ -368,19 +400,6 @@ class DcbfMpc:
             beta = -min(p.beta_max, max(v - p.v_min, 0.0) / p.dt)
             u[2 * k + 1] = beta
             v += p.dt * beta
-        return u
-
-    def _initial_guess(self, m: int) -> np.ndarray:
-        if self._warm_u is None:
-            return np.zeros(2 * self.params.horizon)
-        u = np.empty_like(self._warm_u)
-        u[:-2] = self._warm_u[2:]
-        u[-2:] = self._warm_u[-2:]
-        if self._warm_mu is not None and self._warm_mu.shape[0] == m:
-            mu = np.empty_like(self._warm_mu)
-            mu[:, :-1] = self._warm_mu[:, 1:]
-            mu[:, -1] = self._warm_mu[:, -1]
-            self._warm_mu = mu
         return u
 
 

@@ -15,6 +15,10 @@ set's constraints), the convergence tests, the l1-merit line search, the deadlin
 check (wall time, inside the loop) and the retry. Python only packs the parameters
 and keeps the warm start: one ctypes call per solve.
 
+Both implementations run side by side in ``safetaxi bench mpc``. Per 3-iteration
+solve roughly: CasADi evaluations 23 us, Hessian 12 us, Cholesky/convexification
+6 us, QP 6 us, line search 5 us, Python packing and result 20 us.
+
 Build and cache: two shared libraries under ``mpc_functions.cache_dir()``
 (``$SAFETAXI_CACHE``, default ``~/.cache/safetaxi``), each named by the SHA-256 of
 what it is compiled from, written atomically, so concurrent processes and stale
@@ -37,7 +41,6 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
-import math
 import os
 import shutil
 import subprocess
@@ -50,13 +53,14 @@ from pathlib import Path
 import numpy as np
 
 from .model import DCBF_FIRST_STEP
-from .mpc import _FAR, _QP_PRIMAL_TOL, _RHO, DcbfMpc, MpcParams, SolveResult, Status
+from .mpc import _QP_PRIMAL_TOL, _RHO, DcbfMpc, MpcParams, SolveResult, SolverBase, Status, compiled_slots
 from .mpc_functions import ParamLayout, _symbolic, cache_dir
 
 __all__ = ["NativeDcbfMpc", "NativeUnavailable", "make_solver", "native_available"]
 
 _SOURCE = Path(__file__).with_name("native") / "sqp.c"
-_CFLAGS = ["-O3", "-shared", "-fPIC"]
+_CORE_FLAGS = ["-O3", "-shared", "-fPIC"]  # small file: -O3 vectorises the QP's axpys
+_FN_FLAGS = ["-O2", "-shared", "-fPIC"]  # 0.7 MB of straight-line code: -O3 only costs compile time
 _STATUS = (Status.OPTIMAL, Status.MAX_ITER, Status.DEADLINE, Status.INFEASIBLE, Status.ERROR)
 _BUILD_LOCK = threading.Lock()
 
@@ -69,9 +73,9 @@ def _compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
 
 
-def _build(name: str, sources: dict[str, bytes], key: bytes, compiler: str) -> Path:
+def _build(name: str, sources: dict[str, bytes], key: bytes, compiler: str, flags: list[str]) -> Path:
     """Compiles sources (file name -> code) into cache_dir()/name-<hash>.so once; returns its path."""
-    digest = hashlib.sha256(key + " ".join(_CFLAGS).encode()).hexdigest()[:16]
+    digest = hashlib.sha256(key + " ".join(flags).encode()).hexdigest()[:16]
     target = cache_dir() / f"{name}-{digest}.so"
     if target.exists():
         return target
@@ -83,7 +87,7 @@ def _build(name: str, sources: dict[str, bytes], key: bytes, compiler: str) -> P
             path.write_bytes(code)
             files.append(str(path))
         so = Path(tmp) / f"{name}.so"
-        done = subprocess.run([compiler, *_CFLAGS, *files, "-o", str(so), "-lm"], capture_output=True)
+        done = subprocess.run([compiler, *flags, *files, "-o", str(so), "-lm"], capture_output=True)
         if done.returncode != 0:
             raise NativeUnavailable(f"compiling {name} failed: {done.stderr.decode(errors='replace')[-2000:]}")
         os.replace(so, target)  # atomic: concurrent processes never load a half-written file
@@ -108,16 +112,15 @@ class _Library:
     """The loaded SQP core and the generated functions of one (horizon, capacity)."""
 
     def __init__(self, horizon: int, capacity: int) -> None:
-        if os.environ.get("SAFETAXI_NO_CODEGEN") or os.environ.get("SAFETAXI_NO_NATIVE"):
-            raise NativeUnavailable("native solver disabled by SAFETAXI_NO_CODEGEN / SAFETAXI_NO_NATIVE")
+        _check_enabled()
         compiler = _compiler()
         if compiler is None:
             raise NativeUnavailable("no C compiler found ($CC, gcc, cc)")
         core_src = _SOURCE.read_bytes()
         with _BUILD_LOCK:
-            core_path = _build("safetaxi_native_sqp", {"sqp.c": core_src}, core_src, compiler)
+            core_path = _build("safetaxi_native_sqp", {"sqp.c": core_src}, core_src, compiler, _CORE_FLAGS)
             name, code = _generated_code(horizon, capacity)
-            fn_path = _build(name, {f"{name}.c": code}, code, compiler)
+            fn_path = _build(name, {f"{name}.c": code}, code, compiler, _FN_FLAGS)
         self.core = ctypes.CDLL(str(core_path))
         self.fns = ctypes.CDLL(str(fn_path))
         n, m = horizon, capacity
@@ -145,6 +148,11 @@ class _Library:
         self.core.sqp_solve.argtypes = [vp, vp, i, i, d, d, vp, vp, vp, vp, vp]
 
 
+def _check_enabled() -> None:
+    if os.environ.get("SAFETAXI_NO_CODEGEN") or os.environ.get("SAFETAXI_NO_NATIVE"):
+        raise NativeUnavailable("native solver disabled by SAFETAXI_NO_CODEGEN / SAFETAXI_NO_NATIVE")
+
+
 @lru_cache(maxsize=None)
 def _library(horizon: int, capacity: int) -> _Library:
     return _Library(horizon, capacity)
@@ -153,6 +161,7 @@ def _library(horizon: int, capacity: int) -> _Library:
 def native_available(horizon: int = 15, capacity: int = 8) -> bool:
     """Whether ``NativeDcbfMpc`` can be built here (builds and caches it when it can)."""
     try:
+        _check_enabled()
         _library(horizon, capacity)
     except (NativeUnavailable, OSError):
         return False
@@ -167,91 +176,52 @@ def make_solver(params: MpcParams, length: float, capacity: int = 8):
         return DcbfMpc(params, length, capacity)
 
 
-class NativeDcbfMpc:
+class NativeDcbfMpc(SolverBase):
     """One aircraft's D-CBF MPC solver, SQP loop in C. Not thread-safe: it owns buffers.
 
-    Drop-in for ``DcbfMpc`` (same constructor, attributes ``params``, ``length``,
-    ``capacity``, ``truncated``, methods ``solve`` and ``reset``). Raises
-    ``NativeUnavailable`` when the compiled code cannot be built (see ``make_solver``).
+    Drop-in for ``DcbfMpc`` (same constructor, attributes, ``solve`` and ``reset``;
+    the shared parts live in ``mpc.SolverBase``). Raises ``NativeUnavailable`` when
+    the compiled code cannot be built (see ``make_solver``).
     """
 
     def __init__(self, params: MpcParams, length: float, capacity: int = 8) -> None:
-        if length <= 0:
-            raise ValueError("aircraft length must be > 0")
-        if capacity < 0:
-            raise ValueError("capacity must be >= 0")
-        self.params = params
-        self.length = float(length)
-        self.capacity = int(capacity)
-        self.truncated = 0
-        n = params.horizon
-        self._nc = n - DCBF_FIRST_STEP
         if DCBF_FIRST_STEP != 1:
             raise NativeUnavailable("native/sqp.c assumes DCBF_FIRST_STEP == 1")
-        self._lib = _library(n, self.capacity)
-        self._layout = ParamLayout(n, self.capacity)
-        self._sl = sl = self._layout.slices
-        self._par = np.zeros(self._layout.size)
-        q = np.asarray(params.q, float)
-        p = q if params.p is None else np.asarray(params.p, float)
-        wd = np.vstack([np.tile(q, (n, 1)), p])
-        rb = np.tile(np.asarray(params.r, float), n)
-        self._par[sl["length"]] = self.length
-        self._par[sl["dt"]] = params.dt
-        self._par[sl["gamma"]] = params.gamma
-        self._par[sl["wd"]] = wd.ravel()
-        self._par[sl["rb"]] = rb
-        self._par[sl["v_min"]] = params.v_min
-        self._par[sl["v_max"]] = params.v_max
-        self._par[sl["obs"]] = _FAR
-        self._obs_view = self._par[sl["obs"]].reshape(self.capacity, n + 1, 2)
-        self._rad2_view = self._par[sl["rad2"]]
-        dmat = np.eye(2 * n) - np.eye(2 * n, k=-2)
-        hess_r = np.ascontiguousarray(2.0 * dmat.T @ (rb[:, None] * dmat))
-        gn_weights = np.ascontiguousarray(2.0 * wd.ravel())
-        lb = np.tile([-params.phi_max, -params.beta_max], n).astype(float)
-        ub = np.ascontiguousarray(-lb)
+        _check_enabled()
+        slots = compiled_slots(capacity)
+        super().__init__(params, length, capacity, slots)
+        n = params.horizon
+        self._lib = _library(n, slots)
         settings = np.array([params.tol, params.accept_step, params.kkt_tol, params.feas_tol, _RHO, _QP_PRIMAL_TOL,
                              params.dt, params.beta_max, params.v_min], float)
+        self._c_arrays = (settings, np.ascontiguousarray(self._lb), np.ascontiguousarray(self._ub),
+                          np.ascontiguousarray(self._hess_r), np.ascontiguousarray(self._gn_weights))
         core = self._lib.core
-        handle = core.sqp_new(n, self.capacity, self._lib.qp_ptr, self._lib.merit_ptr, self._lib.sz_w,
-                              settings.ctypes.data, lb.ctypes.data, ub.ctypes.data, hess_r.ctypes.data,
-                              gn_weights.ctypes.data)
+        handle = core.sqp_new(n, slots, self._lib.qp_ptr, self._lib.merit_ptr, self._lib.sz_w,
+                              *(a.ctypes.data for a in self._c_arrays))
         if not handle:
             raise MemoryError("sqp_new failed")
         self._handle = handle
         self._free = core.sqp_free
         self._solve_c = core.sqp_solve
-        n_con = 3 * n + self.capacity * self._nc
+        n_con = 3 * n + slots * self._nc
         self._u = np.zeros(2 * n)
-        self._mu = np.zeros(self.capacity * self._nc)
+        self._mu = np.zeros(slots * self._nc)
         self._active = np.zeros(n_con, dtype=np.int8)
         self._X = np.zeros(4 * (n + 1))
-        self._out = np.zeros(4)
+        self._out = np.zeros(16)
         self._ptrs = tuple(a.ctypes.data for a in (self._par, self._u, self._mu, self._active, self._X, self._out))
-        self._warm_u: np.ndarray | None = None
-        self._warm_mu: np.ndarray | None = None
-        self._warm_active: np.ndarray | None = None
         self.last_qp_iterations = 0  # Goldfarb-Idnani iterations of the last QP (diagnostics)
+
+    def phase_times(self) -> dict[str, float]:
+        """Cumulative wall time (s) of the C solver's phases over this object's solves (diagnostics)."""
+        names = ("evaluation", "hessian", "convexification", "qp", "line_search", "total")
+        return dict(zip(names, (float(v) for v in self._out[3:9])))
 
     def __del__(self) -> None:
         handle, self._handle = getattr(self, "_handle", None), None
         if handle:
             self._free(handle)
-
-    def reset(self) -> None:
-        """Forget the warm start (e.g. after a restart or a new reference)."""
-        self._warm_u = None
-        self._warm_mu = None
-        self._warm_active = None
-
-    def _select(self, x0, obstacles, radii):
-        m = obstacles.shape[0]
-        if m <= self.capacity:
-            return obstacles, radii
-        self.truncated += 1
-        nearest = np.argsort(np.linalg.norm(obstacles[:, 0] - x0[:2], axis=1))[: self.capacity]
-        return obstacles[nearest], radii[nearest]
 
     def solve(
         self,
@@ -270,73 +240,35 @@ class NativeDcbfMpc:
         """
         t_start = time.perf_counter()
         p = self.params
-        n = p.horizon
-        sl = self._sl
+        n, nc = p.horizon, self._nc
         budget = p.deadline_s if deadline_s is ... else deadline_s
         iters_cap = p.max_iter if max_iter is None else max_iter
-        x0 = np.array(x0, dtype=float)
-        xref = np.asarray(xref, dtype=float)
-        obstacles, radii = self._select(
-            x0, np.asarray(obstacles, dtype=float).reshape(-1, n + 1, 2), np.asarray(radii, dtype=float).reshape(-1)
-        )
-        m = obstacles.shape[0]
-        x0[2] = xref[0, 2] + math.remainder(x0[2] - xref[0, 2], 2 * math.pi)
-        par = self._par
-        par[0:4] = x0
-        par[sl["xref"]] = xref.ravel()
-        par[sl["u_prev"]] = u_prev
-        obs_view = self._obs_view
-        obs_view[:m] = obstacles
-        obs_view[m:] = _FAR
-        rad2 = self._rad2_view
-        rad2[:m] = (radii + p.d_safe) ** 2
-        rad2[m:] = 0.0
-
-        nc = self._nc
+        _, m = self._prepare(x0, xref, u_prev, obstacles, radii)
         mu = self._mu
         mu[:] = 0.0
-        warm_mu = self._warm_mu
-        if warm_mu is not None and warm_mu.shape == (m, nc):
-            mu[: m * nc] = warm_mu.ravel()
-        # Initial guess: the last plan shifted by one step, last input repeated.
+        mu[: m * nc] = self._warm_multipliers(m)
         u = self._u
-        if self._warm_u is None:
-            u[:] = 0.0
-        else:
-            u[:-2] = self._warm_u[2:]
-            u[-2:] = self._warm_u[-2:]
-        # Active-set guess: the last one moved one stage on (bounds, speed rows, D-CBF rows).
+        u[:] = self._initial_guess()
         n_con = 3 * n + m * nc
         act = self._active
         act[:] = 0
-        prev = self._warm_active
-        if prev is not None and prev.size == n_con:
-            act[: 2 * n - 2] = prev[2: 2 * n]
-            act[2 * n: 3 * n - 1] = prev[2 * n + 1: 3 * n]
-            if m:
-                act[3 * n: n_con].reshape(m, nc)[:, :-1] = prev[3 * n:].reshape(m, nc)[:, 1:]
+        act[:n_con] = self._shifted_active(m)
         if budget is None:
-            budget_c = -1.0
+            budget_c = -1.0  # no budget
         else:
             budget_c = float(budget)
-            budget_c = max(budget_c, 0.0) if budget_c == budget_c else 0.0
+            budget_c = max(budget_c, 0.0) if budget_c == budget_c else 0.0  # NaN -> no time at all
         pp, pu, pmu, pact, px, pout = self._ptrs
         code = self._solve_c(self._handle, pp, m, int(iters_cap), budget_c, time.perf_counter() - t_start,
                              pu, pmu, pact, px, pout)
         status = _STATUS[code] if 0 <= code < len(_STATUS) else Status.ERROR
         out = self._out
         self.last_qp_iterations = int(out[2])
-        u_plan = u.reshape(n, 2).copy()
         mult = mu[: m * nc].reshape(m, nc).copy()
-        if status is Status.OPTIMAL:
-            self._warm_u = u.copy()
-            self._warm_mu = mult.copy()
-            self._warm_active = act[:n_con].copy()
-        else:
-            self.reset()
+        self._keep_warm(status, u, mult, act[:n_con])
         return SolveResult(
             status=status,
-            u=u_plan,
+            u=u.reshape(n, 2).copy(),
             x=self._X.reshape(n + 1, 4).copy(),
             iterations=int(out[1]),
             solve_ms=(time.perf_counter() - t_start) * 1e3,

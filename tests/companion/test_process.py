@@ -5,277 +5,31 @@ TICK, so no sleep decides an outcome (every wait is bounded).
 Peers: ``hil.emulators.qtm_server.QtmServer`` (the companion's real ``qtm_rt``
 client connects to it), ``hil.emulators.ppm_converter.PtyPpmConverter`` (the
 PPM converter firmware behind a pty, checked for throttle), and pymavlink
-peers on 127.0.0.1 UDP for the FC and the SOC, signed with a test key.
+peers on 127.0.0.1 UDP for the FC and the SOC, signed with a test key (the
+shared peers live in ``hil.peers``; failsafes and signing at process level are
+in ``test_process_failsafes.py`` and ``test_process_security.py``).
 """
 from __future__ import annotations
 
 import asyncio
-import hashlib
 import os
-import select
-import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-import numpy as np
 import pytest
 
-from companion.lockstep import LockstepDriver
-from companion.mavlink.clearance import ClearanceCodec, GeoReference, TaxiClearance, Waypoint
-from companion.mavlink.dialect import (CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE, COMP_MISSIONPLANNER,
-                                       COMP_ONBOARD_COMPUTER, clearance_ack, hold_command, mavlink,
-                                       resume_command)
-from companion.mavlink.mission_transfer import MissionDownloader, MissionUploader
-from companion.mavlink.signing import SigningPolicy
-from companion.mavlink.url import parse_link_url
-from hil.emulators.ppm_converter import PtyPpmConverter
-from hil.emulators.qtm_server import QtmServer
+from companion.mavlink.clearance import ClearanceCodec, TaxiClearance, Waypoint
+from companion.mavlink.dialect import (CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE, COMP_ONBOARD_COMPUTER,
+                                       clearance_ack, hold_command, mavlink, resume_command)
+from companion.mavlink.mission_transfer import MissionDownloader
+from hil.peers import GEO, ROOT, SOC_SYS, TICK_US, Rig, free_udp_port, upload
 
-ROOT = Path(__file__).resolve().parents[2]
-KEY = hashlib.sha256(b"safe-taxi companion process test").digest()
-AIRCRAFT, FC_SYS, SOC_SYS = 3, 1, 250
-T0_US = 1_700_000_000_000_000  # simulation start, Unix microseconds (fixed: reproducible)
-TICK_US = 20_000  # 50 Hz ticks, one mocap frame each
-GEO = GeoReference(40.4237, -86.9212, 180.0, 1.0)
-IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+AIRCRAFT = Rig.AIRCRAFT
 WALL_LIMIT_S = 45.0  # bounded: no single scenario may take longer
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
-class QtmThread:
-    """QtmServer on its own asyncio loop in a thread; publish() is synchronous."""
-
-    def __init__(self, bodies: list[str]) -> None:
-        self.loop = asyncio.new_event_loop()
-        self.server = QtmServer("127.0.0.1", 0, bodies)
-        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
-        self.thread.start()
-        asyncio.run_coroutine_threadsafe(self.server.start(), self.loop).result(10)
-        self.port = self.server.port
-
-    def publish(self, frame: int, t_us: int, poses: dict) -> None:
-        async def pub() -> int:
-            return self.server.publish(frame, t_us, poses)
-
-        asyncio.run_coroutine_threadsafe(pub(), self.loop).result(5)
-
-    def wait_streaming(self, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if self.server.streaming_client_count >= 1:
-                return True
-            time.sleep(0.05)
-        return False
-
-    def close(self) -> None:
-        try:
-            asyncio.run_coroutine_threadsafe(self.server.stop(), self.loop).result(5)
-        finally:
-            self.loop.call_soon_threadsafe(self.loop.stop)
-            self.thread.join(5)
-            self.loop.close()
-
-
-class Peer:
-    """A signed pymavlink peer listening on 127.0.0.1 (the companion sends to it)."""
-
-    def __init__(self, name: str, system: int, component: int, key: bytes = KEY) -> None:
-        self.conn = parse_link_url("udpin://127.0.0.1:0").open(source_system=system,
-                                                               source_component=component)
-        self.policy = SigningPolicy(key, link_name=name)
-        self.policy.attach(self.conn)
-        self.port = self.conn.port.getsockname()[1]
-        self.got: list[Any] = []
-
-    def drain(self) -> list[Any]:
-        new = []
-        while True:
-            m = self.conn.recv_msg()
-            if m is None:
-                break
-            if m.get_type() != "BAD_DATA":
-                new.append(m)
-        self.got.extend(new)
-        return new
-
-    def send(self, msg: Any) -> None:
-        self.conn.mav.send(msg)
-
-    def send_unsigned(self, msg: Any) -> None:
-        enc = mavlink.MAVLink(None, self.conn.mav.srcSystem, self.conn.mav.srcComponent)
-        self.conn.port.sendto(msg.pack(enc), self.companion_address)
-
-    @property
-    def companion_address(self) -> tuple[str, int]:
-        return next(iter(self.conn.clients))
-
-    def of(self, mtype: str, since: int = 0) -> list[Any]:
-        return [m for m in self.got[since:] if m.get_type() == mtype]
-
-    def nvf(self, name: str) -> list[float]:
-        return [m.value for m in self.got if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == name]
-
-    def close(self) -> None:
-        self.conn.close()
-
-
-def write_config(tmp: Path, *, fc_port: int, soc_port: int, qtm_port: int, ppm_dev: str,
-                 lockstep_port: int) -> Path:
-    (tmp / "nv.key").write_text(KEY.hex() + "\n")
-    os.chmod(tmp / "nv.key", 0o600)
-    cfg = tmp / "nv3.toml"
-    cfg.write_text(f"""
-[aircraft]
-id = "nv3"
-system_id = {AIRCRAFT}
-length = 0.5
-radius = 0.2
-speed = 0.4
-
-[links]
-fc = "udpout:127.0.0.1:{fc_port}"
-soc = "udpout:127.0.0.1:{soc_port}"
-mocap = "qtm://127.0.0.1:{qtm_port}?body=nv3"
-actuators = "ppm:{ppm_dev}?baud=57600"
-fc_system_id = {FC_SYS}
-soc_system_id = {SOC_SYS}
-
-[signing]
-key_file = "nv.key"
-state_file = "state/signing.json"
-
-[geo]
-lat = {GEO.lat0}
-lon = {GEO.lon0}
-alt = {GEO.h0}
-
-[map]
-east_min = -20.0
-east_max = 20.0
-north_min = -20.0
-north_max = 20.0
-
-[clock]
-source = "lockstep://127.0.0.1:{lockstep_port}"
-
-[failsafe]
-step_deadline_s = 0.5
-
-[obstacles]
-box = 0.2
-
-[log]
-dir = "log"
-""")
-    return cfg
-
-
-class Rig:
-    def __init__(self, tmp: Path, soc_port: int | None = None) -> None:
-        self.tmp = tmp
-        self.k = 0
-        self.frame = 0
-        self.qtm = QtmThread(["nv3", "box", "stranger"])
-        self.ppm = PtyPpmConverter(now=self.now)
-        self.fc = Peer("fc", FC_SYS, 1)
-        self.soc = Peer("soc", SOC_SYS, COMP_MISSIONPLANNER)
-        self.lockstep_port = free_udp_port()
-        self.cfg = write_config(tmp, fc_port=self.fc.port, soc_port=soc_port or self.soc.port, qtm_port=self.qtm.port,
-                                ppm_dev=self.ppm.device, lockstep_port=self.lockstep_port)
-        self.stderr = open(tmp / "stderr.txt", "wb")
-        env = dict(os.environ, PYTHONPATH=str(ROOT))
-        self.proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(self.cfg)],
-                                     cwd=str(tmp), env=env, stdout=subprocess.DEVNULL, stderr=self.stderr)
-        self.driver = LockstepDriver("127.0.0.1", self.lockstep_port, timeout_s=10.0, resend_s=0.2)
-        self.pose: Callable[[float], tuple] = lambda t: (0.0, 0.0)
-        self.throttles: list[int] = []
-
-    @property
-    def t_us(self) -> int:
-        return T0_US + self.k * TICK_US
-
-    def now(self) -> float:
-        return self.t_us / 1e6
-
-    def tick(self, n: int = 1, before: Callable[[], None] | None = None) -> None:
-        for _ in range(n):
-            self.k += 1
-            self.frame += 1
-            poses: dict[str, Any] = {
-                "box": ((8000.0, 8000.0, 0.0), IDENTITY),
-                "stranger": ((-5000.0, 0.0, 0.0), IDENTITY),
-            }
-            pose = self.pose(self.now())
-            if pose is not None:  # None: own body occluded (QTM sends NaN)
-                poses["nv3"] = ((pose[0] * 1000, pose[1] * 1000, 0.0), IDENTITY)
-            self.qtm.publish(self.frame, self.k * TICK_US, poses)
-            if self.k % 25 == 0:  # 2 Hz heartbeats from FC and SOC
-                self.fc.send(mavlink.MAVLink_heartbeat_message(
-                    mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                    mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 15, mavlink.MAV_STATE_ACTIVE, 3))
-                self.soc.send(mavlink.MAVLink_heartbeat_message(
-                    mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3))
-            if before is not None:
-                before()
-            self.driver.tick(self.t_us)
-            self.fc.drain()
-            self.soc.drain()
-            self.ppm.poll()
-            self.throttles.append(self.ppm.firmware.current_values(self.now())[0])
-
-    def state(self) -> float | None:
-        v = self.soc.nvf("state")
-        return v[-1] if v else None
-
-    def tick_until(self, cond: Callable[[], bool], max_ticks: int, before=None) -> bool:
-        for _ in range(max_ticks):
-            if cond():
-                return True
-            self.tick(1, before)
-        return cond()
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(15)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
-            return -999
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(5)
-        self.driver.close()
-        self.fc.close()
-        self.soc.close()
-        self.ppm.close()
-        self.qtm.close()
-        self.stderr.close()
-
-    def start(self) -> None:
-        self.driver.timeout_s = 40.0  # start-up (imports, solver set-up) before the first DONE
-        self.tick(1)  # the first TICK sets the clock; the mocap client starts after it
-        self.driver.timeout_s = 10.0
-        assert self.qtm.wait_streaming(30), "companion never streamed from QTM:\n" + self.stderr_text()
-
-    def stderr_text(self) -> str:
-        self.stderr.flush()
-        return (self.tmp / "stderr.txt").read_text(errors="replace")
 
 
 @pytest.fixture
@@ -285,27 +39,6 @@ def rig(tmp_path):
         yield r
     finally:
         r.close()
-
-
-def upload(rig: Rig, clearance: TaxiClearance, *, bounds_check: bool = True) -> MissionUploader:
-    items = ClearanceCodec(GEO).encode(clearance)
-    up = MissionUploader(items, target_system=AIRCRAFT, target_component=COMP_ONBOARD_COMPUTER,
-                         timeout=0.5)
-    for m in up.start(rig.now()):
-        rig.soc.send(m)
-    seen = len(rig.soc.got)
-
-    def feed() -> None:
-        nonlocal seen
-        for m in rig.soc.got[seen:]:
-            for out in up.handle(m, rig.now()):
-                rig.soc.send(out)
-        seen = len(rig.soc.got)
-        for out in up.poll(rig.now()):
-            rig.soc.send(out)
-
-    rig.tick_until(lambda: up.done or up.failed, 200, before=feed)
-    return up
 
 
 def test_companion_process_lockstep(rig: Rig):

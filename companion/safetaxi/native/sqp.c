@@ -7,8 +7,10 @@
  *   - convexification: Cholesky test; else H + rho * scale * (sum a a^T over the previous
  *     QP's active rows + unit vectors of the active bounds); else Gauss-Newton;
  *   - the QP in the step d solved by a dense dual active-set method (Goldfarb & Idnani,
- *     Math. Programming 27, 1983), which starts from the unconstrained minimum and adds
- *     violated constraints one at a time, preferring those of the previous active set;
+ *     Math. Programming 27, 1983), started from the previous QP's active set (its
+ *     equality-constrained solution, constraints with negative multipliers dropped) or,
+ *     without one, from the unconstrained minimum (then J = L^{-T} is only formed once a
+ *     constraint is violated), adding violated constraints one at a time;
  *   - convergence tests, l1-merit backtracking line search and multiplier update as in mpc.py;
  *   - the braking-guess retry when the very first QP is infeasible.
  *
@@ -46,11 +48,12 @@ typedef struct {
     double *hess, *hess0, *chol, *wjt, *d, *lam, *lo, *up, *u_try, *mu_qp, *hd, *u_eval;
     signed char *new_active;
     /* QP work */
-    double *Jt, *R, *x, *z, *dv, *r, *uact, *np_vec, *AT, *ax, *az, *inv_norm;
+    double *Jt, *R, *x, *z, *dv, *r, *uact, *np_vec, *ax, *az, *inv_norm, *jg, *y1;
     int *act_idx;            /* active constraint index (0..ncon-1) */
     signed char *act_side;   /* +1 upper, -1 lower, per active position */
     signed char *side_of;    /* per constraint: 0 inactive, +1/-1 active side */
     int qp_iters;
+    double prof[8]; /* cumulative seconds (diagnostics): qp eval, Hessian, convexify, QP, line search, total */
 } sqp_t;
 
 static double now_s(void) {
@@ -85,7 +88,7 @@ void sqp_free(void *handle) {
     double **bufs[] = {&s->lb, &s->ub, &s->hess_r, &s->gn_w, &s->cw, &s->grad, &s->X, &s->JT, &s->omega,
                        &s->curv, &s->A, &s->lba, &s->uba_v, &s->hess, &s->hess0, &s->chol, &s->wjt, &s->d,
                        &s->lam, &s->lo, &s->up, &s->u_try, &s->mu_qp, &s->hd, &s->u_eval, &s->Jt, &s->R,
-                       &s->x, &s->z, &s->dv, &s->r, &s->uact, &s->np_vec, &s->AT, &s->ax, &s->az, &s->inv_norm};
+                       &s->x, &s->z, &s->dv, &s->r, &s->uact, &s->np_vec, &s->ax, &s->az, &s->inv_norm, &s->jg, &s->y1};
     for (size_t i = 0; i < sizeof(bufs) / sizeof(bufs[0]); i++) free(*bufs[i]);
     free(s->new_active);
     free(s->act_idx);
@@ -153,10 +156,11 @@ void *sqp_new(int n, int cap, void *fqp, void *fmerit, int sz_w, const double *s
     ALLOC(s->r, nv);
     ALLOC(s->uact, nv);
     ALLOC(s->np_vec, nv);
-    ALLOC(s->AT, nv * nr);
     ALLOC(s->ax, ncon);
     ALLOC(s->az, ncon);
     ALLOC(s->inv_norm, ncon);
+    ALLOC(s->jg, nv);
+    ALLOC(s->y1, nv);
     ALLOC(s->new_active, ncon);
     ALLOC(s->act_idx, nv);
     ALLOC(s->act_side, nv);
@@ -209,38 +213,55 @@ static int eval_merit(sqp_t *s, const double *u, const double *par) {
 static int cholesky(const double *a, double *l, int n) {
     for (int j = 0; j < n; j++) {
         double *lj = l + (size_t)j * n;
-        double sum = a[(size_t)j * n + j];
-        for (int k = 0; k < j; k++) sum -= lj[k] * lj[k];
+        double sum = a[(size_t)j * n + j] - dot(lj, lj, j);
         if (!(sum > 0.0)) return j + 1;
         double piv = sqrt(sum);
         lj[j] = piv;
         for (int k = j + 1; k < n; k++) lj[k] = 0.0;
         for (int i = j + 1; i < n; i++) {
             double *li = l + (size_t)i * n;
-            double t = a[(size_t)i * n + j];
-            for (int k = 0; k < j; k++) t -= li[k] * lj[k];
-            li[j] = t / piv;
+            li[j] = (a[(size_t)i * n + j] - dot(li, lj, j)) / piv;
         }
     }
     return 0;
 }
 
-/* out = JT diag(w) JT^T (+ add), exploiting dX_l/du_k = 0 for l <= k/2 (causality). */
-static void weighted_gram(sqp_t *s, const double *w, const double *add, double *out) {
-    int nv = s->nv, nx = s->nx;
+/* out = JT diag(w) JT^T + add1 (+ add2), exploiting dX_l/du_k = 0 for l <= k/2 (causality):
+ * the rows of input stage i start at column 4 (i + 1). 2 x 2 blocks (phi_i, beta_i) x
+ * (phi_j, beta_j): four independent sums per pass over the shared columns. */
+static void weighted_gram(sqp_t *s, const double *w, const double *add1, const double *add2, double *out) {
+    int n = s->n, nv = s->nv, nx = s->nx;
     for (int a = 0; a < nv; a++) {
         const double *ja = s->JT + (size_t)a * nx;
         double *wa = s->wjt + (size_t)a * nx;
-        for (int c = 0; c < nx; c++) wa[c] = ja[c] * w[c];
+        for (int c = 4 * (a / 2 + 1); c < nx; c++) wa[c] = ja[c] * w[c];
     }
-    for (int a = 0; a < nv; a++) {
-        const double *wa = s->wjt + (size_t)a * nx;
-        int start_a = 4 * (a / 2 + 1);
-        for (int b = 0; b <= a; b++) {
-            const double *jb = s->JT + (size_t)b * nx;
-            double t = dot(wa + start_a, jb + start_a, nx - start_a) + add[(size_t)a * nv + b];
-            out[(size_t)a * nv + b] = t;
-            out[(size_t)b * nv + a] = t;
+    for (int ia = 0; ia < n; ia++) {
+        int start = 4 * (ia + 1);
+        const double *w0 = s->wjt + (size_t)(2 * ia) * nx, *w1 = w0 + nx;
+        for (int ib = 0; ib <= ia; ib++) {
+            const double *j0 = s->JT + (size_t)(2 * ib) * nx, *j1 = j0 + nx;
+            double s00 = 0.0, s01 = 0.0, s10 = 0.0, s11 = 0.0;
+            for (int c = start; c < nx; c++) {
+                double x0 = w0[c], x1 = w1[c], y0 = j0[c], y1 = j1[c];
+                s00 += x0 * y0;
+                s01 += x0 * y1;
+                s10 += x1 * y0;
+                s11 += x1 * y1;
+            }
+            int a0 = 2 * ia, b0 = 2 * ib;
+            double v[4] = {s00, s01, s10, s11};
+            for (int da = 0; da < 2; da++) {
+                for (int db = 0; db < 2; db++) {
+                    int ra = a0 + da, rb = b0 + db;
+                    if (rb > ra) continue; /* the diagonal block's upper entry: mirrored below */
+                    size_t k = (size_t)ra * nv + rb;
+                    double t = v[2 * da + db] + add1[k];
+                    if (add2) t += add2[k];
+                    out[k] = t;
+                    out[(size_t)rb * nv + ra] = t;
+                }
+            }
         }
     }
 }
@@ -252,19 +273,36 @@ static void weighted_gram(sqp_t *s, const double *w, const double *add, double *
  * triangular (q x q) with Q^T L^{-1} N = [R; 0], N the active normals.
  * Output: d in s->x, multipliers in DAQP's sign convention in s->lam (H d + g + C^T lam = 0,
  * negative at active lower bounds, positive at active upper bounds), active sides in s->side_of.
- * warm: previous active set (non-zero = active), used to prefer those constraints. */
+ * warm: previous active set (+1 upper side, -1 lower side, 0 inactive): its independent
+ * constraints seed the working set (see the warm start below), and are preferred when
+ * choosing the next violated constraint. The primal solution does not depend on it. */
 
-/* Constraint values ax (x for the bounds, A x for the rows) of the vector x, with A^T in s->AT. */
+/* Constraint values ax (x for the bounds, A x for the rows) of the vector x. */
 static void con_values(const sqp_t *s, int nr, const double *x, double *ax) {
     int nv = s->nv;
-    double *rows = ax + nv;
     for (int i = 0; i < nv; i++) ax[i] = x[i];
-    for (int r = 0; r < nr; r++) rows[r] = 0.0;
-    for (int k = 0; k < nv; k++) {
-        double xk = x[k];
-        if (xk == 0.0) continue;
-        const double *atk = s->AT + (size_t)k * nr;
-        for (int r = 0; r < nr; r++) rows[r] += xk * atk[r];
+    for (int r = 0; r < nr; r++) ax[nv + r] = dot(s->A + (size_t)r * nv, x, nv);
+}
+
+/* Jt = L^{-1}, i.e. J = L^{-T}: the dual method's starting factorisation (no active constraint). */
+static void build_j(sqp_t *s) {
+    int nv = s->nv;
+    double *Jt = s->Jt;
+    const double *L = s->chol;
+    memset(Jt, 0, sizeof(double) * nv * nv);
+    for (int i = 0; i < nv; i++) {
+        /* row i of L^{-1}: (L^{-1})_{ic} = (delta_ic - sum_{c<=k<i} L_ik (L^{-1})_{kc}) / L_ii */
+        const double *li = L + (size_t)i * nv;
+        double *ji = Jt + (size_t)i * nv;
+        for (int k = 0; k < i; k++) {
+            double lik = li[k];
+            if (lik == 0.0) continue;
+            const double *jk = Jt + (size_t)k * nv;
+            for (int c = 0; c <= k; c++) ji[c] -= lik * jk[c];
+        }
+        ji[i] += 1.0;
+        double inv = 1.0 / li[i];
+        for (int c = 0; c <= i; c++) ji[c] *= inv;
     }
 }
 
@@ -345,40 +383,87 @@ static int qp_solve(sqp_t *s, int nr, const double *g, const signed char *warm) 
     double *ax = s->ax, *az = s->az, *inv_norm = s->inv_norm;
     const double *L = s->chol;
     double tol = s->qp_tol;
-    /* A^T (for A x as axpys) and the rows' inverse norms (to rank violations). */
-    for (int rr = 0; rr < nr; rr++) {
-        const double *a = s->A + (size_t)rr * nv;
-        for (int k = 0; k < nv; k++) s->AT[(size_t)k * nr + rr] = a[k];
-        double nn = dot(a, a, nv);
-        inv_norm[nv + rr] = nn > 0.0 ? 1.0 / sqrt(nn) : 1.0;
-    }
     for (int i = 0; i < nv; i++) inv_norm[i] = 1.0;
-    /* Jt = L^{-1} (so that J = L^{-T}); x = -J J^T g. */
-    memset(Jt, 0, sizeof(double) * nv * nv);
-    for (int i = 0; i < nv; i++) {
-        /* row i of L^{-1}: (L^{-1})_{ic} = (delta_ic - sum_{c<=k<i} L_ik (L^{-1})_{kc}) / L_ii */
-        const double *li = L + (size_t)i * nv;
-        double *ji = Jt + (size_t)i * nv;
-        for (int k = 0; k < i; k++) {
-            double lik = li[k];
-            if (lik == 0.0) continue;
-            const double *jk = Jt + (size_t)k * nv;
-            for (int c = 0; c <= k; c++) ji[c] -= lik * jk[c];
+    for (int c = nv; c < ncon; c++) inv_norm[c] = 0.0; /* rows' inverse norms: computed when needed */
+    int any_warm = 0;
+    if (warm)
+        for (int c = 0; c < ncon; c++) any_warm |= warm[c] != 0;
+    int jbuilt = 0;
+    /* Warm start (an "S-pair" in Goldfarb-Idnani's terms): take the previous active set's
+     * constraints (linearly independent ones, on the side they were active), solve the
+     * equality-constrained QP on them, drop those with negative multipliers until none is
+     * left; the dual method proceeds from that point exactly as from the unconstrained one. */
+    memset(s->side_of, 0, (size_t)ncon);
+    int q = 0;
+    double *jg = s->jg, *y1 = s->y1;
+    if (!any_warm) {
+        /* x = -H^{-1} g by two triangular solves; J is built only once a constraint is needed. */
+        for (int i = 0; i < nv; i++) {
+            const double *li = L + (size_t)i * nv;
+            y1[i] = (g[i] - dot(li, y1, i)) / li[i];
         }
-        ji[i] += 1.0;
-        double inv = 1.0 / li[i];
-        for (int c = 0; c <= i; c++) ji[c] *= inv;
+        for (int i = nv - 1; i >= 0; i--) {
+            double t = y1[i];
+            for (int k = i + 1; k < nv; k++) t -= L[(size_t)k * nv + i] * x[k];
+            x[i] = t / L[(size_t)i * nv + i];
+        }
+        for (int i = 0; i < nv; i++) x[i] = -x[i];
+    } else {
+        build_j(s);
+        jbuilt = 1;
+        for (int c = 0; c < ncon && q < nv; c++) {
+            if (!warm[c]) continue;
+            int side = warm[c] > 0 ? 1 : -1;
+            if (side > 0 && !(s->up[c] < BIG)) continue;
+            jt_times_normal(s, c, side, dv);
+            double dd = 0.0, dd2 = 0.0;
+            for (int j = 0; j < q; j++) dd += dv[j] * dv[j];
+            for (int j = q; j < nv; j++) dd2 += dv[j] * dv[j];
+            dd += dd2;
+            if (!(dd2 > 1e-20 * dd)) continue; /* dependent on those already taken */
+            qp_add(s, q, dv);
+            s->act_idx[q] = c;
+            s->act_side[q] = (signed char)side;
+            s->side_of[c] = (signed char)side;
+            q++;
+        }
+    for (;;) {
+        for (int j = 0; j < nv; j++) jg[j] = dot(Jt + (size_t)j * nv, g, nv);
+        if (q == 0) break;
+        /* R^T y1 = b_A, u = R^{-1} (y1 + J1^T g) */
+        for (int i = 0; i < q; i++) {
+            int c = s->act_idx[i];
+            double t = s->act_side[i] > 0 ? -s->up[c] : s->lo[c];
+            for (int k = 0; k < i; k++) t -= s->R[(size_t)k * nv + i] * y1[k];
+            y1[i] = t / s->R[(size_t)i * nv + i];
+        }
+        int worst = -1;
+        double worst_u = 0.0;
+        for (int i = q - 1; i >= 0; i--) {
+            double t = y1[i] + jg[i];
+            for (int k = i + 1; k < q; k++) t -= s->R[(size_t)i * nv + k] * uact[k];
+            uact[i] = t / s->R[(size_t)i * nv + i];
+        }
+        for (int i = 0; i < q; i++) {
+            if (!isfinite(uact[i])) return QP_ERROR;
+            if (uact[i] < worst_u) {
+                worst_u = uact[i];
+                worst = i;
+            }
+        }
+        if (worst < 0) break;
+        qp_drop(s, worst, q);
+        q--;
     }
-    for (int j = 0; j < nv; j++) dv[j] = dot(Jt + (size_t)j * nv, g, nv);
+    /* x = J1 y1 - J2 J2^T g */
     for (int k = 0; k < nv; k++) x[k] = 0.0;
     for (int j = 0; j < nv; j++) {
         const double *jr = Jt + (size_t)j * nv;
-        double dj = dv[j];
-        for (int k = 0; k < nv; k++) x[k] -= jr[k] * dj;
+        double cj = j < q ? y1[j] : -jg[j];
+        for (int k = 0; k < nv; k++) x[k] += jr[k] * cj;
+    }
     }
     con_values(s, nr, x, ax);
-    memset(s->side_of, 0, (size_t)ncon);
-    int q = 0;
     int budget = 20 * (ncon + nv) + 100;
     s->qp_iters = 0;
     for (;;) {
@@ -393,6 +478,10 @@ static int qp_solve(sqp_t *s, int nr, const double *g, const signed char *warm) 
             if (sl >= -tol || s->side_of[c]) continue;
             if (isnan(sl)) return QP_ERROR;
             int w = warm && warm[c];
+            if (inv_norm[c] == 0.0) {
+                double nn = dot(s->A + (size_t)(c - nv) * nv, s->A + (size_t)(c - nv) * nv, nv);
+                inv_norm[c] = nn > 0.0 ? 1.0 / sqrt(nn) : 1.0;
+            }
             double score = sl * inv_norm[c];
             if (p < 0 || (w && !p_warm) || (w == p_warm && score < p_score)) {
                 p = c;
@@ -402,6 +491,10 @@ static int qp_solve(sqp_t *s, int nr, const double *g, const signed char *warm) 
             }
         }
         if (p < 0) break;
+        if (!jbuilt) {
+            build_j(s);
+            jbuilt = 1;
+        }
         double u_plus = 0.0;
         double sg = p_side > 0 ? -1.0 : 1.0;
         double b = p_side > 0 ? -s->up[p] : s->lo[p];
@@ -511,7 +604,7 @@ static int convexify(sqp_t *s, int nr, const signed char *active) {
             return 1;
         }
     }
-    weighted_gram(s, s->gn_w, s->hess_r, s->hess);
+    weighted_gram(s, s->gn_w, s->hess_r, NULL, s->hess);
     return cholesky(s->hess, s->chol, nv) == 0;
 }
 
@@ -531,10 +624,13 @@ static int sqp_run(sqp_t *s, const double *par, int m, int iters_cap, int has_bu
             status = ST_DEADLINE;
             break;
         }
+        double tp0 = now_s();
         if (eval_qp(s, u, par, mu) != 0) {
             status = ST_ERROR;
             break;
         }
+        double tp1 = now_s();
+        s->prof[0] += tp1 - tp0;
         memcpy(s->u_eval, u, sizeof(double) * nv);
         *evaluated = 1;
         double cost = s->cost, viol = s->viol;
@@ -550,13 +646,18 @@ static int sqp_run(sqp_t *s, const double *par, int m, int iters_cap, int has_bu
             s->lo[nv + r] = s->lba[r];
             s->up[nv + r] = r < n ? s->uba_v[r] : BIG;
         }
-        for (int i = 0; i < nv * nv; i++) s->hess0[i] = s->hess_r[i] + s->curv[i];
-        weighted_gram(s, s->omega, s->hess0, s->hess);
+        weighted_gram(s, s->omega, s->hess_r, s->curv, s->hess);
+        double tp2 = now_s();
+        s->prof[1] += tp2 - tp1;
         if (!convexify(s, nr, active)) {
             status = ST_ERROR;
             break;
         }
+        double tp3 = now_s();
+        s->prof[2] += tp3 - tp2;
         int flag = qp_solve(s, nr, s->grad, active);
+        double tp4 = now_s();
+        s->prof[3] += tp4 - tp3;
         if (flag != QP_OK) {
             status = flag == QP_INFEASIBLE ? ST_INFEASIBLE : ST_ERROR;
             break;
@@ -564,8 +665,8 @@ static int sqp_run(sqp_t *s, const double *par, int m, int iters_cap, int has_bu
         const double *d = s->x, *lam = s->lam;
         int settled = 1;
         for (int c = 0; c < ncon; c++) {
-            signed char na = lam[c] != 0.0;
-            if (na != (active[c] != 0)) settled = 0;
+            signed char na = lam[c] > 0.0 ? 1 : (lam[c] < 0.0 ? -1 : 0);
+            if ((na != 0) != (active[c] != 0)) settled = 0;
             active[c] = na;
         }
         for (int j = 0; j < nmu; j++) s->mu_qp[j] = -lam[3 * n + j];
@@ -616,6 +717,7 @@ static int sqp_run(sqp_t *s, const double *par, int m, int iters_cap, int has_bu
             alpha *= 0.5;
         }
         memcpy(u, s->u_try, sizeof(double) * nv);
+        s->prof[4] += now_s() - tp4;
         *evaluated = 0;
         for (int j = 0; j < nmu; j++) mu[j] += alpha * (s->mu_qp[j] - mu[j]);
         if (alpha == 1.0 && settled && step_norm <= s->accept_step && s->m_viol <= s->feas_tol) {
@@ -630,7 +732,9 @@ static int sqp_run(sqp_t *s, const double *par, int m, int iters_cap, int has_bu
 /* One solve: SQP from u (in: guess; out: plan) with the active-set guess `active`
  * (in; out: the last QP's active set, 3n + m nc entries) and multipliers mu (in/out);
  * the braking retry when the first QP is infeasible; X and cost of the returned plan.
- * out[0] = cost, out[1] = iterations. budget < 0: no deadline. Returns the status. */
+ * out[0] = cost, out[1] = iterations, out[2] = dual active-set iterations of the last QP,
+ * out[3..8] = s->prof. budget < 0: no deadline (the caller maps a negative budget to 0).
+ * elapsed0: seconds already spent by the caller since its solve started. Returns the status. */
 int sqp_solve(void *handle, const double *par, int m, int iters_cap, double budget, double elapsed0,
               double *u, double *mu, signed char *active, double *X, double *out) {
     sqp_t *s = (sqp_t *)handle;
@@ -669,5 +773,7 @@ int sqp_solve(void *handle, const double *par, int m, int iters_cap, double budg
     out[0] = s->cost;
     out[1] = (double)it;
     out[2] = (double)s->qp_iters;
+    s->prof[5] += now_s() - t0;
+    for (int i = 0; i < 6; i++) out[3 + i] = s->prof[i];
     return status;
 }

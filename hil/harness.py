@@ -1,0 +1,833 @@
+"""The HIL harness: the real companion program, one process per aircraft,
+against emulated mocap, PPM converters, flight controllers and the SOC, with
+FMU plants, in lockstep.
+
+    from hil.harness import run_scenario
+    result = run_scenario("fixtures/scenarios/paper_intersection.toml")
+
+What runs
+---------
+* per aircraft: ``python -m companion --config <generated>`` (the deployment
+  entry point; only the config differs: lockstep clock, UDP links on free
+  loopback ports, the QTM emulator, a PPM pty, a generated signing key), in
+  its own process group;
+* one :class:`hil.emulators.qtm_server.QtmServer` with every aircraft and
+  obstacle body (on the harness's asyncio loop);
+* per aircraft: a :class:`PtyPpmConverter`'s firmware (fed from the pty by
+  the harness), a :class:`sim_models.plant.TaxiPlant` (FMU) stepped at 100 Hz
+  from the PPM pulse widths the converter outputs, a
+  :class:`FlightControllerEmulator` and a :class:`ScriptedOperator`;
+* obstacles moved at the scenario's constant velocity from scenario time 0.
+
+Time (lockstep)
+---------------
+The harness owns simulation time, on the Unix scale from a fixed start
+(``T0_US``): each 10 ms tick it (1) publishes the mocap frame of the plant
+truth at t, (2) lets the FC emulators and operators process what arrived and
+send what is due at t, (3) sends TICK(t) to every companion and waits for all
+DONEs, (4) reads the actuator bytes the companions wrote (stamped t), (5)
+steps every plant from t to t + 10 ms with the converters' pulse widths and
+checks the outcome. No wall-clock sleep decides anything; wall-clock waits
+are only bounded waits for something that must happen (a DONE, a pty's
+bytes, start-up).
+
+Scenario time 0 (the clearances' epoch) is ``PRELUDE_S`` after the start:
+the companions connect to mocap, request their clearances, get them uploaded
+and approved in the prelude; the plants rest until then.
+
+Outcome (on the plant truth, as ``closed_loop.simulate``): ``completed``
+(every aircraft within ``goal_tolerance`` of its goal), ``collision`` (a
+clearance < 0), ``deadlock`` (``deadlock_time`` without any started,
+unarrived aircraft faster than 0.02 m/s), ``timeout`` (``max_time``).
+
+Cleanup: every process (SIGTERM, then SIGKILL of its process group), socket,
+pty, FMU instance and the temporary directory go away at the end, also on an
+exception or Ctrl-C (``try/finally``; asyncio turns SIGINT into cancellation).
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from companion.lockstep import Kind, LockstepError, decode, encode_tick
+from companion.protocols import ppm as ppm_proto
+from companion.safetaxi.closed_loop import PROGRESS_SPEED
+from companion.scenario_file import load_scenario
+from companion.safetaxi.scenario import Scenario
+
+from .faults import Fault, FaultInjector, check_expectations, load_faults
+from .operator import Action, ScriptedOperator
+from .scenario_run import (GEO, CompanionSetup, Plan, companion_config, crossing_clearance, initial_state,
+                           make_plan)
+
+ROOT = Path(__file__).resolve().parents[1]
+T0_US = 1_700_000_000_000_000  # simulation start, Unix microseconds (fixed: reproducible)
+TICK_US = 10_000  # 100 Hz: plants, mocap frames, companion ticks
+PRELUDE_S = 3.0
+IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+STARTUP_TIMEOUT_S = 120.0  # wall: imports + solver set-up of every companion on a loaded machine
+TICK_TIMEOUT_S = 20.0  # wall: one tick of every companion
+DEPLOYMENT_STEP_BUDGET_MS = 100.0  # the control period: a step longer than this misses its deadline
+
+
+class HarnessError(RuntimeError):
+    pass
+
+
+def _free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _rot_z(theta: float) -> tuple:
+    c, s = math.cos(theta), math.sin(theta)
+    return ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0))
+
+
+def _r(v: Any, nd: int = 2) -> Any:
+    return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else round(float(v), nd)
+
+
+# ====================================================================== PPM
+class ActuatorPort:
+    """The PPM converter on a pty, read by the harness each tick.
+
+    Owns a :class:`PtyPpmConverter` (for its pty and firmware) but reads the
+    master fd itself, so it can (a) drop bytes while "unplugged" and (b) note
+    each packet's values and arrival time for the latency measurement."""
+
+    def __init__(self, now) -> None:
+        from hil.emulators.ppm_converter import PtyPpmConverter
+
+        self.conv = PtyPpmConverter(now=now)
+        self.firmware = self.conv.firmware
+        self.device = self.conv.device
+        self._now = now
+        self.parser = ppm_proto.PacketParser()
+        self.bytes_received = 0
+        self.bytes_dropped = 0
+        self.packets: list[tuple[float, tuple[int, ...]]] = []  # (t, values) pending latency match
+        self.latencies: list[float] = []
+        self.parser_packets: list[tuple[float, tuple[int, ...]]] = []  # every packet, for recordings
+        self.last_output: tuple[int, ...] = tuple(self.firmware.current_values(now()))
+
+    def read(self, unplugged: bool = False) -> int:
+        chunks = []
+        fd = self.conv.fileno()
+        while True:
+            try:
+                chunk = os.read(fd, 4096)
+            except BlockingIOError:
+                break
+            except OSError:
+                break
+            if not chunk:
+                break
+            chunks.append(chunk)
+        data = b"".join(chunks)
+        t = self._now()
+        if data and not unplugged:
+            self.bytes_received += len(data)
+            self.firmware.receive(data, t)
+            for values in self.parser.feed(data):
+                self.packets.append((t, tuple(values)))
+                self.parser_packets.append((t, tuple(values)))
+        else:
+            if data:
+                self.bytes_dropped += len(data)
+            self.firmware.advance(t)
+        return len(data)
+
+    def wait_packet(self, timeout_s: float = 0.5) -> bool:
+        """Bounded wait until at least one more byte arrives (the pty's flip buffer)."""
+        import select
+
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            r, _, _ = select.select([self.conv.fileno()], [], [], max(0.0, end - time.monotonic()))
+            if r:
+                return True
+        return False
+
+    def output(self, t: float) -> tuple[int, ...]:
+        """Pulse widths on the PPM output at t; matches pending packets for latency."""
+        vals = tuple(self.firmware.pulse_widths(t))
+        if self.packets:
+            # the newest packet whose values are now on the output: it and all older are done
+            for i in range(len(self.packets) - 1, -1, -1):
+                t_in, pv = self.packets[i]
+                if pv == vals:
+                    if vals != self.last_output or i == len(self.packets) - 1:
+                        self.latencies.append(t - t_in)
+                    del self.packets[: i + 1]
+                    break
+            # packets equal to what was already output never change the output: drop them
+            while self.packets and self.packets[0][1] == self.last_output and len(self.packets) > 1:
+                self.packets.pop(0)
+        self.last_output = vals
+        return vals
+
+    def close(self) -> None:
+        self.conv.close()
+
+
+# ====================================================================== companions
+@dataclass
+class CompanionProc:
+    aircraft: str
+    setup: CompanionSetup
+    proc: subprocess.Popen
+    stderr_path: Path
+    stderr_file: Any
+    addr: tuple[str, int]
+
+    def stderr_tail(self, n: int = 2000) -> str:
+        try:
+            self.stderr_file.flush()
+            return self.stderr_path.read_text(errors="replace")[-n:]
+        except OSError:
+            return ""
+
+
+class _DoneProtocol(asyncio.DatagramProtocol):
+    def __init__(self, owner: "LockstepGroup") -> None:
+        self.owner = owner
+
+    def datagram_received(self, data: bytes, addr: tuple) -> None:
+        try:
+            msg = decode(data)
+        except LockstepError:
+            self.owner.bad += 1
+            return
+        if msg.kind is Kind.DONE:
+            self.owner._on_done(addr, msg)
+
+
+class LockstepGroup:
+    """TICK every companion, wait for every DONE (asyncio; re-sends on loss)."""
+
+    def __init__(self, addrs: list[tuple[str, int]], *, resend_s: float = 0.25) -> None:
+        self.addrs = [(h, int(p)) for h, p in addrs]
+        self.resend_s = resend_s
+        self.seq = 0
+        self.bad = 0
+        self.resends = 0
+        self.rejected = 0
+        self._waiting: set[tuple[str, int]] = set()
+        self._event: Optional[asyncio.Event] = None
+        self.transport: Any = None
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.transport, _ = await loop.create_datagram_endpoint(lambda: _DoneProtocol(self),
+                                                                local_addr=("127.0.0.1", 0))
+
+    def _on_done(self, addr: tuple, msg: Any) -> None:
+        a = (addr[0], int(addr[1]))
+        if msg.seq != self.seq or a not in self._waiting:
+            return
+        if msg.flags == 2:
+            self.rejected += 1
+        self._waiting.discard(a)
+        if not self._waiting and self._event is not None:
+            self._event.set()
+
+    async def tick(self, t_us: int, timeout_s: float, alive) -> None:
+        self.seq += 1
+        pkt = encode_tick(self.seq, int(t_us))
+        self._waiting = set(self.addrs)
+        self._event = asyncio.Event()
+        for a in self.addrs:
+            self.transport.sendto(pkt, a)
+        limit = time.monotonic() + timeout_s
+        while self._waiting:
+            try:
+                await asyncio.wait_for(self._event.wait(), self.resend_s)
+            except asyncio.TimeoutError:
+                alive()
+                if time.monotonic() > limit:
+                    raise HarnessError(f"no DONE for TICK seq {self.seq} from {sorted(self._waiting)} "
+                                       f"within {timeout_s:.0f} s")
+                for a in list(self._waiting):
+                    self.resends += 1
+                    self.transport.sendto(pkt, a)
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+            self.transport = None
+
+
+# ====================================================================== the harness
+@dataclass
+class AircraftSim:
+    spec: Any
+    system_id: int
+    key: bytes
+    plant: Any = None
+    ppm: Optional[ActuatorPort] = None
+    fc: Any = None
+    op: Optional[ScriptedOperator] = None
+    comp: Optional[CompanionProc] = None
+    goal: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    arrival_s: Optional[float] = None
+    v_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, v) every 0.1 s
+    x_trace: list[tuple[float, float, float, float, float]] = field(default_factory=list)
+    state: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+
+class Harness:
+    def __init__(self, scenario_path: str | os.PathLike, method: str = "safetaxi", speed: Any = "lockstep",
+                 faults: Any = None, record: Optional[str | os.PathLike] = None,
+                 keep_dir: Optional[str | os.PathLike] = None, verbose: bool = False) -> None:
+        self.scenario_path = Path(scenario_path)
+        self.scenario: Scenario = load_scenario(self.scenario_path)
+        self.method = method
+        self.speed = speed
+        if speed == "lockstep" or speed is None:
+            self.rt_factor = None
+        else:
+            self.rt_factor = float(speed)
+            if not self.rt_factor > 0:
+                raise ValueError(f"speed {speed!r}: use 'lockstep' or a real-time factor > 0")
+        if faults is None:
+            self.fault_list: list[Fault] = []
+        elif isinstance(faults, (str, os.PathLike)):
+            self.fault_list = load_faults(faults)
+        else:
+            self.fault_list = list(faults)
+        self.injector = FaultInjector(self.fault_list, seed=self.scenario.seed)
+        self.record = Path(record) if record else None
+        self.keep_dir = Path(keep_dir) if keep_dir else None
+        self.verbose = verbose
+        self.tmp: Optional[Path] = None
+        self.aircraft: dict[str, AircraftSim] = {}
+        self.qtm: Any = None
+        self.lockstep: Optional[LockstepGroup] = None
+        self.k = 0
+        self.frame = 0
+        self.plan: Optional[Plan] = None
+        self.epoch_k = int(round(PRELUDE_S * 1e6 / TICK_US))
+        self.obs_pos0 = {o.id: np.array(o.position, float) for o in self.scenario.obstacles}
+        self.obs_vel = {o.id: np.array(o.velocity, float) for o in self.scenario.obstacles}
+        self.obs_rad = {o.id: o.radius for o in self.scenario.obstacles}
+        self.min_clear: list[float] = []
+        self.min_h: list[float] = []
+        self.entered: dict[str, list[str]] = {i.id: [] for i in self.scenario.intersections}
+        self.wall = {}
+        self.ppm_late = 0
+        self.recorder: Any = None
+        self._wag: Any = None
+
+    # ------------------------------------------------------------ time
+    @property
+    def t_us(self) -> int:
+        return T0_US + self.k * TICK_US
+
+    def now(self) -> float:
+        return self.t_us / 1e6
+
+    @property
+    def t_scn(self) -> float:
+        """Scenario time (0 = the clearances' epoch)."""
+        return (self.k - self.epoch_k) * TICK_US / 1e6
+
+    def obstacle_pos(self, oid: str, t_scn: float) -> np.ndarray:
+        return self.obs_pos0[oid] + max(0.0, t_scn) * self.obs_vel[oid]
+
+    # ------------------------------------------------------------ set-up
+    async def _setup(self) -> None:
+        from hil.emulators.flight_controller import MODE_MANUAL, FlightControllerEmulator
+        from hil.emulators.qtm_server import QtmServer
+        from sim_models.plant import TaxiPlant
+
+        sc = self.scenario
+        if self.keep_dir is not None:
+            self.keep_dir.mkdir(parents=True, exist_ok=True)
+            self.tmp = Path(tempfile.mkdtemp(prefix="hil-", dir=self.keep_dir))
+        else:
+            self.tmp = Path(tempfile.mkdtemp(prefix="safetaxi-hil-"))
+        epoch = (T0_US + self.epoch_k * TICK_US) / 1e6
+        self.plan = make_plan(sc, self.method, epoch)
+        bodies = [a.id for a in sc.aircraft] + [o.id for o in sc.obstacles]
+        self.qtm = QtmServer("127.0.0.1", 0, bodies)
+        await self.qtm.start()
+        for spec in sc.aircraft:
+            sysid = self.plan.system_ids[spec.id]
+            key = os.urandom(32)
+            a = AircraftSim(spec, sysid, key, goal=np.array(spec.waypoints[-1], float))
+            self.aircraft[spec.id] = a
+            x0 = initial_state(spec)
+            a.state = x0
+            a.plant = TaxiPlant(params=dict(spec.plant), start_state=x0, instance_name=spec.id)
+            a.ppm = ActuatorPort(self.now)
+            aid = spec.id
+            a.fc = FlightControllerEmulator(system_id=sysid, key=key, mode=MODE_MANUAL, armed=True,
+                                            drop=lambda d, now, aid=aid: self.injector.link_drop(aid, "fc", self.t_scn))
+            actions = tuple(Action(t, kind) for t, kind in self.injector.operator_actions(aid))
+            a.op = ScriptedOperator(aid, sysid, key, GEO, actions=actions, time_offset=epoch,
+                                    drop=lambda d, now, aid=aid: self.injector.link_drop(aid, "soc", self.t_scn))
+            a.op.set_clearance(self.plan.clearances[aid])
+        if self.method == "wait-and-go":
+            self._wag = _WaitAndGoSoc(self)
+        self.lockstep = LockstepGroup([])
+        await self.lockstep.open()
+        addrs = []
+        for spec in sc.aircraft:
+            a = self.aircraft[spec.id]
+            d = self.tmp / spec.id
+            d.mkdir()
+            key_file = d / "signing.key"
+            key_file.write_text(a.key.hex() + "\n")
+            os.chmod(key_file, 0o600)
+            setup = CompanionSetup(spec, a.system_id, a.fc.port, a.op.port, self.qtm.port, a.ppm.device,
+                                   _free_udp_port(), d, key_file)
+            cfg = d / f"{spec.id}.toml"
+            cfg.write_text(companion_config(sc, setup))
+            err_path = d / "stderr.txt"
+            err = open(err_path, "wb")
+            env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+            proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(cfg)], cwd=str(d),
+                                    env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+                                    start_new_session=True)
+            a.comp = CompanionProc(spec.id, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
+            addrs.append(a.comp.addr)
+        self.lockstep.addrs = addrs
+        if self.record is not None:
+            from .recording import Recorder
+
+            self.recorder = Recorder(self.record, self)
+
+    def _alive(self) -> None:
+        for a in self.aircraft.values():
+            if a.comp is not None and a.comp.proc.poll() is not None:
+                raise HarnessError(f"companion {a.spec.id} exited with {a.comp.proc.returncode}:\n"
+                                   + a.comp.stderr_tail())
+
+    # ------------------------------------------------------------ one tick
+    def _publish_mocap(self) -> None:
+        t = self.t_scn
+        poses: dict[str, Any] = {}
+        for aid, a in self.aircraft.items():
+            if self.injector.mocap_hidden(aid, t):
+                continue
+            px, py, th, _v = a.state
+            poses[aid] = ((px * 1000.0, py * 1000.0, 0.0), _rot_z(th))
+        for oid in self.obs_pos0:
+            if self.injector.mocap_hidden(oid, t):
+                continue
+            p = self.obstacle_pos(oid, t)
+            poses[oid] = ((float(p[0]) * 1000.0, float(p[1]) * 1000.0, 0.0), IDENTITY)
+        self.frame += 1
+        self.qtm.publish(self.frame, self.k * TICK_US, poses)
+        if self.recorder is not None:
+            self.recorder.mocap(self.now(), poses)
+
+    async def _tick(self, timeout_s: float = TICK_TIMEOUT_S) -> None:
+        now = self.now()
+        self._publish_mocap()
+        for a in self.aircraft.values():
+            a.fc.step(now)
+            a.op.step(now)
+        if self._wag is not None:
+            self._wag.update()
+        await self.lockstep.tick(self.t_us, timeout_s, self._alive)
+        control_tick = self.k % 10 == 0  # every companion's control grid (0.1 s from T0): one packet each
+        t = self.t_scn
+        for aid, a in self.aircraft.items():
+            unplugged = self.injector.ppm_unplugged(aid, t)
+            n = a.ppm.read(unplugged)
+            if control_tick and n == 0 and self.k > 0:
+                if a.ppm.wait_packet(0.5):
+                    a.ppm.read(unplugged)
+                else:
+                    self.ppm_late += 1
+
+    def _step_plants(self) -> None:
+        now = self.now()
+        dt = TICK_US / 1e6
+        t_plant = self.k * dt
+        for a in self.aircraft.values():
+            pw = a.ppm.output(now)
+            a.plant.set_inputs(pw[0], pw[3])
+            a.plant.step(t_plant, dt)
+            a.state = tuple(float(v) for v in a.plant.state())
+
+    # ------------------------------------------------------------ outcome
+    def _safety(self) -> tuple[float, float]:
+        d_safe = self.scenario.controller.d_safe
+        ids = list(self.aircraft)
+        clear, hmin = math.inf, math.inf
+        t = self.t_scn
+        for n, i in enumerate(ids):
+            ai = self.aircraft[i]
+            p = np.array(ai.state[:2])
+            for j in ids[n + 1:]:
+                aj = self.aircraft[j]
+                dist = float(np.linalg.norm(p - np.array(aj.state[:2])))
+                clear = min(clear, dist - ai.spec.radius - aj.spec.radius)
+                hmin = min(hmin, dist ** 2 - (aj.spec.radius + d_safe) ** 2, dist ** 2 - (ai.spec.radius + d_safe) ** 2)
+            for o in self.obs_pos0:
+                dist = float(np.linalg.norm(p - self.obstacle_pos(o, t)))
+                clear = min(clear, dist - ai.spec.radius - self.obs_rad[o])
+                hmin = min(hmin, dist ** 2 - (self.obs_rad[o] + d_safe) ** 2)
+        return clear, hmin
+
+    def _check(self, last_progress: float) -> tuple[Optional[str], float]:
+        """Outcome at the current tick (plant truth), once the scenario started."""
+        sc = self.scenario
+        t = self.t_scn
+        clear, hmin = self._safety()
+        sample = self.k % 10 == 0
+        if sample:
+            self.min_clear.append(clear)
+            self.min_h.append(hmin)
+            for a in self.aircraft.values():
+                a.v_trace.append((round(t, 3), a.state[3]))
+                a.x_trace.append((round(t, 3), *a.state))
+        if clear < 0:
+            self.min_clear.append(clear)
+            self.min_h.append(hmin)
+            return "collision", last_progress
+        for aid, a in self.aircraft.items():
+            if a.arrival_s is None and np.linalg.norm(np.array(a.state[:2]) - a.goal) <= sc.goal_tolerance:
+                a.arrival_s = round(t, 3)
+            for inter in sc.intersections:
+                if aid not in self.entered[inter.id] and \
+                        np.linalg.norm(np.array(a.state[:2]) - np.array(inter.center)) < inter.radius:
+                    self.entered[inter.id].append(aid)
+        if all(a.arrival_s is not None for a in self.aircraft.values()):
+            return "completed", last_progress
+        if sample:
+            active = [a for a in self.aircraft.values() if a.arrival_s is None and t >= a.spec.start_time]
+            waiting = any(t < a.spec.start_time for a in self.aircraft.values())
+            if waiting or any(a.state[3] > PROGRESS_SPEED for a in active):
+                last_progress = t
+            elif t - last_progress >= sc.deadlock_time:
+                return "deadlock", last_progress
+        if t >= sc.max_time - 1e-9:
+            return "timeout", last_progress
+        return None, last_progress
+
+    # ------------------------------------------------------------ run
+    async def run(self) -> dict[str, Any]:
+        wall0 = time.monotonic()
+        try:
+            await self._setup()
+            wall_setup = time.monotonic()
+            # first TICK: sets every companion's clock; start-up (imports, solver) before its DONE
+            await self._tick(STARTUP_TIMEOUT_S)
+            end = time.monotonic() + STARTUP_TIMEOUT_S
+            n = len(self.aircraft)
+            while self.qtm.streaming_client_count < n:
+                self._alive()
+                if time.monotonic() > end:
+                    raise HarnessError(f"only {self.qtm.streaming_client_count} of {n} companions streamed mocap")
+                await asyncio.sleep(0.02)
+            self._step_plants()
+            wall_start = time.monotonic()
+            outcome, last_progress = None, 0.0
+            while outcome is None:
+                self.k += 1
+                await self._tick()
+                if self.k >= self.epoch_k:
+                    outcome, last_progress = self._check(last_progress)
+                    if outcome is not None:
+                        break
+                self._step_plants()
+                if self.recorder is not None:
+                    self.recorder.tick(self.now())
+                if self.rt_factor is not None:
+                    due = wall_start + (self.k * TICK_US / 1e6) / self.rt_factor
+                    delay = due - time.monotonic()
+                    if delay > 0:
+                        await asyncio.sleep(delay)
+            wall_end = time.monotonic()
+            self.wall = {"setup_s": wall_setup - wall0, "startup_s": wall_start - wall_setup,
+                         "run_s": wall_end - wall_start}
+            codes = await self._stop_companions()
+            return self._result(outcome, codes)
+        finally:
+            await self._cleanup()
+
+    async def _stop_companions(self) -> dict[str, Optional[int]]:
+        for a in self.aircraft.values():
+            if a.comp is not None and a.comp.proc.poll() is None:
+                try:
+                    os.killpg(a.comp.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        codes: dict[str, Optional[int]] = {}
+        end = time.monotonic() + 20.0
+        for aid, a in self.aircraft.items():
+            if a.comp is None:
+                continue
+            while a.comp.proc.poll() is None and time.monotonic() < end:
+                await asyncio.sleep(0.02)
+            codes[aid] = a.comp.proc.poll()
+        # the final safe commands
+        for a in self.aircraft.values():
+            try:
+                a.ppm.read()
+            except Exception:
+                pass
+        return codes
+
+    async def _cleanup(self) -> None:
+        for a in self.aircraft.values():
+            c = a.comp
+            if c is not None:
+                if c.proc.poll() is None:
+                    try:
+                        os.killpg(c.proc.pid, signal.SIGTERM)
+                    except (ProcessLookupError, PermissionError):
+                        pass
+                    try:
+                        c.proc.wait(5)
+                    except subprocess.TimeoutExpired:
+                        pass
+                try:  # whatever the companion left in its group
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                except (ProcessLookupError, PermissionError):
+                    pass
+                try:
+                    c.proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    pass
+                try:
+                    c.stderr_file.close()
+                except Exception:
+                    pass
+        if self.recorder is not None:
+            try:
+                self.recorder.close()
+            except Exception:
+                pass
+        for a in self.aircraft.values():
+            for obj in (a.op, a.fc, a.ppm, a.plant):
+                if obj is not None:
+                    try:
+                        obj.close()
+                    except Exception:
+                        pass
+        if self.lockstep is not None:
+            self.lockstep.close()
+        if self.qtm is not None:
+            try:
+                await asyncio.wait_for(self.qtm.stop(), 5)
+            except Exception:
+                pass
+        if self.tmp is not None and self.keep_dir is None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+    # ------------------------------------------------------------ result
+    def _flight_logs(self, a: AircraftSim) -> dict[str, Any]:
+        from companion.flightlog import read_messages
+
+        solve, step, sources = [], [], Counter()
+        if a.comp is None:
+            return {"solve_ms": solve, "step_ms": step, "sources": sources}
+        for f in sorted((a.comp.setup.dir / "log").glob("*.mcap")):
+            try:
+                for _s, ch, m in read_messages(str(f)):
+                    if ch.topic != "/controller":
+                        continue
+                    d = json.loads(m.data)
+                    if d.get("solve_ms") is not None:
+                        solve.append(float(d["solve_ms"]))
+                    if d.get("step_ms") is not None:
+                        step.append(float(d["step_ms"]))
+                    sources[d.get("source", "?")] += 1
+            except Exception as exc:  # a damaged log must not hide the run's result
+                sources[f"log_error:{type(exc).__name__}"] += 1
+        return {"solve_ms": solve, "step_ms": step, "sources": sources}
+
+    def _result(self, outcome: str, codes: dict[str, Optional[int]]) -> dict[str, Any]:
+        sc = self.scenario
+        dt = 0.1
+        arrivals = {aid: a.arrival_s for aid, a in self.aircraft.items()}
+        comp_time = max(arrivals.values()) if outcome == "completed" else None
+        acc_vars: dict[str, Optional[float]] = {}
+        for aid, a in self.aircraft.items():
+            tr = np.array(a.v_trace) if a.v_trace else np.zeros((0, 2))
+            if len(tr) < 3:
+                acc_vars[aid] = None
+                continue
+            end = a.arrival_s if a.arrival_s is not None else tr[-1, 0]
+            acc = np.diff(tr[:, 1]) / dt
+            mask = (tr[:-1, 0] >= a.spec.start_time) & (tr[:-1, 0] < end)
+            acc_vars[aid] = float(np.var(acc[mask])) if mask.any() else None
+        vals = [v for v in acc_vars.values() if v is not None]
+        avg_acc_var = float(np.mean(vals)) if vals and outcome == "completed" else None
+        logs = {aid: self._flight_logs(a) for aid, a in self.aircraft.items()}
+        solve = [x for l in logs.values() for x in l["solve_ms"] if math.isfinite(x)]
+        steps = [x for l in logs.values() for x in l["step_ms"] if math.isfinite(x)]
+        ms = np.array(solve) if solve else np.array([np.nan])
+        fallbacks: Counter = Counter()
+        for l in logs.values():
+            for k, v in l["sources"].items():
+                if k != "mpc":
+                    fallbacks[k] += v
+        lat = [x for a in self.aircraft.values() for x in a.ppm.latencies]
+        sim_s = (self.k - self.epoch_k) * TICK_US / 1e6
+        total_sim_s = self.k * TICK_US / 1e6
+        run_wall = self.wall.get("run_s", float("nan"))
+        links: dict[str, Any] = {"qtm": {"frames_published": self.qtm.frames_published,
+                                         "frames_sent": self.qtm.frames_sent,
+                                         "frames_dropped": self.qtm.frames_dropped},
+                                 "lockstep": {"ticks": self.lockstep.seq, "resends": self.lockstep.resends,
+                                              "rejected": self.lockstep.rejected}}
+        for aid, a in self.aircraft.items():
+            fw = a.ppm.firmware
+            links[aid] = {
+                "fc": a.fc.summary(),
+                "soc": {k: v for k, v in a.op.summary().items() if k != "states"},
+                "soc_telemetry_hz": {k: _r(v / max(total_sim_s, 1e-9), 1) for k, v in sorted(a.op.telemetry.items())},
+                "ppm": {"bytes": a.ppm.bytes_received, "bytes_dropped": a.ppm.bytes_dropped,
+                        "valid_packets": fw.valid_packets, "bad_checksums": fw.bad_checksums,
+                        "watchdog_trips": fw.watchdog_trips},
+            }
+        result: dict[str, Any] = {
+            "scenario": sc.name,
+            "method": self.method,
+            "outcome": outcome,
+            "comp_time_s": _r(comp_time),
+            "avg_acc_var": _r(avg_acc_var, 4),
+            "min_clearance_m": _r(min(self.min_clear), 4) if self.min_clear else None,
+            "min_cbf_h": _r(min(self.min_h), 5) if self.min_h else None,
+            "collisions": 1 if outcome == "collision" else 0,
+            "passing_order": self.entered,
+            "solve_ms": {"median": _r(float(np.median(ms)), 3), "p99": _r(float(np.percentile(ms, 99)), 3),
+                         "max": _r(float(np.max(ms)), 3)},
+            "fallbacks": dict(sorted(fallbacks.items())),
+            "aircraft": [{"id": aid, "arrival_s": _r(a.arrival_s), "acc_var": _r(acc_vars[aid], 4),
+                          "states": a.op.summary()["states"]} for aid, a in self.aircraft.items()],
+            "hil": {
+                "speed": "lockstep" if self.rt_factor is None else self.rt_factor,
+                "sim_time_s": round(sim_s, 2),
+                "prelude_s": PRELUDE_S,
+                "wall_time_s": _r(run_wall, 2),
+                "wall_setup_s": _r(self.wall.get("setup_s"), 2),
+                "wall_startup_s": _r(self.wall.get("startup_s"), 2),
+                "real_time_factor": _r(total_sim_s / run_wall, 2) if run_wall and run_wall > 0 else None,
+                "control_steps": len(steps),
+                "deadline_misses": sum(1 for s in steps if s > DEPLOYMENT_STEP_BUDGET_MS),
+                "step_ms": {"median": _r(float(np.median(steps)), 3) if steps else None,
+                            "max": _r(float(np.max(steps)), 3) if steps else None},
+                "actuator_latency_ms": {"median": _r(float(np.median(lat)) * 1000, 1) if lat else None,
+                                        "max": _r(float(np.max(lat)) * 1000, 1) if lat else None,
+                                        "samples": len(lat),
+                                        "what": "sim time from the control step's command (serial write) to "
+                                                "the first PPM frame carrying it"},
+                "ppm_late_reads": self.ppm_late,
+                "links": links,
+                "companion_exit_codes": codes,
+                "planned_order": self.plan.planned_order if self.plan else {},
+            },
+        }
+        if self._wag is not None:
+            result["hil"]["planned_order"] = {self._wag.zone: list(self._wag.grants)}
+        import hashlib
+
+        h = hashlib.sha256()
+        for aid, a in self.aircraft.items():
+            h.update(aid.encode())
+            h.update(np.round(np.array(a.x_trace, float), 6).tobytes())
+        result["hil"]["trace_sha256"] = h.hexdigest()
+        result["hil"]["companion_pids"] = {aid: a.comp.proc.pid for aid, a in self.aircraft.items() if a.comp}
+        result["faults"] = self._fault_report(result)
+        return result
+
+    def _fault_report(self, result: dict) -> list[dict[str, Any]]:
+        speeds = {aid: a.v_trace for aid, a in self.aircraft.items()}
+        states = {aid: [(t, s) for t, s in a.op.summary()["states"]] for aid, a in self.aircraft.items()}
+        resumes = {aid: [t for t, k in self.injector.operator_actions(aid) if k == "resume"]
+                   for aid in self.aircraft}
+        out = []
+        for i, f in enumerate(self.fault_list):
+            checks = check_expectations(f, result, speeds, states, resumes)
+            out.append({"fault": f.describe(), "kind": f.kind, "injected": self.injector.injected.get(i, 0),
+                        "checks": checks, "ok": all(c["ok"] for c in checks)})
+        return out
+
+
+class _WaitAndGoSoc:
+    """The SOC's side of wait-and-go through the harness: approach clearances,
+    then one crossing clearance at a time, by priority, when the granted
+    aircraft is clear of the zone (truth from the mocap the SOC also sees)."""
+
+    STOP_RADIUS, STOP_SPEED = 0.15, 0.05
+
+    def __init__(self, h: Harness) -> None:
+        from companion.safetaxi.planner import route_of
+
+        self.h = h
+        plans = h.plan.intersections
+        self.plan = plans[0] if plans else None
+        self.zone = self.plan.intersection.id if self.plan else ""
+        self.grants: list[str] = []
+        self.state: dict[str, str] = {}
+        self.stopped_at: dict[str, float] = {}
+        self.routes = {}
+        if self.plan is not None:
+            for i, aid in enumerate(self.plan.aircraft):
+                spec = h.aircraft[aid].spec
+                self.routes[aid] = (route_of(spec, h.scenario.controller.phi_max),
+                                    float(self.plan.s_in[i]), float(self.plan.s_out[i]))
+                self.state[aid] = "approach"
+
+    def update(self) -> None:
+        h = self.h
+        if self.plan is None or h.k < h.epoch_k or h.k % 10:
+            return
+        t = h.t_scn
+        for aid, st in self.state.items():
+            a = h.aircraft[aid]
+            route, s_in, s_out = self.routes[aid]
+            p = np.array(a.state[:2])
+            if st == "approach":
+                if np.linalg.norm(p - route.point_at(s_in)) < self.STOP_RADIUS and abs(a.state[3]) < self.STOP_SPEED:
+                    self.state[aid], self.stopped_at[aid] = "waiting", t
+            elif st == "crossing" and route.project(p) > s_out + a.spec.radius:
+                self.state[aid] = "clear"
+        if any(s == "crossing" for s in self.state.values()):
+            return
+        waiting = [aid for aid, s in self.state.items() if s == "waiting"]
+        if not waiting:
+            return
+        aid = min(waiting, key=lambda i: (h.aircraft[i].spec.priority, self.stopped_at[i], i))
+        self.state[aid] = "crossing"
+        self.grants.append(aid)
+        a = h.aircraft[aid]
+        _route, s_in, _ = self.routes[aid]
+        c = crossing_clearance(h.scenario, a.spec, s_in, t + 0.5, h.plan.epoch, a.system_id,
+                               clearance_id=len(self.grants) + 1)
+        a.op.set_clearance(c)
+
+
+def run_scenario(scenario_path: str | os.PathLike, method: str = "safetaxi", speed: Any = "lockstep",
+                 faults: Any = None, record: Optional[str | os.PathLike] = None, **kw: Any) -> dict[str, Any]:
+    """Run one scenario through the full stack; returns the result dict (see module text)."""
+    h = Harness(scenario_path, method, speed, faults, record, **kw)
+    return asyncio.run(h.run())
+
+
+__all__ = ["Harness", "HarnessError", "run_scenario", "T0_US", "TICK_US", "PRELUDE_S"]

@@ -1,0 +1,277 @@
+"""The scripted operator: the SOC's stand-in on one aircraft's SOC link.
+
+Everything it sends is signed with the aircraft's key, from system 250
+(``SOC_SYSTEM_ID``), component MISSIONPLANNER (190). It is driven by the
+harness's time (:meth:`ScriptedOperator.step`), never by a wall clock:
+
+* HEARTBEAT (MAV_TYPE_GCS) at 1 Hz (the companion's SOC-link watchdog);
+* on a clearance request (``COMMAND_LONG`` ARM_AUTHORIZATION_REQUEST from the
+  aircraft): if the current clearance is not on board yet, upload it with
+  :class:`MissionUploader` (mission protocol); once the aircraft has
+  accepted it, answer the next request with ``COMMAND_ACK`` ACCEPTED
+  (the approval) -- or TEMPORARILY_REJECTED while a scripted ``deny`` is
+  in force;
+* scripted commands at given times (:class:`Action`): ``hold``, ``resume``,
+  ``abort``, ``deny`` (until a later ``approve``), each logged with the
+  aircraft's COMMAND_ACK;
+* a new clearance (:meth:`set_clearance`, e.g. wait-and-go's crossing) is
+  uploaded at once and approved on the request that follows.
+
+It records what it saw: the aircraft's taxi state (NAMED_VALUE_FLOAT
+``state``) with times, STATUSTEXTs, COMMAND_ACKs, and link counters.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional
+
+from companion.mavlink.clearance import ClearanceCodec, GeoReference, TaxiClearance
+from companion.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER,
+                                       abort_command, clearance_ack, hold_command, mavlink, resume_command)
+from companion.mavlink.mission_transfer import MissionUploader
+from companion.mavlink.signing import SigningPolicy
+from companion.mavlink.url import parse_link_url
+
+SOC_SYSTEM_ID = 250
+STATE_NAMES = ("waiting_for_mocap", "ready", "cleared", "taxiing", "holding", "arrived", "failsafe")
+
+
+@dataclass(frozen=True)
+class Action:
+    t: float  # scenario time, s
+    kind: str  # hold | resume | abort | deny | approve
+
+
+@dataclass
+class OperatorStats:
+    received: Counter = field(default_factory=Counter)
+    sent: int = 0
+    dropped_in: int = 0
+    dropped_out: int = 0
+    uploads_started: int = 0
+    uploads_done: int = 0
+    uploads_failed: int = 0
+    approvals: int = 0
+    rejections: int = 0
+
+
+class ScriptedOperator:
+    def __init__(self, aircraft_id: str, system_id: int, key: bytes, geo: GeoReference, *,
+                 url: str = "udpin://127.0.0.1:0", actions: tuple[Action, ...] = (),
+                 time_offset: float = 0.0, drop: Optional[Callable[[str, float], bool]] = None,
+                 validity_s: int = 120) -> None:
+        self.aircraft_id = aircraft_id
+        self.system_id = int(system_id)
+        self.codec = ClearanceCodec(geo)
+        self.conn = parse_link_url(url).open(source_system=SOC_SYSTEM_ID, source_component=COMP_MISSIONPLANNER)
+        self.conn.first_byte = False
+        self.conn.mav.robust_parsing = True
+        self.policy = SigningPolicy(bytes(key), link_name=f"soc-{aircraft_id}")
+        self.policy.attach(self.conn)
+        self.actions = sorted(actions, key=lambda a: a.t)
+        self.time_offset = float(time_offset)  # harness time of scenario time 0
+        self.drop = drop
+        self.validity_s = int(validity_s)
+        self.stats = OperatorStats()
+        self.now = 0.0
+        self.clearance: Optional[TaxiClearance] = None
+        self.uploader: Optional[MissionUploader] = None
+        self.on_board = False  # the current clearance was accepted by the aircraft
+        self.approved = False  # ... and approved by us
+        self.denying = False
+        self.states: list[tuple[float, int]] = []  # (scenario time, state code), changes only
+        self.texts: list[tuple[float, str]] = []
+        self.acks: list[tuple[float, int, int]] = []  # (scenario time, command, result)
+        self.log: list[tuple[float, str]] = []
+        self.heartbeats_seen = 0
+        self.telemetry: Counter = Counter()
+        self.last_values: dict[str, float] = {}
+        self._next_hb: Optional[float] = None
+        self._closed = False
+        self._peer_known = False
+
+    # ---------------------------------------------------------- helpers
+    @property
+    def port(self) -> int:
+        return int(self.conn.port.getsockname()[1])
+
+    @property
+    def t(self) -> float:
+        """Scenario time."""
+        return self.now - self.time_offset
+
+    @property
+    def state(self) -> Optional[int]:
+        return self.states[-1][1] if self.states else None
+
+    def state_name(self) -> str:
+        s = self.state
+        return STATE_NAMES[s] if s is not None and 0 <= s < len(STATE_NAMES) else "unknown"
+
+    def send(self, msg: Any) -> bool:
+        if self._closed or not self._peer_known:
+            return False
+        if self.drop is not None and self.drop("out", self.now):
+            self.stats.dropped_out += 1
+            return False
+        try:
+            self.conn.mav.send(msg)
+        except OSError:
+            return False
+        self.stats.sent += 1
+        return True
+
+    def _note(self, text: str) -> None:
+        self.log.append((round(self.t, 3), text))
+
+    def set_clearance(self, c: TaxiClearance) -> None:
+        """Make ``c`` the clearance to upload (now, if the aircraft is reachable)."""
+        self.clearance = c
+        self.on_board = self.approved = False
+        self.uploader = None
+        self._start_upload()
+
+    def _start_upload(self) -> None:
+        if self.clearance is None or not self._peer_known:
+            return
+        items = self.codec.encode(self.clearance)
+        self.uploader = MissionUploader(items, target_system=self.system_id,
+                                        target_component=COMP_ONBOARD_COMPUTER, timeout=0.5)
+        self.stats.uploads_started += 1
+        self._note(f"upload clearance {self.clearance.clearance_id}")
+        for m in self.uploader.start(self.now):
+            self.send(m)
+
+    # ---------------------------------------------------------- the step
+    def step(self, now: float) -> None:
+        self.now = float(now)
+        for m in self._receive():
+            self._handle(m)
+        if self.uploader is not None:
+            for m in self.uploader.poll(self.now):
+                self.send(m)
+            self._check_upload()
+        while self.actions and self.t >= self.actions[0].t - 1e-9:
+            self._act(self.actions.pop(0))
+        if self._peer_known and (self._next_hb is None or self.now >= self._next_hb - 1e-9):
+            self._next_hb = self.now + 1.0
+            self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
+                                                        0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+
+    def _receive(self) -> list[Any]:
+        out = []
+        while not self._closed:
+            try:
+                m = self.conn.recv_msg()
+            except Exception:
+                continue
+            if m is None:
+                break
+            if m.get_type() == "BAD_DATA":
+                continue
+            if self.drop is not None and self.drop("in", self.now):
+                self.stats.dropped_in += 1
+                continue
+            if m.get_srcSystem() != self.system_id:
+                continue
+            self._peer_known = True
+            out.append(m)
+        return out
+
+    def _check_upload(self) -> None:
+        up = self.uploader
+        if up is None:
+            return
+        if up.done:
+            self.uploader = None
+            self.on_board = True
+            self.stats.uploads_done += 1
+            self._note(f"clearance {self.clearance.clearance_id} accepted on board")
+        elif up.failed:
+            self.uploader = None
+            self.stats.uploads_failed += 1
+            self._note(f"upload failed: {up.error}")
+
+    def _handle(self, m: Any) -> None:
+        mtype = m.get_type()
+        self.stats.received[mtype] += 1
+        if mtype == "HEARTBEAT":
+            self.heartbeats_seen += 1
+        elif mtype == "NAMED_VALUE_FLOAT":
+            name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
+            name = name.rstrip("\x00")
+            self.last_values[name] = float(m.value)
+            if name == "state":
+                code = int(round(m.value))
+                if self.state != code:
+                    self.states.append((round(self.t, 3), code))
+        elif mtype == "STATUSTEXT":
+            text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+            self.texts.append((round(self.t, 3), text.rstrip("\x00")))
+        elif mtype == "COMMAND_ACK":
+            self.acks.append((round(self.t, 3), int(m.command), int(m.result)))
+        elif mtype == "COMMAND_LONG":
+            if int(m.command) == CMD_CLEARANCE_REQUEST and int(m.target_system) in (0, SOC_SYSTEM_ID):
+                self._on_request(m)
+        elif mtype.startswith("MISSION_") and self.uploader is not None:
+            for out in self.uploader.handle(m, self.now):
+                self.send(out)
+            self._check_upload()
+        if mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "NAMED_VALUE_FLOAT"):
+            self.telemetry[mtype] += 1
+
+    def _on_request(self, m: Any) -> None:
+        if int(round(m.param1)) != self.system_id:
+            return
+        if self.denying:
+            self.stats.rejections += 1
+            self.send(clearance_ack(mavlink.MAV_RESULT_TEMPORARILY_REJECTED, target_system=self.system_id,
+                                    target_component=COMP_ONBOARD_COMPUTER))
+            return
+        if self.clearance is None:
+            return
+        if not self.on_board:
+            if self.uploader is None:
+                self._start_upload()
+            return  # approve on the request that follows the accepted upload
+        self.approved = True
+        self.stats.approvals += 1
+        self._note(f"approve clearance {self.clearance.clearance_id}")
+        self.send(clearance_ack(mavlink.MAV_RESULT_ACCEPTED, target_system=self.system_id,
+                                target_component=COMP_ONBOARD_COMPUTER, validity_s=self.validity_s))
+
+    def _act(self, a: Action) -> None:
+        self._note(a.kind)
+        if a.kind == "hold":
+            self.send(hold_command(self.system_id))
+        elif a.kind == "resume":
+            self.send(resume_command(self.system_id))
+        elif a.kind == "abort":
+            self.send(abort_command(self.system_id))
+        elif a.kind == "deny":
+            self.denying = True
+        elif a.kind == "approve":
+            self.denying = False
+        else:
+            raise ValueError(f"unknown operator action {a.kind!r}")
+
+    def summary(self) -> dict[str, Any]:
+        s = self.stats
+        return {"received": dict(sorted(s.received.items())), "sent": s.sent, "dropped_in": s.dropped_in,
+                "dropped_out": s.dropped_out, "uploads": {"started": s.uploads_started, "done": s.uploads_done,
+                                                          "failed": s.uploads_failed},
+                "approvals": s.approvals, "rejections": s.rejections,
+                "signing_rejected": self.policy.stats.total_rejected,
+                "states": [[t, STATE_NAMES[c] if 0 <= c < len(STATE_NAMES) else c] for t, c in self.states]}
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            try:
+                self.conn.close()
+            except Exception:
+                pass
+
+
+__all__ = ["ScriptedOperator", "Action", "SOC_SYSTEM_ID", "STATE_NAMES"]

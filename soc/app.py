@@ -1,0 +1,132 @@
+"""The SOC process: MAVLink endpoint + planner + web console + audit trail in one
+asyncio loop.
+
+``run_soc(config) -> int`` (config: a :class:`SocConfig` or a path) is what
+``safetaxi soc [--config FILE]`` calls: it prints the console's address,
+runs until SIGINT / SIGTERM and returns 0 (2 for a bad configuration).
+``Soc`` is the same thing for tests and the HIL harness::
+
+    soc = Soc(cfg); await soc.start(); ...; await soc.stop()
+    soc.web_url, soc.mavlink_port
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from aiohttp import web
+
+from .auth import AccountError, Authenticator
+from .config import ConfigError, SocConfig, load_config
+from .operations import SocCore
+from .web import make_app
+
+log = logging.getLogger("soc")
+TICK_S = 0.05
+
+
+class Soc:
+    def __init__(self, cfg: SocConfig) -> None:
+        self.cfg = cfg
+        self.auth = Authenticator(cfg.accounts_file, ttl_s=cfg.web.session_ttl_s)
+        self.core = SocCore(cfg)
+        self.app = make_app(self.core, self.auth, update_hz=cfg.web.update_hz)
+        self.runner: web.AppRunner | None = None
+        self._tick_task: asyncio.Task | None = None
+        self.web_port = 0
+
+    async def start(self) -> None:
+        await self.core.endpoint.open()
+        self.runner = web.AppRunner(self.app, access_log=None)
+        await self.runner.setup()
+        site = web.TCPSite(self.runner, self.cfg.web.host, self.cfg.web.port)
+        await site.start()
+        server = site._server  # the bound port (port 0 = any)
+        self.web_port = int(server.sockets[0].getsockname()[1]) if server and server.sockets else self.cfg.web.port
+        self.core.audit.append("system", details={"event": "soc started", "web": self.web_url,
+                                                  "mavlink_port": self.mavlink_port, "pid": os.getpid(),
+                                                  "map": self.core.map.source,
+                                                  "aircraft": {a.id: a.system_id for a in self.cfg.aircraft}})
+        self._tick_task = asyncio.ensure_future(self._ticker())
+
+    @property
+    def mavlink_port(self) -> int:
+        return self.core.endpoint.port
+
+    @property
+    def web_url(self) -> str:
+        host = self.cfg.web.host
+        if host in ("0.0.0.0", ""):
+            host = "127.0.0.1"
+        return f"http://{host}:{self.web_port}/"
+
+    async def _ticker(self) -> None:
+        while True:
+            try:
+                self.core.tick()
+            except Exception:
+                log.exception("SOC tick failed")
+            await asyncio.sleep(TICK_S)
+
+    async def stop(self) -> None:
+        if self._tick_task is not None:
+            self._tick_task.cancel()
+            try:
+                await self._tick_task
+            except (asyncio.CancelledError, Exception):
+                pass
+            self._tick_task = None
+        if self.runner is not None:
+            await self.runner.cleanup()
+            self.runner = None
+        try:
+            self.core.audit.append("system", details={"event": "soc stopped"})
+        except Exception:
+            pass
+        self.core.close()
+
+
+async def serve(cfg: SocConfig, *, ready: Any = None) -> int:
+    soc = Soc(cfg)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):
+            pass
+    await soc.start()
+    print(f"SOC console: {soc.web_url}  MAVLink: udp port {soc.mavlink_port}  audit: {cfg.database}", flush=True)
+    if ready is not None:
+        ready(soc)
+    try:
+        await stop.wait()
+    finally:
+        await soc.stop()
+    return 0
+
+
+def run_soc(config: SocConfig | str | os.PathLike[str]) -> int:
+    """Run the SOC until SIGINT / SIGTERM. Returns the exit status."""
+    try:
+        cfg = config if isinstance(config, SocConfig) else load_config(Path(config))
+        return asyncio.run(serve(cfg))
+    except (ConfigError, AccountError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # e.g. the port is taken
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # python -m soc.app CONFIG
+    logging.basicConfig(level=logging.INFO)
+    sys.exit(run_soc(sys.argv[1]) if len(sys.argv) == 2 else 2)
+
+
+__all__ = ["Soc", "serve", "run_soc"]

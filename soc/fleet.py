@@ -1,0 +1,238 @@
+"""What the SOC knows about every aircraft, from its standard MAVLink telemetry,
+and the commands it sends them.
+
+Telemetry read (what ``companion.links`` sends): ``HEARTBEAT`` (custom_mode =
+taxi state code, system_status CRITICAL = failsafe), ``GLOBAL_POSITION_INT``
+(geodetic -> scaled ENU with the same :class:`GeoReference` as the companion;
+preferred), ``LOCAL_POSITION_NED`` (x = north, y = east; used when no
+GLOBAL_POSITION_INT has come), ``ATTITUDE`` (yaw NED -> heading ENU =
+pi/2 - yaw), ``NAMED_VALUE_FLOAT`` (``state``, ``solve_ms``, ``min_h``,
+``fallbacks``, ``sig_rej``, ``ra_brakes``), ``STATUSTEXT`` (chunks joined by
+``id``), ``COMMAND_ACK`` (answers to our commands), the mission protocol (the
+clearance uploads), and ``COMMAND_LONG`` clearance requests (passed on).
+
+Commands (all signed with the aircraft's own key, from the SOC's system id,
+component 190): HOLD / RESUME (``DO_PAUSE_CONTINUE`` 0 / 1), ABORT
+(``COMPONENT_ARM_DISARM`` 0, force), approval / denial / in-progress answers
+to a clearance request (``COMMAND_ACK`` 3001), clearance uploads
+(``MissionUploader``).
+"""
+from __future__ import annotations
+
+import collections
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from companion.mavlink.clearance import GeoReference
+from companion.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, abort_command,
+                                       clearance_ack, hold_command, mavlink, resume_command)
+from companion.mavlink.mission_transfer import MissionUploader
+
+from .mavlink_endpoint import AircraftLink, MavlinkEndpoint
+
+VALUE_NAMES = ("state", "solve_ms", "min_h", "fallbacks", "sig_rej", "ra_brakes")
+CRITICAL_HOLD_S = 5.0  # a CRITICAL STATUSTEXT keeps the failsafe alert this long
+
+
+@dataclass
+class AircraftTrack:
+    id: str
+    system_id: int
+    link: AircraftLink
+    last_seen: float | None = None  # monotonic s
+    last_position_at: float | None = None
+    position: tuple[float, float] | None = None  # scaled ENU, m
+    local_position: tuple[float, float] | None = None
+    heading: float | None = None  # ENU rad, CCW from East
+    speed: float | None = None  # m/s (scaled ENU)
+    state: int | None = None
+    heartbeat_status: int | None = None
+    values: dict[str, float] = field(default_factory=dict)
+    texts: collections.deque = field(default_factory=lambda: collections.deque(maxlen=20))
+    trail: collections.deque = field(default_factory=lambda: collections.deque(maxlen=150))
+    critical_text: str = ""
+    critical_until: float = 0.0
+    _chunks: dict[int, list[str]] = field(default_factory=dict)
+    messages: int = 0
+
+    def health(self, now: float, link_timeout: float) -> dict[str, Any]:
+        link_age = None if self.last_seen is None else now - self.last_seen
+        pos_age = None if self.last_position_at is None else now - self.last_position_at
+        v = self.values
+        return {
+            "link_age_s": link_age,
+            "link_ok": link_age is not None and link_age <= link_timeout,
+            "position_age_s": pos_age,
+            "mocap_ok": self.state not in (None, 0) and pos_age is not None and pos_age <= 1.0,
+            "solve_ms": v.get("solve_ms"), "min_h": v.get("min_h"), "fallbacks": v.get("fallbacks"),
+            "sig_rej": v.get("sig_rej"), "ra_brakes": v.get("ra_brakes"),
+            "soc_rejected": self.link.policy.stats.total_rejected,
+        }
+
+
+def _finite(v: Any) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+class Fleet:
+    def __init__(self, endpoint: MavlinkEndpoint, geo: GeoReference, *,
+                 on_request: Callable[[AircraftTrack, Any, float], None],
+                 on_command_ack: Callable[[AircraftTrack, Any, float], None],
+                 on_text: Callable[[AircraftTrack, int, str, float], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.endpoint = endpoint
+        self.geo = geo
+        self.on_request = on_request
+        self.on_command_ack = on_command_ack
+        self.on_text = on_text
+        self.clock = clock
+        self.tracks: dict[int, AircraftTrack] = {}
+        self.by_id: dict[str, AircraftTrack] = {}
+        self.uploads: dict[str, tuple[MissionUploader, Callable[[MissionUploader], None]]] = {}
+
+    def add(self, aircraft_id: str, system_id: int, key: bytes) -> AircraftTrack:
+        link = self.endpoint.add_aircraft(aircraft_id, system_id, key)
+        tr = AircraftTrack(aircraft_id, int(system_id), link)
+        self.tracks[int(system_id)] = tr
+        self.by_id[aircraft_id] = tr
+        return tr
+
+    # ------------------------------------------------------------ inputs
+    def handle(self, link: AircraftLink, msg: Any, now: float) -> None:
+        tr = self.tracks.get(link.system_id)
+        if tr is None:
+            return
+        tr.last_seen = now
+        tr.messages += 1
+        t = msg.get_type()
+        if t == "GLOBAL_POSITION_INT":
+            e, n = self.geo.to_enu(msg.lat / 1e7, msg.lon / 1e7)
+            self._position(tr, (e, n), now)
+            ve, vn = msg.vy / 100.0 / self.geo.scale, msg.vx / 100.0 / self.geo.scale
+            tr.speed = math.hypot(ve, vn)
+            if tr.heading is None and msg.hdg != 65535:
+                tr.heading = math.pi / 2 - math.radians(msg.hdg / 100.0)
+        elif t == "LOCAL_POSITION_NED":
+            tr.local_position = (float(msg.y), float(msg.x))
+            if tr.last_position_at is None or tr.position is None or self._gpi_stale(tr, now):
+                self._position(tr, tr.local_position, now)
+        elif t == "ATTITUDE":
+            y = math.pi / 2 - float(msg.yaw)
+            tr.heading = math.atan2(math.sin(y), math.cos(y))
+        elif t == "HEARTBEAT":
+            if msg.get_srcComponent() == COMP_ONBOARD_COMPUTER:
+                tr.state = int(msg.custom_mode)
+                tr.heartbeat_status = int(msg.system_status)
+        elif t == "NAMED_VALUE_FLOAT":
+            name = msg.name.rstrip("\x00") if isinstance(msg.name, str) else msg.name.decode("ascii", "replace").rstrip("\x00")
+            if name in VALUE_NAMES:
+                v = _finite(msg.value)
+                if name == "state" and v is not None:
+                    tr.state = int(v)
+                if v is None:
+                    tr.values.pop(name, None)
+                else:
+                    tr.values[name] = v
+        elif t == "STATUSTEXT":
+            self._statustext(tr, msg, now)
+        elif t == "COMMAND_LONG" and int(msg.command) == CMD_CLEARANCE_REQUEST:
+            self.on_request(tr, msg, now)
+        elif t == "COMMAND_ACK":
+            self.on_command_ack(tr, msg, now)
+        elif t.startswith("MISSION_"):
+            up = self.uploads.get(tr.id)
+            if up is not None:
+                for m in up[0].handle(msg, now):
+                    link.send(m)
+                self._check_upload(tr.id)
+
+    def _gpi_stale(self, tr: AircraftTrack, now: float) -> bool:
+        return tr.last_position_at is None or now - tr.last_position_at > 0.5
+
+    def _position(self, tr: AircraftTrack, p: tuple[float, float], now: float) -> None:
+        tr.position = (float(p[0]), float(p[1]))
+        if not tr.trail or now - tr.trail[-1][2] >= 0.2:
+            tr.trail.append((round(p[0], 3), round(p[1], 3), now))
+        tr.last_position_at = now
+
+    def _statustext(self, tr: AircraftTrack, msg: Any, now: float) -> None:
+        text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
+        text = text.rstrip("\x00")
+        mid = int(getattr(msg, "id", 0) or 0)
+        if mid:
+            parts = tr._chunks.setdefault(mid, [])
+            parts.append(text)
+            if len(text) >= 50 and len(parts) < 4:
+                return
+            text = "".join(tr._chunks.pop(mid))
+        sev = int(msg.severity)
+        tr.texts.append((time.time(), sev, text))
+        if sev <= mavlink.MAV_SEVERITY_CRITICAL:
+            tr.critical_text, tr.critical_until = text, now + CRITICAL_HOLD_S
+        if self.on_text is not None:
+            self.on_text(tr, sev, text, now)
+
+    # ------------------------------------------------------------ outputs
+    def send(self, aircraft_id: str, msg: Any) -> bool:
+        tr = self.by_id[aircraft_id]
+        if tr.link.address is None:
+            return False
+        return tr.link.send(msg)
+
+    def hold(self, aircraft_id: str) -> bool:
+        return self.send(aircraft_id, hold_command(self.by_id[aircraft_id].system_id))
+
+    def resume(self, aircraft_id: str) -> bool:
+        return self.send(aircraft_id, resume_command(self.by_id[aircraft_id].system_id))
+
+    def abort(self, aircraft_id: str) -> bool:
+        return self.send(aircraft_id, abort_command(self.by_id[aircraft_id].system_id))
+
+    def answer_request(self, aircraft_id: str, result: int, *, validity_s: int = 0, reason: int | None = None) -> bool:
+        tr = self.by_id[aircraft_id]
+        return self.send(aircraft_id, clearance_ack(result, target_system=tr.system_id,
+                                                    target_component=COMP_ONBOARD_COMPUTER,
+                                                    validity_s=validity_s, reason=reason))
+
+    def upload(self, aircraft_id: str, items: list[Any], now: float,
+               done: Callable[[MissionUploader], None]) -> bool:
+        tr = self.by_id[aircraft_id]
+        if tr.link.address is None:
+            return False
+        up = MissionUploader(items, target_system=tr.system_id, target_component=COMP_ONBOARD_COMPUTER,
+                             timeout=0.5, max_retries=6)
+        self.uploads[aircraft_id] = (up, done)
+        for m in up.start(now):
+            tr.link.send(m)
+        return True
+
+    def _check_upload(self, aircraft_id: str) -> None:
+        up = self.uploads.get(aircraft_id)
+        if up is not None and (up[0].done or up[0].failed):
+            del self.uploads[aircraft_id]
+            up[1](up[0])
+
+    def poll(self, now: float) -> None:
+        for ac in list(self.uploads):
+            up = self.uploads.get(ac)
+            if up is None:
+                continue
+            for m in up[0].poll(now):
+                self.by_id[ac].link.send(m)
+            self._check_upload(ac)
+
+    def heartbeat(self) -> None:
+        hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                               mavlink.MAV_STATE_ACTIVE, 3)
+        for tr in self.tracks.values():
+            if tr.link.address is not None:
+                tr.link.send(hb)
+
+
+__all__ = ["AircraftTrack", "Fleet", "VALUE_NAMES"]

@@ -1,0 +1,210 @@
+"""One MAVLink 2 UDP endpoint for every aircraft, each with its own signing key.
+
+pymavlink's ``mavutil`` UDP connection has one parser and so one signing key
+for all peers. The SOC needs a key per aircraft (a stolen key of one aircraft
+must not let anyone command the others), so the endpoint owns the UDP socket
+and keeps one pymavlink ``MAVLink`` codec per aircraft system id, each with
+its own :class:`companion.mavlink.signing.SigningPolicy` (the companion's
+policy: HMAC checked first, replay table persisted per aircraft in the SOC's
+signing state file, nothing accepted unsigned, MAVLink 1 refused).
+
+Demultiplexing: a datagram goes to the codec of the system id in its first
+packet's header (a MAVLink packet never spans datagrams; a datagram holds the
+packets of one sender). Datagrams from unknown system ids are dropped and
+counted (we have no key to check them). An aircraft's reply address is the
+source of its last datagram that held at least one correctly signed packet,
+so an unsigned, forged or replayed packet can never redirect our commands.
+
+Every datagram's processing time (parse + the caller's handler) is kept for
+the benchmark (``processing_ms``).
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import socket
+import time
+from typing import Any, Callable
+
+from companion.mavlink.dialect import COMP_MISSIONPLANNER, mavlink
+from companion.mavlink.signing import SigningPolicy, SigningStateStore
+from companion.mavlink.url import LinkUrl
+
+log = logging.getLogger("soc.mavlink")
+
+Handler = Callable[["AircraftLink", Any, float], None]
+
+
+class _Writer:
+    def __init__(self, link: "AircraftLink") -> None:
+        self.link = link
+
+    def write(self, buf: bytes) -> None:
+        self.link._write(bytes(buf))
+
+
+class AircraftLink:
+    """The SOC's end of one aircraft's link (codec + signing + reply address)."""
+
+    def __init__(self, aircraft_id: str, system_id: int, key: bytes, *, soc_system: int,
+                 store: SigningStateStore | None, endpoint: "MavlinkEndpoint") -> None:
+        self.aircraft_id = aircraft_id
+        self.system_id = int(system_id)
+        self.endpoint = endpoint
+        self.mav = mavlink.MAVLink(_Writer(self), srcSystem=soc_system, srcComponent=COMP_MISSIONPLANNER)
+        self.mav.robust_parsing = True
+        self.policy = SigningPolicy(key, link_name=f"aircraft-{self.system_id}", state_store=store,
+                                    unsigned_whitelist=(), link_id=1)
+        self.policy.attach_mav(self.mav)
+        self.address: tuple[str, int] | None = None
+        self.received = 0
+        self.sent = 0
+        self.bad_data = 0
+        self.send_errors = 0
+
+    def _write(self, buf: bytes) -> None:
+        if self.address is None:
+            raise ConnectionError(f"aircraft {self.aircraft_id} has not been heard from yet")
+        self.endpoint.sendto(buf, self.address)
+
+    def parse(self, data: bytes) -> list[Any]:
+        mav = self.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+        out: list[Any] = []
+        try:
+            m = mav.parse_char(data)
+            while m is not None:
+                out.append(m)
+                m = mav.parse_char(b"")
+        except Exception as exc:  # a parser error must not stop the SOC
+            self.bad_data += 1
+            log.debug("aircraft %s: parse error %r", self.aircraft_id, exc)
+        good = []
+        for m in out:
+            if m.get_type() == "BAD_DATA":
+                self.bad_data += 1
+            else:
+                good.append(m)
+        self.received += len(good)
+        return good
+
+    def send(self, msg: Any) -> bool:
+        try:
+            self.mav.send(msg)
+            self.sent += 1
+            return True
+        except Exception as exc:
+            self.send_errors += 1
+            log.warning("aircraft %s: send %s failed: %s", self.aircraft_id, msg.get_type(), exc)
+            return False
+
+    def stats(self) -> dict[str, Any]:
+        return {"received": self.received, "sent": self.sent, "bad_data": self.bad_data,
+                "send_errors": self.send_errors, "address": list(self.address) if self.address else None,
+                "signing": self.policy.stats.as_dict()}
+
+
+def _header_sysid(data: bytes) -> int | None:
+    if len(data) >= 10 and data[0] == mavlink.PROTOCOL_MARKER_V2:
+        return data[5]
+    if len(data) >= 8 and data[0] == mavlink.PROTOCOL_MARKER_V1:
+        return data[3]
+    return None
+
+
+class MavlinkEndpoint(asyncio.DatagramProtocol):
+    def __init__(self, url: LinkUrl, *, soc_system: int, store: SigningStateStore | None,
+                 handler: Handler, clock: Callable[[], float] = time.monotonic) -> None:
+        self.url = url
+        self.soc_system = soc_system
+        self.store = store
+        self.handler = handler
+        self.clock = clock
+        self.links: dict[int, AircraftLink] = {}
+        self.transport: asyncio.DatagramTransport | None = None
+        self.unknown_system = collections.Counter()
+        self.garbage = 0
+        self.datagrams = 0
+        self.processing_ms: collections.deque[float] = collections.deque(maxlen=20000)
+
+    def add_aircraft(self, aircraft_id: str, system_id: int, key: bytes) -> AircraftLink:
+        link = AircraftLink(aircraft_id, system_id, key, soc_system=self.soc_system, store=self.store,
+                            endpoint=self)
+        self.links[int(system_id)] = link
+        return link
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+        except OSError:
+            pass
+        sock.bind((self.url.host or "0.0.0.0", int(self.url.port or 0)))
+        sock.setblocking(False)
+        self.transport, _ = await loop.create_datagram_endpoint(lambda: self, sock=sock)
+
+    @property
+    def port(self) -> int:
+        assert self.transport is not None
+        return int(self.transport.get_extra_info("sockname")[1])
+
+    def sendto(self, buf: bytes, addr: tuple[str, int]) -> None:
+        if self.transport is None:
+            raise ConnectionError("endpoint closed")
+        self.transport.sendto(buf, addr)
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:  # type: ignore[override]
+        t0 = time.perf_counter()
+        self.datagrams += 1
+        sysid = _header_sysid(data)
+        if sysid is None:
+            self.garbage += 1
+            return
+        link = self.links.get(sysid)
+        if link is None:
+            self.unknown_system[sysid] += 1
+            if self.unknown_system[sysid] in (1, 100, 1000):
+                log.warning("MAVLink from unknown system %d at %s:%d dropped (%d so far)", sysid, *addr,
+                            self.unknown_system[sysid])
+            return
+        msgs = link.parse(data)
+        if not msgs:
+            return
+        link.address = (addr[0], int(addr[1]))
+        now = self.clock()
+        for m in msgs:
+            try:
+                self.handler(link, m, now)
+            except Exception:
+                log.exception("error handling %s from aircraft %s", m.get_type(), link.aircraft_id)
+        self.processing_ms.append((time.perf_counter() - t0) * 1000.0)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable
+        log.debug("endpoint error: %s", exc)
+
+    def persist(self, now: float) -> None:
+        for link in self.links.values():
+            try:
+                link.policy.advance_clock(time.time())
+                link.policy.maybe_persist(now)
+            except Exception as exc:
+                log.error("cannot persist signing state of aircraft %s: %s", link.aircraft_id, exc)
+
+    def close(self) -> None:
+        for link in self.links.values():
+            try:
+                link.policy.close()
+            except Exception as exc:
+                log.error("cannot persist signing state of aircraft %s: %s", link.aircraft_id, exc)
+        if self.transport is not None:
+            self.transport.close()
+            self.transport = None
+
+
+__all__ = ["AircraftLink", "MavlinkEndpoint"]

@@ -1,0 +1,390 @@
+"""The SOC's operations: the clearance queue, planning batches, operator
+decisions and commands, alerts, and the audit trail of all of it.
+
+Clearance queue, per aircraft (``ClearanceEntry.status``)::
+
+    requested --(batch window)--> uploading --MISSION_ACK ok--> pending
+        pending --Approve--> approved --state arrived--> arrived
+        requested / uploading / pending --Deny--> denied
+        any --Abort--> aborted;  upload refused / timed out --> failed
+        pending / uploading, re-planned with a newer batch --> superseded
+
+Clearance requests (COMMAND_LONG ARM_AUTHORIZATION_REQUEST) are answered:
+``IN_PROGRESS`` while the entry waits for planning, upload or the operator;
+``DENIED`` during ``deny_cooldown_s`` after a denial; a request of an
+aircraft with an approved clearance that reports ``cleared`` again (the
+approval ACK was lost) gets the approval again, one that reports ``ready``
+(its clearance is gone: restart, abort) starts a new entry. A new entry is
+audited once (``request``); its repeats are counted, not audited.
+
+Planning batch: when the first request of a window is ``batch_window_s``
+old, every ``requested`` and ``pending`` / ``uploading`` aircraft is planned
+together by the core (``planning.ClearancePlanner``); approved clearances
+still in progress are fixed and checked for conflicts.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from companion.mavlink.clearance import ClearanceCodec, ClearanceError
+from companion.mavlink.dialect import (CMD_ARM_DISARM, CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE,
+                                       mavlink)
+from companion.mavlink.mission_transfer import MissionUploader, result_name
+from companion.mavlink.signing import SigningStateStore
+
+from .config import SocConfig
+from .db import AuditLog
+from .fleet import AircraftTrack, Fleet
+from .layout import AirfieldMap, load_map
+from .mavlink_endpoint import MavlinkEndpoint
+from .planning import (Alert, ClearancePlanner, Monitor, PlannedClearance, PlanResult, state_name)
+
+log = logging.getLogger("soc")
+
+ACTIVE = ("requested", "uploading", "pending", "approved")
+STATE_READY, STATE_CLEARED, STATE_ARRIVED = 1, 2, 5
+COMMANDS = ("approve", "deny", "hold", "resume", "abort")
+
+
+class CommandError(Exception):
+    def __init__(self, status: int, text: str) -> None:
+        super().__init__(text)
+        self.status = status
+
+
+@dataclass
+class ClearanceEntry:
+    aircraft: str
+    system_id: int
+    requested_at: float  # Unix s
+    status: str = "requested"
+    planned: PlannedClearance | None = None
+    repeats: int = 0
+    batch_epoch: float | None = None
+    decided_by: str = ""
+    decided_at: float | None = None
+    error: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        c = self.planned.clearance if self.planned else None
+        return {"aircraft": self.aircraft, "system_id": self.system_id, "requested_at": self.requested_at,
+                "status": self.status, "repeats": self.repeats, "decided_by": self.decided_by,
+                "decided_at": self.decided_at, "error": self.error,
+                "clearance_id": c.clearance_id if c else None,
+                "epoch": c.epoch if c else None,
+                "start": (c.epoch + c.waypoints[0].t) if c else None,
+                "end": (c.epoch + c.waypoints[-1].t) if c else None,
+                "slots": [[s.intersection_id, c.epoch + s.t_in, c.epoch + s.t_out] for s in c.slots] if c else []}
+
+
+class SocCore:
+    def __init__(self, cfg: SocConfig, *, airfield: AirfieldMap | None = None,
+                 mono: Callable[[], float] = time.monotonic, wall: Callable[[], float] = time.time) -> None:
+        self.cfg = cfg
+        self.mono, self.wall = mono, wall
+        self.map = airfield or load_map(cfg.map.kind, cfg.map.path)
+        self.audit = AuditLog(cfg.database, clock=wall)
+        self.store = SigningStateStore(cfg.signing_state_file)
+        self.endpoint = MavlinkEndpoint(cfg.endpoint, soc_system=cfg.system_id, store=self.store,
+                                        handler=self._on_message, clock=mono)
+        self.fleet = Fleet(self.endpoint, cfg.geo, on_request=self._on_request, on_command_ack=self._on_ack,
+                           on_text=self._on_text, clock=mono)
+        for a in cfg.aircraft:
+            self.fleet.add(a.id, a.system_id, a.key)
+        self.planner = ClearancePlanner(self.map.scenario, {a.id: a.system_id for a in cfg.aircraft},
+                                        start_delay_s=cfg.planning.start_delay_s)
+        self.codec = ClearanceCodec(cfg.geo, self.map.bounds)
+        self.monitor = Monitor(self.map.scenario, route_tolerance_m=cfg.alerts.route_tolerance_m,
+                               slot_tolerance_s=cfg.alerts.slot_tolerance_s, link_timeout_s=cfg.link_timeout_s)
+        self.entries: dict[str, ClearanceEntry] = {}
+        self.history: list[ClearanceEntry] = []
+        self.last_plan: PlanResult | None = None
+        self.plans: list[PlanResult] = []
+        self._batch_due: float | None = None
+        last = self.audit.max_json_int("plan", "clearance_id")
+        self._next_clearance_id = (last + 1) if last is not None else 1
+        self._next_heartbeat = 0.0
+        self._next_persist = 0.0
+        self._next_monitor = 0.0
+        self.version = 0  # bumped on every change the console should see at once
+        self.audit_listeners: list[Callable[[Any], None]] = []
+
+    # ================================================================ inputs
+    def _on_message(self, link: Any, msg: Any, now: float) -> None:
+        self.fleet.handle(link, msg, now)
+
+    def _on_text(self, tr: AircraftTrack, severity: int, text: str, now: float) -> None:
+        if severity <= mavlink.MAV_SEVERITY_WARNING:
+            self.version += 1
+
+    def _on_request(self, tr: AircraftTrack, msg: Any, now: float) -> None:
+        wall = self.wall()
+        if int(round(float(msg.param1))) != tr.system_id:
+            self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_DENIED,
+                                      reason=mavlink.MAV_ARM_AUTH_DENIED_REASON_INVALID_WAYPOINT)
+            self.audit.append("request", aircraft=tr.id, details={
+                "system_id": tr.system_id, "param1": float(msg.param1), "answer": "denied",
+                "why": "param1 is not the sender's system id"})
+            return
+        cur = self.entries.get(tr.id)
+        if cur is not None and cur.status == "denied":
+            if cur.decided_at is not None and wall - cur.decided_at < self.cfg.planning.deny_cooldown_s:
+                cur.repeats += 1
+                self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_DENIED,
+                                          reason=mavlink.MAV_ARM_AUTH_DENIED_REASON_GENERIC)
+                return
+        elif cur is not None and cur.status in ("requested", "uploading", "pending"):
+            cur.repeats += 1
+            self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_IN_PROGRESS)
+            return
+        elif cur is not None and cur.status == "approved":
+            if tr.state == STATE_CLEARED and cur.decided_at is not None \
+                    and wall - cur.decided_at < self.cfg.planning.validity_s:
+                cur.repeats += 1
+                self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_ACCEPTED, validity_s=self.cfg.planning.validity_s)
+                self.audit.append("command", operator=cur.decided_by, aircraft=tr.id, details={
+                    "command": "approve", "repeat": True, "clearance_id": cur.planned.clearance.clearance_id
+                    if cur.planned else None, "why": "approval ACK presumably lost: aircraft still awaiting it"})
+                return
+            self._close(cur, "superseded", "the aircraft requested a new clearance")
+        self._new_entry(tr, wall, now)
+
+    def _new_entry(self, tr: AircraftTrack, wall: float, now: float) -> None:
+        e = ClearanceEntry(tr.id, tr.system_id, wall)
+        self.entries[tr.id] = e
+        self.history.append(e)
+        self.audit.append("request", aircraft=tr.id, details={"system_id": tr.system_id,
+                                                              "state": state_name(tr.state)})
+        self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_IN_PROGRESS)
+        if self._batch_due is None:
+            self._batch_due = now + self.cfg.planning.batch_window_s
+        self.version += 1
+
+    def _on_ack(self, tr: AircraftTrack, msg: Any, now: float) -> None:
+        cmd = int(msg.command)
+        names = {CMD_PAUSE_CONTINUE: "hold/resume", CMD_ARM_DISARM: "abort"}
+        if cmd not in names:
+            return
+        res = mavlink.enums["MAV_RESULT"].get(int(msg.result))
+        self.audit.append("ack", aircraft=tr.id, details={
+            "command": names[cmd], "command_id": cmd, "result": int(msg.result),
+            "result_name": res.name if res else str(msg.result)})
+        self.version += 1
+
+    def _close(self, e: ClearanceEntry, status: str, why: str = "") -> None:
+        e.status = status
+        if why:
+            e.error = why
+        if self.monitor.clear("conflict", e.aircraft) is not None:
+            self.audit.append("alert", aircraft=e.aircraft, details={"kind": "conflict", "cleared": True,
+                                                                     "why": status})
+        self.fleet.uploads.pop(e.aircraft, None)
+        self.version += 1
+
+    # ============================================================== planning
+    def plan_now(self) -> PlanResult | None:
+        self._batch_due = None
+        batch = [a for a, e in self.entries.items() if e.status in ("requested", "uploading", "pending")]
+        if not batch:
+            return None
+        wall = self.wall()
+        now = self.mono()
+        fixed = [e.planned for e in self.entries.values()
+                 if e.status == "approved" and e.planned is not None
+                 and e.planned.epoch + e.planned.clearance.waypoints[-1].t > wall]
+        try:
+            result = self.planner.plan(batch, epoch=wall, first_clearance_id=self._next_clearance_id, fixed=fixed)
+        except Exception as exc:
+            log.exception("planning failed")
+            for a in batch:
+                self.entries[a].status, self.entries[a].error = "failed", f"planning failed: {exc}"
+                self.audit.append("alert", aircraft=a, details={"kind": "planning_failed", "error": str(exc)})
+            return None
+        self._next_clearance_id += len(result.clearances)
+        self.last_plan = result
+        self.plans = (self.plans + [result])[-10:]
+        for a in batch:
+            e = self.entries[a]
+            pc = result.clearances[a]
+            if e.status in ("uploading", "pending") and e.planned is not None:
+                self.audit.append("plan", aircraft=a, details={
+                    "superseded_clearance_id": e.planned.clearance.clearance_id, "by": pc.clearance.clearance_id})
+            e.planned, e.batch_epoch, e.error = pc, result.epoch, ""
+            c = pc.clearance
+            self.audit.append("plan", aircraft=a, details={
+                "clearance_id": c.clearance_id, "epoch": c.epoch, "batch": sorted(batch),
+                "waypoints": [[w.east, w.north, w.t] for w in c.waypoints],
+                "slots": [[self.map.scenario.intersections[s.intersection_id].id, s.t_in, s.t_out] for s in c.slots],
+                "eta_slots": [[s.id, s.eta_in[s.aircraft.index(a)], s.eta_out[s.aircraft.index(a)]]
+                              for s in result.schedules if a in s.aircraft],
+                "passing_order": {s.id: s.order for s in result.schedules if a in s.aircraft}})
+            self._upload(e, now)
+        for conf in result.conflicts:
+            al = Alert("conflict", conf["aircraft"],
+                       f"conflicts with {conf['with']}'s clearance at {conf['intersection']}: entries "
+                       f"{conf['separation_s']:.1f} s apart (< {conf['delta_t_safe']:.1f} s)", wall, conf)
+            if al.key not in self.monitor.active:
+                self.monitor.active[al.key] = al
+                self.audit.append("alert", aircraft=al.aircraft, details={"kind": "conflict", "text": al.text, **conf})
+        self.version += 1
+        return result
+
+    def _upload(self, e: ClearanceEntry, now: float) -> None:
+        assert e.planned is not None
+        try:
+            items = self.codec.encode(e.planned.clearance, now=self.wall())
+        except ClearanceError as exc:
+            e.status, e.error = "failed", str(exc)
+            self.audit.append("alert", aircraft=e.aircraft, details={"kind": "upload_failed", "error": str(exc)})
+            return
+        cid = e.planned.clearance.clearance_id
+
+        def done(up: MissionUploader) -> None:
+            if self.entries.get(e.aircraft) is not e or e.planned is None or e.planned.clearance.clearance_id != cid:
+                return
+            ok = up.done
+            self.audit.append("upload", aircraft=e.aircraft, details={
+                "clearance_id": cid, "result": result_name(up.result), "ok": ok, "error": up.error,
+                "items": len(up.items), "retries": up.retries})
+            if ok:
+                e.status = "pending"
+            else:
+                e.status, e.error = "failed", up.error or "upload failed"
+                self.audit.append("alert", aircraft=e.aircraft, details={"kind": "upload_failed",
+                                                                         "error": e.error})
+            self.version += 1
+
+        if not self.fleet.upload(e.aircraft, items, now, done):
+            e.status, e.error = "failed", "aircraft not connected"
+            return
+        e.status = "uploading"
+
+    # ============================================================== commands
+    def command(self, operator: str, aircraft: str, what: str) -> dict[str, Any]:
+        """An operator's command (already authorised). ``CommandError`` if it cannot be done."""
+        if what not in COMMANDS:
+            raise CommandError(400, f"unknown command {what!r}")
+        tr = self.fleet.by_id.get(aircraft)
+        if tr is None:
+            raise CommandError(404, f"no aircraft {aircraft!r}")
+        e = self.entries.get(aircraft)
+        wall = self.wall()
+        details: dict[str, Any] = {"command": what, "system_id": tr.system_id}
+        if what in ("approve", "deny"):
+            if e is None or (what == "approve" and e.status != "pending") or \
+                    (what == "deny" and e.status not in ("requested", "uploading", "pending")):
+                raise CommandError(409, f"{aircraft} has no clearance to {what}"
+                                        + (f" (status {e.status})" if e else ""))
+            c = e.planned.clearance if e.planned else None
+            details["clearance_id"] = c.clearance_id if c else None
+            if c is not None:
+                details["late_s"] = max(0.0, wall - (c.epoch + c.waypoints[0].t))
+            self.audit.append("decision", operator=operator, aircraft=aircraft, details=dict(details))
+            if what == "approve":
+                ok = self.fleet.answer_request(aircraft, mavlink.MAV_RESULT_ACCEPTED,
+                                               validity_s=self.cfg.planning.validity_s)
+                details["validity_s"] = self.cfg.planning.validity_s
+            else:
+                ok = self.fleet.answer_request(aircraft, mavlink.MAV_RESULT_DENIED,
+                                               reason=mavlink.MAV_ARM_AUTH_DENIED_REASON_GENERIC)
+            e.decided_by, e.decided_at = operator, wall
+            if what == "approve":
+                e.status = "approved"
+            else:
+                self._close(e, "denied")
+        else:
+            ok = {"hold": self.fleet.hold, "resume": self.fleet.resume, "abort": self.fleet.abort}[what](aircraft)
+            if what == "abort" and e is not None and e.status in ACTIVE:
+                self._close(e, "aborted", f"aborted by {operator}")
+        details["sent"] = ok
+        self.audit.append("command", operator=operator, aircraft=aircraft, details=details)
+        self.version += 1
+        if not ok:
+            raise CommandError(409, f"{aircraft} is not connected: command not sent")
+        return {"ok": True, "aircraft": aircraft, "command": what}
+
+    def hold_all(self, operator: str) -> dict[str, Any]:
+        sent = {}
+        for a in self.fleet.by_id:
+            sent[a] = self.fleet.hold(a)
+        self.audit.append("command", operator=operator, details={"command": "hold_all", "sent": sent})
+        self.version += 1
+        return {"ok": True, "sent": sent}
+
+    # ================================================================ ticking
+    def tick(self) -> None:
+        now, wall = self.mono(), self.wall()
+        self.fleet.poll(now)
+        if self._batch_due is not None and now >= self._batch_due:
+            self.plan_now()
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + 1.0 / self.cfg.heartbeat_hz
+            self.fleet.heartbeat()
+        if now >= self._next_persist:
+            self._next_persist = now + 1.0
+            self.endpoint.persist(now)
+        if now >= self._next_monitor:
+            self._next_monitor = now + 0.2
+            self._monitor(now, wall)
+
+    def _monitor(self, now: float, wall: float) -> None:
+        for tr in self.fleet.tracks.values():
+            if tr.critical_text and now > tr.critical_until:
+                tr.critical_text = ""
+            e = self.entries.get(tr.id)
+            if e is not None and e.status == "approved" and tr.state == STATE_ARRIVED:
+                self._close(e, "arrived")
+                self.audit.append("system", aircraft=tr.id, details={"event": "arrived",
+                                                                     "clearance_id": e.planned.clearance.clearance_id
+                                                                     if e.planned else None})
+        active = {a: e.planned for a, e in self.entries.items() if e.status == "approved" and e.planned}
+        raised, cleared = self.monitor.evaluate(self.fleet.tracks.values(), active, wall, now)
+        for al in raised:
+            self.audit.append("alert", aircraft=al.aircraft, details={"kind": al.kind, "text": al.text, **al.details})
+        for al in cleared:
+            self.audit.append("alert", aircraft=al.aircraft, details={"kind": al.kind, "cleared": True})
+        if raised or cleared:
+            self.version += 1
+
+    # ============================================================== snapshot
+    def snapshot(self) -> dict[str, Any]:
+        now, wall = self.mono(), self.wall()
+        aircraft = []
+        for tr in self.fleet.tracks.values():
+            e = self.entries.get(tr.id)
+            aircraft.append({
+                "id": tr.id, "system_id": tr.system_id,
+                "position": list(tr.position) if tr.position else None,
+                "heading": tr.heading, "speed": tr.speed,
+                "state": tr.state, "state_name": state_name(tr.state),
+                "health": tr.health(now, self.cfg.link_timeout_s),
+                "trail": [[p[0], p[1]] for p in tr.trail][-60:],
+                "texts": [[t, s, x] for t, s, x in list(tr.texts)[-5:]],
+                "clearance": e.to_json() if e else None,
+                "route": (e.planned.route.points[:: max(1, len(e.planned.route.points) // 80)].round(3).tolist()
+                          + [e.planned.route.points[-1].round(3).tolist()])
+                if e and e.planned and e.status in ACTIVE else None,
+            })
+        plan = self.last_plan
+        return {
+            "time": wall, "version": self.version,
+            "aircraft": aircraft,
+            "queue": [e.to_json() for e in self.entries.values()],
+            "alerts": [a.to_json() for a in self.monitor.active.values()],
+            "schedule": None if plan is None else {"epoch": plan.epoch,
+                                                   "intersections": [s.to_json() for s in plan.schedules],
+                                                   "conflicts": plan.conflicts},
+            "endpoint": {"port": self.endpoint.port if self.endpoint.transport else None,
+                         "unknown_systems": dict(self.endpoint.unknown_system)},
+        }
+
+    def close(self) -> None:
+        self.endpoint.close()
+        self.audit.close()
+
+
+__all__ = ["SocCore", "ClearanceEntry", "CommandError", "COMMANDS"]

@@ -1,0 +1,152 @@
+"""A real browser (Playwright driving Debian's Chromium) on the SOC console:
+log in, see the markers move, approve a pending clearance, see the aircraft
+start taxiing and the audit row appear; a viewer's and an unauthenticated
+command refused. Screenshots go to out/screenshots/. Every wait is bounded
+(Playwright timeouts)."""
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from companion.mavlink.dialect import CMD_CLEARANCE_REQUEST, mavlink
+
+from .helpers import AIRCRAFT, PASSWORDS, ROOT, FakeCompanion, load
+
+CHROMIUM = "/usr/bin/chromium"
+SHOTS = ROOT / "out" / "screenshots"
+
+
+class SocThread:
+    """The SOC on its own asyncio loop, plus fake companions at 10 Hz that taxi
+    along their cleared route once approved."""
+
+    def __init__(self, cfg) -> None:
+        from soc.app import Soc
+
+        self.loop = asyncio.new_event_loop()
+        self.soc = Soc(cfg)
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.thread.start()
+        asyncio.run_coroutine_threadsafe(self.soc.start(), self.loop).result(30)
+        self.starts = {a: w[0] for a, w in self.soc.core.map.to_json()["routes"].items()}
+        self.peers = {a: FakeCompanion(self.soc.mavlink_port, s) for a, s in AIRCRAFT.items()}
+        self.pos = {a: list(self.starts[a]) for a in AIRCRAFT}
+        self._stop = threading.Event()
+        self.sim = threading.Thread(target=self._run, daemon=True)
+        self.sim.start()
+
+    def _run(self) -> None:
+        k = 0
+        while not self._stop.is_set():
+            k += 1
+            for a, p in self.peers.items():
+                for m in p.pump():
+                    if m.get_type() == "COMMAND_ACK" and m.command == CMD_CLEARANCE_REQUEST \
+                            and m.result == mavlink.MAV_RESULT_ACCEPTED and p.clearance is not None:
+                        p.state = 3  # taxiing
+                if p.state == 3 and p.clearance is not None:
+                    goal = p.clearance.waypoints[-1]
+                    x, y = self.pos[a]
+                    d = math.hypot(goal.east - x, goal.north - y)
+                    if d > 0.05:
+                        self.pos[a] = [x + 0.05 * (goal.east - x) / d, y + 0.05 * (goal.north - y) / d]
+                # a small wobble so the markers move even while waiting
+                x, y = self.pos[a]
+                p.telemetry(x + 0.02 * math.sin(k / 5), y)
+                if k % 20 == 1 and p.state in (1, 2):
+                    p.request()
+            time.sleep(0.1)  # the telemetry rate of the stand-ins, not a test decision
+
+    def close(self) -> None:
+        self._stop.set()
+        self.sim.join(5)
+        for p in self.peers.values():
+            p.close()
+        asyncio.run_coroutine_threadsafe(self.soc.stop(), self.loop).result(30)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10)
+        self.loop.close()
+
+
+def test_console_in_chromium(tmp_path):
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    rig = SocThread(load(tmp_path))
+    try:
+        with sync_api.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
+                "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync"])
+            try:
+                ctx = browser.new_context(viewport={"width": 1500, "height": 1000})
+                page = ctx.new_page()
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                requests_out: list[str] = []
+                page.on("request", lambda r: requests_out.append(r.url))
+                page.goto(rig.soc.web_url)
+                page.fill("#username", "alice")
+                page.fill("#password", PASSWORDS["alice"])
+                page.click("#login-button")
+                marker = page.locator("[data-testid=marker-nv1]")
+                marker.wait_for(timeout=15000)
+                for a in AIRCRAFT:
+                    page.locator(f"[data-testid=marker-{a}]").wait_for(timeout=5000)
+                # the markers move (live over the WebSocket)
+                x0 = marker.get_attribute("data-x")
+                page.wait_for_function(
+                    "x0 => document.querySelector('[data-testid=marker-nv1]').getAttribute('data-x') !== x0",
+                    arg=x0, timeout=5000)
+                page.wait_for_selector("[data-testid=approve-nv2]:not([disabled])", timeout=15000)
+                page.wait_for_selector("#timeline rect", timeout=5000)
+                page.screenshot(path=str(SHOTS / "soc_pending.png"))
+                page.click("[data-testid=approve-nv2]")
+                page.wait_for_selector("#audit tr[data-kind=decision]", timeout=10000)
+                row = page.locator("#audit tr[data-kind=decision]").first.inner_text()
+                assert "alice" in row and "nv2" in row and "approve" in row
+                page.wait_for_function(
+                    "() => document.querySelector('[data-testid=marker-nv2]').getAttribute('data-state') === 'taxiing'",
+                    timeout=10000)
+                y0 = float(page.locator("[data-testid=marker-nv2]").get_attribute("data-y"))
+                page.wait_for_function(
+                    "y0 => parseFloat(document.querySelector('[data-testid=marker-nv2]').getAttribute('data-y')) > y0 + 0.2",
+                    arg=y0, timeout=10000)
+                assert page.locator("[data-testid=status-nv2]").inner_text().startswith("approved")
+                page.screenshot(path=str(SHOTS / "soc_taxiing.png"))
+                assert not errors, errors
+                assert all(u.startswith(rig.soc.web_url.rstrip("/")) or u.startswith("ws://127.0.0.1")
+                           for u in requests_out), [u for u in requests_out if "127.0.0.1" not in u]
+
+                # a viewer sees everything but gets no buttons, and a forged command is refused
+                vctx = browser.new_context(viewport={"width": 1500, "height": 1000})
+                vpage = vctx.new_page()
+                vpage.goto(rig.soc.web_url)
+                vpage.fill("#username", "bob")
+                vpage.fill("#password", PASSWORDS["bob"])
+                vpage.click("#login-button")
+                vpage.locator("[data-testid=marker-nv1]").wait_for(timeout=15000)
+                assert vpage.locator("[data-testid=approve-nv1]").count() == 0
+                assert not vpage.locator("[data-testid=hold-all]").is_visible()
+                status = vpage.evaluate("() => fetch('/api/aircraft/nv1/approve', {method: 'POST'}).then(r => r.status)")
+                assert status == 403
+                vpage.screenshot(path=str(SHOTS / "soc_viewer.png"))
+                # unauthenticated
+                actx = browser.new_context()
+                apage = actx.new_page()
+                apage.goto(rig.soc.web_url)
+                apage.wait_for_selector("#login:not(.hidden)", timeout=10000)
+                assert apage.evaluate("() => fetch('/api/aircraft/nv1/hold', {method: 'POST'}).then(r => r.status)") == 401
+            finally:
+                browser.close()
+        refused = rig.soc.core.audit.rows(kind="refused")
+        assert {r.details["status"] for r in refused} == {401, 403}
+    finally:
+        rig.close()

@@ -1,0 +1,142 @@
+"""The SOC's planner calls the core: its clearances for the paper scenario match
+the core's resolution; alerts (conflict, off-route, off-slot, lost link, failsafe)."""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.mavlink.clearance import ClearanceCodec, MapBounds
+from companion.safetaxi.planner import plan_intersections, safetaxi_references
+from companion.taxi import clearance_reference
+from soc.config import ConfigError, load_config
+from soc.layout import load_map
+from soc.planning import ClearancePlanner, Monitor
+
+from .helpers import AIRCRAFT, GEO, ROOT, load, write_config
+
+SCEN = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"
+AIRPORT = ROOT / "fixtures" / "airports" / "paper_intersection.toml"
+EPOCH = 1_700_000_000.0
+
+
+@pytest.mark.parametrize("kind,path", [("scenario", SCEN), ("airport", AIRPORT)])
+def test_paper_clearances_match_core_resolution(kind, path):
+    m = load_map(kind, path)
+    planner = ClearancePlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
+    res = planner.plan(list(AIRCRAFT), epoch=EPOCH, first_clearance_id=7)
+    # the core, called directly on the same batch
+    sc = dataclasses.replace(m.scenario, aircraft=tuple(dataclasses.replace(a, start_time=5.0)
+                                                        for a in m.scenario.aircraft))
+    plans = plan_intersections(sc)
+    refs = safetaxi_references(sc, plans)
+    core = plans[0]
+    assert res.schedules[0].order == core.passing_order == ["nv2", "nv1", "nv3", "nv4"]
+    assert len(res.schedules[0].conflict_edges) == 6  # G^c complete, as in the paper's Fig. 3
+    codec = ClearanceCodec(GEO, m.bounds)
+    for a, pc in res.clearances.items():
+        c = pc.clearance
+        i = core.aircraft.index(a)
+        assert c.aircraft_id == AIRCRAFT[a] and c.epoch == EPOCH
+        assert len(c.slots) == 1 and c.slots[0].intersection_id == 0
+        assert c.slots[0].t_in == pytest.approx(core.resolution.t_in[i])
+        assert c.slots[0].t_out == pytest.approx(core.resolution.t_out[i])
+        assert res.schedules[0].eta_in[i] == pytest.approx(core.resolution.eta_in[i])
+        # waypoints: the rounded route as planned, from the map's start to its goal, timed by the reference
+        spec = next(s for s in m.scenario.aircraft if s.id == a)
+        assert (c.waypoints[0].east, c.waypoints[0].north) == spec.waypoints[0]
+        assert (c.waypoints[-1].east, c.waypoints[-1].north) == pytest.approx(spec.waypoints[-1])
+        for w in c.waypoints:
+            q = np.array([w.east, w.north])
+            assert np.linalg.norm(pc.route.point_at(pc.route.project(q)) - q) < 1e-3
+        assert c.waypoints[0].t == pytest.approx(5.0)
+        assert c.waypoints[-1].t == pytest.approx(refs[a].t_end, abs=0.11)
+        ts = [w.t for w in c.waypoints]
+        assert all(b > a_ for a_, b in zip(ts, ts[1:]))
+        # the reference passes the zone entry at the resolved slot time
+        ref = refs[a]
+        k = int(np.argmax(np.hypot(ref.states[:, 0], ref.states[:, 1]) <= 1.5 + 1e-3))
+        assert ref.t0 + k * ref.dt == pytest.approx(core.resolution.t_in[i], abs=0.25)
+        # it encodes, and the companion's own reference from it enters the zone on time too
+        decoded = codec.decode(codec.encode(c, now=EPOCH))
+        assert [v for x in decoded.slots for v in (x.t_in, x.t_out)] == pytest.approx([v for x in c.slots for v in (x.t_in, x.t_out)], abs=1e-3)
+        pr = clearance_reference(decoded, length=0.5, phi_max=m.scenario.controller.phi_max, speed=0.5,
+                                 accel=0.5, dt=0.1)
+        st = pr.reference.states
+        k2 = int(np.argmax(np.hypot(st[:, 0], st[:, 1]) <= 1.5 + 1e-3))
+        assert pr.reference.t0 + k2 * 0.1 - EPOCH == pytest.approx(core.resolution.t_in[i], abs=0.15)
+
+
+def test_conflict_with_earlier_clearance():
+    m = load_map("scenario", SCEN)
+    planner = ClearancePlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
+    first = planner.plan(["nv1"], epoch=EPOCH, first_clearance_id=1)
+    assert not first.conflicts
+    # nv3 planned on its own 0.5 s later: its zone entry is < delta_t_safe after nv1's
+    second = planner.plan(["nv3"], epoch=EPOCH + 0.5, first_clearance_id=2, fixed=first.clearances.values())
+    assert second.conflicts and second.conflicts[0]["with"] == "nv1"
+    # long after nv1's slot: no conflict
+    third = planner.plan(["nv3"], epoch=EPOCH + 60, first_clearance_id=3, fixed=first.clearances.values())
+    assert not third.conflicts
+
+
+@dataclasses.dataclass
+class Track:
+    id: str
+    position: tuple | None
+    state: int | None
+    last_seen: float | None
+    critical_text: str = ""
+
+
+def test_monitor_alerts():
+    m = load_map("scenario", SCEN)
+    planner = ClearancePlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
+    res = planner.plan(list(AIRCRAFT), epoch=EPOCH, first_clearance_id=1)
+    mon = Monitor(m.scenario, route_tolerance_m=0.5, slot_tolerance_s=2.0, link_timeout_s=3.0)
+    on_route = Track("nv1", (-3.0, 0.1), 3, 100.0)
+    off_route = Track("nv2", (1.0, -3.0), 3, 100.0)  # nv2's route is the x = 0 line
+    in_zone_early = Track("nv3", (1.0, 0.0), 3, 100.0)  # in X1 at t = 1 s, slot at 19.1 s
+    silent = Track("nv4", (0.0, 4.9), 1, 90.0)
+    tracks = [on_route, off_route, in_zone_early, silent]
+    raised, cleared = mon.evaluate(tracks, res.clearances, EPOCH + 1.0, 100.0)
+    keys = {a.key for a in raised}
+    assert ("off_route", "nv2") in keys and ("off_slot", "nv3") in keys and ("lost_link", "nv4") in keys
+    assert not any(a.aircraft == "nv1" for a in raised) and not cleared
+    # edge-triggered: the same conditions raise nothing new
+    assert mon.evaluate(tracks, res.clearances, EPOCH + 1.0, 100.0) == ([], [])
+    # failsafe; the others clear
+    off_route.position, in_zone_early.position, silent.last_seen = (0.0, -3.0), (4.0, 0.0), 100.0
+    on_route.state = 6
+    raised, cleared = mon.evaluate(tracks, res.clearances, EPOCH + 1.0, 100.0)
+    assert [a.key for a in raised] == [("failsafe", "nv1")]
+    assert {a.key for a in cleared} == {("off_route", "nv2"), ("off_slot", "nv3"), ("lost_link", "nv4")}
+
+
+def test_config_errors(tmp_path):
+    cfg = load(tmp_path)
+    assert cfg.system_id == 250 and len(cfg.aircraft) == 4 and cfg.aircraft[0].key
+    assert cfg.database == tmp_path / "audit.sqlite" and cfg.endpoint.port == 0
+    p = write_config(tmp_path, map_line=f'airport = "{AIRPORT}"')
+    assert load_config(p).map.kind == "airport"
+    text = p.read_text()
+    bad = tmp_path / "bad.toml"
+    for broken, key in [(text.replace('endpoint = "udpin://127.0.0.1:0"', 'endpoint = "udpout://127.0.0.1:9"'), "mavlink.endpoint"),
+                        (text.replace("update_hz = 10.0", "update_hz = 2.0"), "web.update_hz"),
+                        (text.replace('key_file = "nv2.key"', 'key_file = "none.key"'), "aircraft[1].key_file"),
+                        (text + "\n[bogus]\nx = 1\n", "bogus"),
+                        (text.replace("system_id = 3\n", "system_id = 2\n"), "aircraft[2].system_id")]:
+        bad.write_text(broken)
+        with pytest.raises(ConfigError) as exc:
+            load_config(bad)
+        assert exc.value.key == key and str(bad) in str(exc.value)
+
+
+def test_airport_layout_is_drawn_and_bounded():
+    m = load_map("airport", AIRPORT)
+    j = m.to_json()
+    assert len(j["taxiways"]) == 8 and len(j["holding_points"]) == 4 and j["bounds"] == [-8.0, 8.0, -8.0, 8.0]
+    assert set(j["routes"]) == set(AIRCRAFT) and len(j["obstacles"]) == 2
+    assert isinstance(m.bounds, MapBounds)
