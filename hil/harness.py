@@ -148,8 +148,12 @@ class ActuatorPort:
             self.bytes_received += len(data)
             self.firmware.receive(data, t)
             for values in self.parser.feed(data):
-                self.packets.append((t, tuple(values)))
-                self.parser_packets.append((t, tuple(values)))
+                v = tuple(values)
+                self.parser_packets.append((t, v))
+                prev = self.packets[-1][1] if self.packets else self.last_output
+                if v != prev:  # only a change of the output has a latency to measure
+                    self.packets.append((t, v))
+                    del self.packets[:-20]  # never shown (superseded within a frame): forget
         else:
             if data:
                 self.bytes_dropped += len(data)
@@ -170,18 +174,12 @@ class ActuatorPort:
     def output(self, t: float) -> tuple[int, ...]:
         """Pulse widths on the PPM output at t; matches pending packets for latency."""
         vals = tuple(self.firmware.pulse_widths(t))
-        if self.packets:
-            # the newest packet whose values are now on the output: it and all older are done
-            for i in range(len(self.packets) - 1, -1, -1):
-                t_in, pv = self.packets[i]
-                if pv == vals:
-                    if vals != self.last_output or i == len(self.packets) - 1:
-                        self.latencies.append(t - t_in)
-                    del self.packets[: i + 1]
-                    break
-            # packets equal to what was already output never change the output: drop them
-            while self.packets and self.packets[0][1] == self.last_output and len(self.packets) > 1:
-                self.packets.pop(0)
+        for i in range(len(self.packets) - 1, -1, -1):
+            t_in, pv = self.packets[i]
+            if pv == vals and vals != self.last_output:
+                self.latencies.append(t - t_in)  # the newest one shown; older ones were superseded
+                del self.packets[: i + 1]
+                break
         self.last_output = vals
         return vals
 

@@ -18,6 +18,8 @@ app = typer.Typer(
 )
 bench_app = typer.Typer(help="Committed benchmarks (figures for the README).")
 app.add_typer(bench_app, name="bench")
+soc_app = typer.Typer(help="The Smart Operation Center: central planner, live console, approvals, audit trail.")
+app.add_typer(soc_app, name="soc")
 
 
 def _fail(message: str) -> None:
@@ -68,6 +70,55 @@ def companion(
     from companion.__main__ import main as companion_main
 
     raise typer.Exit(companion_main(["--config", str(config)] + (["--check"] if check else [])))
+
+
+@soc_app.callback(invoke_without_command=True)
+def soc(
+    ctx: typer.Context,
+    config: Optional[Path] = typer.Option(None, "--config", help="SOC TOML configuration (see soc/config.py)"),
+) -> None:
+    """Run the SOC: MAVLink endpoint for every aircraft, planner, web console, audit database."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if config is None:
+        _fail("--config FILE is required (see soc/config.py for the format)")
+    from soc.app import run_soc
+
+    raise typer.Exit(run_soc(config))
+
+
+@soc_app.command("export-audit")
+def soc_export_audit(
+    db: Path = typer.Option(..., "--db", help="the SOC's audit database (SQLite)"),
+    fmt: str = typer.Option("csv", "--format", help="csv | json"),
+    out: Optional[Path] = typer.Option(None, "--out", help="output file (default: stdout)"),
+) -> None:
+    """Write the audit trail as CSV or JSON."""
+    from soc.db import export_audit
+
+    if fmt not in ("csv", "json"):
+        _fail(f"--format must be csv or json, got {fmt!r}")
+    if not db.exists():
+        _fail(f"{db}: no such database")
+    n = export_audit(db, fmt, None if out is None else out)
+    typer.echo(f"{n} audit rows", err=True)
+
+
+@soc_app.command("add-user")
+def soc_add_user(
+    accounts: Path = typer.Option(..., "--accounts", help="the SOC's accounts file (JSON, argon2 hashes)"),
+    username: str = typer.Option(..., "--user"),
+    role: str = typer.Option("operator", help="operator | viewer"),
+    password: str = typer.Option(..., prompt=True, hide_input=True, confirmation_prompt=True),
+) -> None:
+    """Create or replace a local operator / viewer account."""
+    from soc.auth import add_account
+
+    try:
+        add_account(accounts, username, role, password)
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(f"account {username!r} ({role}) saved in {accounts}")
 
 
 @bench_app.callback(invoke_without_command=True)

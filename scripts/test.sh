@@ -3,6 +3,10 @@
 # JUnit XML lands in out/junit.xml.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# A real browser for the SOC console test (Playwright drives Debian's Chromium; it cannot download its own).
+if [ ! -x /usr/bin/chromium ] && command -v apt-get >/dev/null; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+fi
 python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet -e '.[test]'

@@ -1,0 +1,175 @@
+"""The HIL harness end to end: the real companion processes (one per aircraft)
+against the emulators and FMU plants, in lockstep.
+
+Budget: the whole file runs in about 2 minutes on the 2-core machine (each
+paper-scenario run is ~30 s of simulated time at ~1.5-2.5x real time)."""
+from __future__ import annotations
+
+import asyncio
+import glob
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("fmpy")
+pytest.importorskip("qtm_rt")
+
+from hil.cli import criteria, hil_run, write_junit  # noqa: E402
+from hil.harness import Harness, HarnessError, run_scenario  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+PAPER = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"
+FAULTS = ROOT / "fixtures" / "faults"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    # a zombie is dead for our purposes only if reaped; the harness waits for its children
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def _children() -> list[int]:
+    me = os.getpid()
+    out = []
+    for stat in glob.glob("/proc/[0-9]*/stat"):
+        try:
+            with open(stat) as f:
+                parts = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(parts[1]) == me:
+            out.append(int(stat.split("/")[2]))
+    return out
+
+
+def _hil_tmpdirs() -> set[str]:
+    return set(glob.glob(os.path.join(tempfile.gettempdir(), "safetaxi-hil-*")))
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    before = _hil_tmpdirs()
+    t0 = time.monotonic()
+    r = run_scenario(PAPER)
+    wall = time.monotonic() - t0
+    print(f"\npaper scenario through HIL: {r['outcome']}, comp_time {r['comp_time_s']} s, "
+          f"wall {wall:.1f} s (loop {r['hil']['wall_time_s']} s), real-time factor {r['hil']['real_time_factor']}")
+    return r, before
+
+
+def test_paper_scenario_completes_through_the_full_stack(paper_run):
+    r, _ = paper_run
+    assert r["outcome"] == "completed", json.dumps({k: r[k] for k in ("outcome", "aircraft")})
+    assert r["collisions"] == 0 and r["min_clearance_m"] > 0
+    # the planned (Alg. 1) order is the order observed on the FMU plants
+    assert r["passing_order"] == r["hil"]["planned_order"], (r["passing_order"], r["hil"]["planned_order"])
+    assert all(a["arrival_s"] is not None for a in r["aircraft"])
+    # everything went through the real links
+    h = r["hil"]
+    assert h["control_steps"] > 4 * 200  # four companions at 10 Hz for > 20 s
+    assert h["deadline_misses"] >= 0 and h["actuator_latency_ms"]["samples"] > 0
+    assert 0.0 <= h["actuator_latency_ms"]["median"] <= 42.0  # <= 20 ms poll + 22 ms frame
+    for aid in ("nv1", "nv2", "nv3", "nv4"):
+        link = h["links"][aid]
+        assert link["fc"]["odometry"] > 0 and link["fc"]["heartbeats_sent"] > 0
+        assert link["soc"]["uploads"]["done"] == 1 and link["soc"]["approvals"] >= 1
+        assert link["soc"]["signing_rejected"] == 0 and link["fc"]["signing_rejected"] == 0
+        assert link["ppm"]["bad_checksums"] == 0 and link["ppm"]["watchdog_trips"] == 0
+        assert link["soc_telemetry_hz"]["GLOBAL_POSITION_INT"] >= 5.0
+    assert set(h["companion_exit_codes"].values()) == {0}
+    assert all(c["ok"] for c in criteria(r))
+
+
+def test_same_scenario_twice_gives_the_same_result(paper_run):
+    r1, _ = paper_run
+    r2 = run_scenario(PAPER)
+
+    def det(r):
+        r = json.loads(json.dumps(r))
+        r.pop("solve_ms")  # wall-clock measurements
+        h = r.pop("hil")
+        return r, h["trace_sha256"], h["control_steps"], h["actuator_latency_ms"], h["sim_time_s"]
+
+    assert det(r1) == det(r2)
+
+
+def test_no_process_or_temp_dir_left(paper_run):
+    r, before = paper_run
+    for pid in r["hil"]["companion_pids"].values():
+        assert not _alive(pid), f"companion {pid} still running"
+    assert not [p for p in _children() if _alive(p)]
+    assert _hil_tmpdirs() <= before
+
+
+def test_cancelled_run_cleans_up():
+    """Ctrl-C arrives as cancellation of the run: everything it started goes away."""
+    before = _hil_tmpdirs()
+    h = Harness(PAPER)
+
+    async def main():
+        task = asyncio.ensure_future(h.run())
+        while h.k < 400 and not task.done():
+            await asyncio.sleep(0.05)
+        pids = [a.comp.proc.pid for a in h.aircraft.values() if a.comp is not None]
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        return pids
+
+    pids = asyncio.run(main())
+    assert len(pids) == 4
+    assert not [p for p in pids if _alive(p)]
+    assert _hil_tmpdirs() <= before
+
+
+def test_table_one_ordering_through_hil(paper_run):
+    """naive deadlocks; wait-and-go completes, later than SAFE-TAXI."""
+    r_st, _ = paper_run
+    r_wg = run_scenario(PAPER, method="wait-and-go")
+    r_nv = run_scenario(PAPER, method="naive")
+    print(f"\nHIL comp-time: safetaxi {r_st['comp_time_s']} s, wait-and-go {r_wg['comp_time_s']} s, "
+          f"naive {r_nv['outcome']}")
+    assert r_nv["outcome"] == "deadlock" and r_nv["collisions"] == 0
+    assert r_wg["outcome"] == "completed" and r_wg["collisions"] == 0
+    assert r_wg["comp_time_s"] > r_st["comp_time_s"]
+
+
+def test_operator_hold_fault_file_and_cli(tmp_path, capsys):
+    junit = tmp_path / "hil.xml"
+    rc = hil_run(str(PAPER), faults=str(FAULTS / "operator_hold.toml"), speed="lockstep", record=None,
+                 junit=str(junit), as_json=True)
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0, json.dumps(out["faults"], indent=1)
+    assert out["outcome"] == "completed" and out["pass"]
+    assert [f["ok"] for f in out["faults"]] == [True, True]
+    xml = junit.read_text()
+    assert "<testsuite" in xml and 'failures="0"' in xml and "operator hold nv4" in xml
+
+
+def test_junit_reports_a_failure(tmp_path):
+    r = {"outcome": "deadlock", "collisions": 0, "min_clearance_m": 0.2, "faults": [],
+         "hil": {"companion_exit_codes": {"nv1": 0}}}
+    checks = criteria(r)
+    write_junit(tmp_path / "j.xml", r, checks, name="x", wall_s=1.0)
+    xml = (tmp_path / "j.xml").read_text()
+    assert 'failures="1"' in xml and "<failure" in xml and "deadlock" in xml
+
+
+def test_bad_inputs_exit_2(tmp_path):
+    bad = tmp_path / "f.toml"
+    bad.write_text('[[fault]]\nkind = "meteor"\n')
+    assert hil_run(str(PAPER), faults=str(bad), speed="lockstep", record=None, junit=None, as_json=False) == 2
+    assert hil_run(str(PAPER), faults=None, speed="fast", record=None, junit=None, as_json=False) == 2
