@@ -50,7 +50,10 @@ first ``state = taxiing`` telemetry):
   after an install, which compiles the MPC's native code.
 
 Targets (issue 4): latency p99 <= 20 ms at 10 Hz, CPU <= 25 % of one core,
-RSS <= 300 MB; start-up <= 5 s with a warm cache. Every wait is bounded; every
+RSS <= 300 MB; start-up <= 5 s with a warm cache. The latency verdict is
+given for the control packets twice: ``recent`` (the definition above) and
+the stricter ``step``. The numbers are wall-clock numbers of a shared
+machine: the load average at the start is reported with them. Every wait is bounded; every
 process, socket, pty, thread and temporary directory is closed, also on error.
 """
 from __future__ import annotations
@@ -83,6 +86,7 @@ TARGETS = {"latency_p99_ms": 20.0, "cpu_percent": 25.0, "rss_mb": 300.0, "startu
 # the cleared route: 7 m east, then 3 m north; planned times (s after the epoch)
 ROUTE = ((0.0, 0.0, 3.0), (7.0, 0.0, 22.0), (7.0, 3.0, 31.0))
 SETTLE_S = 1.0
+SPAWN_TIMEOUT_S = 300.0
 HEARTBEAT_S = 0.5
 
 
@@ -224,20 +228,24 @@ class Bench:
 
         self._parts: list[Any] = []
         self.tmpdir = tempfile.TemporaryDirectory(prefix="safetaxi-bench-companion-")
-        self.tmp = Path(self.tmpdir.name)
-        self.scene = Scene()
-        self.qtm = self._own(QtmThread([OWN, *OBSTACLES], frequency_hz=RATE_HZ))
-        self.pacer = self._own(Pacer(self.qtm, self.scene))
-        self.pty = self._own(PtyPpmConverter(now=time.monotonic))
-        self.tap = self._own(PpmTap(self.pty.fileno()))
-        self.tap.start()
-        self.fc = self._own(Peer("fc", FC_SYS, 1))
-        self.soc = self._own(Peer("soc", SOC_SYS, COMP_MISSIONPLANNER))
-        self.cfg = write_config(self.tmp, name=OWN, system_id=SYSTEM_ID, fc_port=self.fc.port,
-                                soc_port=self.soc.port, qtm_port=self.qtm.port, ppm_dev=self.pty.device,
-                                clock="monotonic", obstacles=OBSTACLES,
-                                overrides={"aircraft": {"radius": 0.2},
-                                           "failsafe": {"step_deadline_s": 0.1}})
+        try:
+            self.tmp = Path(self.tmpdir.name)
+            self.scene = Scene()
+            self.qtm = self._own(QtmThread([OWN, *OBSTACLES], frequency_hz=RATE_HZ))
+            self.pacer = self._own(Pacer(self.qtm, self.scene))
+            self.pty = self._own(PtyPpmConverter(now=time.monotonic))
+            self.tap = self._own(PpmTap(self.pty.fileno()))
+            self.tap.start()
+            self.fc = self._own(Peer("fc", FC_SYS, 1))
+            self.soc = self._own(Peer("soc", SOC_SYS, COMP_MISSIONPLANNER))
+            self.cfg = write_config(self.tmp, name=OWN, system_id=SYSTEM_ID, fc_port=self.fc.port,
+                                    soc_port=self.soc.port, qtm_port=self.qtm.port, ppm_dev=self.pty.device,
+                                    clock="monotonic", obstacles=OBSTACLES,
+                                    overrides={"aircraft": {"radius": 0.2},
+                                               "failsafe": {"step_deadline_s": 0.1}})
+        except BaseException:
+            self.close()
+            raise
         self._next_hb = 0.0
         self.hooks: list[Callable[[], None]] = []
 
@@ -285,7 +293,8 @@ class Bench:
         n = len(self.soc.got)
         proc = CompanionProcess(self.cfg, self.tmp, self.tmp / f"stderr-{tag}.txt", env=env)
         self._parts.append(proc)
-        ok = self.pump(lambda: bool(self.heartbeats_since(n)) or proc.poll() is not None, 120.0)
+        # bounded; generous because a cold compile cache means compiling the MPC first
+        ok = self.pump(lambda: bool(self.heartbeats_since(n)) or proc.poll() is not None, SPAWN_TIMEOUT_S)
         if not ok or proc.poll() is not None:
             raise RuntimeError(f"companion sent no heartbeat (exit {proc.poll()}):\n{proc.stderr_text()[-3000:]}")
         return proc, self.heartbeats_since(n)[0] - proc.t_spawn, n
@@ -405,7 +414,7 @@ def _measured_run(b: Bench, window_s: float) -> dict:
     all_recent = [r for t, _v in packets if t >= first_pub and (r := recent_ms(t)) is not None]
     acts = [(t, rec) for t, rec in log["/actuators"] if not rec.get("safe")]
     act_t = np.array([t for t, _r in acts])
-    ctl_recent, ctl_step, matched = [], [], []
+    ctl_recent, ctl_step, matched, to_step, step_to_out = [], [], [], [], []
     throttles = []
     for t, values in packets:
         if not (w0 <= t <= w1):
@@ -417,6 +426,8 @@ def _measured_run(b: Bench, window_s: float) -> dict:
         t_step = act_t[j]
         i = int(np.searchsorted(pub, t_step, side="right")) - 1
         ctl_step.append(float(t - pub[i]) * 1e3)
+        to_step.append(float(t_step - pub[i]) * 1e3)
+        step_to_out.append(float(t - t_step) * 1e3)
         ctl_recent.append(recent_ms(t))
         throttles.append(values[0])
     one_to_one = len(matched) == len(set(matched))
@@ -438,6 +449,8 @@ def _measured_run(b: Bench, window_s: float) -> dict:
         "latency_all_packets": pct(all_recent),
         "latency_control_recent": pct(ctl_recent),
         "latency_control_step": pct(ctl_step),
+        "frame_to_step_start": pct(to_step),
+        "step_start_to_packet": pct(step_to_out),
         "control_packets": len(ctl_step),
         "packets_in_window": sum(1 for t, _v in packets if w0 <= t <= w1),
         "control_records_in_window": int(np.sum((act_t >= w0 - 0.1) & (act_t <= w1))),
@@ -472,9 +485,11 @@ def run(window_s: float = 20.0, warm_starts: int = 2, cold_start: bool = True) -
     """Run the benchmark; returns the numbers and a ``text`` report."""
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)  # the benchmark's threads stamp times: keep GIL hand-offs short
-    b = Bench()
+    load = os.getloadavg()
+    b = None
     cold_dir = None
     try:
+        b = Bench()
         cold = None
         if cold_start:
             cold_dir = tempfile.mkdtemp(prefix="safetaxi-cold-cache-")
@@ -483,7 +498,8 @@ def run(window_s: float = 20.0, warm_starts: int = 2, cold_start: bool = True) -
         measured = _measured_run(b, window_s)
         warm = [_startup_only(b, None, f"warm{i}") for i in range(warm_starts)]
     finally:
-        b.close()
+        if b is not None:
+            b.close()
         sys.setswitchinterval(old_switch)
         if cold_dir is not None:
             shutil.rmtree(cold_dir, ignore_errors=True)
@@ -492,6 +508,7 @@ def run(window_s: float = 20.0, warm_starts: int = 2, cold_start: bool = True) -
         warm_values.append(measured["startup_s"])
     report = {
         "machine": machine(),
+        "load_average": load,
         "rate_hz": RATE_HZ,
         "bodies": {"own": OWN, "others": OBSTACLES},
         **measured,
@@ -499,9 +516,9 @@ def run(window_s: float = 20.0, warm_starts: int = 2, cold_start: bool = True) -
         "startup_cold_s": cold["startup_s"] if cold else None,
         "targets": TARGETS,
     }
-    lat = report["latency_control_step"]["p99_ms"]
     report["pass"] = {
-        "latency_p99": bool(lat <= TARGETS["latency_p99_ms"]),
+        "latency_p99": bool(report["latency_control_recent"]["p99_ms"] <= TARGETS["latency_p99_ms"]),
+        "latency_p99_step": bool(report["latency_control_step"]["p99_ms"] <= TARGETS["latency_p99_ms"]),
         "cpu": bool(report["cpu_percent"] <= TARGETS["cpu_percent"]),
         "rss": bool(report["peak_rss_mb"] <= TARGETS["rss_mb"]),
         "startup": bool(report["startup_warm_s"]["max"] <= TARGETS["startup_s"]),
@@ -521,7 +538,7 @@ def _text(r: dict) -> str:
     t = r["targets"]
     lines = [
         "safetaxi bench companion: the real companion process, monotonic (wall) clock",
-        f"machine: {r['machine']}",
+        f"machine: {r['machine']}; load average at start {', '.join(f'{x:.2f}' for x in r['load_average'])}",
         f"mocap: QtmServer 6D at {r['rate_hz']:.0f} Hz real time ({r['frames_published']} frames, "
         f"{r['frames_late']} late > 1 period); own body {r['bodies']['own']} following its reference; "
         f"tracked: {', '.join(r['bodies']['others'])}",
@@ -534,9 +551,12 @@ def _text(r: dict) -> str:
         f"constraints per solve, min h {r['min_h_m2']:.3f} m^2, sources {r['sources']}",
         "latency, mocap frame publish -> PPM packet read:",
         _lat("every packet (since the most recent frame)", r["latency_all_packets"]),
-        _lat("control packets (since the most recent frame)", r["latency_control_recent"]),
-        _lat("control packets (since the step's last frame)", r["latency_control_step"])
+        _lat("control packets (since the most recent frame)", r["latency_control_recent"])
         + f"   target p99 <= {t['latency_p99_ms']:.0f} ms: {ok(r['pass']['latency_p99'])}",
+        _lat("control packets (since the step's last frame)", r["latency_control_step"])
+        + f"   (stricter) target: {ok(r['pass']['latency_p99_step'])}",
+        _lat("  = that frame -> step start", r["frame_to_step_start"]),
+        _lat("  + step start -> packet read", r["step_start_to_packet"]),
         _lat("solve (companion's own timing)", r["solve_ms"]),
         _lat("control step (companion's own timing)", r["step_ms"]),
         f"CPU: {r['cpu_percent']:.1f} % of one core (utime+stime over the window)"

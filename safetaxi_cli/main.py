@@ -1,7 +1,8 @@
 """The ``safetaxi`` command line (typer).
 
 Subcommands: ``simulate`` (the paper's comparison), ``companion`` (the flight
-program), ``bench`` (committed benchmarks). Each imports its package lazily so
+program), ``hil run`` (the harness), ``soc`` (the operation center), ``bench``
+(committed benchmarks). Each imports its package lazily so
 the flight install needs none of the others.
 """
 from __future__ import annotations
@@ -20,6 +21,8 @@ bench_app = typer.Typer(help="Committed benchmarks (figures for the README).")
 app.add_typer(bench_app, name="bench")
 soc_app = typer.Typer(help="The Smart Operation Center: central planner, live console, approvals, audit trail.")
 app.add_typer(soc_app, name="soc")
+hil_app = typer.Typer(help="Hardware-in-the-loop: the exact companion program against emulated hardware.")
+app.add_typer(hil_app, name="hil")
 
 
 def _fail(message: str) -> None:
@@ -119,6 +122,24 @@ def soc_add_user(
     except ValueError as exc:
         _fail(str(exc))
     typer.echo(f"account {username!r} ({role}) saved in {accounts}")
+
+
+@hil_app.command("run")
+def hil_run(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    faults: Optional[Path] = typer.Option(None, help="fault file (fixtures/faults/*.toml)"),
+    speed: str = typer.Option("lockstep", help="lockstep | a real-time factor (1 = wall-clock speed)"),
+    record: Optional[Path] = typer.Option(None, help="write an MCAP recording of the run"),
+    junit: Optional[Path] = typer.Option(None, help="write a JUnit XML report"),
+    method: str = typer.Option("safetaxi", help="safetaxi | wait-and-go | naive"),
+    as_json: bool = typer.Option(False, "--json", help="the result as one JSON object"),
+) -> None:
+    """Run a scenario through companions, emulators and FMU plants; non-zero exit when a pass criterion fails."""
+    from hil.cli import hil_run as run
+
+    raise typer.Exit(run(str(scenario), None if faults is None else str(faults), speed,
+                         None if record is None else str(record), None if junit is None else str(junit),
+                         as_json, method))
 
 
 @bench_app.callback(invoke_without_command=True)
