@@ -37,9 +37,11 @@ Two parts:
 
   A link that was never heard counts as lost from ``timeout`` after the
   monitor's start. ``solver``, ``deadline`` and ``actuator`` are events:
-  they are reported once and cleared by the next good step; the taxi state
-  machine latches every cause (:mod:`companion.taxi`), so the aircraft stays
-  stopped until the causes are gone *and* an operator resumes.
+  they are reported once and cleared by the next good step. The taxi state
+  machine (:mod:`companion.taxi`) latches the others, so the aircraft stays
+  stopped until they are gone *and* an operator resumes; ``solver`` and
+  ``deadline`` stop it only while they last (the controller recovers on the
+  next good step).
 """
 from __future__ import annotations
 

@@ -163,10 +163,8 @@ class Companion:
         deps = {"connection": self.fc.conn} if cfg.links.actuators.lower().startswith("mavlink-rc") else {}
         self.actuators = open_actuators(cfg.links.actuators, **deps)
         self.actuators.send_safe()
-        self.monitor = FailsafeMonitor.from_config(cfg.failsafe, start=now, fc_enabled=self.fc is not None)
-        self.taxi = TaxiStateMachine(system_id=sysid, request_interval_s=cfg.taxi.request_interval_s,
-                                     approval_validity_s=cfg.taxi.approval_validity_s,
-                                     restarted=self.restarted, now=now)
+        if not self.lockstep:
+            self._start_clock(now)  # in lockstep: at the first TICK, when the clock has a time
         self.receiver = MissionReceiver(own_system=sysid, own_component=COMP_ONBOARD_COMPUTER,
                                         validator=self._validate_clearance, on_accept=self._on_clearance)
         from .mocap import QtmClient
@@ -176,6 +174,15 @@ class Companion:
         self._started_ok = True
         self._log_text(f"companion {cfg.aircraft.id} (system {sysid}) started"
                        + (" after an unclean stop: holding" if self.restarted else ""), "info")
+
+    def _start_clock(self, now: float) -> None:
+        """Everything that measures time from the start: link timeouts, the taxi machine, boot time."""
+        cfg = self.cfg
+        self.t_start = now
+        self.monitor = FailsafeMonitor.from_config(cfg.failsafe, start=now, fc_enabled=self.fc is not None)
+        self.taxi = TaxiStateMachine(system_id=cfg.aircraft.system_id, request_interval_s=cfg.taxi.request_interval_s,
+                                     approval_validity_s=cfg.taxi.approval_validity_s,
+                                     restarted=self.restarted, now=now)
 
     def _warm_up(self) -> None:
         """One solve before the loop, so the first real step meets its deadline."""
@@ -534,13 +541,15 @@ class Companion:
         fallbacks = sum(v for k, v in self.events.items() if k.startswith("fallback_"))
         values = {"state": float(self.taxi.state.code), "solve_ms": self.last_solve_ms,
                   "min_h": self.last_min_h, "fallbacks": float(fallbacks),
-                  "sig_rej": float(self.rejected_total()), "ra_brakes": float(self.events["ra_brake"])}
+                  "sig_rej": float(self.rejected_total()), "ra_brakes": float(self.events["ra_brake"]),
+                  "deadlines": float(self.monitor.deadline_misses)}
         for name, v in values.items():
             self._send(self.soc, named_value_float(ms, name, v), now)
         self._log("/status", {"state": self.taxi.state.value, "causes": sorted(self.taxi.active_causes),
                               "latched": sorted(self.taxi.latched), **values,
                               "fc_armed": self.fc_status.armed, "fc_mode": self.fc_status.mode,
-                              "mocap_dropouts": self.estimator.dropouts}, now)
+                              "mocap_dropouts": self.estimator.dropouts,
+                              "mocap_ignored": dict(self.estimator.ignored)}, now)
 
     # ============================================================ asyncio
     async def _mocap_task(self) -> None:
@@ -661,6 +670,8 @@ class Companion:
                     self.bad_ticks += 1
                     continue
                 flag = clock.accept(msg)
+                if flag is DoneFlag.PROCESSED and self.taxi is None:
+                    self._start_clock(clock.now())
                 if flag is DoneFlag.PROCESSED:
                     for _ in range(4):  # let the qtm_rt protocol deliver what is in its socket
                         await asyncio.sleep(0)

@@ -10,7 +10,8 @@ States (telemetry ``NAMED_VALUE_FLOAT state`` = the code in brackets)
 ``taxiing`` (3)            following the cleared route
 ``holding`` (4)            stopped by HOLD, ABORT or a restart; waits for RESUME
 ``arrived`` (5)            reached the last waypoint
-``failsafe`` (6)           stopped by a failsafe cause (latched)
+``failsafe`` (6)           stopped by a failsafe cause (latched, or while a
+                           solver failure / missed deadline lasts)
 
 The state is derived, by priority: failsafe latched > held > arrived >
 taxiing / cleared (clearance held) > ready (pose OK) > waiting_for_mocap. The
@@ -68,6 +69,7 @@ import numpy as np
 
 from .mavlink.clearance import TaxiClearance
 from .mavlink.dialect import TaxiCommand, mavlink
+from .failsafe import CAUSES, DEADLINE, SOLVER
 from .safetaxi.planner import TURN_RADIUS_FACTOR
 from .safetaxi.reference import Reference, route_reference, timing_knots
 from .safetaxi.route import Route, eta
@@ -76,6 +78,13 @@ ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 DENIED = mavlink.MAV_RESULT_DENIED
 IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
+
+# Causes that keep the aircraft stopped until they are gone *and* an operator resumes.
+# A solver failure or a missed step deadline stops it only while it lasts (safe stop),
+# and the next good control step recovers: braking is often the right answer (another
+# aircraft stopped ahead), and latching it would turn every such wait into a deadlock.
+TRANSIENT_CAUSES = frozenset({SOLVER, DEADLINE})
+LATCHING_CAUSES = frozenset(CAUSES) - TRANSIENT_CAUSES
 
 
 class TaxiState(str, enum.Enum):
@@ -197,7 +206,7 @@ class TaxiStateMachine:
         return out
 
     def _derive(self) -> TaxiState:
-        if self.latched:
+        if self.latched or (self.plan is not None and not self.arrived and self.active_causes - LATCHING_CAUSES):
             return TaxiState.FAILSAFE
         if self.held:
             return TaxiState.HOLDING
@@ -259,7 +268,7 @@ class TaxiStateMachine:
         if self.active_causes and self.plan is not None and not self.arrived:
             new = set(self.active_causes) - self.latched
             if new:
-                self.latched |= new
+                self.latched |= new & LATCHING_CAUSES
                 why = ", ".join(sorted(new))
         if self._pending_approval_until is not None and now > self._pending_approval_until:
             self._pending_approval_until = None

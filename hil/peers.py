@@ -451,7 +451,9 @@ class Rig:
         return cond()
 
     def start(self) -> None:
-        self.driver.timeout_s = 40.0  # start-up (imports, solver set-up) before the first DONE
+        # start-up before the first DONE: imports, solver set-up and, with a cold compile
+        # cache, compiling the MPC (measured 13 s idle, up to ~50 s on a loaded 2-core machine)
+        self.driver.timeout_s = 120.0
         self.tick(1)  # the first TICK sets the clock; the mocap client starts after it
         self.driver.timeout_s = 10.0
         assert self.qtm.wait_streaming(30), "companion never streamed from QTM:\n" + self.stderr_text()

@@ -67,7 +67,7 @@ class MpcParams:
     beta_max: float = 1.0  # m/s^2
     v_min: float = 0.0  # m/s: taxiing aircraft do not reverse
     v_max: float = 1.0  # m/s
-    max_iter: int = 30
+    max_iter: int = 60  # the slowest converging solve seen in the benchmarks needed 50
     tol: float = 1e-6  # QP step infinity norm at convergence (rad, m/s^2)
     accept_step: float = 1e-4  # a full step this small on a settled active set ends the iteration (rad, m/s^2)
     kkt_tol: float = 1e-6  # stationarity residual at convergence, relative to 1 + |grad|_inf

@@ -180,16 +180,14 @@ def test_missed_step_deadline_safe_stop(make_rig):
     assert any("safe stop" in t and "deadline" in t for t in texts), texts
     rig.tick(5)
     assert safe(rig)
-    # latched: RESUME is accepted (the cause is an event) but the next step misses again
+    # not latched: it stops while steps miss their deadline (every one, here), and would
+    # recover on the next step that meets it
     assert rig.stop() == 0
     status = log_records(rig, "/status")
-    assert any("deadline" in s["latched"] for s in status)
+    assert any("deadline" in s["causes"] for s in status)
+    assert not any("deadline" in s["latched"] for s in status)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "runtime gap: missed control-step deadlines are not counted in telemetry (FailsafeMonitor."
-    "deadline_misses is never sent); fix in Companion._telemetry: add "
-    "'deadlines': float(self.monitor.deadline_misses) to the NAMED_VALUE_FLOAT values"))
 def test_missed_step_deadline_counted_in_telemetry(make_rig):
     rig = make_rig(overrides={"failsafe": {"step_deadline_s": 1e-6}})
     rig.start()
@@ -323,10 +321,6 @@ def test_unknown_mocap_bodies_are_ignored(make_rig):
     assert "stranger" in rig.stderr_text()  # "mocap connected: bodies [...]"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "runtime gap: samples of unknown bodies are counted (StateEstimator.ignored) but the "
-    "count never leaves the process (no telemetry, no flight-log field, no log line); fix in "
-    "Companion._telemetry: add 'mocap_ignored': dict(self.estimator.ignored) to the /status record"))
 def test_unknown_mocap_bodies_are_counted(make_rig):
     rig = make_rig()
     rig.start()
