@@ -140,7 +140,7 @@ def rotation_from_matrix9(m: Any) -> Optional[np.ndarray]:
 class QtmClient:
     """Streams 6D frames from QTM into a :class:`StateEstimator` (see module docstring).
 
-    ``on_frame(t, frame_number)`` (optional) is called after each frame has
+    ``on_frame(t, frame_number, samples)`` (optional) is called after each frame has
     been handed to the estimator, e.g. to wake the control loop.
     """
 
@@ -150,7 +150,7 @@ class QtmClient:
         estimator: StateEstimator,
         *,
         clock: Any = None,
-        on_frame: Optional[Callable[[float, int], None]] = None,
+        on_frame: Optional[Callable[[float, int, list], None]] = None,
         on_disconnect: Optional[Callable[[Optional[BaseException]], None]] = None,
     ) -> None:
         self.url = parse_mocap_url(url) if isinstance(url, str) else url
@@ -276,14 +276,16 @@ class QtmClient:
         self.frames += 1
         self.last_frame_number = packet.framenumber
         est = self.estimator
+        samples = []
         for name, (pos, rot) in zip(self.body_names, bodies):
             position = (pos.x, pos.y, pos.z)
             r = rotation_from_matrix9(rot.matrix)
             if r is None or not all(math.isfinite(v) for v in position):
                 r = None
+            samples.append((name, position, r))
             if est.update(name, t, position, r):
                 self.samples_accepted += 1
             elif name in est.known_bodies:
                 self.samples_rejected += 1
         if self.on_frame is not None:
-            self.on_frame(t, packet.framenumber)
+            self.on_frame(t, packet.framenumber, samples)

@@ -264,7 +264,11 @@ class Companion:
         self.taxi.on_clearance(plan, now)
 
     # ============================================================== inputs
-    def _on_frame(self, t: float, frame_number: int) -> None:
+    def _on_frame(self, t: float, frame_number: int, samples: list) -> None:
+        # Every mocap input goes to the flight log as received (QTM mm; null rotation = occluded).
+        self._log("/mocap", {"frame": frame_number, "bodies": [
+            {"name": name, "position_mm": list(pos), "rotation": None if rot is None else rot.tolist()}
+            for name, pos, rot in samples]}, t)
         if self._wake is not None and not self.lockstep:
             self._wake.set()
 

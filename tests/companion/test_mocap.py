@@ -57,7 +57,7 @@ def test_streams_into_estimator():
         est = StateEstimator("cub1", {"obs1": 0.25})
         frames_seen = []
         client = QtmClient(f"qtm://127.0.0.1:{srv.port}?body=cub1", est, clock=clock,
-                           on_frame=lambda t, fn: frames_seen.append((t, fn)))
+                           on_frame=lambda t, fn, samples: frames_seen.append((t, fn)))
         try:
             names = await client.connect()
             assert names == ["cub1", "obs1", "stranger"]

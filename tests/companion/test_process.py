@@ -169,7 +169,7 @@ def test_companion_process_lockstep(rig: Rig):
     from companion.flightlog import read_messages
 
     topics = {ch.topic for _s, ch, _m in read_messages(str(logs[0]))}
-    assert {"/controller", "/actuators", "/signing"} <= topics, topics
+    assert {"/controller", "/actuators", "/signing", "/mocap"} <= topics, topics
     assert "rejected" in rig.stderr_text()
     assert time.monotonic() - wall0 < WALL_LIMIT_S
 
