@@ -257,9 +257,14 @@ class LockstepGroup:
             self.transport.sendto(pkt, a)
         limit = time.monotonic() + timeout_s
         while self._waiting:
+            # asyncio.wait, not wait_for: on Python 3.11 wait_for loses a cancellation
+            # (Ctrl-C) that arrives just as the event is set, and the run would go on.
+            waiter = asyncio.ensure_future(self._event.wait())
             try:
-                await asyncio.wait_for(self._event.wait(), self.resend_s)
-            except asyncio.TimeoutError:
+                done, _ = await asyncio.wait({waiter}, timeout=self.resend_s)
+            finally:
+                waiter.cancel()
+            if not done:
                 alive()
                 if time.monotonic() > limit:
                     raise HarnessError(f"no DONE for TICK seq {self.seq} from {sorted(self._waiting)} "
