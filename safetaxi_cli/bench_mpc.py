@@ -7,8 +7,9 @@ D-CBF constraints are active along the way. 200 steps of 0.1 s.
 
 * ours: ``NativeDcbfMpc`` (and, for comparison, the same loop in Python,
   ``DcbfMpc``) in closed loop; every solve is re-solved by the IPOPT
-  reference (tol 1e-10) and compared: |J - J_ref| <= 1e-6 (1 + |J_ref|) and
-  ||u - u_ref||_inf <= 1e-3 count as the same optimum;
+  reference (tol 1e-10) from the same initial guess and compared:
+  |J - J_ref| <= 1e-6 (1 + |J_ref|) and ||u - u_ref||_inf <= 1e-3 count as the
+  same optimum;
 * baselines, side by side on the very same sequence of problems: CasADi Opti +
   IPOPT with default options (the paper's likely set-up) and fatrop with a
   stage-wise transcription and warm start (the best CasADi set-up measured in
@@ -93,17 +94,24 @@ def _stats(ms: list[float], ok: list[bool]) -> dict:
 
 
 def verify(params: MpcParams, m: int, problems: list[Problem], results: list) -> dict:
+    """Re-solve every problem with IPOPT (tol 1e-10) from the same initial guess ours had
+    (the previous plan shifted by one step; zeros after a failure): the problem is not
+    convex, so two local solvers are only comparable from the same start."""
     ref = IpoptReference(params, LENGTH, m)
-    same, worst_u, worst_cost = 0, 0.0, 0.0
+    same, lower, worst_u, worst_cost = 0, 0, 0.0, 0.0
+    guess = None
     for pb, cmd in zip(problems, results):
-        r = ref.solve(pb.x0, pb.xref, pb.u_prev, pb.obstacles, pb.radii)
+        r = ref.solve(pb.x0, pb.xref, pb.u_prev, pb.obstacles, pb.radii, u_guess=guess)
+        guess = np.vstack([cmd.result.u[1:], cmd.result.u[-1:]]) if cmd.result.ok else None
         if not (r.ok and cmd.result.ok):
             continue
         du = float(np.max(np.abs(r.u - cmd.result.u)))
         dc = abs(r.cost - cmd.result.cost) / (1 + abs(r.cost))
         worst_u, worst_cost = max(worst_u, du), max(worst_cost, dc)
         same += du <= U_TOL and dc <= COST_RTOL
-    return {"same_optimum": same, "of": len(problems), "max_u_diff": worst_u, "max_cost_rel_diff": worst_cost}
+        lower += cmd.result.cost < r.cost - COST_RTOL * (1 + abs(r.cost))
+    return {"same_optimum": same, "of": len(problems), "ours_lower_cost": lower,
+            "max_u_diff": worst_u, "max_cost_rel_diff": worst_cost}
 
 
 def baseline(solver, problems: list[Problem]) -> dict:
@@ -162,7 +170,7 @@ def _text(r: dict) -> str:
         f"success {r['success_rate']:.1%}  min h {r['min_h']:.4f}  iterations median {r['iterations']['median']:.0f} max {r['iterations']['max']}",
         f"  ours (python) median {r['python_implementation']['median_ms']:.3f} ms  p99 {r['python_implementation']['p99_ms']:.3f} ms  "
         f"max {r['python_implementation']['max_ms']:.3f} ms  (the same SQP loop in Python: the reference implementation)",
-        f"  same optimum as IPOPT (tol 1e-10): {c['same_optimum']}/{c['of']} "
+        f"  same optimum as IPOPT (tol 1e-10, same initial guess): {c['same_optimum']}/{c['of']} "
         f"(|dJ|/(1+|J|) <= {COST_RTOL:g}, |du| <= {U_TOL:g}; worst {c['max_cost_rel_diff']:.1e}, {c['max_u_diff']:.1e})",
     ]
     for name, b in r["baselines"].items():
