@@ -93,7 +93,7 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import urlsplit
 
 from .mavlink.clearance import GeoReference, MapBounds
 from .mavlink.signing import KeyFileError, load_key

@@ -41,7 +41,6 @@ import signal
 import socket
 import time
 from collections import Counter
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -50,7 +49,7 @@ from .calibration import Calibration
 from .clock import MonotonicClock
 from .config import CompanionConfig
 from .estimator import StateEstimator
-from .failsafe import ACTUATOR, Body, FailsafeMonitor, RuntimeAssurance
+from .failsafe import Body, FailsafeMonitor, RuntimeAssurance
 from .lockstep import DoneFlag, Kind, LockstepError, SimClock, decode, encode_done
 from .links import (FcStatus, MavLink, StatusText, attitude, command_ack, global_position_int,
                     heartbeat, local_position_ned, named_value_float, odometry)

@@ -7,14 +7,18 @@ from pathlib import Path
 from .safetaxi.scenario import Scenario, ScenarioError, parse_scenario
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def read_toml(path: str | Path) -> dict:
+    """A TOML file as a dict; an unreadable or invalid file raises ScenarioError naming it."""
     source = str(path)
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ScenarioError(source, "(file)", "no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(source, "(file)", f"cannot read: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(source, "(toml)", f"not valid TOML: {exc}") from None
-    return parse_scenario(data, source)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    return parse_scenario(read_toml(path), str(path))

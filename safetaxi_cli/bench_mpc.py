@@ -19,8 +19,8 @@ D-CBF constraints are active along the way. 200 steps of 0.1 s.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -184,10 +184,8 @@ def _text(r: dict) -> str:
     return "\n".join(lines)
 
 
-def scaling_plot(report: dict, out_dir) -> "Path":
+def scaling_plot(report: dict, out_dir) -> Path:
     """Median / p99 / max solve time against obstacles (N = 15) and horizon (5 obstacles)."""
-    from pathlib import Path
-
     import matplotlib
 
     matplotlib.use("Agg")

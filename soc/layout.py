@@ -12,14 +12,13 @@ scenario file the taxiways drawn are the aircraft routes.
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from companion.mavlink.clearance import MapBounds
 from companion.safetaxi.scenario import Scenario, ScenarioError, parse_scenario
-from companion.scenario_file import load_scenario
+from companion.scenario_file import load_scenario, read_toml
 
 
 @dataclass(frozen=True)
@@ -76,16 +75,7 @@ def load_map(kind: str, path: str | Path) -> AirfieldMap:
         return AirfieldMap(sc.name, sc, taxiways, (), _bounds_of(_all_points(sc, taxiways)), str(path))
     if kind != "airport":
         raise ValueError(f"map kind must be 'scenario' or 'airport', got {kind!r}")
-    source = str(path)
-    try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ScenarioError(source, "(file)", "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(source, "(file)", f"cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(source, "(toml)", f"not valid TOML: {exc}") from None
-    return parse_airport(data, source)
+    return parse_airport(read_toml(path), str(path))
 
 
 def _points(raw: Any, source: str, key: str) -> tuple[tuple[float, float], ...]:

@@ -25,13 +25,12 @@ still in progress are fixed and checked for conflicts.
 from __future__ import annotations
 
 import logging
-import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 from companion.mavlink.clearance import ClearanceCodec, ClearanceError
-from companion.mavlink.dialect import (CMD_ARM_DISARM, CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE,
+from companion.mavlink.dialect import (CMD_ARM_DISARM, CMD_PAUSE_CONTINUE,
                                        mavlink)
 from companion.mavlink.mission_transfer import MissionUploader, result_name
 from companion.mavlink.signing import SigningStateStore

@@ -45,7 +45,6 @@ and cleared when it ends:
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable
 
@@ -56,7 +55,7 @@ from companion.safetaxi.planner import (IntersectionPlan, eta_references, plan_i
                                         route_of, safetaxi_references)
 from companion.safetaxi.reference import Reference
 from companion.safetaxi.route import Route
-from companion.safetaxi.scenario import AircraftSpec, Scenario
+from companion.safetaxi.scenario import Scenario
 
 MAX_CLEARANCE_ID = 16_777_215
 WAYPOINT_SPACING = 0.5  # m between clearance waypoints on straight parts

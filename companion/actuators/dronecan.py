@@ -34,7 +34,7 @@ their own (ArduPilot's CAN ESCs: ~a few hundred ms): send at the control rate.
 """
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 from companion.actuators.base import ActuatorBus, ActuatorError, parse_query
 

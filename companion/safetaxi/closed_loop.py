@@ -26,7 +26,7 @@ import numpy as np
 
 from .controller import MpcController
 from .model import predict_constant_velocity, step
-from .planner import IntersectionPlan, eta_references, plan_intersections, route_of, safetaxi_references
+from .planner import IntersectionPlan, eta_references, plan_intersections, safetaxi_references
 from .scenario import Scenario
 from .wait_and_go import WaitAndGo
 

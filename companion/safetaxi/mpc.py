@@ -186,11 +186,19 @@ class SolverBase:
         rad2[m:] = 0.0
         return x0, m
 
-    def _warm_multipliers(self, m: int) -> np.ndarray:
+    def _begin(self, x0, xref, u_prev, obstacles, radii, deadline_s, max_iter):
+        """Start of every ``solve``: the parameters, the budget, the warm multipliers in
+        ``self._mu``. Returns (t_start, budget or None, iteration cap, x0, m)."""
+        t_start = time.perf_counter()
+        p = self.params
+        budget = p.deadline_s if deadline_s is ... else deadline_s
+        iters_cap = p.max_iter if max_iter is None else max_iter
+        x0, m = self._prepare(x0, xref, u_prev, obstacles, radii)
         nc = self._nc
+        self._mu[:] = 0.0
         if self._warm_mu is not None and self._warm_mu.shape == (m, nc):
-            return self._warm_mu.ravel()
-        return np.zeros(m * nc)
+            self._mu[: m * nc] = self._warm_mu.ravel()
+        return t_start, budget, iters_cap, x0, m
 
     def _initial_guess(self) -> np.ndarray:
         """The last plan shifted by one step, its last input repeated (zeros without one)."""
@@ -282,15 +290,9 @@ class DcbfMpc(SolverBase):
         ``radii`` are the obstacles' r_j; the constraint radius is r_j + d_safe.
         Never raises for numerical trouble: the status says what happened.
         """
-        t_start = time.perf_counter()
-        p = self.params
-        n, nc = p.horizon, self._nc
-        budget = p.deadline_s if deadline_s is ... else deadline_s
-        iters_cap = p.max_iter if max_iter is None else max_iter
-        x0, m = self._prepare(x0, xref, u_prev, obstacles, radii)
+        t_start, budget, iters_cap, x0, m = self._begin(x0, xref, u_prev, obstacles, radii, deadline_s, max_iter)
+        n, nc = self.params.horizon, self._nc
         mu = self._mu
-        mu[:] = 0.0
-        mu[: m * nc] = self._warm_multipliers(m)
         u = self._initial_guess()
         status, u, it = self._sqp(u, self._shifted_active(m), m, t_start, budget, iters_cap)
         if status is Status.INFEASIBLE and it == 1:

@@ -238,15 +238,9 @@ class NativeDcbfMpc(SolverBase):
         ``radii`` are the obstacles' r_j; the constraint radius is r_j + d_safe.
         Never raises for numerical trouble: the status says what happened.
         """
-        t_start = time.perf_counter()
-        p = self.params
-        n, nc = p.horizon, self._nc
-        budget = p.deadline_s if deadline_s is ... else deadline_s
-        iters_cap = p.max_iter if max_iter is None else max_iter
-        _, m = self._prepare(x0, xref, u_prev, obstacles, radii)
+        t_start, budget, iters_cap, _, m = self._begin(x0, xref, u_prev, obstacles, radii, deadline_s, max_iter)
+        n, nc = self.params.horizon, self._nc
         mu = self._mu
-        mu[:] = 0.0
-        mu[: m * nc] = self._warm_multipliers(m)
         u = self._u
         u[:] = self._initial_guess()
         n_con = 3 * n + m * nc

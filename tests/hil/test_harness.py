@@ -19,7 +19,7 @@ pytest.importorskip("fmpy")
 pytest.importorskip("qtm_rt")
 
 from hil.cli import criteria, hil_run, write_junit  # noqa: E402
-from hil.harness import Harness, HarnessError, run_scenario  # noqa: E402
+from hil.harness import Harness, run_scenario  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"

@@ -3,7 +3,6 @@ the core's resolution; alerts (conflict, off-route, off-slot, lost link, failsaf
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
