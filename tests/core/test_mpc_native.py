@@ -21,6 +21,8 @@ from companion.safetaxi.mpc import DcbfMpc, MpcParams, Status
 from companion.safetaxi.mpc_native import NativeDcbfMpc, NativeUnavailable, make_solver
 from companion.safetaxi.mpc_reference import IpoptReference
 
+from .test_mpc import check_plan, straight_ref
+
 P = MpcParams()
 N = P.horizon
 L = 0.5
@@ -29,23 +31,6 @@ CAP = 5  # one compiled size for every test here
 pytestmark = pytest.mark.skipif(not mpc_native.native_available(N, CAP), reason="native MPC cannot be built here")
 
 IMPLS = {"python": DcbfMpc, "native": NativeDcbfMpc}
-
-
-def straight_ref(v=0.5, x0=0.0):
-    k = np.arange(N + 1)
-    return np.column_stack([x0 + v * P.dt * k, np.zeros(N + 1), np.zeros(N + 1), np.full(N + 1, v)])
-
-
-def check_plan(x0, plan, obstacles, radii):
-    """Input, speed and D-CBF constraints of plan (N, 2) from x0, recomputed from eq. (1)."""
-    assert np.all(np.abs(plan[:, 0]) <= P.phi_max + 1e-9)
-    assert np.all(np.abs(plan[:, 1]) <= P.beta_max + 1e-9)
-    xs = rollout(np.asarray(x0, float), plan, P.dt, L)
-    assert np.all(xs[1:, 3] >= P.v_min - 1e-6) and np.all(xs[1:, 3] <= P.v_max + 1e-6)
-    if len(radii):
-        h = barrier(xs[None, :, :2], obstacles, 0.0) - ((np.asarray(radii) + P.d_safe) ** 2)[:, None]
-        assert np.all(dcbf(h, P.gamma) >= -1e-6)
-    return xs
 
 
 def random_problem(rng: np.random.Generator, m: int):
