@@ -16,7 +16,7 @@ import pytest
 
 from companion.safetaxi import mpc_native
 from companion.safetaxi.controller import MpcController
-from companion.safetaxi.model import barrier, dcbf, predict_constant_velocity, rollout, step
+from companion.safetaxi.model import predict_constant_velocity, rollout, step
 from companion.safetaxi.mpc import DcbfMpc, MpcParams, Status
 from companion.safetaxi.mpc_native import NativeDcbfMpc, NativeUnavailable, make_solver
 from companion.safetaxi.mpc_reference import IpoptReference
