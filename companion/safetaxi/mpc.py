@@ -18,18 +18,25 @@ C^j); N = 15 at 0.1 s covers a full stop from v_max at beta_max (1 s).
 
 Solver: sequential quadratic programming on the single-shooting problem (same
 optimum as the multiple-shooting one: the dynamics are eliminated exactly).
-Each iteration evaluates X and dX/du in compiled code, builds the exact
-Hessian of the Lagrangian (Gauss-Newton part plus the curvature of the
-dynamics weighted by the cost residuals and the D-CBF multipliers), falls back
-to the Gauss-Newton Hessian when that is not positive definite, solves the QP
-with DAQP (dual active set), and steps with an l1-merit backtracking line
-search. Converged when every constraint holds to ``feas_tol`` and either the
-QP step is below ``tol``, or the stationarity residual (grad + A^T lambda =
--H d with the QP's multipliers) is below ``kkt_tol``, or a full step below
-``accept_step`` was just taken on an unchanged active set (Newton's quadratic
-convergence: the next step would be O(|d|^2)): a KKT point of the problem above, the same optimum IPOPT finds
-(checked in tests and in ``safetaxi bench mpc``). Warm start: the previous plan
-shifted by one step, with its multipliers.
+Each iteration evaluates X, dX/du, the cost, the curvature and the constraint
+rows in compiled code (``mpc_functions``), builds the exact Hessian of the
+Lagrangian (Gauss-Newton part plus the curvature of the dynamics weighted by
+the cost residuals and the D-CBF multipliers), makes it positive definite when
+it is not (``_convexify``: active-set augmentation, else Gauss-Newton), solves
+the QP and steps with an l1-merit backtracking line search. Converged when
+every constraint holds to ``feas_tol`` and either the QP step is below ``tol``,
+or the stationarity residual (grad + A^T lambda = -H d with the QP's
+multipliers) is below ``kkt_tol``, or a full step below ``accept_step`` was just
+taken on an unchanged active set (Newton's quadratic convergence: the next step
+would be O(|d|^2)): a KKT point of the problem above, the same optimum IPOPT
+finds from the same start (checked in tests and in ``safetaxi bench mpc``). Warm
+start: the previous plan, multipliers and active set, shifted by one step; a
+braking guess when the first QP is infeasible.
+
+Two implementations share ``SolverBase``: ``DcbfMpc`` here (the loop in Python,
+QPs by DAQP: the reference implementation, and the one used without a C
+compiler) and ``mpc_native.NativeDcbfMpc`` (the same loop in C with its own
+QP solver: the controller's solver).
 
 Safe when the solver is not: see ``MpcController.control``.
 """
