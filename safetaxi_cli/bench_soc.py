@@ -111,6 +111,21 @@ def stats_ms(a: Any) -> dict[str, float | int]:
             "p999": float(np.percentile(x, 99.9)), "max": float(x.max())}
 
 
+def udp_drops(port: int) -> int | None:
+    """The kernel's drop counter of the UDP socket bound to 127.0.0.1:port (/proc/net/udp), None if not found."""
+    want = f"0100007F:{port:04X}"
+    try:
+        with open("/proc/net/udp") as f:
+            next(f)
+            for line in f:
+                cols = line.split()
+                if cols[1] == want:
+                    return int(cols[-1])
+    except (OSError, StopIteration, ValueError, IndexError):
+        return None
+    return None
+
+
 def route_of(i: int) -> tuple[tuple[float, float], tuple[float, float]]:
     """Aircraft i (0-based): lanes 0..24 run west->east at north = 4k, 25..49 south->north at east = 4k+2."""
     k = i % 25
@@ -195,7 +210,13 @@ file = "accounts.json"
 
 # ------------------------------------------------------------------ the load generator (child process)
 def generate(port: int, keys_file: str, duration: float, out_file: str) -> int:
-    from companion.links import attitude, global_position_int, heartbeat, local_position_ned, named_value_float
+    from companion.links import (
+        attitude,
+        global_position_int,
+        heartbeat,
+        local_position_ned,
+        named_value_float,
+    )
     from companion.mavlink.clearance import GeoReference
     from companion.mavlink.dialect import COMP_ONBOARD_COMPUTER, mavlink
     from companion.mavlink.signing import SigningPolicy
@@ -288,7 +309,7 @@ async def viewer(base: str, started: asyncio.Event, window: dict[str, float], st
             while not stop.is_set():
                 try:
                     msg = await asyncio.wait_for(ws.receive(), 1.0)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     continue
                 if msg.type != aiohttp.WSMsgType.TEXT:
                     break
@@ -366,6 +387,7 @@ def run(*, window_s: float = WINDOW_S, warmup_s: float = WARMUP_S) -> dict[str, 
         if gen.returncode != 0:
             raise RuntimeError(f"the load generator failed: {gen.stderr.read() if gen.stderr else ''}")
         time.sleep(0.3)  # the last datagrams in flight
+        measured["kernel_drops"] = udp_drops(port)
         _stop(soc)
         if soc.returncode not in (0, None):
             raise RuntimeError(f"the SOC exited with {soc.returncode}: {soc.stderr.read() if soc.stderr else ''}")
@@ -386,7 +408,7 @@ async def _measure(soc: subprocess.Popen, gen: subprocess.Popen, base: str, gen_
     try:
         try:
             await asyncio.wait_for(started.wait(), 30.0)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise RuntimeError("not every aircraft appeared on the console within 30 s") from None
         await asyncio.sleep(max(0.0, gen_t0 + warmup_s - time.monotonic()))
         if gen.poll() is not None:
@@ -414,6 +436,10 @@ def _report(server: dict[str, Any], g: dict[str, Any], m: dict[str, Any], load_s
     proc = stats_ms(server["processing_ms"])
     snap = stats_ms(server["snapshot_ms"])
     lag = stats_ms(server["loop_lag_ms"])
+    pers = stats_ms(server["persist_ms"])
+    slow_persist = [(round(a, 1), round(v, 1)) for a, v in zip(server["persist_at_s"], server["persist_ms"]) if v > 20.0]
+    lag_arr = np.asarray(server["loop_lag_ms"], float)
+    lag_over = int((lag_arr > TARGETS["processing_p99_ms"]).sum())
     sent = sum(g["sent"].values())
     links_end = server["end"]["links"]
     accepted = sum(v["received"] for v in links_end.values())
@@ -438,12 +464,13 @@ def _report(server: dict[str, Any], g: dict[str, Any], m: dict[str, Any], load_s
         "window_s": m["window_s"],
         "server_processing_ms": proc, "window_datagrams": w_dgrams,
         "window_datagrams_per_s": w_dgrams / server["window_s"] if server.get("window_s") else math.nan,
-        "snapshot_ms": snap, "loop_lag_ms": lag,
+        "snapshot_ms": snap, "loop_lag_ms": lag, "loop_lag_over_10ms": lag_over, "persist_ms": pers,
+        "slow_persists_at_s_ms": slow_persist,
         "messages": {"sent": sent, "accepted": accepted, "lost": sent - accepted, "loss_fraction": loss,
                      "max_lost_one_aircraft": max(lost_per.values()) if lost_per else 0,
                      "signing_rejected": rejected, "bad_data": bad,
                      "unknown_system": server["end"]["unknown"], "garbage": server["end"]["garbage"],
-                     "generator_send_errors": g["send_errors"]},
+                     "generator_send_errors": g["send_errors"], "kernel_udp_drops": m.get("kernel_drops")},
         "console": {"viewer_role": m["viewer"]["role"], "updates": int(t.size), "updates_per_s": rate,
                     "interval_ms": ivs, "snapshot_age_ms": age, "mean_message_kib": size,
                     "min_aircraft_shown": shown_min},
@@ -453,7 +480,7 @@ def _report(server: dict[str, Any], g: dict[str, Any], m: dict[str, Any], load_s
                       "duration_s": g["duration_s"]},
         "targets": TARGETS, "pass": {"processing_p99": ok_proc, "console_rate": ok_console},
     }
-    f = lambda v: "nan" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}"  # noqa: E731
+    f = lambda v: "nan" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}"
     lines = [
         f"SOC benchmark (issue 6): {n} aircraft, signed MAVLink 2 telemetry at {RATE_HZ:.0f} Hz over UDP loopback",
         f"  machine: {mach}; load average at start {load_start[0]:.2f} {load_start[1]:.2f} {load_start[2]:.2f}",
@@ -467,11 +494,13 @@ def _report(server: dict[str, Any], g: dict[str, Any], m: dict[str, Any], load_s
         f"  not included above: event-loop lag (20 ms timer lateness) p50 {f(lag['p50'])} p99 {f(lag['p99'])} "
         f"max {f(lag['max'])} ms; console snapshot build p50 {f(snap['p50'])} p99 {f(snap['p99'])} "
         f"max {f(snap['max'])} ms (n {snap['n']})",
+        f"  loop lag samples > {TARGETS['processing_p99_ms']:.0f} ms: {lag_over} of {lag['n']}; signing-state persist "
+        f"(tick, 1 Hz) p50 {f(pers['p50'])} max {f(pers['max'])} ms; persists > 20 ms at (s, ms): {slow_persist}",
         "",
         "messages (whole run, generator sent vs SOC accepted)",
         f"  sent {sent}  accepted {accepted}  lost {sent - accepted} ({100 * loss:.3f} %)  "
         f"signing rejected {rejected}  bad data {bad}  unknown system {server['end']['unknown']}  "
-        f"send errors {g['send_errors']}",
+        f"send errors {g['send_errors']}  kernel UDP drops at the SOC socket {m.get('kernel_drops')}",
         "",
         f"console (WebSocket client logged in as {m['viewer']['role']}, state updates in the window)",
         f"  {t.size} updates = {rate:.2f} /s   interval p50 {f(ivs['p50'])} p99 {f(ivs['p99'])} max {f(ivs['max'])} ms"

@@ -181,6 +181,16 @@ def bench_companion(as_json: bool = typer.Option(False, "--json", help="machine-
     typer.echo(json.dumps(report, indent=2) if as_json else text)
 
 
+@bench_app.command("soc")
+def bench_soc(as_json: bool = typer.Option(False, "--json", help="machine-readable output")) -> None:
+    """The SOC under 50 aircraft of signed telemetry at 10 Hz: processing time, loss, console rate."""
+    from .bench_soc import run
+
+    report = run()
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
 def main() -> None:  # pragma: no cover - console entry
     app()
 

@@ -12,7 +12,10 @@ of it:
 * the time of every console snapshot (``SocCore.snapshot``, what each
   WebSocket update serialises), wrapped on the instance;
 * the event-loop lag: how late a 20 ms ``asyncio.sleep`` wakes up (what a
-  datagram waiting in the socket buffer would also wait).
+  datagram waiting in the socket buffer would also wait), with the time of
+  each sample;
+* the time of every ``MavlinkEndpoint.persist`` call (the tick's signing
+  state persistence), wrapped on the instance.
 
 SIGUSR1 starts the measured window (samples and counters so far are dropped);
 SIGTERM / SIGINT stop the SOC as usual, then the window's numbers are written
@@ -43,6 +46,9 @@ class Probe:
         self.base: dict[str, Any] = {}
         self.snapshot_ms: list[float] = []
         self.lag_ms: list[float] = []
+        self.lag_at: list[float] = []
+        self.persist_ms: list[float] = []
+        self.persist_at: list[float] = []
         self._lag_task: asyncio.Task | None = None
 
     def counters(self) -> dict[str, Any]:
@@ -66,6 +72,18 @@ class Probe:
                     self.snapshot_ms.append((time.perf_counter() - t0) * 1000.0)
 
         soc.core.snapshot = timed_snapshot
+        orig_persist = soc.core.endpoint.persist
+
+        def timed_persist(now: float) -> None:
+            t0 = time.perf_counter()
+            try:
+                orig_persist(now)
+            finally:
+                if self.window_start is not None:
+                    self.persist_ms.append((time.perf_counter() - t0) * 1000.0)
+                    self.persist_at.append(time.monotonic() - self.window_start)
+
+        soc.core.endpoint.persist = timed_persist
         loop = asyncio.get_running_loop()
         loop.add_signal_handler(signal.SIGUSR1, self.start_window)
         self._lag_task = asyncio.ensure_future(self._lag())
@@ -74,6 +92,9 @@ class Probe:
         self.soc.core.endpoint.processing_ms.clear()
         self.snapshot_ms.clear()
         self.lag_ms.clear()
+        self.lag_at.clear()
+        self.persist_ms.clear()
+        self.persist_at.clear()
         self.base = self.counters()
         self.window_start = time.monotonic()
         print("bench window started", flush=True)
@@ -85,6 +106,7 @@ class Probe:
             await asyncio.sleep(LAG_PERIOD_S)
             if self.window_start is not None:
                 self.lag_ms.append((loop.time() - t0 - LAG_PERIOD_S) * 1000.0)
+                self.lag_at.append(time.monotonic() - self.window_start)
 
     def result(self) -> dict[str, Any]:
         if self._lag_task is not None:
@@ -98,6 +120,9 @@ class Probe:
             "processing_ms": list(self.soc.core.endpoint.processing_ms),
             "snapshot_ms": self.snapshot_ms,
             "loop_lag_ms": self.lag_ms,
+            "loop_lag_at_s": self.lag_at,
+            "persist_ms": self.persist_ms,
+            "persist_at_s": self.persist_at,
             "start": self.base,
             "end": end,
         }
