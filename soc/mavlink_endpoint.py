@@ -36,6 +36,9 @@ log = logging.getLogger("soc.mavlink")
 Handler = Callable[["AircraftLink", Any, float], None]
 
 
+SAVE_INTERVAL_S = 5.0  # SigningPolicy's default persist interval
+_GOLDEN = (5 ** 0.5 - 1) / 2
+
 class _Writer:
     def __init__(self, link: "AircraftLink") -> None:
         self.link = link
@@ -48,14 +51,14 @@ class AircraftLink:
     """The SOC's end of one aircraft's link (codec + signing + reply address)."""
 
     def __init__(self, aircraft_id: str, system_id: int, key: bytes, *, soc_system: int,
-                 store: SigningStateStore | None, endpoint: "MavlinkEndpoint") -> None:
+                 store: SigningStateStore | None, endpoint: "MavlinkEndpoint", persist_phase_s: float = 0.0) -> None:
         self.aircraft_id = aircraft_id
         self.system_id = int(system_id)
         self.endpoint = endpoint
         self.mav = mavlink.MAVLink(_Writer(self), srcSystem=soc_system, srcComponent=COMP_MISSIONPLANNER)
         self.mav.robust_parsing = True
         self.policy = SigningPolicy(key, link_name=f"aircraft-{self.system_id}", state_store=store,
-                                    unsigned_whitelist=(), link_id=1)
+                                    unsigned_whitelist=(), link_id=1, persist_phase_s=persist_phase_s)
         self.policy.attach_mav(self.mav)
         self.address: tuple[str, int] | None = None
         self.received = 0
@@ -132,8 +135,11 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         self.processing_ms: collections.deque[float] = collections.deque(maxlen=20000)
 
     def add_aircraft(self, aircraft_id: str, system_id: int, key: bytes) -> AircraftLink:
+        # Golden-ratio phases spread the links' periodic signing-state saves evenly over
+        # the save interval, however many aircraft there are.
+        phase = (len(self.links) * _GOLDEN) % 1.0 * SAVE_INTERVAL_S
         link = AircraftLink(aircraft_id, system_id, key, soc_system=self.soc_system, store=self.store,
-                            endpoint=self)
+                            endpoint=self, persist_phase_s=phase)
         self.links[int(system_id)] = link
         return link
 

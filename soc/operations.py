@@ -324,7 +324,7 @@ class SocCore:
             self._next_heartbeat = now + 1.0 / self.cfg.heartbeat_hz
             self.fleet.heartbeat()
         if now >= self._next_persist:
-            self._next_persist = now + 1.0
+            self._next_persist = now + 0.1  # often, so each link's save falls near its own phase
             self.endpoint.persist(now)
         if now >= self._next_monitor:
             self._next_monitor = now + 0.2

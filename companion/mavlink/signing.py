@@ -393,6 +393,7 @@ class SigningPolicy:
         link_id: int = 1,
         reserve_s: float = 60.0,
         persist_interval_s: float = 5.0,
+        persist_phase_s: float = 0.0,
         persist_on_accept: Iterable[str] = PERSIST_ON_ACCEPT,
         warn_first: int = 10,
         warn_every: int = 100,
@@ -413,6 +414,9 @@ class SigningPolicy:
         self.link_id = link_id
         self.reserve_ticks = int(reserve_s * TICKS_PER_SECOND)
         self.persist_interval_s = persist_interval_s
+        # A program with many links (the SOC) gives each its own phase so their periodic,
+        # fsynced saves do not all fall into the same tick.
+        self.persist_phase_s = persist_phase_s % persist_interval_s if persist_interval_s > 0 else 0.0
         self.persist_on_accept = frozenset(n.upper() for n in persist_on_accept)
         self.stats = SigningStats()
         self._warn_first, self._warn_every = warn_first, warn_every
@@ -592,8 +596,8 @@ class SigningPolicy:
         if self._dirty and (self._last_persist is None or now - self._last_persist >= self.persist_interval_s):
             self.persist(now)
             return True
-        if self._last_persist is None:
-            self._last_persist = now
+        if self._last_persist is None:  # the first periodic save: persist_interval_s - persist_phase_s from now
+            self._last_persist = now - self.persist_phase_s
         return False
 
     def advance_clock(self, unix_s: float) -> None:
