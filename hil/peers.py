@@ -494,46 +494,36 @@ class Rig:
 
 
 # ---------------------------------------------------------------- clearance
-def upload(rig: Rig, clearance: TaxiClearance, *, max_ticks: int = 200) -> MissionUploader:
-    """Upload a clearance over the mission protocol, ticking until it ends (bounded)."""
-    items = ClearanceCodec(GEO).encode(clearance)
-    up = MissionUploader(items, target_system=rig.AIRCRAFT, target_component=COMP_ONBOARD_COMPUTER,
-                         timeout=0.5)
-    for m in up.start(rig.now()):
+def _transfer(rig: Rig, machine, max_ticks: int):
+    """Drive a mission-protocol state machine against the companion, ticking until it ends (bounded)."""
+    for m in machine.start(rig.now()):
         rig.soc.send(m)
     seen = len(rig.soc.got)
 
     def feed() -> None:
         nonlocal seen
         for m in rig.soc.got[seen:]:
-            for out in up.handle(m, rig.now()):
+            for out in machine.handle(m, rig.now()):
                 rig.soc.send(out)
         seen = len(rig.soc.got)
-        for out in up.poll(rig.now()):
+        for out in machine.poll(rig.now()):
             rig.soc.send(out)
 
-    rig.tick_until(lambda: up.done or up.failed, max_ticks, before=feed)
-    return up
+    rig.tick_until(lambda: machine.done or machine.failed, max_ticks, before=feed)
+    return machine
+
+
+def upload(rig: Rig, clearance: TaxiClearance, *, max_ticks: int = 200) -> MissionUploader:
+    """Upload a clearance over the mission protocol."""
+    items = ClearanceCodec(GEO).encode(clearance)
+    return _transfer(rig, MissionUploader(items, target_system=rig.AIRCRAFT, target_component=COMP_ONBOARD_COMPUTER,
+                                          timeout=0.5), max_ticks)
 
 
 def download(rig: Rig, *, max_ticks: int = 100) -> MissionDownloader:
-    """Read the held clearance back as a stock GCS does (bounded)."""
-    dl = MissionDownloader(target_system=rig.AIRCRAFT, target_component=COMP_ONBOARD_COMPUTER, timeout=0.5)
-    for m in dl.start(rig.now()):
-        rig.soc.send(m)
-    seen = len(rig.soc.got)
-
-    def feed() -> None:
-        nonlocal seen
-        for m in rig.soc.got[seen:]:
-            for out in dl.handle(m, rig.now()):
-                rig.soc.send(out)
-        seen = len(rig.soc.got)
-        for out in dl.poll(rig.now()):
-            rig.soc.send(out)
-
-    rig.tick_until(lambda: dl.done or dl.failed, max_ticks, before=feed)
-    return dl
+    """Read the held clearance back as a stock GCS does."""
+    return _transfer(rig, MissionDownloader(target_system=rig.AIRCRAFT, target_component=COMP_ONBOARD_COMPUTER,
+                                            timeout=0.5), max_ticks)
 
 
 def approve(rig: Rig, validity_s: int = 60) -> None:

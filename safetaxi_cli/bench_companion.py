@@ -73,11 +73,17 @@ from typing import Any, Callable
 import numpy as np
 
 from companion.mavlink.clearance import ClearanceCodec, TaxiClearance, Waypoint
-from companion.mavlink.dialect import COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER, clearance_ack, mavlink
+from companion.mavlink.dialect import (
+    COMP_MISSIONPLANNER,
+    COMP_ONBOARD_COMPUTER,
+    clearance_ack,
+    mavlink,
+)
 from companion.mavlink.mission_transfer import MissionUploader
 from companion.protocols import ppm
 
 from .bench_core import machine
+from .procstat import cpu_seconds, memory_mb
 
 OWN, SYSTEM_ID = "nv3", 3
 OBSTACLES = {"nv2": 0.25, "nv4": 0.25, "nv5": 0.25, "box1": 0.3, "box2": 0.3}
@@ -90,22 +96,6 @@ SPAWN_TIMEOUT_S = 300.0
 HEARTBEAT_S = 0.5
 
 
-# ------------------------------------------------------------------ /proc
-def cpu_seconds(pid: int) -> float:
-    """utime + stime of a process (s)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def memory_mb(pid: int) -> dict[str, float]:
-    out = {}
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            key, _, rest = line.partition(":")
-            if key in ("VmRSS", "VmHWM"):
-                out[key] = int(rest.split()[0]) / 1024.0
-    return out
 
 
 def pct(a: list[float] | np.ndarray) -> dict[str, float | int]:
@@ -577,4 +567,4 @@ def _text(r: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["run", "cpu_seconds", "memory_mb"]
+__all__ = ["run"]

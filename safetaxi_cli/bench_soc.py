@@ -69,6 +69,8 @@ from typing import Any
 
 import numpy as np
 
+from .procstat import cpu_seconds, memory_mb
+
 ROOT = Path(__file__).resolve().parents[1]
 N_AIRCRAFT = 50
 RATE_HZ = 10.0
@@ -87,20 +89,6 @@ STOP_TIMEOUT_S = 20.0
 
 
 # ------------------------------------------------------------------ helpers
-def cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def memory_mb(pid: int) -> dict[str, float]:
-    out = {}
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            key, _, rest = line.partition(":")
-            if key in ("VmRSS", "VmHWM"):
-                out[key] = int(rest.split()[0]) / 1024.0
-    return out
 
 
 def stats_ms(a: Any) -> dict[str, float | int]:

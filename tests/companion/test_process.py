@@ -25,8 +25,7 @@ import pytest
 from companion.mavlink.clearance import ClearanceCodec, TaxiClearance, Waypoint
 from companion.mavlink.dialect import (CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE, COMP_ONBOARD_COMPUTER,
                                        clearance_ack, hold_command, mavlink, resume_command)
-from companion.mavlink.mission_transfer import MissionDownloader
-from hil.peers import GEO, ROOT, SOC_SYS, TICK_US, Rig, free_udp_port, upload
+from hil.peers import GEO, ROOT, SOC_SYS, TICK_US, Rig, download, free_udp_port, upload
 
 AIRCRAFT = Rig.AIRCRAFT
 WALL_LIMIT_S = 45.0  # bounded: no single scenario may take longer
@@ -83,19 +82,7 @@ def test_companion_process_lockstep(rig: Rig):
     assert all(t == 1000 for t in rig.throttles[n:]), "moved before approval"
 
     # a stock GCS can read the cleared route back
-    dl = MissionDownloader(target_system=AIRCRAFT, target_component=COMP_ONBOARD_COMPUTER, timeout=0.5)
-    for m in dl.start(rig.now()):
-        rig.soc.send(m)
-    seen = len(rig.soc.got)
-
-    def feed_dl() -> None:
-        nonlocal seen
-        for m in rig.soc.got[seen:]:
-            for out in dl.handle(m, rig.now()):
-                rig.soc.send(out)
-        seen = len(rig.soc.got)
-
-    rig.tick_until(lambda: dl.done or dl.failed, 100, before=feed_dl)
+    dl = download(rig)
     assert dl.done and ClearanceCodec(GEO).decode(dl.items).clearance_id == 2
 
     # 4. approval: COMMAND_ACK(ARM_AUTHORIZATION_REQUEST, ACCEPTED) -> taxiing, throttle above idle
