@@ -93,8 +93,8 @@ import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
-from urllib.parse import urlsplit
 
+from .lockstep import parse_lockstep_url
 from .mavlink.clearance import GeoReference, MapBounds
 from .mavlink.signing import KeyFileError, load_key
 from .mavlink.url import LinkUrl, parse_link_url
@@ -418,14 +418,11 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
     if src == "monotonic":
         clock = ClockConfig(src)
     elif src.startswith("lockstep://"):
-        u = urlsplit(src)
         try:
-            port = u.port
-        except ValueError:
-            port = None
-        if not u.hostname or port is None or not 0 <= port <= 65535 or u.path or u.query:
-            raise r.fail("clock.source", f"{src!r}: expected lockstep://HOST:PORT")
-        clock = ClockConfig(src, u.hostname, int(port))
+            host, port = parse_lockstep_url(src)
+        except ValueError as exc:
+            raise r.fail("clock.source", str(exc)) from None
+        clock = ClockConfig(src, host, port)
     else:
         raise r.fail("clock.source", f"{src!r}: expected \"monotonic\" or \"lockstep://HOST:PORT\"")
 

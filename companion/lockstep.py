@@ -40,6 +40,7 @@ import enum
 import socket
 import struct
 from dataclasses import dataclass
+from urllib.parse import urlsplit
 
 MAGIC = b"STLK"
 _FMT = struct.Struct("<4sBBIq")
@@ -100,6 +101,18 @@ def decode(data: bytes) -> Message:
     except ValueError:
         raise LockstepError(f"unknown kind {kind}") from None
     return Message(k, seq, t_us, flags)
+
+
+def parse_lockstep_url(src: str) -> tuple[str, int]:
+    """``lockstep://HOST:PORT`` -> (host, port); ``ValueError`` naming the problem."""
+    u = urlsplit(src.strip())
+    try:
+        port = u.port
+    except ValueError:
+        port = None
+    if u.scheme != "lockstep" or not u.hostname or port is None or u.path or u.query:
+        raise ValueError(f"{src!r}: expected lockstep://HOST:PORT")
+    return u.hostname, int(port)
 
 
 class SimClock:
@@ -190,4 +203,4 @@ class LockstepDriver:
 
 
 __all__ = ["MAGIC", "SIZE", "Kind", "DoneFlag", "LockstepError", "Message", "encode", "encode_tick",
-           "encode_done", "decode", "SimClock", "LockstepDriver"]
+           "encode_done", "decode", "parse_lockstep_url", "SimClock", "LockstepDriver"]

@@ -102,6 +102,8 @@ class TaxiState(str, enum.Enum):
 
 
 _CODES = {s: i for i, s in enumerate(TaxiState)}
+#: state names by telemetry code (what an observer of ``NAMED_VALUE_FLOAT state`` decodes with)
+STATE_NAMES = tuple(s.value for s in TaxiState)
 
 
 @dataclass(frozen=True)
@@ -369,5 +371,5 @@ class TaxiStateMachine:
         return DENIED, f"{kind.value} is not a command for the aircraft"
 
 
-__all__ = ["TaxiState", "Event", "PlannedRoute", "clearance_route", "clearance_reference",
+__all__ = ["TaxiState", "STATE_NAMES", "Event", "PlannedRoute", "clearance_route", "clearance_reference",
            "TaxiStateMachine", "ACCEPTED", "TEMPORARILY_REJECTED", "DENIED"]

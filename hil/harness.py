@@ -19,6 +19,22 @@ What runs
   :class:`FlightControllerEmulator` and a :class:`ScriptedOperator`;
 * obstacles moved at the scenario's constant velocity from scenario time 0.
 
+The SOC (``soc``)
+-----------------
+* ``"scripted"`` (default): a :class:`ScriptedOperator` per aircraft in the
+  harness uploads the harness's own plan (``scenario_run.make_plan``; every
+  method) and approves it; fault files' operator actions are its commands.
+* ``"real"``: the real SOC process (``hil.soc_process``: ``python -m soc.app``
+  on the lockstep clock) plans SAFE-TAXI clearances from the companions'
+  requests, uploads them and waits for an operator's approval (or approves
+  them itself, ``auto_approve``); a :class:`MavlinkRelay` on each SOC link
+  carries the link faults; fault files' operator actions go through the
+  console's HTTP API as the operator ``hil``. Scenario time 0 is the SOC's plan
+  epoch plus its start delay (learned from the console's state), so the
+  prelude lasts as long as the SOC takes. Lockstep order each tick: the relays
+  forward what the companions sent, the SOC ticks, the relays forward its
+  answers, the companions tick.
+
 Time (lockstep)
 ---------------
 The harness owns simulation time, on the Unix scale from a fixed start
@@ -71,9 +87,10 @@ from companion.scenario_file import load_scenario
 from companion.safetaxi.scenario import Scenario
 
 from .faults import Fault, FaultInjector, check_expectations, load_faults
+from .mavlink_relay import MavlinkRelay
 from .operator import Action, ScriptedOperator
 from .scenario_run import (GEO, CompanionSetup, Plan, companion_config, crossing_clearance, initial_state,
-                           make_plan)
+                           make_plan, system_id_of)
 
 ROOT = Path(__file__).resolve().parents[1]
 T0_US = 1_700_000_000_000_000  # simulation start, Unix microseconds (fixed: reproducible)
@@ -83,6 +100,9 @@ IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 STARTUP_TIMEOUT_S = 120.0  # wall: imports + solver set-up of every companion on a loaded machine
 TICK_TIMEOUT_S = 20.0  # wall: one tick of every companion
 DEPLOYMENT_STEP_BUDGET_MS = 100.0  # the control period: a step longer than this misses its deadline
+EPOCH_UNKNOWN_K = 1 << 40  # the scenario's start tick before the real SOC has planned (far in the future)
+SOC_PLAN_TIMEOUT_S = 30.0  # simulation time: the real SOC must have planned by then
+SOC_MODES = ("scripted", "real")
 
 
 class HarnessError(RuntimeError):
@@ -288,7 +308,7 @@ class AircraftSim:
     plant: Any = None
     ppm: Optional[ActuatorPort] = None
     fc: Any = None
-    op: Optional[ScriptedOperator] = None
+    op: Any = None  # the SOC side of its link: a ScriptedOperator, or the MavlinkRelay to the real SOC
     comp: Optional[CompanionProc] = None
     goal: np.ndarray = field(default_factory=lambda: np.zeros(2))
     arrival_s: Optional[float] = None
@@ -300,7 +320,9 @@ class AircraftSim:
 class Harness:
     def __init__(self, scenario_path: str | os.PathLike, method: str = "safetaxi", speed: Any = "lockstep",
                  faults: Any = None, record: Optional[str | os.PathLike] = None,
-                 keep_dir: Optional[str | os.PathLike] = None, verbose: bool = False) -> None:
+                 keep_dir: Optional[str | os.PathLike] = None, verbose: bool = False, soc: str = "scripted",
+                 auto_approve: bool = True, web_port: int = 0, soc_accounts: Optional[str | os.PathLike] = None,
+                 on_console: Any = None) -> None:
         self.scenario_path = Path(scenario_path)
         self.scenario: Scenario = load_scenario(self.scenario_path)
         self.method = method
@@ -318,6 +340,23 @@ class Harness:
         else:
             self.fault_list = list(faults)
         self.injector = FaultInjector(self.fault_list, seed=self.scenario.seed)
+        if soc not in SOC_MODES:
+            raise ValueError(f"soc {soc!r}: use one of {', '.join(SOC_MODES)}")
+        if soc == "real" and method != "safetaxi":
+            raise ValueError(f"the real SOC plans SAFE-TAXI clearances only; run {method} with the scripted SOC")
+        self.soc_mode = soc
+        self.auto_approve = auto_approve
+        self.web_port = int(web_port)
+        self.soc_accounts = Path(soc_accounts) if soc_accounts else None
+        self.on_console = on_console
+        self.soc: Any = None  # hil.soc_process.SocProcess
+        self.soc_lockstep: Optional[LockstepGroup] = None
+        self.soc_actions: list[tuple[float, str, str]] = []  # (scenario time, aircraft, command), due first
+        self.soc_commands: list[dict[str, Any]] = []
+        self.soc_final: dict[str, Any] = {}
+        if soc == "real" and self.soc_accounts is not None and \
+                any(kind for aid in [a.id for a in self.scenario.aircraft] for _t, kind in self.injector.operator_actions(aid)):
+            raise ValueError("operator faults need the harness's own operator account (no soc_accounts)")
         self.record = Path(record) if record else None
         self.keep_dir = Path(keep_dir) if keep_dir else None
         self.verbose = verbose
@@ -353,6 +392,11 @@ class Harness:
         """Scenario time (0 = the clearances' epoch)."""
         return (self.k - self.epoch_k) * TICK_US / 1e6
 
+    @property
+    def epoch_unix(self) -> float:
+        """Unix (simulation) time of scenario time 0."""
+        return (T0_US + self.epoch_k * TICK_US) / 1e6
+
     def obstacle_pos(self, oid: str, t_scn: float) -> np.ndarray:
         return self.obs_pos0[oid] + max(0.0, t_scn) * self.obs_vel[oid]
 
@@ -368,27 +412,43 @@ class Harness:
             self.tmp = Path(tempfile.mkdtemp(prefix="hil-", dir=self.keep_dir))
         else:
             self.tmp = Path(tempfile.mkdtemp(prefix="safetaxi-hil-"))
-        epoch = (T0_US + self.epoch_k * TICK_US) / 1e6
-        self.plan = make_plan(sc, self.method, epoch)
+        if self.soc_mode == "real":
+            self.epoch_k = EPOCH_UNKNOWN_K
+        else:
+            self.plan = make_plan(sc, self.method, self.epoch_unix)
+        system_ids = {spec.id: system_id_of(i) for i, spec in enumerate(sc.aircraft)}
         bodies = [a.id for a in sc.aircraft] + [o.id for o in sc.obstacles]
         self.qtm = QtmServer("127.0.0.1", 0, bodies)
         await self.qtm.start()
         for spec in sc.aircraft:
-            sysid = self.plan.system_ids[spec.id]
-            key = os.urandom(32)
-            a = AircraftSim(spec, sysid, key, goal=np.array(spec.waypoints[-1], float))
+            a = AircraftSim(spec, system_ids[spec.id], os.urandom(32), goal=np.array(spec.waypoints[-1], float))
             self.aircraft[spec.id] = a
+            d = self.tmp / spec.id
+            d.mkdir()
+            key_file = d / "signing.key"
+            key_file.write_text(a.key.hex() + "\n")
+            os.chmod(key_file, 0o600)
+        if self.soc_mode == "real":
+            await self._start_soc()
+        for spec in sc.aircraft:
+            a = self.aircraft[spec.id]
             x0 = initial_state(spec)
             a.state = x0
             a.plant = TaxiPlant(params=dict(spec.plant), start_state=x0, instance_name=spec.id)
             a.ppm = ActuatorPort(self.now)
             aid = spec.id
-            a.fc = FlightControllerEmulator(system_id=sysid, key=key, mode=MODE_MANUAL, armed=True,
+            a.fc = FlightControllerEmulator(system_id=a.system_id, key=a.key, mode=MODE_MANUAL, armed=True,
                                             drop=lambda d, now, aid=aid: self.injector.link_drop(aid, "fc", self.t_scn))
-            actions = tuple(Action(t, kind) for t, kind in self.injector.operator_actions(aid))
-            a.op = ScriptedOperator(aid, sysid, key, GEO, actions=actions, time_offset=epoch,
-                                    drop=lambda d, now, aid=aid: self.injector.link_drop(aid, "soc", self.t_scn))
-            a.op.set_clearance(self.plan.clearances[aid])
+            soc_drop = lambda d, now, aid=aid: self.injector.link_drop(aid, "soc", self.t_scn)  # noqa: E731
+            if self.soc is not None:
+                a.op = MavlinkRelay(aid, a.system_id, ("127.0.0.1", self.soc.mavlink_port), drop=soc_drop)
+                self.soc_actions += [(t, aid, kind) for t, kind in self.injector.operator_actions(aid)]
+            else:
+                actions = tuple(Action(t, kind) for t, kind in self.injector.operator_actions(aid))
+                a.op = ScriptedOperator(aid, a.system_id, a.key, GEO, actions=actions, time_offset=self.epoch_unix,
+                                        drop=soc_drop)
+                a.op.set_clearance(self.plan.clearances[aid])
+        self.soc_actions.sort()
         if self.method == "wait-and-go":
             self._wag = _WaitAndGoSoc(self)
         self.lockstep = LockstepGroup([])
@@ -397,12 +457,8 @@ class Harness:
         for spec in sc.aircraft:
             a = self.aircraft[spec.id]
             d = self.tmp / spec.id
-            d.mkdir()
-            key_file = d / "signing.key"
-            key_file.write_text(a.key.hex() + "\n")
-            os.chmod(key_file, 0o600)
             setup = CompanionSetup(spec, a.system_id, a.fc.port, a.op.port, self.qtm.port, a.ppm.device,
-                                   _free_udp_port(), d, key_file)
+                                   _free_udp_port(), d, d / "signing.key")
             cfg = d / f"{spec.id}.toml"
             cfg.write_text(companion_config(sc, setup))
             err_path = d / "stderr.txt"
@@ -419,7 +475,46 @@ class Harness:
 
             self.recorder = Recorder(self.record, self)
 
+    async def _start_soc(self) -> None:
+        from .soc_process import SocProcess
+
+        port = _free_udp_port()
+        self.soc = SocProcess(self.tmp / "soc", self.scenario_path,
+                              [(aid, a.system_id, self.tmp / aid / "signing.key") for aid, a in self.aircraft.items()],
+                              lockstep_port=port, auto_approve=self.auto_approve, web_port=self.web_port,
+                              accounts_file=self.soc_accounts)
+        await self.soc.start()
+        self.soc_lockstep = LockstepGroup([("127.0.0.1", port)])
+        await self.soc_lockstep.open()
+        if self.on_console is not None:
+            self.on_console(self.soc)
+
+    async def _soc_step(self, timeout_s: float) -> None:
+        """The real SOC's part of a tick (see the module text for the order)."""
+        now = self.now()
+        for a in self.aircraft.values():
+            a.op.step(now)
+        await self.soc_lockstep.tick(self.t_us, timeout_s, self._alive)
+        for a in self.aircraft.values():
+            a.op.step(now)
+        if self.epoch_k == EPOCH_UNKNOWN_K and self.k % 10 == 0:
+            st = await self.soc.state()
+            sched = st.get("schedule")
+            if sched and sched.get("epoch") is not None:
+                t0 = float(sched["epoch"]) + self.soc.start_delay_s
+                self.epoch_k = int(round((t0 * 1e6 - T0_US) / TICK_US))
+            elif self.k * TICK_US / 1e6 > SOC_PLAN_TIMEOUT_S:
+                raise HarnessError(f"the SOC planned no clearance within {SOC_PLAN_TIMEOUT_S:.0f} s "
+                                   f"(simulation time):\n{self.soc.stderr_tail()}")
+        t = self.t_scn
+        while self.soc_actions and self.soc_actions[0][0] <= t + 1e-9:
+            t_act, aid, what = self.soc_actions.pop(0)
+            r = await self.soc.command(aid, what)
+            self.soc_commands.append({"t": round(t, 3), "planned_t": t_act, "aircraft": aid, "command": what, **r})
+
     def _alive(self) -> None:
+        if self.soc is not None and not self.soc.alive():
+            raise HarnessError(f"the SOC exited with {self.soc.proc.returncode}:\n{self.soc.stderr_tail()}")
         for a in self.aircraft.values():
             if a.comp is not None and a.comp.proc.poll() is not None:
                 raise HarnessError(f"companion {a.spec.id} exited with {a.comp.proc.returncode}:\n"
@@ -449,7 +544,11 @@ class Harness:
         self._publish_mocap()
         for a in self.aircraft.values():
             a.fc.step(now)
-            a.op.step(now)
+        if self.soc is not None:
+            await self._soc_step(timeout_s)
+        else:
+            for a in self.aircraft.values():
+                a.op.step(now)
         if self._wag is not None:
             self._wag.update()
         await self.lockstep.tick(self.t_us, timeout_s, self._alive)
@@ -522,6 +621,8 @@ class Harness:
         if sample:
             active = [a for a in self.aircraft.values() if a.arrival_s is None and t >= a.spec.start_time]
             waiting = any(t < a.spec.start_time for a in self.aircraft.values())
+            if self.soc is not None and not self.auto_approve:  # an operator decides when they start
+                waiting = waiting or any(not self._has_taxied(a) for a in active)
             if waiting or any(a.state[3] > PROGRESS_SPEED for a in active):
                 last_progress = t
             elif t - last_progress >= sc.deadlock_time:
@@ -564,12 +665,34 @@ class Harness:
                     if delay > 0:
                         await asyncio.sleep(delay)
             wall_end = time.monotonic()
+            if self.soc is not None:
+                await self._collect_soc()
             self.wall = {"setup_s": wall_setup - wall0, "startup_s": wall_start - wall_setup,
                          "run_s": wall_end - wall_start}
             codes = await self._stop_companions()
+            if self.soc is not None:
+                self.soc_final["exit_code"] = await self.soc.stop()
             return self._result(outcome, codes)
         finally:
             await self._cleanup()
+
+    async def _collect_soc(self) -> None:
+        """What the SOC planned and recorded (its console state and audit trail) at the end."""
+        st = await self.soc.state()
+        rows = await self.soc.audit()
+        sched = st.get("schedule") or {}
+        self.soc_final = {
+            "console": self.soc.web_url,
+            "clock": "lockstep",
+            "auto_approve": self.auto_approve,
+            "plan_epoch_unix": sched.get("epoch"),
+            "planned_order": {i["id"]: i["order"] for i in sched.get("intersections", [])},
+            "queue": {q["aircraft"]: q["status"] for q in st.get("queue", [])},
+            "alerts": [a.get("kind") for a in st.get("alerts", [])],
+            "audit_rows": dict(sorted(Counter(r["kind"] for r in rows).items())),
+            "decisions": [[r["operator"], r["aircraft"], r["details"].get("command")] for r in rows
+                          if r["kind"] == "decision"],
+        }
 
     async def _stop_companions(self) -> dict[str, Optional[int]]:
         for a in self.aircraft.values():
@@ -633,6 +756,13 @@ class Harness:
                         pass
         if self.lockstep is not None:
             self.lockstep.close()
+        if self.soc_lockstep is not None:
+            self.soc_lockstep.close()
+        if self.soc is not None:
+            try:
+                await self.soc.stop()  # idempotent: the normal end already stopped it
+            except Exception:
+                pass
         if self.qtm is not None:
             try:
                 await asyncio.wait_for(self.qtm.stop(), 5)
@@ -642,6 +772,15 @@ class Harness:
             shutil.rmtree(self.tmp, ignore_errors=True)
 
     # ------------------------------------------------------------ result
+    def _soc_summary(self, a: AircraftSim) -> dict[str, Any]:
+        """The SOC side's view of one aircraft (states in scenario time)."""
+        return a.op.summary(self.epoch_unix) if self.soc is not None else a.op.summary()
+
+    def _has_taxied(self, a: AircraftSim) -> bool:
+        from companion.taxi import TaxiState
+
+        return any(code == TaxiState.TAXIING.code for _t, code in a.op.states)
+
     def _flight_logs(self, a: AircraftSim) -> dict[str, Any]:
         from companion.flightlog import read_messages
 
@@ -702,7 +841,7 @@ class Harness:
             fw = a.ppm.firmware
             links[aid] = {
                 "fc": a.fc.summary(),
-                "soc": {k: v for k, v in a.op.summary().items() if k != "states"},
+                "soc": {k: v for k, v in self._soc_summary(a).items() if k != "states"},
                 "soc_telemetry_hz": {k: _r(v / max(total_sim_s, 1e-9), 1) for k, v in sorted(a.op.telemetry.items())},
                 "ppm": {"bytes": a.ppm.bytes_received, "bytes_dropped": a.ppm.bytes_dropped,
                         "valid_packets": fw.valid_packets, "bad_checksums": fw.bad_checksums,
@@ -722,7 +861,7 @@ class Harness:
                          "max": _r(float(np.max(ms)), 3)},
             "fallbacks": dict(sorted(fallbacks.items())),
             "aircraft": [{"id": aid, "arrival_s": _r(a.arrival_s), "acc_var": _r(acc_vars[aid], 4),
-                          "states": a.op.summary()["states"]} for aid, a in self.aircraft.items()],
+                          "states": self._soc_summary(a)["states"]} for aid, a in self.aircraft.items()],
             "hil": {
                 "speed": "lockstep" if self.rt_factor is None else self.rt_factor,
                 "sim_time_s": round(sim_s, 2),
@@ -748,6 +887,10 @@ class Harness:
         }
         if self._wag is not None:
             result["hil"]["planned_order"] = {self._wag.zone: list(self._wag.grants)}
+        if self.soc is not None:
+            result["hil"]["planned_order"] = self.soc_final.get("planned_order", {})
+            result["soc"] = {k: v for k, v in self.soc_final.items() if k != "planned_order"}
+            result["soc"]["commands"] = self.soc_commands
         import hashlib
 
         h = hashlib.sha256()
@@ -761,7 +904,7 @@ class Harness:
 
     def _fault_report(self, result: dict) -> list[dict[str, Any]]:
         speeds = {aid: a.v_trace for aid, a in self.aircraft.items()}
-        states = {aid: [(t, s) for t, s in a.op.summary()["states"]] for aid, a in self.aircraft.items()}
+        states = {aid: [(t, s) for t, s in self._soc_summary(a)["states"]] for aid, a in self.aircraft.items()}
         resumes = {aid: [t for t, k in self.injector.operator_actions(aid) if k == "resume"]
                    for aid in self.aircraft}
         out = []

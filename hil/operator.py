@@ -32,9 +32,9 @@ from companion.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_MISSIONPLANNE
 from companion.mavlink.mission_transfer import MissionUploader
 from companion.mavlink.signing import SigningPolicy
 from companion.mavlink.url import parse_link_url
+from companion.taxi import STATE_NAMES
 
 SOC_SYSTEM_ID = 250
-STATE_NAMES = ("waiting_for_mocap", "ready", "cleared", "taxiing", "holding", "arrived", "failsafe")
 
 
 @dataclass(frozen=True)

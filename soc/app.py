@@ -8,6 +8,15 @@ runs until SIGINT / SIGTERM and returns 0 (2 for a bad configuration).
 
     soc = Soc(cfg); await soc.start(); ...; await soc.stop()
     soc.web_url, soc.mavlink_port
+
+Clocks (``[clock] source``): ``system`` -- monotonic time for timeouts, Unix
+time for plans and the audit trail, the core ticked every 50 ms. ``lockstep://
+HOST:PORT`` -- the HIL harness's simulation time (``companion.lockstep``, Unix
+scale): the SOC binds HOST:PORT; on each TICK it sets its clock, handles every
+MAVLink datagram that arrived before it (held until then, see
+``MavlinkEndpoint.deferred``), runs the core's tick and answers DONE; so the
+SOC's plans, uploads, approvals and timeouts happen at the same simulation
+times in every run. The web console stays on wall time (it only watches).
 """
 from __future__ import annotations
 
@@ -15,6 +24,7 @@ import asyncio
 import logging
 import os
 import signal
+import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,6 +33,8 @@ from aiohttp import web
 
 from .auth import AccountError, Authenticator
 from .config import ConfigError, SocConfig, load_config
+from companion.lockstep import DoneFlag, Kind, LockstepError, SimClock, decode, encode_done
+
 from .operations import SocCore
 from .web import make_app
 
@@ -34,11 +46,17 @@ class Soc:
     def __init__(self, cfg: SocConfig) -> None:
         self.cfg = cfg
         self.auth = Authenticator(cfg.accounts_file, ttl_s=cfg.web.session_ttl_s)
-        self.core = SocCore(cfg)
+        self.clock: SimClock | None = SimClock() if cfg.clock.lockstep else None
+        if self.clock is not None:  # lockstep time is Unix time: one clock serves both
+            self.core = SocCore(cfg, mono=self.clock.now, wall=self.clock.now)
+        else:
+            self.core = SocCore(cfg)
         self.app = make_app(self.core, self.auth, update_hz=cfg.web.update_hz)
         self.runner: web.AppRunner | None = None
         self._tick_task: asyncio.Task | None = None
+        self._lockstep: socket.socket | None = None
         self.web_port = 0
+        self._started: dict[str, object] = {}
 
     async def start(self) -> None:
         await self.core.endpoint.open()
@@ -48,11 +66,19 @@ class Soc:
         await site.start()
         server = site._server  # the bound port (port 0 = any)
         self.web_port = int(server.sockets[0].getsockname()[1]) if server and server.sockets else self.cfg.web.port
-        self.core.audit.append("system", details={"event": "soc started", "web": self.web_url,
-                                                  "mavlink_port": self.mavlink_port, "pid": os.getpid(),
-                                                  "map": self.core.map.source,
-                                                  "aircraft": {a.id: a.system_id for a in self.cfg.aircraft}})
-        self._tick_task = asyncio.ensure_future(self._ticker())
+        self._started = {"event": "soc started", "web": self.web_url, "mavlink_port": self.mavlink_port,
+                         "pid": os.getpid(), "map": self.core.map.source, "clock": self.cfg.clock.source,
+                         "aircraft": {a.id: a.system_id for a in self.cfg.aircraft}}
+        if self.clock is None:
+            self.core.audit.append("system", details=self._started)
+            self._tick_task = asyncio.ensure_future(self._ticker())
+        else:  # the start is audited at the first TICK, when the SOC has a time
+            self.core.endpoint.deferred = []
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind((self.cfg.clock.lockstep_host, self.cfg.clock.lockstep_port))
+            sock.setblocking(False)
+            self._lockstep = sock
+            self._tick_task = asyncio.ensure_future(self._lockstep_ticker(sock))
 
     @property
     def mavlink_port(self) -> int:
@@ -73,6 +99,33 @@ class Soc:
                 log.exception("SOC tick failed")
             await asyncio.sleep(TICK_S)
 
+    async def _lockstep_ticker(self, sock: socket.socket) -> None:
+        loop = asyncio.get_running_loop()
+        clock = self.clock
+        assert clock is not None
+        while True:
+            data, addr = await loop.sock_recvfrom(sock, 256)
+            try:
+                msg = decode(data)
+            except LockstepError:
+                continue
+            if msg.kind is not Kind.TICK:
+                continue
+            first = not clock.started
+            flag = clock.accept(msg)
+            if flag is DoneFlag.PROCESSED:
+                if first:
+                    self.core.audit.append("system", details=self._started)
+                try:
+                    self.core.endpoint.drain()
+                    self.core.tick()
+                except Exception:
+                    log.exception("SOC tick failed")
+            try:
+                sock.sendto(encode_done(msg.seq, msg.t_us, flag), addr)
+            except OSError as exc:
+                log.warning("lockstep: cannot answer DONE: %s", exc)
+
     async def stop(self) -> None:
         if self._tick_task is not None:
             self._tick_task.cancel()
@@ -81,6 +134,9 @@ class Soc:
             except (asyncio.CancelledError, Exception):
                 pass
             self._tick_task = None
+        if self._lockstep is not None:
+            self._lockstep.close()
+            self._lockstep = None
         if self.runner is not None:
             await self.runner.cleanup()
             self.runner = None

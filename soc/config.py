@@ -45,11 +45,18 @@ Complete example (``*`` = required)::
     [accounts]
     file = "accounts.json"         # * operators and viewers (soc.auth)
 
+    [clock]
+    source = "system"              # or "lockstep://127.0.0.1:PORT": simulation time from the HIL
+                                   # harness (companion.lockstep TICK/DONE); every SOC time then is it
+
     [planning]
-    start_delay_s = 5.0            # a planned batch starts this long after planning
+    start_delay_s = 5.0            # a planned batch starts this long after planning (plus each
+                                   # route's own start_time when the map is a scenario)
     batch_window_s = 1.0           # requests within this window are planned together
     validity_s = 60                # the approval's validity (COMMAND_ACK result_param2)
     deny_cooldown_s = 30.0         # a denied aircraft's requests are denied for this long
+    auto_approve = false           # approve every uploaded clearance as operator "auto" (unattended
+                                   # HIL and demo runs; audited like an operator's approval)
 
     [alerts]
     route_tolerance_m = 0.5        # off the cleared route beyond this -> alert
@@ -64,6 +71,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from companion.lockstep import parse_lockstep_url
 from companion.mavlink.clearance import GeoReference
 from companion.mavlink.signing import KeyFileError, load_key
 from companion.mavlink.url import LinkUrl, parse_link_url
@@ -104,6 +112,18 @@ class PlanningConfig:
     batch_window_s: float = 1.0
     validity_s: int = 60
     deny_cooldown_s: float = 30.0
+    auto_approve: bool = False
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    source: str = "system"
+    lockstep_host: str = ""
+    lockstep_port: int = 0
+
+    @property
+    def lockstep(self) -> bool:
+        return self.source != "system"
 
 
 @dataclass(frozen=True)
@@ -129,6 +149,7 @@ class SocConfig:
     accounts_file: Path
     planning: PlanningConfig
     alerts: AlertConfig
+    clock: ClockConfig = ClockConfig()
 
     def aircraft_by_sysid(self, sysid: int) -> AircraftEntry | None:
         return next((a for a in self.aircraft if a.system_id == sysid), None)
@@ -143,7 +164,8 @@ _SECTIONS: dict[str, set[str]] = {
     "database": {"path"},
     "web": {"host", "port", "update_hz", "session_ttl_s"},
     "accounts": {"file"},
-    "planning": {"start_delay_s", "batch_window_s", "validity_s", "deny_cooldown_s"},
+    "planning": {"start_delay_s", "batch_window_s", "validity_s", "deny_cooldown_s", "auto_approve"},
+    "clock": {"source"},
     "alerts": {"route_tolerance_m", "slot_tolerance_s"},
 }
 _AIRCRAFT_KEYS = {"id", "system_id", "key_file"}
@@ -198,6 +220,12 @@ class _R:
         v = sec[key]
         if not isinstance(v, str) or not v.strip():
             raise self.fail(where, f"must be a non-empty string, got {v!r}")
+        return v
+
+    def boolean(self, sec: Mapping[str, Any], key: str, where: str, default: bool) -> bool:
+        v = sec.get(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(where, f"must be true or false, got {v!r}")
         return v
 
     def path(self, sec: Mapping[str, Any], key: str, where: str) -> Path:
@@ -303,15 +331,28 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
         batch_window_s=r.number(pl, "batch_window_s", "planning.batch_window_s", 1.0, low=0.0, high=60.0),
         validity_s=r.number(pl, "validity_s", "planning.validity_s", 60, integer=True, low=1, high=86400),
         deny_cooldown_s=r.number(pl, "deny_cooldown_s", "planning.deny_cooldown_s", 30.0, low=0.0),
+        auto_approve=r.boolean(pl, "auto_approve", "planning.auto_approve", False),
     )
+    clock = _clock(r, r.section(doc, "clock"))
     al = r.section(doc, "alerts")
     alerts = AlertConfig(
         route_tolerance_m=r.number(al, "route_tolerance_m", "alerts.route_tolerance_m", 0.5, positive=True),
         slot_tolerance_s=r.number(al, "slot_tolerance_s", "alerts.slot_tolerance_s", 2.0, low=0.0),
     )
     return SocConfig(Path(path), system_id, endpoint, url_text, link_timeout, hb_hz, state_file,
-                     tuple(aircraft), geo, map_src, database, web, accounts, planning, alerts)
+                     tuple(aircraft), geo, map_src, database, web, accounts, planning, alerts, clock)
+
+
+def _clock(r: _R, sec: Mapping[str, Any]) -> ClockConfig:
+    src = r.string(sec, "source", "clock.source", "system")
+    if src == "system":
+        return ClockConfig()
+    try:
+        host, port = parse_lockstep_url(src)
+    except ValueError as exc:
+        raise r.fail("clock.source", f"{exc} (or \"system\")") from None
+    return ClockConfig(src, host, port)
 
 
 __all__ = ["ConfigError", "AircraftEntry", "MapSource", "WebConfig", "PlanningConfig", "AlertConfig",
-           "SocConfig", "load_config", "parse_config"]
+           "ClockConfig", "SocConfig", "load_config", "parse_config"]

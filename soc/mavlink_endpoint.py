@@ -133,6 +133,11 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         self.garbage = 0
         self.datagrams = 0
         self.processing_ms: collections.deque[float] = collections.deque(maxlen=20000)
+        #: in lockstep, datagrams wait here for the next TICK (``drain``): then every
+        #: message is handled at a simulation time that does not depend on when the
+        #: kernel happened to deliver it, and a run is reproducible
+        self.deferred: list[tuple[bytes, tuple[str, int]]] | None = None
+        self._sock: socket.socket | None = None
 
     def add_aircraft(self, aircraft_id: str, system_id: int, key: bytes) -> AircraftLink:
         # Golden-ratio phases spread the links' periodic signing-state saves evenly over
@@ -153,6 +158,7 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
             pass
         sock.bind((self.url.host or "0.0.0.0", int(self.url.port or 0)))
         sock.setblocking(False)
+        self._sock = sock
         self.transport, _ = await loop.create_datagram_endpoint(lambda: self, sock=sock)
 
     @property
@@ -166,6 +172,29 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         self.transport.sendto(buf, addr)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:  # type: ignore[override]
+        if self.deferred is not None:
+            self.deferred.append((data, addr))
+            return
+        self._process(data, addr)
+
+    def drain(self) -> int:
+        """Handle every deferred datagram and everything still in the socket, in arrival
+        order; returns how many. (The transport reads one datagram per loop pass, so
+        waiting for it would leave a tick's later datagrams to the next tick.)"""
+        pending, self.deferred = self.deferred or [], []
+        while self._sock is not None:
+            try:
+                data, addr = self._sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable reported on the socket
+                continue
+            pending.append((data, addr))
+        for data, addr in pending:
+            self._process(data, addr)
+        return len(pending)
+
+    def _process(self, data: bytes, addr: tuple[str, int]) -> None:
         t0 = time.perf_counter()
         self.datagrams += 1
         sysid = _header_sysid(data)
@@ -211,6 +240,7 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         if self.transport is not None:
             self.transport.close()
             self.transport = None
+            self._sock = None
 
 
 __all__ = ["AircraftLink", "MavlinkEndpoint"]

@@ -46,7 +46,11 @@ log = logging.getLogger("soc")
 
 ACTIVE = ("requested", "uploading", "pending", "approved")
 STATE_READY, STATE_CLEARED, STATE_ARRIVED = 1, 2, 5
+# An aircraft asks for approval as soon as the upload completes, before its telemetry says
+# "cleared": a request this soon after the upload, while it still reports "ready", is that ask.
+TELEMETRY_LAG_S = 1.0
 COMMANDS = ("approve", "deny", "hold", "resume", "abort")
+AUTO_OPERATOR = "auto"  # the operator name of ``[planning] auto_approve`` decisions in the audit trail
 
 
 class CommandError(Exception):
@@ -67,6 +71,7 @@ class ClearanceEntry:
     decided_by: str = ""
     decided_at: float | None = None
     error: str = ""
+    uploaded_at: float | None = None  # monotonic s: the aircraft accepted the upload (MISSION_ACK)
 
     def to_json(self) -> dict[str, Any]:
         c = self.planned.clearance if self.planned else None
@@ -141,7 +146,9 @@ class SocCore:
             self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_IN_PROGRESS)
             return
         elif cur is not None and cur.status == "approved":
-            if tr.state == STATE_CLEARED and cur.decided_at is not None \
+            just_uploaded = tr.state == STATE_READY and cur.uploaded_at is not None \
+                and now - cur.uploaded_at <= TELEMETRY_LAG_S
+            if (tr.state == STATE_CLEARED or just_uploaded) and cur.decided_at is not None \
                     and wall - cur.decided_at < self.cfg.planning.validity_s:
                 cur.repeats += 1
                 self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_ACCEPTED, validity_s=self.cfg.planning.validity_s)
@@ -250,7 +257,12 @@ class SocCore:
                 "clearance_id": cid, "result": result_name(up.result), "ok": ok, "error": up.error,
                 "items": len(up.items), "retries": up.retries})
             if ok:
-                e.status = "pending"
+                e.status, e.uploaded_at = "pending", self.mono()
+                if self.cfg.planning.auto_approve:
+                    try:
+                        self.command(AUTO_OPERATOR, e.aircraft, "approve")
+                    except CommandError as exc:
+                        log.warning("auto-approval of %s failed: %s", e.aircraft, exc)
             else:
                 e.status, e.error = "failed", up.error or "upload failed"
                 self.audit.append("alert", aircraft=e.aircraft, details={"kind": "upload_failed",
@@ -386,4 +398,4 @@ class SocCore:
         self.audit.close()
 
 
-__all__ = ["SocCore", "ClearanceEntry", "CommandError", "COMMANDS"]
+__all__ = ["SocCore", "ClearanceEntry", "CommandError", "COMMANDS", "AUTO_OPERATOR"]

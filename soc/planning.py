@@ -10,16 +10,18 @@ graph and Alg. 1 resolution per intersection) and ``planner.safetaxi_references`
 (minimum-snap references with the resolved slots as boundary conditions).
 Each aircraft's :class:`TaxiClearance` then holds
 
-* its route as planned: the rounded route (the map's waypoints, corners
-  rounded by the core's ``route_of``), sampled as waypoints (its own points,
-  which are every 0.1 m on the arcs, plus points every ``WAYPOINT_SPACING``
-  on the straight parts), each with the time at which the *reference*
-  reaches it. Why dense: the companion warps its own timing law piecewise
-  linearly between waypoint times and does not use the slots for timing
-  (``companion.taxi.clearance_reference``); with only the map's corners its
-  zone entry came out up to 1.5 s before the resolved slot, with these it
-  is within a control period. Re-rounding the dense polyline on the
-  companion gives back the same arcs (its turns between samples are small);
+* its route as planned: the map's waypoints (the companion rounds their
+  corners exactly as the core's ``route_of`` did) plus each conflict zone's
+  entry and exit point, each with the time at which the *reference* reaches
+  it (``clearance_points``). Why the zone points: the companion warps its own
+  timing law piecewise linearly between waypoint times and does not use the
+  slots for timing (``companion.taxi.clearance_reference``); with only the
+  map's corners its zone entry came out up to 1.5 s before the resolved slot,
+  with the zone points it passes through the slot times. Why not dense points
+  every 0.5 m (the first version): each waypoint is a kink in that warp, and
+  through the HIL plant they showed as speed ripple (avg-acc-var 0.081 against
+  0.073, and a transient solver failsafe). A zone point on an arc, which would
+  change the rounding, falls back to the dense sampling;
 * one slot per intersection its route crosses: the resolved ``[T_in, T_out]``.
 
 All times are seconds after the clearance epoch (Unix seconds, ms).
@@ -56,12 +58,12 @@ from companion.safetaxi.planner import (IntersectionPlan, eta_references, plan_i
 from companion.safetaxi.reference import Reference
 from companion.safetaxi.route import Route
 from companion.safetaxi.scenario import Scenario
+from companion.taxi import STATE_NAMES
 
 MAX_CLEARANCE_ID = 16_777_215
 WAYPOINT_SPACING = 0.5  # m between clearance waypoints on straight parts
 
 #: taxi state codes (companion.taxi.TaxiState order)
-STATE_NAMES = ("waiting_for_mocap", "ready", "cleared", "taxiing", "holding", "arrived", "failsafe")
 STATE_TAXIING, STATE_FAILSAFE = 3, 6
 
 
@@ -168,6 +170,33 @@ def dense_points(route: Route, spacing: float = WAYPOINT_SPACING) -> tuple[np.nd
     return np.array(pts), np.array(ss)
 
 
+def clearance_points(spec: Any, route: Route, zones: list[tuple[float, float]], *,
+                     phi_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """The clearance's waypoints -> (points (K, 2), arc s (K,)): the map's own
+    waypoints (the companion rounds their corners as ``route_of`` did) plus each
+    conflict zone's entry and exit point, so the companion's timing passes
+    through the resolved slot times exactly. Zone points that would change the
+    rounding (on an arc) fall back to the dense sampling (``dense_points``)."""
+    from companion.taxi import clearance_route
+
+    wps = np.array(spec.waypoints, float)
+    items = [(0.0, wps[0])] + [(route.project(w), w) for w in wps[1:-1]] + [(route.length, wps[-1])]
+    for s_in, s_out in zones:
+        for z in (s_in, s_out):
+            if 0.05 < z < route.length - 0.05:
+                items.append((z, route.point_at(z)))
+    items.sort(key=lambda x: x[0])
+    pts = np.array([p for _s, p in items])
+    ss = np.array([s for s, _p in items])
+    c = TaxiClearance(1, 0, 0.0, tuple(Waypoint(float(p[0]), float(p[1]), float(i)) for i, p in enumerate(pts)), ())
+    got = clearance_route(c, length=spec.length, phi_max=phi_max)
+    probe = np.linspace(0.0, route.length, 200)
+    if abs(got.length - route.length) > 0.01 or \
+            float(np.max(np.linalg.norm(got.points_at(probe) - route.points_at(probe), axis=1))) > 0.01:
+        return dense_points(route)
+    return pts, ss
+
+
 def times_at(s_points: np.ndarray, reference: Reference, s_ref: np.ndarray) -> list[float]:
     """When the reference first reaches each arc length (strictly increasing, ms steps)."""
     t = reference.t0 + reference.dt * np.arange(len(s_ref))
@@ -202,7 +231,9 @@ class ClearancePlanner:
 
     def batch_scenario(self, aircraft: Iterable[str]) -> Scenario:
         ids = list(aircraft)
-        specs = tuple(dataclasses.replace(self.specs[a], start_time=self.start_delay_s) for a in ids)
+        # a route's own start_time (a scenario map's staggered starts) counts from the batch's start
+        specs = tuple(dataclasses.replace(self.specs[a], start_time=self.start_delay_s + self.specs[a].start_time)
+                      for a in ids)
         return dataclasses.replace(self.scenario, aircraft=specs)
 
     def plan(self, aircraft: Iterable[str], *, epoch: float, first_clearance_id: int,
@@ -222,7 +253,10 @@ class ClearancePlanner:
             route = route_of(spec, sc.controller.phi_max)
             ref = refs[spec.id]
             s_ref = along_route_distance(ref)
-            pts, s_pts = dense_points(route)
+            pts, s_pts = clearance_points(spec, route, [(float(p.s_in[p.aircraft.index(spec.id)]),
+                                                         float(p.s_out[p.aircraft.index(spec.id)]))
+                                                        for p in plans if spec.id in p.aircraft],
+                                          phi_max=sc.controller.phi_max)
             times = times_at(s_pts, ref, s_ref)
             wps = tuple(Waypoint(round(float(p[0]), 4), round(float(p[1]), 4), t) for p, t in zip(pts, times))
             slots = []

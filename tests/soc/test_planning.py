@@ -27,7 +27,8 @@ def test_paper_clearances_match_core_resolution(kind, path):
     planner = ClearancePlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
     res = planner.plan(list(AIRCRAFT), epoch=EPOCH, first_clearance_id=7)
     # the core, called directly on the same batch
-    sc = dataclasses.replace(m.scenario, aircraft=tuple(dataclasses.replace(a, start_time=5.0)
+    # (each route's own start_time counts from the batch's start)
+    sc = dataclasses.replace(m.scenario, aircraft=tuple(dataclasses.replace(a, start_time=5.0 + a.start_time)
                                                         for a in m.scenario.aircraft))
     plans = plan_intersections(sc)
     refs = safetaxi_references(sc, plans)
@@ -43,14 +44,20 @@ def test_paper_clearances_match_core_resolution(kind, path):
         assert c.slots[0].t_in == pytest.approx(core.resolution.t_in[i])
         assert c.slots[0].t_out == pytest.approx(core.resolution.t_out[i])
         assert res.schedules[0].eta_in[i] == pytest.approx(core.resolution.eta_in[i])
-        # waypoints: the rounded route as planned, from the map's start to its goal, timed by the reference
+        # waypoints: the map's corners plus the zone's entry and exit on the route, timed by the reference
         spec = next(s for s in m.scenario.aircraft if s.id == a)
         assert (c.waypoints[0].east, c.waypoints[0].north) == spec.waypoints[0]
         assert (c.waypoints[-1].east, c.waypoints[-1].north) == pytest.approx(spec.waypoints[-1])
+        corners = {tuple(np.round(w, 4)) for w in np.array(spec.waypoints, float)}
+        extra = []
         for w in c.waypoints:
             q = np.array([w.east, w.north])
-            assert np.linalg.norm(pc.route.point_at(pc.route.project(q)) - q) < 1e-3
-        assert c.waypoints[0].t == pytest.approx(5.0)
+            if tuple(np.round(q, 4)) not in corners:
+                assert np.linalg.norm(pc.route.point_at(pc.route.project(q)) - q) < 1e-3
+                extra.append(pc.route.project(q))
+        zone = [core.s_in[i], core.s_out[i]]
+        assert sorted(extra) == pytest.approx(sorted(zone), abs=1e-3)
+        assert c.waypoints[0].t == pytest.approx(5.0 + spec.start_time)
         assert c.waypoints[-1].t == pytest.approx(refs[a].t_end, abs=0.11)
         ts = [w.t for w in c.waypoints]
         assert all(b > a_ for a_, b in zip(ts, ts[1:]))

@@ -1,0 +1,118 @@
+"""A UDP relay on one aircraft's SOC link, between its companion and the real SOC.
+
+The companion's ``[links] soc`` points at the relay (``udpout:127.0.0.1:<port>``);
+the relay forwards every datagram to the SOC's MAVLink endpoint unchanged (MAVLink 2,
+signed end to end: the relay holds no key) and the SOC's answers back to the
+companion. It exists for two reasons:
+
+* faults on the SOC link (``link_loss`` with ``link = "soc"``) apply to the real
+  SOC exactly as to the scripted operator: a datagram the fault drops is gone;
+* the harness sees the aircraft's taxi state as the SOC sees it (the companion's
+  ``NAMED_VALUE_FLOAT state`` telemetry), for the run's result and the fault checks.
+
+Lockstep: nothing moves on its own. The harness calls :meth:`step` between the
+companions' ticks and the SOC's: what the companions sent during tick k reaches
+the SOC before its tick k+1, what the SOC sent then reaches the companions before
+theirs. Directions are named as on the scripted operator: ``in`` = companion ->
+SOC, ``out`` = SOC -> companion.
+"""
+from __future__ import annotations
+
+import socket
+from collections import Counter
+from typing import Any, Callable, Optional
+
+from companion.mavlink.dialect import mavlink
+from companion.taxi import STATE_NAMES
+
+_MAX_DATAGRAM = 65535
+
+
+class MavlinkRelay:
+    def __init__(self, aircraft_id: str, system_id: int, soc_addr: tuple[str, int], *,
+                 drop: Optional[Callable[[str, float], bool]] = None) -> None:
+        self.aircraft_id = aircraft_id
+        self.system_id = int(system_id)
+        self.soc_addr = (soc_addr[0], int(soc_addr[1]))
+        self.drop = drop
+        self._up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the companion sends here
+        self._up.bind(("127.0.0.1", 0))
+        self._up.setblocking(False)
+        self._down = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the SOC answers here
+        self._down.bind(("127.0.0.1", 0))
+        self._down.setblocking(False)
+        self._companion: Optional[tuple[str, int]] = None
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+        self.received: Counter = Counter()  # message types from the companion
+        self.telemetry: Counter = Counter()  # = received (the key the result's rates use)
+        self.forwarded = Counter()  # "in" / "out" datagrams
+        self.dropped = Counter()
+        self.states: list[tuple[float, int]] = []  # (harness Unix time, state code), changes only
+
+    @property
+    def port(self) -> int:
+        return int(self._up.getsockname()[1])
+
+    def _drain(self, sock: socket.socket) -> list[tuple[bytes, tuple[str, int]]]:
+        out = []
+        while True:
+            try:
+                out.append(sock.recvfrom(_MAX_DATAGRAM))
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:  # e.g. ICMP port unreachable from a restarted peer: nothing to forward
+                return out
+
+    def step(self, now: float) -> None:
+        """Forward what arrived since the last step, both ways (``now``: harness Unix time)."""
+        for data, addr in self._drain(self._up):
+            self._companion = addr
+            self._observe(data, now)
+            if self.drop is not None and self.drop("in", now):
+                self.dropped["in"] += 1
+                continue
+            self._send(self._down, data, self.soc_addr, "in")
+        for data, _addr in self._drain(self._down):
+            if self._companion is None:
+                continue
+            if self.drop is not None and self.drop("out", now):
+                self.dropped["out"] += 1
+                continue
+            self._send(self._up, data, self._companion, "out")
+
+    def _send(self, sock: socket.socket, data: bytes, addr: tuple[str, int], direction: str) -> None:
+        try:
+            sock.sendto(data, addr)
+            self.forwarded[direction] += 1
+        except OSError:
+            self.dropped[f"{direction}_send_error"] += 1
+
+    def _observe(self, data: bytes, t: float) -> None:
+        try:
+            msgs = self._parser.parse_buffer(data) or []
+        except Exception:  # robust parsing: a bad datagram is the SOC's to reject, not ours
+            return
+        for m in msgs:
+            mtype = m.get_type()
+            if mtype == "BAD_DATA" or m.get_srcSystem() != self.system_id:
+                continue
+            self.received[mtype] += 1
+            self.telemetry[mtype] += 1
+            if mtype == "NAMED_VALUE_FLOAT" and m.name == "state":
+                code = int(round(m.value))
+                if not self.states or self.states[-1][1] != code:
+                    self.states.append((t, code))
+
+    def summary(self, time_offset: float = 0.0) -> dict[str, Any]:
+        """Counts, and the states in ``time - time_offset`` (the scenario time when given its epoch)."""
+        return {"received": dict(sorted(self.received.items())), "forwarded": dict(self.forwarded),
+                "dropped_in": self.dropped["in"], "dropped_out": self.dropped["out"],
+                "states": [[round(t - time_offset, 3), STATE_NAMES[c] if 0 <= c < len(STATE_NAMES) else c] for t, c in self.states]}
+
+    def close(self) -> None:
+        self._up.close()
+        self._down.close()
+
+
+__all__ = ["MavlinkRelay"]
