@@ -12,7 +12,7 @@ Pass criteria (``criteria(result)``): outcome ``completed`` -- unless every
 fault of the run declares ``expect`` without ``completed`` and allows the
 observed outcome, i.e. a run with faults passes on ``no_collision`` when
 its faults say so; no collision ever; every fault's expectations met; every
-companion exited with status 0 after SIGTERM.
+companion (and the real SOC, ``--soc real``) exited with status 0 after SIGTERM.
 """
 from __future__ import annotations
 
@@ -43,6 +43,9 @@ def criteria(result: dict[str, Any]) -> list[dict[str, Any]]:
         out.append({"name": f"fault: {f['fault']}", "ok": not bad,
                     "detail": "; ".join(f"{c['expect']}: {'ok' if c['ok'] else 'FAILED'} {c['detail']}"
                                         for c in f["checks"]) or "no expectation declared"})
+    if "soc" in result:
+        code = result["soc"].get("exit_code")
+        out.append({"name": "soc_exits_cleanly", "ok": code == 0, "detail": f"exit status {code}"})
     codes = result.get("hil", {}).get("companion_exit_codes", {})
     out.append({"name": "companions_exit_cleanly", "ok": all(c == 0 for c in codes.values()),
                 "detail": json.dumps(codes)})
@@ -89,8 +92,15 @@ def _parse_speed(speed: Any) -> Any:
     return v
 
 
+def _announce(soc: Any) -> None:
+    who = (f"log in as {soc.HIL_OPERATOR!r}, password {soc.password!r}" if soc.hil_role == "operator"
+           else "log in with your accounts file's operator")
+    print(f"SOC console: {soc.web_url}  ({who})", file=sys.stderr, flush=True)
+
+
 def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep", record: Optional[str] = None,
-            junit: Optional[str] = None, as_json: bool = False, method: str = "safetaxi") -> int:
+            junit: Optional[str] = None, as_json: bool = False, method: str = "safetaxi", soc: str = "scripted",
+            auto_approve: bool = False, web_port: int = 0, soc_accounts: Optional[str] = None) -> int:
     from companion.safetaxi.scenario import ScenarioError
 
     from .faults import FaultError
@@ -100,7 +110,9 @@ def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep"
     t0 = time.monotonic()
     try:
         sp = _parse_speed(speed)
-        result = run_scenario(scenario, method=method, speed=sp, faults=faults, record=record)
+        result = run_scenario(scenario, method=method, speed=sp, faults=faults, record=record, soc=soc,
+                              auto_approve=auto_approve or soc == "scripted", web_port=web_port,
+                              soc_accounts=soc_accounts, on_console=_announce)
     except (ScenarioError, FaultError, ValueError, FileNotFoundError) as exc:
         print(f"safetaxi hil run: {exc}", file=sys.stderr)
         if junit:
@@ -125,37 +137,21 @@ def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep"
     if as_json:
         print(json.dumps(result, indent=2))
     else:
+        from safetaxi_cli.simulate import table
+
         h = result["hil"]
-        print(f"{result['scenario']} [{result['method']}] {result['outcome']}: comp-time {result['comp_time_s']} s, "
-              f"avg-acc-var {result['avg_acc_var']}, min clearance {result['min_clearance_m']} m")
+        print(table([result]))
         print(f"  {h['sim_time_s']} s simulated in {h['wall_time_s']} s (x{h['real_time_factor']}), "
               f"deadline misses {h['deadline_misses']}, actuator latency {h['actuator_latency_ms']['median']} ms median")
         for f in result.get("faults", []):
             print(f"  fault {f['fault']}: {'handled' if f['ok'] else 'NOT handled as expected'}")
             for c in f["checks"]:
                 print(f"    {c['expect']}: {'ok' if c['ok'] else 'FAILED'} {c['detail']}")
+        if "soc" in result:
+            r = result["soc"]
+            print(f"  SOC: planned order {result['hil']['planned_order']}, decisions "
+                  f"{', '.join(f'{a} by {o}' for o, a, _c in r['decisions']) or 'none'}, audit rows {r['audit_rows']}")
         for c in checks:
             if not c["ok"]:
                 print(f"  FAILED {c['name']}: {c['detail']}")
     return 0 if result["pass"] else 1
-
-
-def main(argv: Optional[list[str]] = None) -> int:
-    """``python -m hil.cli SCENARIO [--faults F] [--speed S] [--record R] [--junit J] [--json] [--method M]``
-    (stand-in until the typer CLI has ``safetaxi hil run``)."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m hil.cli")
-    p.add_argument("scenario")
-    p.add_argument("--faults")
-    p.add_argument("--speed", default="lockstep")
-    p.add_argument("--record")
-    p.add_argument("--junit")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--method", default="safetaxi")
-    a = p.parse_args(argv)
-    return hil_run(a.scenario, a.faults, a.speed, a.record, a.junit, a.json, method=a.method)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -12,8 +12,9 @@ the harness's lockstep clock, with an operator account the harness logs in with.
 
 The configuration is the deployment format (``soc/config.py``) with these HIL
 choices: the scenario file itself is the map, ``[clock] source`` is the harness's
-``lockstep://``, ``[planning] start_delay_s`` is short (the plan's epoch must
-come before the scenario can start), the database, signing state and accounts
+``lockstep://``, ``[planning] start_delay_s`` is 2 s when the SOC approves by
+itself, 15 s when a person approves (time to look before the planned start:
+approved later, an aircraft starts late and its slots no longer hold), the database, signing state and accounts
 live in the run directory. The harness's account ``hil`` (random password) is an
 operator; given an accounts file (``accounts_file``: people or a browser test
 operate the console), the SOC gets a copy of it with ``hil`` added as a viewer,
@@ -36,7 +37,8 @@ from typing import Any, Optional
 from .scenario_run import GEO, SOC_SYSTEM_ID
 
 HIL_OPERATOR = "hil"
-START_DELAY_S = 2.0
+START_DELAY_S = 2.0  # auto-approved: the plan only has to reach the aircraft before it starts
+MANUAL_START_DELAY_S = 15.0  # approved by a person (or a browser test): time to review and approve
 BATCH_WINDOW_S = 0.5
 _READY = re.compile(r"SOC console: (\S+)\s+MAVLink: udp port (\d+)")
 
@@ -46,9 +48,10 @@ class SocProcessError(RuntimeError):
 
 
 class SocProcess:
+    HIL_OPERATOR = HIL_OPERATOR
     def __init__(self, run_dir: Path, scenario_path: Path, aircraft: list[tuple[str, int, Path]], *,
                  lockstep_port: int, auto_approve: bool, web_host: str = "127.0.0.1", web_port: int = 0,
-                 accounts_file: Optional[Path] = None, start_delay_s: float = START_DELAY_S) -> None:
+                 accounts_file: Optional[Path] = None) -> None:
         self.dir = Path(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.scenario_path = Path(scenario_path).resolve()
@@ -56,15 +59,15 @@ class SocProcess:
         self.lockstep_port = int(lockstep_port)
         self.auto_approve = auto_approve
         self.web_host, self.web_port = web_host, int(web_port)
-        self.start_delay_s = float(start_delay_s)
+        self.start_delay_s = START_DELAY_S if auto_approve else MANUAL_START_DELAY_S
         from soc.auth import add_account
 
         self.accounts_file = self.dir / "accounts.json"
         if accounts_file is not None:
             shutil.copyfile(accounts_file, self.accounts_file)
         self.hil_role = "operator" if accounts_file is None else "viewer"
-        self._password = secrets.token_urlsafe(12)
-        add_account(self.accounts_file, HIL_OPERATOR, self.hil_role, self._password)
+        self.password = secrets.token_urlsafe(12)
+        add_account(self.accounts_file, HIL_OPERATOR, self.hil_role, self.password)
         self._logged_in = False
         self.config_path = self.dir / "soc.toml"
         self.database = self.dir / "soc-audit.sqlite"
@@ -147,7 +150,7 @@ auto_approve = {"true" if self.auto_approve else "false"}
         """Log in on first use: after the first TICK, so the audit row has a simulation time."""
         if self._logged_in:
             return
-        async with self._http.post("/api/login", json={"username": HIL_OPERATOR, "password": self._password}) as r:
+        async with self._http.post("/api/login", json={"username": HIL_OPERATOR, "password": self.password}) as r:
             if r.status != 200:
                 raise SocProcessError(f"cannot log in to the SOC as {HIL_OPERATOR}: HTTP {r.status}")
         self._logged_in = True

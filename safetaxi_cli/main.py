@@ -56,7 +56,7 @@ def simulate(
         for r in results:
             typer.echo(json.dumps(r.summary()))
     else:
-        typer.echo(table(results))
+        typer.echo(table([r.summary() for r in results]))
     if plot is not None:
         from .plots import write_plots
 
@@ -133,13 +133,22 @@ def hil_run(
     junit: Optional[Path] = typer.Option(None, help="write a JUnit XML report"),
     method: str = typer.Option("safetaxi", help="safetaxi | wait-and-go | naive"),
     as_json: bool = typer.Option(False, "--json", help="the result as one JSON object"),
+    soc: str = typer.Option("scripted", help="scripted (the harness's operator) | real (the SOC process and its console)"),
+    auto_approve: bool = typer.Option(False, "--auto-approve",
+                                      help="--soc real: the SOC approves every clearance itself (unattended runs)"),
+    web_port: int = typer.Option(0, help="--soc real: the console's port (0 = any free port)"),
+    soc_accounts: Optional[Path] = typer.Option(None, help="--soc real: your SOC accounts file (the harness then only watches)"),
 ) -> None:
-    """Run a scenario through companions, emulators and FMU plants; non-zero exit when a pass criterion fails."""
+    """Run a scenario through companions, emulators and FMU plants; non-zero exit when a pass criterion fails.
+
+    With --soc real the console's address is printed first; approve the clearances there (use --speed 1
+    to watch in real time) or pass --auto-approve. The results table is printed at the end."""
     from hil.cli import hil_run as run
 
     raise typer.Exit(run(str(scenario), None if faults is None else str(faults), speed,
                          None if record is None else str(record), None if junit is None else str(junit),
-                         as_json, method))
+                         as_json, method, soc=soc, auto_approve=auto_approve, web_port=web_port,
+                         soc_accounts=None if soc_accounts is None else str(soc_accounts)))
 
 
 @bench_app.callback(invoke_without_command=True)
