@@ -292,7 +292,10 @@ class FlightLog:
         if not topic:
             raise ValueError("empty topic")
         ns = _ns(self._now(t))
-        data = json.dumps(to_jsonable(obj), allow_nan=False, separators=(",", ":")).encode()
+        try:  # most messages are plain JSON already: the C encoder alone, no Python recursion
+            data = json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
+        except (TypeError, ValueError):  # numpy values, dataclasses, NaN/inf (-> null)
+            data = json.dumps(to_jsonable(obj), allow_nan=False, separators=(",", ":")).encode()
         if self._size() + len(data) > self.max_bytes and self.messages_in_file > 0:
             self.rotate()
         cid = self._channel_id(topic, schema)
