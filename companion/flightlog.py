@@ -18,7 +18,9 @@ Channels (message encoding ``json``):
 * Foxglove schemas (JSON Schema, the field names Foxglove documents, so the
   3D and Map panels understand them): ``foxglove.PosesInFrame``
   (:meth:`FlightLog.log_poses`), ``foxglove.LocationFix``
-  (:meth:`FlightLog.log_location`), ``foxglove.Log`` (:meth:`FlightLog.log_text`).
+  (:meth:`FlightLog.log_location`), ``foxglove.Log`` (:meth:`FlightLog.log_text`);
+  ``foxglove.FrameTransforms`` is defined here too, for the HIL recordings
+  (:mod:`hil.recording`), so every writer takes its Foxglove schemas from here.
 * :meth:`FlightLog.log_mavlink`: ``{"dir", "type", "hex", "fields"}`` with
   the raw packet in hex and pymavlink's decoded fields.
 
@@ -88,6 +90,15 @@ FOXGLOVE_SCHEMAS: dict[str, dict] = {
         "title": "foxglove.PoseInFrame", "description": "A timestamped pose in a frame",
         "type": "object",
         "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE},
+    },
+    "foxglove.FrameTransforms": {
+        "title": "foxglove.FrameTransforms", "description": "An array of FrameTransform messages",
+        "type": "object",
+        "properties": {"transforms": {"type": "array", "items": {
+            "title": "foxglove.FrameTransform", "type": "object",
+            "properties": {"timestamp": _TIME, "parent_frame_id": {"type": "string"},
+                           "child_frame_id": {"type": "string"}, "translation": _VEC3,
+                           "rotation": _QUAT}}}},
     },
     "foxglove.LocationFix": {
         "title": "foxglove.LocationFix", "description": "A navigation satellite fix",

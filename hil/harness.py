@@ -72,8 +72,8 @@ from companion.safetaxi.scenario import Scenario
 
 from .faults import Fault, FaultInjector, check_expectations, load_faults
 from .operator import Action, ScriptedOperator
-from .scenario_run import (GEO, CompanionSetup, Plan, companion_config, crossing_clearance, initial_state,
-                           make_plan)
+from .scenario_run import (GEO, CompanionSetup, Plan, companion_config, crossing_clearance, hil_signing_key,
+                           initial_state, make_plan)
 
 ROOT = Path(__file__).resolve().parents[1]
 T0_US = 1_700_000_000_000_000  # simulation start, Unix microseconds (fixed: reproducible)
@@ -126,7 +126,9 @@ class ActuatorPort:
         self.bytes_dropped = 0
         self.packets: list[tuple[float, tuple[int, ...]]] = []  # (t, values) pending latency match
         self.latencies: list[float] = []
-        self.parser_packets: list[tuple[float, tuple[int, ...]]] = []  # every packet, for recordings
+        # every packet the companion wrote (t read, values, whether the converter was unplugged then):
+        # the companion's outputs, which recordings keep and replays compare
+        self.parser_packets: list[tuple[float, tuple[int, ...], bool]] = []
         self.last_output: tuple[int, ...] = tuple(self.firmware.current_values(now()))
 
     def read(self, unplugged: bool = False) -> int:
@@ -144,12 +146,12 @@ class ActuatorPort:
             chunks.append(chunk)
         data = b"".join(chunks)
         t = self._now()
+        new = [tuple(values) for values in self.parser.feed(data)]
+        self.parser_packets.extend((t, v, unplugged) for v in new)
         if data and not unplugged:
             self.bytes_received += len(data)
             self.firmware.receive(data, t)
-            for values in self.parser.feed(data):
-                v = tuple(values)
-                self.parser_packets.append((t, v))
+            for v in new:
                 prev = self.packets[-1][1] if self.packets else self.last_output
                 if v != prev:  # only a change of the output has a latency to measure
                     self.packets.append((t, v))
@@ -159,6 +161,18 @@ class ActuatorPort:
                 self.bytes_dropped += len(data)
             self.firmware.advance(t)
         return len(data)
+
+    def collect(self, control_tick: bool, unplugged: bool = False) -> bool:
+        """Read what the companion wrote in this tick; False when a control tick's packet is late.
+
+        On a control tick the companion always writes a packet, so an empty
+        read waits (bounded) for the pty to deliver it instead of stamping it
+        one tick late."""
+        if self.read(unplugged) == 0 and control_tick:
+            if not self.wait_packet(0.5):
+                return False
+            self.read(unplugged)
+        return True
 
     def wait_packet(self, timeout_s: float = 0.5) -> bool:
         """Bounded wait until at least one more byte arrives (the pty's flip buffer)."""
@@ -203,6 +217,66 @@ class CompanionProc:
             return self.stderr_path.read_text(errors="replace")[-n:]
         except OSError:
             return ""
+
+    def close(self) -> None:
+        """Stop the process and whatever it left in its group (SIGTERM, then SIGKILL)."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            except (ProcessLookupError, PermissionError):
+                pass
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+        try:  # whatever the companion left in its group
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            self.stderr_file.close()
+        except Exception:
+            pass
+
+
+def start_companion(scenario: Scenario, setup: CompanionSetup, key: bytes) -> CompanionProc:
+    """``python -m companion`` with the harness's generated config, in its own process group.
+
+    Writes the key file and the config into ``setup.dir`` (the process's
+    working directory: its signing state and flight log end up there)."""
+    d = setup.dir
+    setup.key_file.write_text(key.hex() + "\n")
+    os.chmod(setup.key_file, 0o600)
+    cfg = d / f"{setup.aircraft.id}.toml"
+    cfg.write_text(companion_config(scenario, setup))
+    err_path = d / "stderr.txt"
+    err = open(err_path, "wb")
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(cfg)], cwd=str(d),
+                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+                            start_new_session=True)
+    return CompanionProc(setup.aircraft.id, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
+
+
+async def stop_companions(comps: list[CompanionProc], timeout_s: float = 20.0) -> dict[str, Optional[int]]:
+    """SIGTERM every companion (its shutdown sends the safe command), then wait; exit codes (None: still running)."""
+    for c in comps:
+        if c.proc.poll() is None:
+            try:
+                os.killpg(c.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    codes: dict[str, Optional[int]] = {}
+    end = time.monotonic() + timeout_s
+    for c in comps:
+        while c.proc.poll() is None and time.monotonic() < end:
+            await asyncio.sleep(0.02)
+        codes[c.aircraft] = c.proc.poll()
+    return codes
 
 
 class _DoneProtocol(asyncio.DatagramProtocol):
@@ -375,7 +449,7 @@ class Harness:
         await self.qtm.start()
         for spec in sc.aircraft:
             sysid = self.plan.system_ids[spec.id]
-            key = os.urandom(32)
+            key = hil_signing_key(sc.seed, spec.id)
             a = AircraftSim(spec, sysid, key, goal=np.array(spec.waypoints[-1], float))
             self.aircraft[spec.id] = a
             x0 = initial_state(spec)
@@ -398,20 +472,9 @@ class Harness:
             a = self.aircraft[spec.id]
             d = self.tmp / spec.id
             d.mkdir()
-            key_file = d / "signing.key"
-            key_file.write_text(a.key.hex() + "\n")
-            os.chmod(key_file, 0o600)
             setup = CompanionSetup(spec, a.system_id, a.fc.port, a.op.port, self.qtm.port, a.ppm.device,
-                                   _free_udp_port(), d, key_file)
-            cfg = d / f"{spec.id}.toml"
-            cfg.write_text(companion_config(sc, setup))
-            err_path = d / "stderr.txt"
-            err = open(err_path, "wb")
-            env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-            proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(cfg)], cwd=str(d),
-                                    env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
-                                    start_new_session=True)
-            a.comp = CompanionProc(spec.id, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
+                                   _free_udp_port(), d, d / "signing.key")
+            a.comp = start_companion(sc, setup, a.key)
             addrs.append(a.comp.addr)
         self.lockstep.addrs = addrs
         if self.record is not None:
@@ -442,7 +505,7 @@ class Harness:
         self.frame += 1
         self.qtm.publish(self.frame, self.k * TICK_US, poses)
         if self.recorder is not None:
-            self.recorder.mocap(self.now(), poses)
+            self.recorder.mocap(self.now(), self.frame, self.k * TICK_US, poses)
 
     async def _tick(self, timeout_s: float = TICK_TIMEOUT_S) -> None:
         now = self.now()
@@ -456,13 +519,8 @@ class Harness:
         control_tick = self.k % 10 == 0  # every companion's control grid (0.1 s from T0): one packet each
         t = self.t_scn
         for aid, a in self.aircraft.items():
-            unplugged = self.injector.ppm_unplugged(aid, t)
-            n = a.ppm.read(unplugged)
-            if control_tick and n == 0 and self.k > 0:
-                if a.ppm.wait_packet(0.5):
-                    a.ppm.read(unplugged)
-                else:
-                    self.ppm_late += 1
+            if not a.ppm.collect(control_tick and self.k > 0, self.injector.ppm_unplugged(aid, t)):
+                self.ppm_late += 1
 
     def _step_plants(self) -> None:
         now = self.now()
@@ -538,6 +596,8 @@ class Harness:
             wall_setup = time.monotonic()
             # first TICK: sets every companion's clock; start-up (imports, solver) before its DONE
             await self._tick(STARTUP_TIMEOUT_S)
+            if self.recorder is not None:
+                self.recorder.tick(self.now())
             end = time.monotonic() + STARTUP_TIMEOUT_S
             n = len(self.aircraft)
             while self.qtm.streaming_client_count < n:
@@ -551,13 +611,13 @@ class Harness:
             while outcome is None:
                 self.k += 1
                 await self._tick()
+                if self.recorder is not None:
+                    self.recorder.tick(self.now())
                 if self.k >= self.epoch_k:
                     outcome, last_progress = self._check(last_progress)
                     if outcome is not None:
                         break
                 self._step_plants()
-                if self.recorder is not None:
-                    self.recorder.tick(self.now())
                 if self.rt_factor is not None:
                     due = wall_start + (self.k * TICK_US / 1e6) / self.rt_factor
                     delay = due - time.monotonic()
@@ -567,25 +627,15 @@ class Harness:
             self.wall = {"setup_s": wall_setup - wall0, "startup_s": wall_start - wall_setup,
                          "run_s": wall_end - wall_start}
             codes = await self._stop_companions()
-            return self._result(outcome, codes)
+            result = self._result(outcome, codes)
+            if self.recorder is not None:
+                self.recorder.finish(result)  # merges the companions' flight logs: they are stopped now
+            return result
         finally:
             await self._cleanup()
 
     async def _stop_companions(self) -> dict[str, Optional[int]]:
-        for a in self.aircraft.values():
-            if a.comp is not None and a.comp.proc.poll() is None:
-                try:
-                    os.killpg(a.comp.proc.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-        codes: dict[str, Optional[int]] = {}
-        end = time.monotonic() + 20.0
-        for aid, a in self.aircraft.items():
-            if a.comp is None:
-                continue
-            while a.comp.proc.poll() is None and time.monotonic() < end:
-                await asyncio.sleep(0.02)
-            codes[aid] = a.comp.proc.poll()
+        codes = await stop_companions([a.comp for a in self.aircraft.values() if a.comp is not None])
         # the final safe commands
         for a in self.aircraft.values():
             try:
@@ -596,29 +646,8 @@ class Harness:
 
     async def _cleanup(self) -> None:
         for a in self.aircraft.values():
-            c = a.comp
-            if c is not None:
-                if c.proc.poll() is None:
-                    try:
-                        os.killpg(c.proc.pid, signal.SIGTERM)
-                    except (ProcessLookupError, PermissionError):
-                        pass
-                    try:
-                        c.proc.wait(5)
-                    except subprocess.TimeoutExpired:
-                        pass
-                try:  # whatever the companion left in its group
-                    os.killpg(c.proc.pid, signal.SIGKILL)
-                except (ProcessLookupError, PermissionError):
-                    pass
-                try:
-                    c.proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    pass
-                try:
-                    c.stderr_file.close()
-                except Exception:
-                    pass
+            if a.comp is not None:
+                a.comp.close()
         if self.recorder is not None:
             try:
                 self.recorder.close()

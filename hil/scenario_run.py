@@ -20,6 +20,7 @@ epoch of the first clearances.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +44,17 @@ MAP_MARGIN_M = 5.0
 def system_id_of(index: int) -> int:
     """MAVLink system id of the index-th aircraft of a scenario (1, 2, ...)."""
     return index + 1
+
+
+def hil_signing_key(seed: int, aircraft_id: str) -> bytes:
+    """The MAVLink signing key of one aircraft in a HIL run: TEST KEYS, never for deployment.
+
+    Derived from the scenario's seed and the aircraft id (not ``os.urandom``)
+    so that a recording (:mod:`hil.recording`), which carries the scenario
+    text, also carries what a replay needs to check and re-sign the recorded
+    signed packets. Anyone with the scenario file knows these keys; a
+    deployment key comes from a key file (:func:`companion.mavlink.signing.load_key`)."""
+    return hashlib.sha256(f"SAFE-TAXI HIL test key, never for deployment\0{int(seed)}\0{aircraft_id}".encode()).digest()
 
 
 def intersection_number(scenario: Scenario, ident: str) -> int:
@@ -265,5 +277,5 @@ def companion_config(scenario: Scenario, s: CompanionSetup) -> str:
     return "\n".join(text)
 
 
-__all__ = ["METHODS", "SOC_SYSTEM_ID", "GEO", "Plan", "make_plan", "approach_clearance", "crossing_clearance",
+__all__ = ["METHODS", "SOC_SYSTEM_ID", "GEO", "hil_signing_key", "Plan", "make_plan", "approach_clearance", "crossing_clearance",
            "CompanionSetup", "companion_config", "initial_state", "system_id_of", "map_bounds"]
