@@ -238,8 +238,11 @@ class Recorder:
 
     @staticmethod
     def _transforms(t: float, frames: list[tuple[str, float, float, float, Any]]) -> dict[str, Any]:
+        # display only (the exact values are on /mocap/qtm and /plant/<id>): micrometres and
+        # 1e-6 quaternion components keep the file small
         return {"transforms": [{"timestamp": foxglove_time(t), "parent_frame_id": "map", "child_frame_id": name,
-                                "translation": {"x": x, "y": y, "z": z}, "rotation": quaternion_from_matrix(rot)}
+                                "translation": {"x": round(x, 6), "y": round(y, 6), "z": round(z, 6)},
+                                "rotation": {c: round(v, 6) for c, v in quaternion_from_matrix(rot).items()}}
                                for name, x, y, z, rot in frames]}
 
     # ------------------------------------------------------------ harness hooks

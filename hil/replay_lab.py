@@ -17,8 +17,10 @@ wall-clock pacing: a 30 s recording replays in a few seconds, deterministically.
 After every frame and every tick the estimator output (``state()``, velocity)
 is checked for finiteness; the report counts any non-finite output.
 
-CLI::
+CLI (exit 0: every frame arrived and no output was ever non-finite; 1: not so;
+2: the file cannot be read as a PoseStamped rosbag2 MCAP)::
 
+    safetaxi hil replay-lab RECORDING.mcap [--body cub1] [--topic /cub1/pose] [--json]
     python -m hil.replay_lab RECORDING.mcap [--body cub1] [--topic /cub1/pose] [--json]
 """
 from __future__ import annotations
@@ -39,7 +41,7 @@ from companion.mocap import QtmClient
 from hil.emulators.qtm_server import QtmServer
 from hil.rosbag_source import RosbagPoses, read_rosbag_poses
 
-__all__ = ["ReplayReport", "replay_recording", "replay_file", "main"]
+__all__ = ["ReplayReport", "replay_recording", "replay_file", "hil_replay_lab", "main"]
 
 
 @dataclass
@@ -233,16 +235,25 @@ def replay_file(path: str, own_body: Optional[str] = None, topics: Optional[Sequ
     return asyncio.run(replay_recording(rec, own_body, **kw))
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hil.replay_lab", description=__doc__.split("\n")[0])
-    ap.add_argument("recording", help="rosbag2 MCAP file with PoseStamped topic(s)")
-    ap.add_argument("--body", help="own aircraft body (default: the first pose topic's body)")
-    ap.add_argument("--topic", action="append", help="PoseStamped topic (repeatable; default all)")
-    ap.add_argument("--json", action="store_true", help="print the report as JSON")
-    a = ap.parse_args(argv)
-    rep = replay_file(a.recording, a.body, a.topic, keep_trace=False)
+def hil_replay_lab(recording: str, body: Optional[str] = None, topics: Optional[Sequence[str]] = None,
+                   as_json: bool = False) -> int:
+    """``safetaxi hil replay-lab``: replay a lab recording, print the report; exit status as in the module text."""
+    try:
+        rec = read_rosbag_poses(recording, topics)
+    except ValueError as exc:  # the reader's own checks name the file and the problem
+        print(f"safetaxi hil replay-lab: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # whatever a missing, foreign or damaged file makes the MCAP reader raise
+        print(f"safetaxi hil replay-lab: {recording}: cannot be read as an MCAP file ({type(exc).__name__}: {exc})",
+              file=sys.stderr)
+        return 2
+    try:
+        rep = asyncio.run(replay_recording(rec, body, keep_trace=False))
+    except ValueError as exc:  # e.g. --body not in the recording
+        print(f"safetaxi hil replay-lab: {exc}", file=sys.stderr)
+        return 2
     s = rep.summary()
-    if a.json:
+    if as_json:
         print(json.dumps(s, indent=2))
     else:
         for k, v in s.items():
@@ -250,6 +261,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ok = (rep.nonfinite_outputs == 0 and rep.frames_received == rep.frames_published
           and rep.callback_errors == 0)
     return 0 if ok else 1
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m hil.replay_lab", description=__doc__.split("\n")[0])
+    ap.add_argument("recording", help="rosbag2 MCAP file with PoseStamped topic(s)")
+    ap.add_argument("--body", help="own aircraft body (default: the first pose topic's body)")
+    ap.add_argument("--topic", action="append", help="PoseStamped topic (repeatable; default all)")
+    ap.add_argument("--json", action="store_true", help="print the report as JSON")
+    a = ap.parse_args(argv)
+    return hil_replay_lab(a.recording, a.body, a.topic, a.json)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """The ``safetaxi`` command line (typer).
 
 Subcommands: ``simulate`` (the paper's comparison), ``companion`` (the flight
-program), ``hil run`` (the harness), ``soc`` (the operation center), ``bench``
+program), ``hil run`` (the harness), ``hil replay`` / ``hil replay-lab`` (recordings), ``soc`` (the operation center), ``bench``
 (committed benchmarks). Each imports its package lazily so
 the flight install needs none of the others.
 """
@@ -140,6 +140,32 @@ def hil_run(
     raise typer.Exit(run(str(scenario), None if faults is None else str(faults), speed,
                          None if record is None else str(record), None if junit is None else str(junit),
                          as_json, method))
+
+
+@hil_app.command("replay")
+def hil_replay(
+    recording: Path = typer.Argument(..., help="an MCAP recording made by 'safetaxi hil run --record'"),
+    tolerance_us: int = typer.Option(2, "--tolerance-us", help="largest per-channel PPM deviation accepted, us"),
+    as_json: bool = typer.Option(False, "--json", help="the report as one JSON object"),
+) -> None:
+    """Feed a recording's inputs into the exact companion (open loop) and compare its PPM outputs; exit 0 within
+    tolerance, 1 diverged, 2 bad file."""
+    from hil.replay import hil_replay as run
+
+    raise typer.Exit(run(str(recording), tolerance_us, as_json))
+
+
+@hil_app.command("replay-lab")
+def hil_replay_lab(
+    recording: Path = typer.Argument(..., help="a lab rosbag2 MCAP with PoseStamped mocap topics"),
+    body: Optional[str] = typer.Option(None, help="own aircraft body (default: the first pose topic's body)"),
+    topic: Optional[list[str]] = typer.Option(None, help="PoseStamped topic (repeatable; default all)"),
+    as_json: bool = typer.Option(False, "--json", help="the report as one JSON object"),
+) -> None:
+    """Stream a lab mocap recording through the QTM emulator into the companion's qtm-rt client and estimator."""
+    from hil.replay_lab import hil_replay_lab as run
+
+    raise typer.Exit(run(str(recording), body, topic or None, as_json))
 
 
 @bench_app.callback(invoke_without_command=True)
