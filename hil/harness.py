@@ -9,8 +9,9 @@ What runs
 ---------
 * per aircraft: ``python -m companion --config <generated>`` (the deployment
   entry point; only the config differs: lockstep clock, UDP links on free
-  loopback ports, the QTM emulator, a PPM pty, a generated signing key), in
-  its own process group;
+  loopback ports, the QTM emulator, a PPM pty, a HIL test signing key derived
+  from the scenario seed, :func:`hil.scenario_run.hil_signing_key`), in its
+  own process group (:func:`start_companion`);
 * one :class:`hil.emulators.qtm_server.QtmServer` with every aircraft and
   obstacle body (on the harness's asyncio loop);
 * per aircraft: a :class:`PtyPpmConverter`'s firmware (fed from the pty by
@@ -39,6 +40,10 @@ Outcome (on the plant truth, as ``closed_loop.simulate``): ``completed``
 (every aircraft within ``goal_tolerance`` of its goal), ``collision`` (a
 clearance < 0), ``deadlock`` (``deadlock_time`` without any started,
 unarrived aircraft faster than 0.02 m/s), ``timeout`` (``max_time``).
+
+Recording (``record=``, :mod:`hil.recording`): the recorder taps the emulated
+peers' links and is called when a mocap frame is published, after every tick
+and with the result; :mod:`hil.replay` replays such a file.
 
 Cleanup: every process (SIGTERM, then SIGKILL of its process group), socket,
 pty, FMU instance and the temporary directory go away at the end, also on an
