@@ -9,8 +9,9 @@ What runs
 ---------
 * per aircraft: ``python -m companion --config <generated>`` (the deployment
   entry point; only the config differs: lockstep clock, UDP links on free
-  loopback ports, the QTM emulator, a PPM pty, a generated signing key), in
-  its own process group;
+  loopback ports, the QTM emulator, a PPM pty, a HIL test signing key derived
+  from the scenario seed, :func:`hil.scenario_run.hil_signing_key`), in its
+  own process group (:func:`start_companion`);
 * one :class:`hil.emulators.qtm_server.QtmServer` with every aircraft and
   obstacle body (on the harness's asyncio loop);
 * per aircraft: a :class:`PtyPpmConverter`'s firmware (fed from the pty by
@@ -56,6 +57,10 @@ Outcome (on the plant truth, as ``closed_loop.simulate``): ``completed``
 clearance < 0), ``deadlock`` (``deadlock_time`` without any started,
 unarrived aircraft faster than 0.02 m/s), ``timeout`` (``max_time``).
 
+Recording (``record=``, :mod:`hil.recording`): the recorder taps the emulated
+peers' links and is called when a mocap frame is published, after every tick
+and with the result; :mod:`hil.replay` replays such a file.
+
 Cleanup: every process (SIGTERM, then SIGKILL of its process group), socket,
 pty, FMU instance and the temporary directory go away at the end, also on an
 exception or Ctrl-C (``try/finally``; asyncio turns SIGINT into cancellation).
@@ -89,8 +94,8 @@ from companion.safetaxi.scenario import Scenario
 from .faults import Fault, FaultInjector, check_expectations, load_faults
 from .mavlink_relay import MavlinkRelay
 from .operator import Action, ScriptedOperator
-from .scenario_run import (GEO, CompanionSetup, Plan, companion_config, crossing_clearance, initial_state,
-                           make_plan, system_id_of)
+from .scenario_run import (GEO, CompanionSetup, Plan, companion_config, crossing_clearance, hil_signing_key,
+                           initial_state, make_plan, system_id_of)
 
 ROOT = Path(__file__).resolve().parents[1]
 T0_US = 1_700_000_000_000_000  # simulation start, Unix microseconds (fixed: reproducible)
@@ -146,7 +151,9 @@ class ActuatorPort:
         self.bytes_dropped = 0
         self.packets: list[tuple[float, tuple[int, ...]]] = []  # (t, values) pending latency match
         self.latencies: list[float] = []
-        self.parser_packets: list[tuple[float, tuple[int, ...]]] = []  # every packet, for recordings
+        # every packet the companion wrote (t read, values, whether the converter was unplugged then):
+        # the companion's outputs, which recordings keep and replays compare
+        self.parser_packets: list[tuple[float, tuple[int, ...], bool]] = []
         self.last_output: tuple[int, ...] = tuple(self.firmware.current_values(now()))
 
     def read(self, unplugged: bool = False) -> int:
@@ -164,12 +171,12 @@ class ActuatorPort:
             chunks.append(chunk)
         data = b"".join(chunks)
         t = self._now()
+        new = [tuple(values) for values in self.parser.feed(data)]
+        self.parser_packets.extend((t, v, unplugged) for v in new)
         if data and not unplugged:
             self.bytes_received += len(data)
             self.firmware.receive(data, t)
-            for values in self.parser.feed(data):
-                v = tuple(values)
-                self.parser_packets.append((t, v))
+            for v in new:
                 prev = self.packets[-1][1] if self.packets else self.last_output
                 if v != prev:  # only a change of the output has a latency to measure
                     self.packets.append((t, v))
@@ -179,6 +186,18 @@ class ActuatorPort:
                 self.bytes_dropped += len(data)
             self.firmware.advance(t)
         return len(data)
+
+    def collect(self, control_tick: bool, unplugged: bool = False) -> bool:
+        """Read what the companion wrote in this tick; False when a control tick's packet is late.
+
+        On a control tick the companion always writes a packet, so an empty
+        read waits (bounded) for the pty to deliver it instead of stamping it
+        one tick late."""
+        if self.read(unplugged) == 0 and control_tick:
+            if not self.wait_packet(0.5):
+                return False
+            self.read(unplugged)
+        return True
 
     def wait_packet(self, timeout_s: float = 0.5) -> bool:
         """Bounded wait until at least one more byte arrives (the pty's flip buffer)."""
@@ -223,6 +242,66 @@ class CompanionProc:
             return self.stderr_path.read_text(errors="replace")[-n:]
         except OSError:
             return ""
+
+    def close(self) -> None:
+        """Stop the process and whatever it left in its group (SIGTERM, then SIGKILL)."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            except (ProcessLookupError, PermissionError):
+                pass
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+        try:  # whatever the companion left in its group
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            pass
+        try:
+            self.stderr_file.close()
+        except Exception:
+            pass
+
+
+def start_companion(scenario: Scenario, setup: CompanionSetup, key: bytes) -> CompanionProc:
+    """``python -m companion`` with the harness's generated config, in its own process group.
+
+    Writes the key file and the config into ``setup.dir`` (the process's
+    working directory: its signing state and flight log end up there)."""
+    d = setup.dir
+    setup.key_file.write_text(key.hex() + "\n")
+    os.chmod(setup.key_file, 0o600)
+    cfg = d / f"{setup.aircraft.id}.toml"
+    cfg.write_text(companion_config(scenario, setup))
+    err_path = d / "stderr.txt"
+    err = open(err_path, "wb")
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(cfg)], cwd=str(d),
+                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
+                            start_new_session=True)
+    return CompanionProc(setup.aircraft.id, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
+
+
+async def stop_companions(comps: list[CompanionProc], timeout_s: float = 20.0) -> dict[str, Optional[int]]:
+    """SIGTERM every companion (its shutdown sends the safe command), then wait; exit codes (None: still running)."""
+    for c in comps:
+        if c.proc.poll() is None:
+            try:
+                os.killpg(c.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    codes: dict[str, Optional[int]] = {}
+    end = time.monotonic() + timeout_s
+    for c in comps:
+        while c.proc.poll() is None and time.monotonic() < end:
+            await asyncio.sleep(0.02)
+        codes[c.aircraft] = c.proc.poll()
+    return codes
 
 
 class _DoneProtocol(asyncio.DatagramProtocol):
@@ -421,13 +500,9 @@ class Harness:
         self.qtm = QtmServer("127.0.0.1", 0, bodies)
         await self.qtm.start()
         for spec in sc.aircraft:
-            a = AircraftSim(spec, system_ids[spec.id], os.urandom(32), goal=np.array(spec.waypoints[-1], float))
+            a = AircraftSim(spec, system_ids[spec.id], hil_signing_key(sc.seed, spec.id),
+                            goal=np.array(spec.waypoints[-1], float))
             self.aircraft[spec.id] = a
-            d = self.tmp / spec.id
-            d.mkdir()
-            key_file = d / "signing.key"
-            key_file.write_text(a.key.hex() + "\n")
-            os.chmod(key_file, 0o600)
         if self.soc_mode == "real":
             await self._start_soc()
         for spec in sc.aircraft:
@@ -457,17 +532,10 @@ class Harness:
         for spec in sc.aircraft:
             a = self.aircraft[spec.id]
             d = self.tmp / spec.id
+            d.mkdir()
             setup = CompanionSetup(spec, a.system_id, a.fc.port, a.op.port, self.qtm.port, a.ppm.device,
                                    _free_udp_port(), d, d / "signing.key")
-            cfg = d / f"{spec.id}.toml"
-            cfg.write_text(companion_config(sc, setup))
-            err_path = d / "stderr.txt"
-            err = open(err_path, "wb")
-            env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-            proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(cfg)], cwd=str(d),
-                                    env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
-                                    start_new_session=True)
-            a.comp = CompanionProc(spec.id, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
+            a.comp = start_companion(sc, setup, a.key)
             addrs.append(a.comp.addr)
         self.lockstep.addrs = addrs
         if self.record is not None:
@@ -479,8 +547,14 @@ class Harness:
         from .soc_process import SocProcess
 
         port = _free_udp_port()
-        self.soc = SocProcess(self.tmp / "soc", self.scenario_path,
-                              [(aid, a.system_id, self.tmp / aid / "signing.key") for aid, a in self.aircraft.items()],
+        soc_dir = self.tmp / "soc"
+        soc_dir.mkdir()
+        for aid, a in self.aircraft.items():  # the SOC's own copy of each aircraft's key, as deployed
+            key_file = soc_dir / f"{aid}.key"
+            key_file.write_text(a.key.hex() + "\n")
+            os.chmod(key_file, 0o600)
+        self.soc = SocProcess(soc_dir, self.scenario_path,
+                              [(aid, a.system_id, soc_dir / f"{aid}.key") for aid, a in self.aircraft.items()],
                               lockstep_port=port, auto_approve=self.auto_approve, web_port=self.web_port,
                               accounts_file=self.soc_accounts)
         await self.soc.start()
@@ -537,7 +611,7 @@ class Harness:
         self.frame += 1
         self.qtm.publish(self.frame, self.k * TICK_US, poses)
         if self.recorder is not None:
-            self.recorder.mocap(self.now(), poses)
+            self.recorder.mocap(self.now(), self.frame, self.k * TICK_US, poses)
 
     async def _tick(self, timeout_s: float = TICK_TIMEOUT_S) -> None:
         now = self.now()
@@ -555,13 +629,8 @@ class Harness:
         control_tick = self.k % 10 == 0  # every companion's control grid (0.1 s from T0): one packet each
         t = self.t_scn
         for aid, a in self.aircraft.items():
-            unplugged = self.injector.ppm_unplugged(aid, t)
-            n = a.ppm.read(unplugged)
-            if control_tick and n == 0 and self.k > 0:
-                if a.ppm.wait_packet(0.5):
-                    a.ppm.read(unplugged)
-                else:
-                    self.ppm_late += 1
+            if not a.ppm.collect(control_tick and self.k > 0, self.injector.ppm_unplugged(aid, t)):
+                self.ppm_late += 1
 
     def _step_plants(self) -> None:
         now = self.now()
@@ -639,6 +708,8 @@ class Harness:
             wall_setup = time.monotonic()
             # first TICK: sets every companion's clock; start-up (imports, solver) before its DONE
             await self._tick(STARTUP_TIMEOUT_S)
+            if self.recorder is not None:
+                self.recorder.tick(self.now())
             end = time.monotonic() + STARTUP_TIMEOUT_S
             n = len(self.aircraft)
             while self.qtm.streaming_client_count < n:
@@ -652,13 +723,13 @@ class Harness:
             while outcome is None:
                 self.k += 1
                 await self._tick()
+                if self.recorder is not None:
+                    self.recorder.tick(self.now())
                 if self.k >= self.epoch_k:
                     outcome, last_progress = self._check(last_progress)
                     if outcome is not None:
                         break
                 self._step_plants()
-                if self.recorder is not None:
-                    self.recorder.tick(self.now())
                 if self.rt_factor is not None:
                     due = wall_start + (self.k * TICK_US / 1e6) / self.rt_factor
                     delay = due - time.monotonic()
@@ -672,7 +743,10 @@ class Harness:
             codes = await self._stop_companions()
             if self.soc is not None:
                 self.soc_final["exit_code"] = await self.soc.stop()
-            return self._result(outcome, codes)
+            result = self._result(outcome, codes)
+            if self.recorder is not None:
+                self.recorder.finish(result)  # merges the companions' flight logs: they are stopped now
+            return result
         finally:
             await self._cleanup()
 
@@ -695,20 +769,7 @@ class Harness:
         }
 
     async def _stop_companions(self) -> dict[str, Optional[int]]:
-        for a in self.aircraft.values():
-            if a.comp is not None and a.comp.proc.poll() is None:
-                try:
-                    os.killpg(a.comp.proc.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-        codes: dict[str, Optional[int]] = {}
-        end = time.monotonic() + 20.0
-        for aid, a in self.aircraft.items():
-            if a.comp is None:
-                continue
-            while a.comp.proc.poll() is None and time.monotonic() < end:
-                await asyncio.sleep(0.02)
-            codes[aid] = a.comp.proc.poll()
+        codes = await stop_companions([a.comp for a in self.aircraft.values() if a.comp is not None])
         # the final safe commands
         for a in self.aircraft.values():
             try:
@@ -719,29 +780,8 @@ class Harness:
 
     async def _cleanup(self) -> None:
         for a in self.aircraft.values():
-            c = a.comp
-            if c is not None:
-                if c.proc.poll() is None:
-                    try:
-                        os.killpg(c.proc.pid, signal.SIGTERM)
-                    except (ProcessLookupError, PermissionError):
-                        pass
-                    try:
-                        c.proc.wait(5)
-                    except subprocess.TimeoutExpired:
-                        pass
-                try:  # whatever the companion left in its group
-                    os.killpg(c.proc.pid, signal.SIGKILL)
-                except (ProcessLookupError, PermissionError):
-                    pass
-                try:
-                    c.proc.wait(5)
-                except subprocess.TimeoutExpired:
-                    pass
-                try:
-                    c.stderr_file.close()
-                except Exception:
-                    pass
+            if a.comp is not None:
+                a.comp.close()
         if self.recorder is not None:
             try:
                 self.recorder.close()

@@ -49,6 +49,9 @@ class MavlinkRelay:
         self.forwarded = Counter()  # "in" / "out" datagrams
         self.dropped = Counter()
         self.states: list[tuple[float, int]] = []  # (harness Unix time, state code), changes only
+        #: ``tap(direction, datagram)`` sees what the companion sent (before a fault drops it) and
+        #: what reached it from the SOC, as a pymavlink connection's hooks would (the recorder)
+        self.tap: Optional[Callable[[str, bytes], None]] = None
 
     @property
     def port(self) -> int:
@@ -69,6 +72,8 @@ class MavlinkRelay:
         for data, addr in self._drain(self._up):
             self._companion = addr
             self._observe(data, now)
+            if self.tap is not None:
+                self.tap("in", data)
             if self.drop is not None and self.drop("in", now):
                 self.dropped["in"] += 1
                 continue
@@ -79,6 +84,8 @@ class MavlinkRelay:
             if self.drop is not None and self.drop("out", now):
                 self.dropped["out"] += 1
                 continue
+            if self.tap is not None:
+                self.tap("out", data)
             self._send(self._up, data, self._companion, "out")
 
     def _send(self, sock: socket.socket, data: bytes, addr: tuple[str, int], direction: str) -> None:
