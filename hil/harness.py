@@ -455,6 +455,8 @@ class Harness:
         self.entered: dict[str, list[str]] = {i.id: [] for i in self.scenario.intersections}
         self.wall = {}
         self.ppm_late = 0
+        self.lag_s: list[float] = []  # real-time mode: lateness of the ticks done after their wall time
+        self.control_ticks_late = 0  # real-time mode: control ticks done more than a control period late
         self.recorder: Any = None
         self._wag: Any = None
 
@@ -735,6 +737,10 @@ class Harness:
                     delay = due - time.monotonic()
                     if delay > 0:
                         await asyncio.sleep(delay)
+                    else:  # behind the wall clock: how late this tick's work was done
+                        self.lag_s.append(-delay)
+                        if self.k % 10 == 0 and -delay > DEPLOYMENT_STEP_BUDGET_MS / 1000.0:
+                            self.control_ticks_late += 1
             wall_end = time.monotonic()
             if self.soc is not None:
                 await self._collect_soc()
@@ -905,7 +911,8 @@ class Harness:
             "hil": {
                 "speed": "lockstep" if self.rt_factor is None else self.rt_factor,
                 "sim_time_s": round(sim_s, 2),
-                "prelude_s": PRELUDE_S,
+                "prelude_s": round(self.epoch_k * TICK_US / 1e6, 2),
+                "total_sim_s": round(total_sim_s, 2),
                 "wall_time_s": _r(run_wall, 2),
                 "wall_setup_s": _r(self.wall.get("setup_s"), 2),
                 "wall_startup_s": _r(self.wall.get("startup_s"), 2),
@@ -920,6 +927,12 @@ class Harness:
                                         "what": "sim time from the control step's command (serial write) to "
                                                 "the first PPM frame carrying it"},
                 "ppm_late_reads": self.ppm_late,
+                "realtime": None if self.rt_factor is None else {
+                    "ticks": self.k, "ticks_behind": len(self.lag_s),
+                    "max_lag_ms": _r(max(self.lag_s, default=0.0) * 1000, 1),
+                    "control_ticks_late": self.control_ticks_late,
+                    "what": "wall-clock lateness of a tick's work against its due time (speed factor); "
+                            "control_ticks_late: control ticks more than one 100 ms period late"},
                 "links": links,
                 "companion_exit_codes": codes,
                 "planned_order": self.plan.planned_order if self.plan else {},

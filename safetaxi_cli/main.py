@@ -226,6 +226,20 @@ def bench_soc(as_json: bool = typer.Option(False, "--json", help="machine-readab
     typer.echo(json.dumps(report, indent=2) if as_json else text)
 
 
+@bench_app.command("hil")
+def bench_hil(
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    runs: int = typer.Option(3, min=1, help="lockstep runs of the paper scenario"),
+    realtime: bool = typer.Option(True, help="also the ~60 s real-time run"),
+) -> None:
+    """The full HIL stack: lockstep speed (target >= 3x real time) and a 60 s real-time run's missed deadlines."""
+    from .bench_hil import run
+
+    report = run(runs=runs, realtime=realtime)
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
 def main() -> None:  # pragma: no cover - console entry
     app()
 
