@@ -19,6 +19,20 @@ What runs
   :class:`FlightControllerEmulator` and a :class:`ScriptedOperator`;
 * obstacles moved at the scenario's constant velocity from scenario time 0.
 
+Faults (:mod:`hil.faults`, ``faults=`` a fault file or a :class:`FaultFile`)
+are injected where the real thing would fail: mocap dropouts, noise, latency
+and lost frames in the frames the QTM emulator streams; MAVLink loss and delay
+at the harness's end of each FC and SOC link; an unplugged PPM serial at the
+converter's input; wind at the FMU's wind inputs; an unplanned obstacle as an
+extra QTM body (defined from the start, occluded until it appears, as a body
+of the lab's QTM project would be); operator commands from the scripted SOC;
+a companion killed (SIGKILL of its process group) and started again with the
+same config. A killed companion is left out of the lockstep while it is
+down; its restart happens at the tick ``restart_after_s`` later, and that
+tick waits for the new process's first DONE (its clock starts at that TICK)
+and for its mocap stream, as the first tick of the run does: the simulation
+does not advance while a process boots, so a restart is reproducible.
+
 Time (lockstep)
 ---------------
 The harness owns simulation time, on the Unix scale from a fixed start
@@ -57,8 +71,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections import Counter
-from dataclasses import dataclass, field
+from collections import Counter, deque
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Optional
 
@@ -70,7 +84,7 @@ from companion.safetaxi.closed_loop import PROGRESS_SPEED
 from companion.scenario_file import load_scenario
 from companion.safetaxi.scenario import Scenario
 
-from .faults import Fault, FaultInjector, check_expectations, load_faults
+from .faults import Fault, FaultFile, FaultInjector, check_expectations, check_targets, load_faults
 from .operator import Action, ScriptedOperator
 from .scenario_run import (GEO, CompanionSetup, Plan, companion_config, crossing_clearance, initial_state,
                            make_plan)
@@ -83,6 +97,7 @@ IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 STARTUP_TIMEOUT_S = 120.0  # wall: imports + solver set-up of every companion on a loaded machine
 TICK_TIMEOUT_S = 20.0  # wall: one tick of every companion
 DEPLOYMENT_STEP_BUDGET_MS = 100.0  # the control period: a step longer than this misses its deadline
+REPLAN_LEAD_S = 0.5  # a re-clearance starts this long after it is made (upload + approval take ~0.2 s)
 
 
 class HarnessError(RuntimeError):
@@ -280,6 +295,27 @@ class LockstepGroup:
 
 
 # ====================================================================== the harness
+@dataclass(frozen=True)
+class ObstacleBody:
+    """A body that is not an aircraft: a scenario obstacle (on the floor throughout,
+    moving from scenario time 0) or a fault's unplanned one (on the floor over
+    [t_on, t_off), moving from t_on)."""
+
+    p0: np.ndarray  # ENU m
+    v: np.ndarray  # ENU m/s
+    radius: float  # m
+    t_move: float = 0.0
+    t_on: float = -math.inf
+    t_off: float = math.inf
+    fault: Optional[int] = None  # index of the obstacle fault
+
+    def position(self, t_scn: float) -> Optional[np.ndarray]:
+        """Where it is at scenario time t; None while it is not on the floor."""
+        if not self.t_on <= t_scn < self.t_off:
+            return None
+        return self.p0 + max(0.0, t_scn - self.t_move) * self.v
+
+
 @dataclass
 class AircraftSim:
     spec: Any
@@ -290,6 +326,8 @@ class AircraftSim:
     fc: Any = None
     op: Optional[ScriptedOperator] = None
     comp: Optional[CompanionProc] = None
+    killed: list[CompanionProc] = field(default_factory=list)  # processes a kill fault ended
+    down: bool = False  # its companion is killed and not restarted yet
     goal: np.ndarray = field(default_factory=lambda: np.zeros(2))
     arrival_s: Optional[float] = None
     v_trace: list[tuple[float, float]] = field(default_factory=list)  # (t, v) every 0.1 s
@@ -312,11 +350,16 @@ class Harness:
             if not self.rt_factor > 0:
                 raise ValueError(f"speed {speed!r}: use 'lockstep' or a real-time factor > 0")
         if faults is None:
-            self.fault_list: list[Fault] = []
-        elif isinstance(faults, (str, os.PathLike)):
-            self.fault_list = load_faults(faults)
+            self.fault_file = FaultFile()
+        elif isinstance(faults, FaultFile):
+            self.fault_file = faults
         else:
-            self.fault_list = list(faults)
+            self.fault_file = load_faults(faults)
+        ids = [a.id for a in self.scenario.aircraft]
+        check_targets(self.fault_file, ids, ids + [o.id for o in self.scenario.obstacles])
+        if self.fault_file.max_time is not None:
+            self.scenario = replace(self.scenario, max_time=self.fault_file.max_time)
+        self.fault_list: list[Fault] = list(self.fault_file.faults)
         self.injector = FaultInjector(self.fault_list, seed=self.scenario.seed)
         self.record = Path(record) if record else None
         self.keep_dir = Path(keep_dir) if keep_dir else None
@@ -329,9 +372,13 @@ class Harness:
         self.frame = 0
         self.plan: Optional[Plan] = None
         self.epoch_k = int(round(PRELUDE_S * 1e6 / TICK_US))
-        self.obs_pos0 = {o.id: np.array(o.position, float) for o in self.scenario.obstacles}
-        self.obs_vel = {o.id: np.array(o.velocity, float) for o in self.scenario.obstacles}
-        self.obs_rad = {o.id: o.radius for o in self.scenario.obstacles}
+        self.obstacles = {o.id: ObstacleBody(np.array(o.position, float), np.array(o.velocity, float), o.radius)
+                          for o in self.scenario.obstacles}
+        for i, f in self.injector.of_kind("obstacle"):
+            p = f.params
+            self.obstacles[p["id"]] = ObstacleBody(np.array(p["position"], float), np.array(p["velocity"], float),
+                                                   p["radius"], f.t0, f.t0, f.t1, i)
+        self.obs_min_clear = {oid: math.inf for oid in self.obstacles}
         self.min_clear: list[float] = []
         self.min_h: list[float] = []
         self.entered: dict[str, list[str]] = {i.id: [] for i in self.scenario.intersections}
@@ -339,6 +386,10 @@ class Harness:
         self.ppm_late = 0
         self.recorder: Any = None
         self._wag: Any = None
+        # frames captured, not yet delivered (mocap latency): (due tick, frame, QTM us, poses)
+        self._mocap_queue: deque[tuple[int, int, int, dict[str, Any]]] = deque()
+        self._kills_done: set[int] = set()
+        self._restarts_done: set[int] = set()
 
     # ------------------------------------------------------------ time
     @property
@@ -353,8 +404,8 @@ class Harness:
         """Scenario time (0 = the clearances' epoch)."""
         return (self.k - self.epoch_k) * TICK_US / 1e6
 
-    def obstacle_pos(self, oid: str, t_scn: float) -> np.ndarray:
-        return self.obs_pos0[oid] + max(0.0, t_scn) * self.obs_vel[oid]
+    def obstacle_pos(self, oid: str, t_scn: float) -> Optional[np.ndarray]:
+        return self.obstacles[oid].position(t_scn)
 
     # ------------------------------------------------------------ set-up
     async def _setup(self) -> None:
@@ -370,7 +421,7 @@ class Harness:
             self.tmp = Path(tempfile.mkdtemp(prefix="safetaxi-hil-"))
         epoch = (T0_US + self.epoch_k * TICK_US) / 1e6
         self.plan = make_plan(sc, self.method, epoch)
-        bodies = [a.id for a in sc.aircraft] + [o.id for o in sc.obstacles]
+        bodies = [a.id for a in sc.aircraft] + list(self.obstacles)
         self.qtm = QtmServer("127.0.0.1", 0, bodies)
         await self.qtm.start()
         for spec in sc.aircraft:
@@ -384,15 +435,19 @@ class Harness:
             a.ppm = ActuatorPort(self.now)
             aid = spec.id
             a.fc = FlightControllerEmulator(system_id=sysid, key=key, mode=MODE_MANUAL, armed=True,
-                                            drop=lambda d, now, aid=aid: self.injector.link_drop(aid, "fc", self.t_scn))
-            actions = tuple(Action(t, kind) for t, kind in self.injector.operator_actions(aid))
+                                            drop=lambda d, now, aid=aid: self.injector.link_drop(aid, "fc", self.t_scn),
+                                            delay=lambda d, now, aid=aid: self.injector.link_delay(aid, "fc", self.t_scn))
+            actions = tuple(Action(t, kind, i) for t, kind, i in self.injector.operator_actions(aid))
             a.op = ScriptedOperator(aid, sysid, key, GEO, actions=actions, time_offset=epoch,
-                                    drop=lambda d, now, aid=aid: self.injector.link_drop(aid, "soc", self.t_scn))
+                                    drop=lambda d, now, aid=aid: self.injector.link_drop(aid, "soc", self.t_scn),
+                                    delay=lambda d, now, aid=aid: self.injector.link_delay(aid, "soc", self.t_scn),
+                                    replan=lambda aid=aid: self._replan(aid))
             a.op.set_clearance(self.plan.clearances[aid])
         if self.method == "wait-and-go":
             self._wag = _WaitAndGoSoc(self)
         self.lockstep = LockstepGroup([])
         await self.lockstep.open()
+        extra = {oid: o.radius for oid, o in self.obstacles.items() if o.fault is not None}
         addrs = []
         for spec in sc.aircraft:
             a = self.aircraft[spec.id]
@@ -402,16 +457,9 @@ class Harness:
             key_file.write_text(a.key.hex() + "\n")
             os.chmod(key_file, 0o600)
             setup = CompanionSetup(spec, a.system_id, a.fc.port, a.op.port, self.qtm.port, a.ppm.device,
-                                   _free_udp_port(), d, key_file)
-            cfg = d / f"{spec.id}.toml"
-            cfg.write_text(companion_config(sc, setup))
-            err_path = d / "stderr.txt"
-            err = open(err_path, "wb")
-            env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-            proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(cfg)], cwd=str(d),
-                                    env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
-                                    start_new_session=True)
-            a.comp = CompanionProc(spec.id, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
+                                   _free_udp_port(), d, key_file, extra_obstacles=extra)
+            (d / f"{spec.id}.toml").write_text(companion_config(sc, setup))
+            a.comp = self._spawn(spec.id, setup)
             addrs.append(a.comp.addr)
         self.lockstep.addrs = addrs
         if self.record is not None:
@@ -419,46 +467,128 @@ class Harness:
 
             self.recorder = Recorder(self.record, self)
 
+    def _spawn(self, aid: str, setup: CompanionSetup) -> CompanionProc:
+        """``python -m companion`` with the aircraft's config, in its own process group
+        (stderr appended: a restart's output follows the killed process's)."""
+        d = setup.dir
+        err_path = d / "stderr.txt"
+        err = open(err_path, "ab")
+        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(d / f"{aid}.toml")],
+                                cwd=str(d), env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=err, start_new_session=True)
+        return CompanionProc(aid, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
+
     def _alive(self) -> None:
         for a in self.aircraft.values():
-            if a.comp is not None and a.comp.proc.poll() is not None:
+            if a.comp is not None and not a.down and a.comp.proc.poll() is not None:
                 raise HarnessError(f"companion {a.spec.id} exited with {a.comp.proc.returncode}:\n"
                                    + a.comp.stderr_tail())
 
     # ------------------------------------------------------------ one tick
     def _publish_mocap(self) -> None:
+        """Capture tick k's frame (plant truth through the mocap faults, QTM mm) and
+        deliver every captured frame that is due, in capture order."""
         t = self.t_scn
-        poses: dict[str, Any] = {}
+        truth: dict[str, Any] = {}
         for aid, a in self.aircraft.items():
-            if self.injector.mocap_hidden(aid, t):
-                continue
             px, py, th, _v = a.state
-            poses[aid] = ((px * 1000.0, py * 1000.0, 0.0), _rot_z(th))
-        for oid in self.obs_pos0:
-            if self.injector.mocap_hidden(oid, t):
-                continue
-            p = self.obstacle_pos(oid, t)
-            poses[oid] = ((float(p[0]) * 1000.0, float(p[1]) * 1000.0, 0.0), IDENTITY)
-        self.frame += 1
-        self.qtm.publish(self.frame, self.k * TICK_US, poses)
-        if self.recorder is not None:
-            self.recorder.mocap(self.now(), poses)
+            truth[aid] = ((px * 1000.0, py * 1000.0, 0.0), _rot_z(th))
+        for oid, ob in self.obstacles.items():
+            p = ob.position(t)
+            if p is None:
+                continue  # not on the floor: occluded (NaN), as QTM reports a defined body it cannot see
+            truth[oid] = ((float(p[0]) * 1000.0, float(p[1]) * 1000.0, 0.0), IDENTITY)
+            if ob.fault is not None:
+                self.injector.hit(ob.fault)
+        poses = {name: self.injector.mocap_noise(name, t, *pose) for name, pose in truth.items()
+                 if not self.injector.mocap_hidden(name, t)}
+        self.frame += 1  # QTM numbers every camera frame, also a lost one
+        if not self.injector.frame_dropped(t):
+            late = int(round(self.injector.mocap_latency(t) * 1e6 / TICK_US))
+            self._mocap_queue.append((self.k + late, self.frame, self.k * TICK_US, poses))
+        while self._mocap_queue and self._mocap_queue[0][0] <= self.k:
+            _due, fn, ts_us, p = self._mocap_queue.popleft()
+            self.qtm.publish(fn, ts_us, p)  # stamped with the capture time, as QTM does
+            if self.recorder is not None:
+                self.recorder.mocap(self.now(), p)
+
+    def _live(self) -> int:
+        return sum(1 for a in self.aircraft.values() if not a.down)
+
+    async def _wait_streaming(self, n: int) -> None:
+        """Bounded wall wait until exactly n companions stream mocap (one per live companion)."""
+        end = time.monotonic() + STARTUP_TIMEOUT_S
+        while self.qtm.streaming_client_count != n:
+            self._alive()
+            if time.monotonic() > end:
+                raise HarnessError(f"{self.qtm.streaming_client_count} companions stream mocap, expected {n}")
+            await asyncio.sleep(0.02)
+
+    async def _kill(self, a: AircraftSim) -> None:
+        c = a.comp
+        try:
+            os.killpg(c.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        try:
+            c.proc.wait(5)  # SIGKILL: at once
+        except subprocess.TimeoutExpired:
+            raise HarnessError(f"companion {a.spec.id} (pid {c.proc.pid}) survived SIGKILL") from None
+        c.stderr_file.close()
+        a.killed.append(c)
+        a.down = True
+        self.lockstep.addrs.remove(c.addr)
+        await self._wait_streaming(self._live())  # its QTM session ended with the process
+
+    async def _companion_faults(self) -> bool:
+        """Kills and restarts due at this tick; True if a restarted companion joins at it."""
+        t = self.t_scn
+        joining = False
+        for i, f in self.injector.of_kind("companion_kill"):
+            a = self.aircraft[f.target]
+            if i not in self._kills_done and t >= f.t0 - 1e-9:
+                self._kills_done.add(i)
+                await self._kill(a)
+                self.injector.hit(i)
+            elif i in self._kills_done and i not in self._restarts_done and t >= f.t1 - 1e-9:
+                self._restarts_done.add(i)
+                a.comp = self._spawn(a.spec.id, a.comp.setup)  # same config, same state dir
+                a.down = False
+                self.lockstep.addrs.append(a.comp.addr)
+                joining = True
+        return joining
+
+    def _replan(self, aid: str) -> Any:
+        """The SOC's re-clearance of an aircraft that lost its clearance: the rest of its
+        route from where it stands (as mocap sees it), starting REPLAN_LEAD_S from now,
+        without a slot (the aircraft's D-CBF separates it from the others)."""
+        from companion.safetaxi.planner import route_of
+
+        a = self.aircraft[aid]
+        route = route_of(a.spec, self.scenario.controller.phi_max)
+        s = float(route.project(np.array(a.state[:2])))
+        return crossing_clearance(self.scenario, a.spec, s, self.t_scn + REPLAN_LEAD_S, self.plan.epoch,
+                                  a.system_id, clearance_id=a.op.clearance.clearance_id + 1)
 
     async def _tick(self, timeout_s: float = TICK_TIMEOUT_S) -> None:
         now = self.now()
+        joining = await self._companion_faults()
         self._publish_mocap()
         for a in self.aircraft.values():
             a.fc.step(now)
             a.op.step(now)
         if self._wag is not None:
             self._wag.update()
-        await self.lockstep.tick(self.t_us, timeout_s, self._alive)
+        await self.lockstep.tick(self.t_us, STARTUP_TIMEOUT_S if joining else timeout_s, self._alive)
+        if joining:
+            await self._wait_streaming(self._live())
         control_tick = self.k % 10 == 0  # every companion's control grid (0.1 s from T0): one packet each
         t = self.t_scn
         for aid, a in self.aircraft.items():
             unplugged = self.injector.ppm_unplugged(aid, t)
             n = a.ppm.read(unplugged)
-            if control_tick and n == 0 and self.k > 0:
+            if control_tick and n == 0 and self.k > 0 and not a.down:
                 if a.ppm.wait_packet(0.5):
                     a.ppm.read(unplugged)
                 else:
@@ -468,9 +598,9 @@ class Harness:
         now = self.now()
         dt = TICK_US / 1e6
         t_plant = self.k * dt
-        for a in self.aircraft.values():
+        for aid, a in self.aircraft.items():
             pw = a.ppm.output(now)
-            a.plant.set_inputs(pw[0], pw[3])
+            a.plant.set_inputs(pw[0], pw[3], self.injector.wind(aid, self.t_scn))
             a.plant.step(t_plant, dt)
             a.state = tuple(float(v) for v in a.plant.state())
 
@@ -488,10 +618,15 @@ class Harness:
                 dist = float(np.linalg.norm(p - np.array(aj.state[:2])))
                 clear = min(clear, dist - ai.spec.radius - aj.spec.radius)
                 hmin = min(hmin, dist ** 2 - (aj.spec.radius + d_safe) ** 2, dist ** 2 - (ai.spec.radius + d_safe) ** 2)
-            for o in self.obs_pos0:
-                dist = float(np.linalg.norm(p - self.obstacle_pos(o, t)))
-                clear = min(clear, dist - ai.spec.radius - self.obs_rad[o])
-                hmin = min(hmin, dist ** 2 - (self.obs_rad[o] + d_safe) ** 2)
+            for oid, ob in self.obstacles.items():
+                q = ob.position(t)
+                if q is None:
+                    continue
+                dist = float(np.linalg.norm(p - q))
+                c = dist - ai.spec.radius - ob.radius
+                self.obs_min_clear[oid] = min(self.obs_min_clear[oid], c)
+                clear = min(clear, c)
+                hmin = min(hmin, dist ** 2 - (ob.radius + d_safe) ** 2)
         return clear, hmin
 
     def _check(self, last_progress: float) -> tuple[Optional[str], float]:
@@ -538,13 +673,7 @@ class Harness:
             wall_setup = time.monotonic()
             # first TICK: sets every companion's clock; start-up (imports, solver) before its DONE
             await self._tick(STARTUP_TIMEOUT_S)
-            end = time.monotonic() + STARTUP_TIMEOUT_S
-            n = len(self.aircraft)
-            while self.qtm.streaming_client_count < n:
-                self._alive()
-                if time.monotonic() > end:
-                    raise HarnessError(f"only {self.qtm.streaming_client_count} of {n} companions streamed mocap")
-                await asyncio.sleep(0.02)
+            await self._wait_streaming(len(self.aircraft))
             self._step_plants()
             wall_start = time.monotonic()
             outcome, last_progress = None, 0.0
@@ -573,7 +702,7 @@ class Harness:
 
     async def _stop_companions(self) -> dict[str, Optional[int]]:
         for a in self.aircraft.values():
-            if a.comp is not None and a.comp.proc.poll() is None:
+            if a.comp is not None and not a.down and a.comp.proc.poll() is None:
                 try:
                     os.killpg(a.comp.proc.pid, signal.SIGTERM)
                 except ProcessLookupError:
@@ -595,30 +724,28 @@ class Harness:
         return codes
 
     async def _cleanup(self) -> None:
-        for a in self.aircraft.values():
-            c = a.comp
-            if c is not None:
-                if c.proc.poll() is None:
-                    try:
-                        os.killpg(c.proc.pid, signal.SIGTERM)
-                    except (ProcessLookupError, PermissionError):
-                        pass
-                    try:
-                        c.proc.wait(5)
-                    except subprocess.TimeoutExpired:
-                        pass
-                try:  # whatever the companion left in its group
-                    os.killpg(c.proc.pid, signal.SIGKILL)
+        for c in [c for a in self.aircraft.values() for c in (*a.killed, a.comp) if c is not None]:
+            if c.proc.poll() is None:
+                try:
+                    os.killpg(c.proc.pid, signal.SIGTERM)
                 except (ProcessLookupError, PermissionError):
                     pass
                 try:
                     c.proc.wait(5)
                 except subprocess.TimeoutExpired:
                     pass
-                try:
-                    c.stderr_file.close()
-                except Exception:
-                    pass
+            try:  # whatever the companion left in its group
+                os.killpg(c.proc.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            try:
+                c.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+            try:
+                c.stderr_file.close()
+            except Exception:
+                pass
         if self.recorder is not None:
             try:
                 self.recorder.close()
@@ -646,14 +773,19 @@ class Harness:
         from companion.flightlog import read_messages
 
         solve, step, sources = [], [], Counter()
+        first_tracked: dict[str, float] = {}  # obstacle body -> scenario time the controller first had it
         if a.comp is None:
-            return {"solve_ms": solve, "step_ms": step, "sources": sources}
-        for f in sorted((a.comp.setup.dir / "log").glob("*.mcap")):
+            return {"solve_ms": solve, "step_ms": step, "sources": sources, "first_tracked": first_tracked}
+        epoch = (T0_US + self.epoch_k * TICK_US) / 1e6
+        for f in sorted((a.comp.setup.dir / "log").glob("*.mcap")):  # a restart's files included
             try:
                 for _s, ch, m in read_messages(str(f)):
                     if ch.topic != "/controller":
                         continue
                     d = json.loads(m.data)
+                    for name in d.get("obstacles", ()):
+                        t = round(m.log_time / 1e9 - epoch, 3)
+                        first_tracked[name] = min(first_tracked.get(name, math.inf), t)
                     if d.get("solve_ms") is not None:
                         solve.append(float(d["solve_ms"]))
                     if d.get("step_ms") is not None:
@@ -661,7 +793,7 @@ class Harness:
                     sources[d.get("source", "?")] += 1
             except Exception as exc:  # a damaged log must not hide the run's result
                 sources[f"log_error:{type(exc).__name__}"] += 1
-        return {"solve_ms": solve, "step_ms": step, "sources": sources}
+        return {"solve_ms": solve, "step_ms": step, "sources": sources, "first_tracked": first_tracked}
 
     def _result(self, outcome: str, codes: dict[str, Optional[int]]) -> dict[str, Any]:
         sc = self.scenario
@@ -756,13 +888,23 @@ class Harness:
             h.update(np.round(np.array(a.x_trace, float), 6).tobytes())
         result["hil"]["trace_sha256"] = h.hexdigest()
         result["hil"]["companion_pids"] = {aid: a.comp.proc.pid for aid, a in self.aircraft.items() if a.comp}
+        result["hil"]["killed_companion_pids"] = {aid: [c.proc.pid for c in a.killed]
+                                                  for aid, a in self.aircraft.items() if a.killed}
+        result["hil"]["obstacles"] = {
+            oid: {"min_clearance_m": _r(self.obs_min_clear[oid], 4),
+                  "first_tracked_s": {aid: l["first_tracked"][oid] for aid, l in logs.items()
+                                      if oid in l["first_tracked"]}}
+            for oid in self.obstacles}
+        for a in self.aircraft.values():
+            for act in a.op.performed:
+                self.injector.hit(act.tag)
         result["faults"] = self._fault_report(result)
         return result
 
     def _fault_report(self, result: dict) -> list[dict[str, Any]]:
         speeds = {aid: a.v_trace for aid, a in self.aircraft.items()}
         states = {aid: [(t, s) for t, s in a.op.summary()["states"]] for aid, a in self.aircraft.items()}
-        resumes = {aid: [t for t, k in self.injector.operator_actions(aid) if k == "resume"]
+        resumes = {aid: [t for t, k, _i in self.injector.operator_actions(aid) if k == "resume"]
                    for aid in self.aircraft}
         out = []
         for i, f in enumerate(self.fault_list):

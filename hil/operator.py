@@ -15,7 +15,15 @@ harness's time (:meth:`ScriptedOperator.step`), never by a wall clock:
   ``abort``, ``deny`` (until a later ``approve``), each logged with the
   aircraft's COMMAND_ACK;
 * a new clearance (:meth:`set_clearance`, e.g. wait-and-go's crossing) is
-  uploaded at once and approved on the request that follows.
+  uploaded at once and approved on the request that follows;
+* when the aircraft reports ``ready`` or ``waiting_for_mocap`` after it had
+  accepted our clearance, that clearance is no longer on board (a restarted
+  companion keeps nothing; an abort voids it): the operator asks ``replan``
+  (the SOC's planner: the remaining route from where the aircraft is now)
+  for a new one and uploads it, to be approved on the next request.
+
+Faults: ``drop(direction, now)`` -> True drops a packet; ``delay(direction,
+now)`` -> seconds to hold it (in order, :class:`hil.emulators.delay_line.DelayLine`).
 
 It records what it saw: the aircraft's taxi state (NAMED_VALUE_FLOAT
 ``state``) with times, STATUSTEXTs, COMMAND_ACKs, and link counters.
@@ -33,6 +41,8 @@ from companion.mavlink.mission_transfer import MissionUploader
 from companion.mavlink.signing import SigningPolicy
 from companion.mavlink.url import parse_link_url
 
+from .emulators.delay_line import DelayLine
+
 SOC_SYSTEM_ID = 250
 STATE_NAMES = ("waiting_for_mocap", "ready", "cleared", "taxiing", "holding", "arrived", "failsafe")
 
@@ -41,6 +51,7 @@ STATE_NAMES = ("waiting_for_mocap", "ready", "cleared", "taxiing", "holding", "a
 class Action:
     t: float  # scenario time, s
     kind: str  # hold | resume | abort | deny | approve
+    tag: int = -1  # the caller's id for it (the harness: its fault index)
 
 
 @dataclass
@@ -60,7 +71,8 @@ class ScriptedOperator:
     def __init__(self, aircraft_id: str, system_id: int, key: bytes, geo: GeoReference, *,
                  url: str = "udpin://127.0.0.1:0", actions: tuple[Action, ...] = (),
                  time_offset: float = 0.0, drop: Optional[Callable[[str, float], bool]] = None,
-                 validity_s: int = 120) -> None:
+                 delay: Optional[Callable[[str, float], float]] = None,
+                 replan: Optional[Callable[[], TaxiClearance]] = None, validity_s: int = 120) -> None:
         self.aircraft_id = aircraft_id
         self.system_id = int(system_id)
         self.codec = ClearanceCodec(geo)
@@ -72,6 +84,9 @@ class ScriptedOperator:
         self.actions = sorted(actions, key=lambda a: a.t)
         self.time_offset = float(time_offset)  # harness time of scenario time 0
         self.drop = drop
+        self.delay = delay
+        self._in, self._out = DelayLine(), DelayLine()
+        self.replan = replan
         self.validity_s = int(validity_s)
         self.stats = OperatorStats()
         self.now = 0.0
@@ -84,6 +99,8 @@ class ScriptedOperator:
         self.texts: list[tuple[float, str]] = []
         self.acks: list[tuple[float, int, int]] = []  # (scenario time, command, result)
         self.log: list[tuple[float, str]] = []
+        self.performed: list[Action] = []  # scripted actions carried out (their command sent)
+        self.replans = 0
         self.heartbeats_seen = 0
         self.telemetry: Counter = Counter()
         self.last_values: dict[str, float] = {}
@@ -115,12 +132,17 @@ class ScriptedOperator:
         if self.drop is not None and self.drop("out", self.now):
             self.stats.dropped_out += 1
             return False
-        try:
-            self.conn.mav.send(msg)
-        except OSError:
-            return False
-        self.stats.sent += 1
+        self._out.push(self.now, self.delay("out", self.now) if self.delay else 0.0, msg)
+        self._flush_out()
         return True
+
+    def _flush_out(self) -> None:
+        for msg in self._out.pop_due(self.now):
+            try:
+                self.conn.mav.send(msg)
+            except OSError:
+                continue
+            self.stats.sent += 1
 
     def _note(self, text: str) -> None:
         self.log.append((round(self.t, 3), text))
@@ -158,6 +180,7 @@ class ScriptedOperator:
             self._next_hb = self.now + 1.0
             self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
                                                         0, 0, mavlink.MAV_STATE_ACTIVE, 3))
+        self._flush_out()  # what a link delay held until now
 
     def _receive(self) -> list[Any]:
         out = []
@@ -175,8 +198,10 @@ class ScriptedOperator:
                 continue
             if m.get_srcSystem() != self.system_id:
                 continue
+            self._in.push(self.now, self.delay("in", self.now) if self.delay else 0.0, m)
+        out.extend(self._in.pop_due(self.now))
+        if out:
             self._peer_known = True
-            out.append(m)
         return out
 
     def _check_upload(self) -> None:
@@ -206,6 +231,8 @@ class ScriptedOperator:
                 code = int(round(m.value))
                 if self.state != code:
                     self.states.append((round(self.t, 3), code))
+                    if code in (0, 1) and self.on_board:
+                        self._clearance_lost(code)
         elif mtype == "STATUSTEXT":
             text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
             self.texts.append((round(self.t, 3), text.rstrip("\x00")))
@@ -220,6 +247,14 @@ class ScriptedOperator:
             self._check_upload()
         if mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "NAMED_VALUE_FLOAT"):
             self.telemetry[mtype] += 1
+
+    def _clearance_lost(self, code: int) -> None:
+        self._note(f"aircraft reports {STATE_NAMES[code]}: clearance "
+                   f"{self.clearance.clearance_id if self.clearance else '-'} no longer on board")
+        self.on_board = self.approved = False
+        if self.replan is not None:
+            self.replans += 1
+            self.set_clearance(self.replan())
 
     def _on_request(self, m: Any) -> None:
         if int(round(m.param1)) != self.system_id:
@@ -243,25 +278,29 @@ class ScriptedOperator:
 
     def _act(self, a: Action) -> None:
         self._note(a.kind)
+        done = True
         if a.kind == "hold":
-            self.send(hold_command(self.system_id))
+            done = self.send(hold_command(self.system_id))
         elif a.kind == "resume":
-            self.send(resume_command(self.system_id))
+            done = self.send(resume_command(self.system_id))
         elif a.kind == "abort":
-            self.send(abort_command(self.system_id))
+            done = self.send(abort_command(self.system_id))
         elif a.kind == "deny":
             self.denying = True
         elif a.kind == "approve":
             self.denying = False
         else:
             raise ValueError(f"unknown operator action {a.kind!r}")
+        if done:
+            self.performed.append(a)
 
     def summary(self) -> dict[str, Any]:
         s = self.stats
         return {"received": dict(sorted(s.received.items())), "sent": s.sent, "dropped_in": s.dropped_in,
                 "dropped_out": s.dropped_out, "uploads": {"started": s.uploads_started, "done": s.uploads_done,
                                                           "failed": s.uploads_failed},
-                "approvals": s.approvals, "rejections": s.rejections,
+                "approvals": s.approvals, "rejections": s.rejections, "replans": self.replans,
+                "delayed_in": self._in.delayed, "delayed_out": self._out.delayed,
                 "signing_rejected": self.policy.stats.total_rejected,
                 "states": [[t, STATE_NAMES[c] if 0 <= c < len(STATE_NAMES) else c] for t, c in self.states]}
 

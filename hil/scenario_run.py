@@ -15,6 +15,9 @@ Clearances (``method``):
   the crossing clearance is made when the zone is granted
   (:func:`crossing_clearance`).
 
+:func:`crossing_clearance` also re-clears an aircraft that lost its clearance
+(a restarted companion): the rest of its route from where it stands.
+
 Times in a clearance are seconds after its epoch; scenario time 0 is the
 epoch of the first clearances.
 """
@@ -173,7 +176,9 @@ def approach_clearance(scenario: Scenario, spec: AircraftSpec, plans: list[Inter
 
 def crossing_clearance(scenario: Scenario, spec: AircraftSpec, s_in: float, t_grant: float,
                        epoch: float, aircraft_id: int, clearance_id: int) -> TaxiClearance:
-    """Wait-and-go: from rest at the zone entry (granted at scenario time ``t_grant``) to the goal."""
+    """From rest at arc length ``s_in`` of the route (start at scenario time ``t_grant``) to the
+    goal, without a slot: wait-and-go's crossing from the zone entry, and the re-clearance of an
+    aircraft whose clearance was lost, from where it stands."""
     route = route_of(spec, scenario.controller.phi_max)
     part = route.between(s_in, route.length)
     s_k, t_k = timing_knots(part, spec.speed, scenario.planner.accel, t_grant, [])
@@ -225,6 +230,9 @@ class CompanionSetup:
     key_file: Path
     lockstep: bool = True
     fc_system_id: int | None = None
+    #: bodies the scenario does not plan for (fault obstacles) -> radius, m: a lab's
+    #: companion config lists every rigid body its QTM project can track
+    extra_obstacles: dict[str, float] = field(default_factory=dict)
 
 
 def companion_config(scenario: Scenario, s: CompanionSetup) -> str:
@@ -233,6 +241,7 @@ def companion_config(scenario: Scenario, s: CompanionSetup) -> str:
     c = scenario.controller
     others = {a.id: a.radius for a in scenario.aircraft if a.id != spec.id}
     others.update({o.id: o.radius for o in scenario.obstacles})
+    others.update(s.extra_obstacles)
     b = map_bounds(scenario)
     ctrl: dict[str, Any] = {
         "dt": c.dt, "horizon": c.horizon, "gamma": c.gamma, "d_safe": c.d_safe, "q": list(c.q),

@@ -30,7 +30,10 @@ Time: the emulator never reads a clock; :meth:`step` takes ``now`` (seconds,
 the harness's simulation time in lockstep, ``time.monotonic()`` in real-time
 tests) and does everything due then (drain input, heartbeat, override
 timeout). Faults: ``drop(direction, now)`` -> True drops a packet
-(``direction`` "in" / "out"), the harness's link-loss and cut faults.
+(``direction`` "in" / "out"), the harness's link-loss and cut faults;
+``delay(direction, now)`` -> seconds to hold a packet (incoming: before it
+is handled; outgoing: before it is written), in order
+(:class:`hil.emulators.delay_line.DelayLine`), the link-delay fault.
 
 The link is a pymavlink connection from a link URL
 (:mod:`companion.mavlink.url`): ``udpin://127.0.0.1:0`` (the companion's
@@ -47,6 +50,8 @@ from typing import Any, Callable, Optional
 from companion.mavlink.dialect import COMP_AUTOPILOT, mavlink
 from companion.mavlink.signing import SigningPolicy
 from companion.mavlink.url import parse_link_url
+
+from .delay_line import DelayLine
 
 #: ArduPilot Rover flight modes (``custom_mode``).
 ROVER_MODES = {0: "MANUAL", 1: "ACRO", 3: "STEERING", 4: "HOLD", 5: "LOITER", 6: "FOLLOW",
@@ -91,6 +96,7 @@ class FlightControllerEmulator:
                  rc_override_timeout_s: float = RC_OVERRIDE_TIMEOUT_S,
                  require_odometry: bool = False, odometry_timeout_s: float = 0.5,
                  drop: Optional[Callable[[str, float], bool]] = None,
+                 delay: Optional[Callable[[str, float], float]] = None,
                  keep_messages: bool = False) -> None:
         if mode not in ROVER_MODES:
             raise ValueError(f"unknown Rover mode {mode}")
@@ -109,6 +115,8 @@ class FlightControllerEmulator:
         self.require_odometry = bool(require_odometry)
         self.odometry_timeout_s = float(odometry_timeout_s)
         self.drop = drop
+        self.delay = delay
+        self._in, self._out = DelayLine(), DelayLine()
         self.keep_messages = keep_messages
         self.got: list[Any] = []
         self.stats = FcStats()
@@ -162,12 +170,17 @@ class FlightControllerEmulator:
         if self.link.scheme == "udpin" and not getattr(self.conn, "clients", None) \
                 and getattr(self.conn, "last_address", None) is None:
             return False  # nobody to send to yet (we learn the peer from its first packet)
-        try:
-            self.conn.mav.send(msg)
-        except OSError:
-            return False
-        self.stats.sent += 1
+        self._out.push(self.now, self.delay("out", self.now) if self.delay else 0.0, msg)
+        self._flush_out()
         return True
+
+    def _flush_out(self) -> None:
+        for msg in self._out.pop_due(self.now):
+            try:
+                self.conn.mav.send(msg)
+            except OSError:
+                continue
+            self.stats.sent += 1
 
     def receive(self) -> list[Any]:
         out = []
@@ -185,7 +198,8 @@ class FlightControllerEmulator:
             if self.drop is not None and self.drop("in", self.now):
                 self.stats.dropped_in += 1
                 continue
-            out.append(m)
+            self._in.push(self.now, self.delay("in", self.now) if self.delay else 0.0, m)
+        out.extend(self._in.pop_due(self.now))
         return out
 
     # ------------------------------------------------------------ the step
@@ -215,6 +229,7 @@ class FlightControllerEmulator:
                     self._next_heartbeat = self.now + HEARTBEAT_PERIOD_S
             elif self.drop is not None and self._next_heartbeat is not None:
                 self._next_heartbeat += HEARTBEAT_PERIOD_S  # dropped by a fault: the next one on the grid
+        self._flush_out()  # what a link delay held until now
 
     def heartbeat(self) -> Any:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -355,7 +370,8 @@ class FlightControllerEmulator:
     # ------------------------------------------------------------ life cycle
     def summary(self) -> dict[str, Any]:
         d = self.stats.as_dict()
-        d.update({"armed": self.armed, "mode": self.mode_name, "odometry_hz": round(self.odometry_rate_hz(), 2),
+        d.update({"delayed_in": self._in.delayed, "delayed_out": self._out.delayed,
+                  "armed": self.armed, "mode": self.mode_name, "odometry_hz": round(self.odometry_rate_hz(), 2),
                   "signing_rejected": self.policy.stats.total_rejected if self.policy else 0})
         return d
 
