@@ -108,6 +108,7 @@ obstacle):
 * ``no_failsafe``: ... it never reported ``failsafe`` after t0;
 * ``holding``: it reported ``holding`` after t;
 * ``moves_after:resume``: it moved again (v > 0.05) after a later resume;
+* ``moves_after:t1``: it moved again after the fault's end, without a resume;
 * ``tracked`` (obstacle only): some companion's controller had the body in
   its obstacle set, and none before t0.
 
@@ -255,8 +256,10 @@ def _expectations(f: dict, kind: str, where: str) -> tuple[str, ...]:
             if not ok:
                 raise FaultError(f"{where}: expect: {e!r} needs a number ({name}:SECONDS or METRES)")
         elif name == "moves_after":
-            if arg != "resume":
-                raise FaultError(f"{where}: expect: {e!r}: only moves_after:resume")
+            if arg not in ("resume", "t1"):
+                raise FaultError(f"{where}: expect: {e!r}: moves_after:resume or moves_after:t1")
+            if arg == "t1" and kind in INSTANT_KINDS:
+                raise FaultError(f"{where}: expect: {e!r}: an instant fault has no t1")
         elif colon:
             raise FaultError(f"{where}: expect: {e!r} takes no argument")
         if name == "tracked" and kind != "obstacle":
@@ -547,6 +550,8 @@ def check_expectations(fault: Fault, result: dict, speeds: dict[str, list[tuple[
                 stop = next((t for t, v in tr if v < STOP_SPEED), None)
                 later = [r for r in resumes.get(a, []) if r >= fault.t0]
                 until = later[0] if later else float("inf")
+                if name == "moves_after" and arg == "t1":
+                    until = fault.t1
                 if name == "no_motion_until_resume":
                     if stop is not None:
                         moved = [t for t, v in tr if stop < t < until and v > STOP_SPEED]
@@ -557,7 +562,7 @@ def check_expectations(fault: Fault, result: dict, speeds: dict[str, list[tuple[
                     moved = [t for t, v in tr if t > until and v > STOP_SPEED]
                     if not moved:
                         ok = False
-                        detail += f"{a}: did not move after the resume at {until:g} s; "
+                        detail += f"{a}: did not move after the {arg} at {until:g} s; "
                     else:
                         detail += f"{a}: moved again at {moved[0]:.2f} s; "
         elif name in ("failsafe", "holding", "no_failsafe"):

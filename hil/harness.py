@@ -854,7 +854,10 @@ class Harness:
                          "max": _r(float(np.max(ms)), 3)},
             "fallbacks": dict(sorted(fallbacks.items())),
             "aircraft": [{"id": aid, "arrival_s": _r(a.arrival_s), "acc_var": _r(acc_vars[aid], 4),
-                          "states": a.op.summary()["states"]} for aid, a in self.aircraft.items()],
+                          "states": a.op.summary()["states"],
+                          # the SOC's view of why (e.g. "safe stop: solver"), for reading a faulted run
+                          "statustexts": [[t, text] for t, text in a.op.texts]}
+                         for aid, a in self.aircraft.items()],
             "hil": {
                 "speed": "lockstep" if self.rt_factor is None else self.rt_factor,
                 "sim_time_s": round(sim_s, 2),

@@ -6,10 +6,7 @@ paper-scenario run is ~30 s of simulated time at ~1.5-2.5x real time)."""
 from __future__ import annotations
 
 import asyncio
-import glob
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -21,42 +18,11 @@ pytest.importorskip("qtm_rt")
 from hil.cli import criteria, hil_run, write_junit  # noqa: E402
 from hil.harness import Harness, run_scenario  # noqa: E402
 
+from .cleanliness import alive as _alive, children as _children, hil_tmpdirs as _hil_tmpdirs  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"
 FAULTS = ROOT / "fixtures" / "faults"
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    # a zombie is dead for our purposes only if reaped; the harness waits for its children
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split()[2] != "Z"
-    except OSError:
-        return False
-
-
-def _children() -> list[int]:
-    me = os.getpid()
-    out = []
-    for stat in glob.glob("/proc/[0-9]*/stat"):
-        try:
-            with open(stat) as f:
-                parts = f.read().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(parts[1]) == me:
-            out.append(int(stat.split("/")[2]))
-    return out
-
-
-def _hil_tmpdirs() -> set[str]:
-    return set(glob.glob(os.path.join(tempfile.gettempdir(), "safetaxi-hil-*")))
 
 
 @pytest.fixture(scope="module")
@@ -147,14 +113,19 @@ def test_table_one_ordering_through_hil(paper_run):
     assert r_wg["comp_time_s"] > r_st["comp_time_s"]
 
 
-def test_operator_hold_fault_file_and_cli(tmp_path, capsys):
+def test_fault_file_through_the_cli(tmp_path, capsys):
+    """``hil_run`` end to end with a short fault file (the fault matrix runs every
+    fixture through ``run_scenario``): exit status 0, the JSON and the JUnit report."""
+    faults = tmp_path / "hold.toml"
+    faults.write_text('description = "short hold"\nmax_time = 3.0\n'
+                      '[[fault]]\nkind = "operator"\naircraft = "nv4"\naction = "hold"\nt = 1.0\n'
+                      'expect = ["holding", "no_collision"]\n')
     junit = tmp_path / "hil.xml"
-    rc = hil_run(str(PAPER), faults=str(FAULTS / "operator_hold.toml"), speed="lockstep", record=None,
-                 junit=str(junit), as_json=True)
+    rc = hil_run(str(PAPER), faults=str(faults), speed="lockstep", record=None, junit=str(junit), as_json=True)
     out = json.loads(capsys.readouterr().out)
     assert rc == 0, json.dumps(out["faults"], indent=1)
-    assert out["outcome"] == "completed" and out["pass"]
-    assert [f["ok"] for f in out["faults"]] == [True, True]
+    assert out["outcome"] == "timeout" and out["pass"] and out["hil"]["sim_time_s"] == 3.0
+    assert [f["ok"] for f in out["faults"]] == [True] and out["faults"][0]["injected"] == 1
     xml = junit.read_text()
     assert "<testsuite" in xml and 'failures="0"' in xml and "operator hold nv4" in xml
 
@@ -168,8 +139,14 @@ def test_junit_reports_a_failure(tmp_path):
     assert 'failures="1"' in xml and "<failure" in xml and "deadlock" in xml
 
 
-def test_bad_inputs_exit_2(tmp_path):
+def test_bad_inputs_exit_2(tmp_path, capsys):
     bad = tmp_path / "f.toml"
     bad.write_text('[[fault]]\nkind = "meteor"\n')
     assert hil_run(str(PAPER), faults=str(bad), speed="lockstep", record=None, junit=None, as_json=False) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(bad) in err and "fault[0]: kind" in err
+    bad.write_text('[[fault]]\nkind = "companion_kill"\naircraft = "nv9"\nt = 1.0\nrestart_after_s = 1.0\n')
+    assert hil_run(str(PAPER), faults=str(bad), speed="lockstep", record=None, junit=None, as_json=False) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "fault[0]: aircraft: 'nv9'" in err
     assert hil_run(str(PAPER), faults=None, speed="fast", record=None, junit=None, as_json=False) == 2
