@@ -368,14 +368,16 @@ def load_faults(path: str | Path) -> FaultFile:
 
 
 def check_targets(ff: FaultFile, aircraft: Sequence[str], bodies: Sequence[str]) -> None:
-    """Names in the faults against the scenario's (FaultError naming the file, fault and key)."""
+    """Names in the faults against the scenario's (FaultError naming the file, fault and key);
+    an obstacle fault's body counts as a body for the other faults."""
+    all_bodies = list(bodies) + [f.params["id"] for f in ff.faults if f.kind == "obstacle"]
     for f in ff.faults:
         if f.target == "*":
             pass
         elif "body" in _KEYS[f.kind]:
-            if f.target not in bodies:
+            if f.target not in all_bodies:
                 raise FaultError(f"{f.where}: body: {f.target!r} is not a body of the scenario "
-                                 f"({', '.join(bodies)})")
+                                 f"({', '.join(all_bodies)})")
         elif f.target not in aircraft:
             raise FaultError(f"{f.where}: aircraft: {f.target!r} is not an aircraft of the scenario "
                              f"({', '.join(aircraft)})")

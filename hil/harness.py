@@ -404,9 +404,6 @@ class Harness:
         """Scenario time (0 = the clearances' epoch)."""
         return (self.k - self.epoch_k) * TICK_US / 1e6
 
-    def obstacle_pos(self, oid: str, t_scn: float) -> Optional[np.ndarray]:
-        return self.obstacles[oid].position(t_scn)
-
     # ------------------------------------------------------------ set-up
     async def _setup(self) -> None:
         from hil.emulators.flight_controller import MODE_MANUAL, FlightControllerEmulator

@@ -8,6 +8,7 @@ Budget: ~20 s of wall time per file on the 2-core machine (files whose checks
 are over early cut the run with ``max_time``); the matrix stays under ~5 min."""
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -19,7 +20,7 @@ from hil.cli import criteria, write_junit  # noqa: E402
 from hil.faults import load_faults  # noqa: E402
 from hil.harness import run_scenario  # noqa: E402
 
-from .cleanliness import alive, children, hil_tmpdirs, open_endpoints  # noqa: E402
+from .cleanliness import alive, children, open_endpoints  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"
@@ -62,8 +63,12 @@ def _evidence(ff, r: dict) -> None:
 
 
 @pytest.mark.parametrize("path", FAULT_FILES, ids=lambda p: p.stem)
-def test_fault_file(path: Path, tmp_path: Path):
-    before_dirs, before_fds = hil_tmpdirs(), open_endpoints()
+def test_fault_file(path: Path, tmp_path: Path, monkeypatch):
+    # the run's temporary directory in a folder of its own: other engineers' runs share /tmp
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(runs))
+    before_fds = open_endpoints()
     ff = load_faults(path)
     assert ff.faults and ff.description
     r = run_scenario(PAPER, faults=path)
@@ -81,7 +86,7 @@ def test_fault_file(path: Path, tmp_path: Path):
     _evidence(ff, r)
     # the JUnit report of the run: one passing case per criterion, the faults named
     junit = tmp_path / "hil.xml"
-    write_junit(junit, r, checks, name=path.stem, wall_s=1.0)
+    write_junit(junit, r, checks, name=path.stem, wall_s=r["hil"]["wall_time_s"])
     xml = junit.read_text()
     assert 'failures="0"' in xml and all(f.describe() in xml for f in ff.faults)
     # nothing left behind
@@ -89,5 +94,5 @@ def test_fault_file(path: Path, tmp_path: Path):
     pids += [p for ps in r["hil"]["killed_companion_pids"].values() for p in ps]
     assert not [p for p in pids if alive(p)]
     assert not [p for p in children() if alive(p)]
-    assert hil_tmpdirs() <= before_dirs
+    assert not list(runs.iterdir())
     assert open_endpoints() <= before_fds

@@ -116,3 +116,11 @@ def test_delay_line_keeps_order_when_the_delay_ends():
     assert d.pop_due(0.6) == ["b", "c"]
     d.push(1.0, 0.0, "d")
     assert d.pop_due(1.0) == ["d"] and len(d) == 0 and d.delayed == 3
+
+
+def test_an_obstacle_fault_body_is_a_body_for_the_other_faults():
+    ff = parse_faults({"fault": [
+        {"kind": "obstacle", "id": "walker", "position": [1.0, 2.0], "radius": 0.2, "t0": 1.0},
+        {"kind": "mocap_dropout", "body": "walker", "t0": 2.0, "t1": 3.0}]})
+    check_targets(ff, AIRCRAFT, BODIES)
+    assert math.isinf(ff.faults[0].t1) and ff.faults[0].params["velocity"] == (0.0, 0.0)

@@ -184,6 +184,35 @@ def test_drop_fault_cuts_both_directions():
         fc.close()
 
 
+def test_delay_fault_holds_packets_on_the_sim_clock_in_order():
+    arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    fc = FlightControllerEmulator(system_id=SYS, key=KEY, delay=lambda d, now: 0.5 if now < 10.0 else 0.0)
+    comp = Companion(fc.port)
+    try:
+        comp.send(_cmd(arm, 1.0))
+        _settle(fc, comp, 1.0)  # arrived, held until 1.5 s of the sim clock; so is the first heartbeat
+        assert not fc.armed and not comp.got
+        _settle(fc, comp, 1.49)
+        assert not fc.armed and not comp.got
+        _settle(fc, comp, 1.5)
+        assert fc.armed and [m.get_type() for m in comp.got] == ["HEARTBEAT"]  # its ACK held until 2.0 s
+        _settle(fc, comp, 2.0)
+        assert [m.get_type() for m in comp.got] == ["HEARTBEAT", "COMMAND_ACK"]
+        # the delay ends while a packet is held: a later packet does not overtake it
+        comp.send(_cmd(arm, 0.0))
+        _settle(fc, comp, 9.9)  # the disarm is due at 10.4 s
+        comp.send(_cmd(arm, 1.0))
+        _settle(fc, comp, 10.0)  # no delay any more, but the arm waits behind the disarm
+        assert fc.armed and fc.stats.commands[arm] == 1
+        _settle(fc, comp, 10.4)
+        assert fc.armed and fc.stats.commands[arm] == 3
+        assert fc.events[-2:] == [(10.4, "disarmed"), (10.4, "armed")]
+        assert fc.summary()["delayed_in"] == 3 and fc.summary()["delayed_out"] >= 3
+    finally:
+        comp.close()
+        fc.close()
+
+
 def _free_udp_port() -> int:
     import socket
 
