@@ -45,10 +45,10 @@ Every kind, with its keys (``[...]`` = optional, with its default)::
     t1 = 9.0
 
     [[fault]]
-    kind = "link_delay"        # MAVLink packets (both directions) that reach the harness's
-    aircraft = "nv2"           # end of the link in [t0, t1] are held delay_s on the sim
-    link = "soc"               # clock, order preserved (a packet never overtakes an
-    delay_s = 0.2              # earlier one, also after t1)
+    kind = "link_delay"        # every MAVLink packet the harness's end of the link sends or
+    aircraft = "nv2"           # receives in [t0, t1] is held delay_s on the sim clock,
+    link = "soc"               # order preserved (a packet never overtakes an earlier
+    delay_s = 0.2              # one, also after t1)
     t0 = 2.0
     t1 = 20.0
 

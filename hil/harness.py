@@ -248,6 +248,15 @@ class LockstepGroup:
         self._event: Optional[asyncio.Event] = None
         self.transport: Any = None
 
+    def leave(self, addr: tuple[str, int]) -> None:
+        """A member that is gone (a killed companion): no TICK goes to it, no DONE is awaited."""
+        self.addrs.remove(addr)
+
+    def join(self, addr: tuple[str, int]) -> None:
+        """A (re)started member: from the next tick on it gets TICKs and its DONE is awaited
+        (the first one after its start-up: the caller gives that tick a start-up timeout)."""
+        self.addrs.append(addr)
+
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         self.transport, _ = await loop.create_datagram_endpoint(lambda: _DoneProtocol(self),
@@ -535,7 +544,7 @@ class Harness:
         c.stderr_file.close()
         a.killed.append(c)
         a.down = True
-        self.lockstep.addrs.remove(c.addr)
+        self.lockstep.leave(c.addr)
         await self._wait_streaming(self._live())  # its QTM session ended with the process
 
     async def _companion_faults(self) -> bool:
@@ -552,7 +561,7 @@ class Harness:
                 self._restarts_done.add(i)
                 a.comp = self._spawn(a.spec.id, a.comp.setup)  # same config, same state dir
                 a.down = False
-                self.lockstep.addrs.append(a.comp.addr)
+                self.lockstep.join(a.comp.addr)
                 joining = True
         return joining
 
