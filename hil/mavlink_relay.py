@@ -5,8 +5,9 @@ the relay forwards every datagram to the SOC's MAVLink endpoint unchanged (MAVLi
 signed end to end: the relay holds no key) and the SOC's answers back to the
 companion. It exists for two reasons:
 
-* faults on the SOC link (``link_loss`` with ``link = "soc"``) apply to the real
-  SOC exactly as to the scripted operator: a datagram the fault drops is gone;
+* faults on the SOC link (``link_loss`` / ``link_delay`` with ``link = "soc"``)
+  apply to the real SOC exactly as to the scripted operator: a datagram the
+  fault drops is gone, one it delays is held (in order) until due;
 * the harness sees the aircraft's taxi state as the SOC sees it (the companion's
   ``NAMED_VALUE_FLOAT state`` telemetry), for the run's result and the fault checks.
 
@@ -25,16 +26,21 @@ from typing import Any, Callable, Optional
 from companion.mavlink.dialect import mavlink
 from companion.taxi import STATE_NAMES
 
+from .emulators.delay_line import DelayLine
+
 _MAX_DATAGRAM = 65535
 
 
 class MavlinkRelay:
     def __init__(self, aircraft_id: str, system_id: int, soc_addr: tuple[str, int], *,
-                 drop: Optional[Callable[[str, float], bool]] = None) -> None:
+                 drop: Optional[Callable[[str, float], bool]] = None,
+                 delay: Optional[Callable[[str, float], float]] = None) -> None:
         self.aircraft_id = aircraft_id
         self.system_id = int(system_id)
         self.soc_addr = (soc_addr[0], int(soc_addr[1]))
         self.drop = drop
+        self.delay = delay
+        self._held = {"in": DelayLine(), "out": DelayLine()}
         self._up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the companion sends here
         self._up.bind(("127.0.0.1", 0))
         self._up.setblocking(False)
@@ -49,6 +55,7 @@ class MavlinkRelay:
         self.forwarded = Counter()  # "in" / "out" datagrams
         self.dropped = Counter()
         self.states: list[tuple[float, int]] = []  # (harness Unix time, state code), changes only
+        self.texts: list[tuple[float, str]] = []  # (harness Unix time, STATUSTEXT)
         #: ``tap(direction, datagram)`` sees what the companion sent (before a fault drops it) and
         #: what reached it from the SOC, as a pymavlink connection's hooks would (the recorder)
         self.tap: Optional[Callable[[str, bytes], None]] = None
@@ -68,25 +75,29 @@ class MavlinkRelay:
                 return out
 
     def step(self, now: float) -> None:
-        """Forward what arrived since the last step, both ways (``now``: harness Unix time)."""
+        """Forward what arrived since the last step and what a delay held until now, both
+        ways (``now``: harness Unix time)."""
         for data, addr in self._drain(self._up):
             self._companion = addr
             self._observe(data, now)
             if self.tap is not None:
                 self.tap("in", data)
-            if self.drop is not None and self.drop("in", now):
-                self.dropped["in"] += 1
-                continue
-            self._send(self._down, data, self.soc_addr, "in")
+            self._enqueue("in", data, now)
         for data, _addr in self._drain(self._down):
-            if self._companion is None:
-                continue
-            if self.drop is not None and self.drop("out", now):
-                self.dropped["out"] += 1
-                continue
+            if self._companion is not None:
+                self._enqueue("out", data, now)
+        for data in self._held["in"].pop_due(now):
+            self._send(self._down, data, self.soc_addr, "in")
+        for data in self._held["out"].pop_due(now):
             if self.tap is not None:
                 self.tap("out", data)
             self._send(self._up, data, self._companion, "out")
+
+    def _enqueue(self, direction: str, data: bytes, now: float) -> None:
+        if self.drop is not None and self.drop(direction, now):
+            self.dropped[direction] += 1
+            return
+        self._held[direction].push(now, self.delay(direction, now) if self.delay else 0.0, data)
 
     def _send(self, sock: socket.socket, data: bytes, addr: tuple[str, int], direction: str) -> None:
         try:
@@ -106,6 +117,8 @@ class MavlinkRelay:
                 continue
             self.received[mtype] += 1
             self.telemetry[mtype] += 1
+            if mtype == "STATUSTEXT":
+                self.texts.append((t, m.text.rstrip("\x00")))
             if mtype == "NAMED_VALUE_FLOAT" and m.name == "state":
                 code = int(round(m.value))
                 if not self.states or self.states[-1][1] != code:
@@ -115,6 +128,8 @@ class MavlinkRelay:
         """Counts, and the states in ``time - time_offset`` (the scenario time when given its epoch)."""
         return {"received": dict(sorted(self.received.items())), "forwarded": dict(self.forwarded),
                 "dropped_in": self.dropped["in"], "dropped_out": self.dropped["out"],
+                "delayed_in": self._held["in"].delayed, "delayed_out": self._held["out"].delayed,
+                "statustexts": [[round(t - time_offset, 3), text] for t, text in self.texts],
                 "states": [[round(t - time_offset, 3), STATE_NAMES[c] if 0 <= c < len(STATE_NAMES) else c] for t, c in self.states]}
 
     def close(self) -> None:
