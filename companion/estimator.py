@@ -137,19 +137,24 @@ class BodyTrack:
         if rotation is None:
             self.invalid_samples += 1
             return False
-        pos = np.asarray(position_mm, dtype=float).reshape(-1)
-        rot = np.asarray(rotation, dtype=float)
-        if pos.shape != (3,) or rot.shape != (3, 3):
+        # plain floats, not numpy: this runs for every body of every frame (100 Hz x bodies)
+        pos = tuple(float(v) for v in np.ravel(position_mm)) if isinstance(position_mm, np.ndarray) \
+            else tuple(float(v) for v in position_mm)
+        rot = rotation if isinstance(rotation, np.ndarray) and rotation.dtype == float \
+            else np.asarray(rotation, dtype=float)
+        if len(pos) != 3 or rot.shape != (3, 3):
             raise ValueError(f"{self.name}: position must be (3,) and rotation (3, 3), "
-                             f"got {pos.shape} and {rot.shape}")
-        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(rot))):
+                             f"got ({len(pos)},) and {rot.shape}")
+        # the sum of the nine is finite only if each one is (|R_ij| <= 1 for a rotation)
+        if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2])
+                and math.isfinite(float(rot.sum()))):
             self.invalid_samples += 1
             return False
         if self.t_last is not None and t <= self.t_last:
             self.out_of_order += 1
             return False
-        xy = pos[:2] / 1000.0
-        theta_m = heading_from_rotation(rot)
+        xy = (pos[0] / 1000.0, pos[1] / 1000.0)
+        theta_m = wrap_angle(math.atan2(float(rot[1, 0]), float(rot[0, 0])))  # = heading_from_rotation
         p = self.params
         if self.t_last is None:
             self._init(xy, theta_m)
@@ -182,20 +187,31 @@ class BodyTrack:
         self._theta = theta
 
     def _kf_step(self, dt: float, xy: np.ndarray) -> None:
+        """One predict + update per axis of the constant-velocity filter, F = [[1, dt], [0, 1]],
+        H = [1, 0]. Written out in scalars: it runs for every body of every frame (100 Hz x
+        bodies), and 2x2 numpy calls cost ~10x more than the arithmetic itself."""
         p = self.params
-        F = np.array([[1.0, dt], [0.0, 1.0]])
         q = p.accel_psd
-        Q = q * np.array([[dt ** 3 / 3.0, dt ** 2 / 2.0], [dt ** 2 / 2.0, dt]])
+        q00, q01, q11 = q * dt ** 3 / 3.0, q * dt ** 2 / 2.0, q * dt
         r = p.pos_sigma_m ** 2
+        X, PP = self._x, self._P
         for i in range(2):
-            x = F @ self._x[i]
-            P = F @ self._P[i] @ F.T + Q
-            s = P[0, 0] + r
-            k = P[:, 0] / s
-            x = x + k * (xy[i] - x[0])
-            P = P - np.outer(k, P[0, :])
-            self._x[i] = x
-            self._P[i] = 0.5 * (P + P.T)
+            x0, x1 = float(X[i, 0]), float(X[i, 1])
+            p00, p01, p10, p11 = float(PP[i, 0, 0]), float(PP[i, 0, 1]), float(PP[i, 1, 0]), float(PP[i, 1, 1])
+            # predict: x = F x, P = F P F^T + Q
+            x0 = x0 + dt * x1
+            a00, a01 = p00 + dt * p10, p01 + dt * p11  # (F P), first row; second row is (p10, p11)
+            p00, p01 = a00 + dt * a01 + q00, a01 + q01
+            p10, p11 = p10 + dt * p11 + q01, p11 + q11
+            # update with the position measurement
+            s_ = p00 + r
+            k0, k1 = p00 / s_, p10 / s_
+            innov = float(xy[i]) - x0
+            X[i, 0], X[i, 1] = x0 + k0 * innov, x1 + k1 * innov
+            n00, n01 = p00 - k0 * p00, p01 - k0 * p01
+            n10, n11 = p10 - k1 * p00, p11 - k1 * p01
+            sym = 0.5 * (n01 + n10)
+            PP[i, 0, 0], PP[i, 0, 1], PP[i, 1, 0], PP[i, 1, 1] = n00, sym, sym, n11
 
     # ------------------------------------------------------------ output
     @property

@@ -131,10 +131,12 @@ def body_names_from_xml(xml: Any) -> list[str]:
 
 def rotation_from_matrix9(m: Any) -> Optional[np.ndarray]:
     """QTM's nine column-major floats -> 3x3 ``R[row][col]``; ``None`` if any is NaN."""
-    r = np.asarray(m, dtype=float).reshape(3, 3).T
-    if not np.all(np.isfinite(r)):
+    vals = [float(v) for v in m]  # plain floats, not numpy: every body of every frame
+    if len(vals) != 9:
+        raise ValueError(f"a QTM rotation matrix has 9 values, got {len(vals)}")
+    if not all(map(math.isfinite, vals)):
         return None
-    return r
+    return np.array(vals).reshape(3, 3).T
 
 
 class QtmClient:

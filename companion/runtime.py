@@ -78,6 +78,13 @@ def clearance_plan(cfg: CompanionConfig, clearance: TaxiClearance, clock_offset:
                                dt=p.dt, clock_offset=clock_offset)
 
 
+#: outgoing streams not copied to the flight log's /mavlink/<link>/out: their content is
+#: logged once already (/status, /location, /poses, /mocap), and logging each packet
+#: (~130 a second) cost about a quarter of the companion's CPU
+STREAMED = frozenset({"HEARTBEAT", "ODOMETRY", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE",
+                      "NAMED_VALUE_FLOAT"})
+
+
 class Companion:
     def __init__(self, cfg: CompanionConfig, *, clock: Any = None) -> None:
         self.cfg = cfg
@@ -222,7 +229,7 @@ class Companion:
     def _send(self, link: MavLink | None, msg: Any, now: float) -> None:
         if link is None:
             return
-        if link.send(msg) and self.flightlog is not None:
+        if link.send(msg) and self.flightlog is not None and msg.get_type() not in STREAMED:
             try:
                 self.flightlog.log_mavlink(f"/mavlink/{link.name}/out", msg, now, "out")
             except Exception:
@@ -676,8 +683,10 @@ class Companion:
                 if flag is DoneFlag.PROCESSED and self.taxi is None:
                     self._start_clock(clock.now())
                 if flag is DoneFlag.PROCESSED:
-                    for _ in range(4):  # let the qtm_rt protocol deliver what is in its socket
-                        await asyncio.sleep(0)
+                    # one loop pass: the mocap bytes were in the socket before the TICK (the harness
+                    # writes them first, loopback delivers at once), so the pass that woke us for the
+                    # TICK has run their read callback too; this pass lets qtm_rt finish its parse
+                    await asyncio.sleep(0)
                     self.step(clock.now())
                 try:
                     sock.sendto(encode_done(msg.seq, msg.t_us, flag), addr)

@@ -785,23 +785,24 @@ class Harness:
 
     # ------------------------------------------------------------ outcome
     def _safety(self) -> tuple[float, float]:
+        # scalar math, not numpy: every tick, every pair (2-vectors cost more in numpy calls)
         d_safe = self.scenario.controller.d_safe
         ids = list(self.aircraft)
         clear, hmin = math.inf, math.inf
         t = self.t_scn
+        obstacles = [(oid, ob, ob.position(t)) for oid, ob in self.obstacles.items()]
         for n, i in enumerate(ids):
             ai = self.aircraft[i]
-            p = np.array(ai.state[:2])
+            px, py = ai.state[0], ai.state[1]
             for j in ids[n + 1:]:
                 aj = self.aircraft[j]
-                dist = float(np.linalg.norm(p - np.array(aj.state[:2])))
+                dist = math.hypot(px - aj.state[0], py - aj.state[1])
                 clear = min(clear, dist - ai.spec.radius - aj.spec.radius)
                 hmin = min(hmin, dist ** 2 - (aj.spec.radius + d_safe) ** 2, dist ** 2 - (ai.spec.radius + d_safe) ** 2)
-            for oid, ob in self.obstacles.items():
-                q = ob.position(t)
+            for oid, ob, q in obstacles:
                 if q is None:
                     continue
-                dist = float(np.linalg.norm(p - q))
+                dist = math.hypot(px - float(q[0]), py - float(q[1]))
                 c = dist - ai.spec.radius - ob.radius
                 self.obs_min_clear[oid] = min(self.obs_min_clear[oid], c)
                 clear = min(clear, c)
@@ -825,11 +826,12 @@ class Harness:
             self.min_h.append(hmin)
             return "collision", last_progress
         for aid, a in self.aircraft.items():
-            if a.arrival_s is None and np.linalg.norm(np.array(a.state[:2]) - a.goal) <= sc.goal_tolerance:
+            px, py = a.state[0], a.state[1]
+            if a.arrival_s is None and math.hypot(px - a.goal[0], py - a.goal[1]) <= sc.goal_tolerance:
                 a.arrival_s = round(t, 3)
             for inter in sc.intersections:
                 if aid not in self.entered[inter.id] and \
-                        np.linalg.norm(np.array(a.state[:2]) - np.array(inter.center)) < inter.radius:
+                        math.hypot(px - inter.center[0], py - inter.center[1]) < inter.radius:
                     self.entered[inter.id].append(aid)
         if all(a.arrival_s is not None for a in self.aircraft.values()):
             return "completed", last_progress

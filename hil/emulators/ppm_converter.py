@@ -168,6 +168,8 @@ class PpmFirmware:
             self._advance_to(t_us)
         if t_us < self._boot_us:
             raise ValueError(f"t={t} is before boot ({self._boot_us / 1e6})")
+        if self._frames and self._frames[-1][0] <= t_us:  # the usual case: the current frame
+            return self._frames[-1][1]
         starts = [s for s, _ in self._frames]
         i = bisect.bisect_right(starts, t_us) - 1
         if i < 0:
