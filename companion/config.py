@@ -16,6 +16,9 @@ Complete example (every key; those marked * are required)::
     speed = 0.4                    # m/s operating taxi speed (timing law)
     accel = 0.5                    # m/s^2 timing-law acceleration
     goal_tolerance = 0.3           # m: "arrived" within this of the last waypoint
+    peers = ["nv2"]                # bodies of [obstacles] that are other aircraft: avoided like
+                                   # every tracked body, but not reported to the SOC as
+                                   # ADSB_VEHICLE (each aircraft reports itself)
 
     [links]
     fc = "udpout:127.0.0.1:14551"  # flight controller; "" = none (FC watch off)
@@ -68,6 +71,7 @@ Complete example (every key; those marked * are required)::
     [telemetry]
     rate_hz = 10.0                 # >= 5
     odometry_hz = 30.0
+    obstacle_hz = 2.0              # ADSB_VEHICLE per tracked obstacle (not a peer) with a fresh track
 
     [obstacles]                    # tracked bodies other than our own -> radius m
     nv2 = 0.25
@@ -94,6 +98,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
+from .links import adsb_icao
 from .lockstep import parse_lockstep_url
 from .mavlink.clearance import GeoReference, MapBounds
 from .mavlink.signing import KeyFileError, load_key
@@ -121,6 +126,7 @@ class AircraftConfig:
     speed: float = 0.4
     accel: float = 0.5
     goal_tolerance: float = 0.3
+    peers: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -181,6 +187,7 @@ class TaxiConfig:
 class TelemetryConfig:
     rate_hz: float = 10.0
     odometry_hz: float = 30.0
+    obstacle_hz: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -305,6 +312,15 @@ def _actuator_url_problem(url: str) -> str | None:
     return None
 
 
+def _names(r: _Reader, sec: Mapping[str, Any], sect: str, key: str) -> tuple[str, ...]:
+    v = sec.get(key, [])
+    if not isinstance(v, list) or not all(isinstance(x, str) and x.strip() for x in v):
+        raise r.fail(f"{sect}.{key}", f"must be a list of non-empty names, got {v!r}")
+    if len(set(v)) != len(v):
+        raise r.fail(f"{sect}.{key}", f"lists a name twice: {v!r}")
+    return tuple(v)
+
+
 def load_config(path: str | os.PathLike[str], *, load_keys: bool = True) -> CompanionConfig:
     """Read and validate a config file; :class:`ConfigError` on any problem."""
     p = Path(path)
@@ -347,6 +363,7 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
         speed=r.number(s, "aircraft", "speed", 0.4, low=0, low_open=True, high=5),
         accel=r.number(s, "aircraft", "accel", 0.5, low=0, low_open=True, high=10),
         goal_tolerance=r.number(s, "aircraft", "goal_tolerance", 0.3, low=0, low_open=True),
+        peers=_names(r, s, "aircraft", "peers"),
     )
 
     # [links]
@@ -480,10 +497,11 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
     )
 
     # [telemetry]
-    s = r.section(doc, "telemetry", {"rate_hz", "odometry_hz"})
+    s = r.section(doc, "telemetry", {"rate_hz", "odometry_hz", "obstacle_hz"})
     tel = TelemetryConfig(
         rate_hz=r.number(s, "telemetry", "rate_hz", 10.0, low=5.0, high=200),
         odometry_hz=r.number(s, "telemetry", "odometry_hz", 30.0, low=0, low_open=True, high=500),
+        obstacle_hz=r.number(s, "telemetry", "obstacle_hz", 2.0, low=0, low_open=True, high=50),
     )
 
     # [obstacles]
@@ -493,6 +511,18 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
         obstacles[name] = r.number(s, "obstacles", name, low=0, low_open=True, high=100)
     if mocap.body in obstacles:
         raise r.fail(f"obstacles.{mocap.body}", "is our own body (links.mocap ?body=)")
+    for name in aircraft.peers:
+        if name not in obstacles:
+            raise r.fail("aircraft.peers", f"{name!r} is not a tracked body (add it to [obstacles])")
+    by_icao: dict[int, str] = {}
+    for name in obstacles:
+        if name in aircraft.peers:
+            continue
+        other = by_icao.setdefault(adsb_icao(name), name)
+        if other != name:
+            # the SOC tells the reported bodies apart by this address
+            raise r.fail(f"obstacles.{name}", f"has the same ADS-B address as {other!r} "
+                                              "(links.adsb_icao): rename one of them")
 
     # [calibration]
     s = r.section(doc, "calibration", {f.name for f in fields(CalibrationConfig)})

@@ -18,7 +18,10 @@
   expects), and the SOC telemetry: GLOBAL_POSITION_INT (the mocap position
   scaled and geo-referenced with pymap3d through ``GeoReference``),
   LOCAL_POSITION_NED, ATTITUDE, NAMED_VALUE_FLOAT and STATUSTEXT (split into
-  MAVLink 2 chunks of 50 characters with a shared ``id``).
+  MAVLink 2 chunks of 50 characters with a shared ``id``), and ADSB_VEHICLE
+  for each tracked obstacle (:func:`adsb_vehicle`: a stock GCS draws ADS-B
+  traffic on its map, so QGroundControl or MAVProxy beside the SOC see the
+  obstacles as the aircraft see them).
 
 Frames: the companion works in ENU (x East, y North, heading theta CCW from
 East). MAVLink wants NED: x_ned = north, y_ned = east, z_ned = -up, yaw =
@@ -26,6 +29,7 @@ pi/2 - theta (clockwise from North), wrapped to (-pi, pi].
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 from dataclasses import dataclass, field
@@ -33,6 +37,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from .estimator import Obstacle
 from .mavlink.clearance import GeoReference
 from .mavlink.dialect import COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, mavlink
 from .mavlink.signing import SigningPolicy, SigningStateStore, UnsignedAllow
@@ -42,6 +47,10 @@ log = logging.getLogger("companion.links")
 
 MAX_MESSAGES_PER_DRAIN = 2000
 STATUSTEXT_LEN = 50
+ADSB_CALLSIGN_LEN = 8  # ADSB_VEHICLE.callsign is char[9]: 8 characters and the terminator
+#: below this speed (m/s, mocap frame) a track's velocity direction is filter noise, so its
+#: course over ground (ADSB_VEHICLE.heading) is not flagged valid
+ADSB_COURSE_MIN_SPEED = 0.05
 
 
 def yaw_ned(theta_enu: float) -> float:
@@ -308,6 +317,49 @@ def command_ack(command: int, result: int, target_system: int, target_component:
                                                int(target_system), int(target_component))
 
 
+def adsb_icao(name: str) -> int:
+    """The 24-bit ICAO address of a tracked body: the first three bytes of SHA-256 of its
+    name (UTF-8), big-endian. Stable across restarts and aircraft (every companion that
+    tracks ``box1`` reports the same address, so the SOC merges their reports), and unique
+    for the full name even where two callsigns (8 characters) are not."""
+    return int.from_bytes(hashlib.sha256(name.encode("utf-8")).digest()[:3], "big")
+
+
+def adsb_callsign(name: str) -> bytes:
+    """ADSB_VEHICLE.callsign of a body: its name, non-ASCII characters as '?', cut to 8."""
+    return name.encode("ascii", "replace")[:ADSB_CALLSIGN_LEN]
+
+
+def adsb_vehicle(geo: GeoReference, obstacle: Obstacle) -> Any:
+    """ADSB_VEHICLE for one tracked obstacle (ENU m and m/s in, MAVLink units out).
+
+    ICAO_address = :func:`adsb_icao`; callsign = :func:`adsb_callsign`; lat / lon
+    (degE7) = the geo-referenced (scaled) position; altitude (mm, GEOMETRIC) = the
+    origin's height, as GLOBAL_POSITION_INT has it (everything taxis on one plane);
+    hor_velocity (cm/s) = the filtered speed, scaled; heading (cdeg) = course over
+    ground, flagged valid only at ADSB_COURSE_MIN_SPEED or more; ver_velocity 0, not
+    flagged (not estimated); emitter SERVICE_SURFACE (a body on the movement area,
+    moving or not); tslc = whole seconds since its last mocap sample; squawk 0.
+    """
+    px, py = (float(v) for v in obstacle.position)
+    ve, vn = (float(v) for v in obstacle.velocity)
+    if not all(math.isfinite(v) for v in (px, py, ve, vn, obstacle.age)):
+        raise ValueError(f"obstacle {obstacle.name!r}: non-finite position, velocity or age")
+    lat, lon = geo.to_geodetic(px, py)
+    speed = math.hypot(ve, vn)
+    flags = (mavlink.ADSB_FLAGS_VALID_COORDS | mavlink.ADSB_FLAGS_VALID_ALTITUDE
+             | mavlink.ADSB_FLAGS_VALID_VELOCITY | mavlink.ADSB_FLAGS_VALID_CALLSIGN)
+    course = 0
+    if speed >= ADSB_COURSE_MIN_SPEED:
+        flags |= mavlink.ADSB_FLAGS_VALID_HEADING
+        course = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000  # CW from North
+    return mavlink.MAVLink_adsb_vehicle_message(
+        adsb_icao(obstacle.name), int(round(lat * 1e7)), int(round(lon * 1e7)),
+        mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC, int(round(geo.h0 * 1000)), course,
+        min(65535, int(round(speed * geo.scale * 100))), 0, adsb_callsign(obstacle.name),
+        mavlink.ADSB_EMITTER_TYPE_SERVICE_SURFACE, min(255, int(max(0.0, obstacle.age))), flags, 0)
+
+
 def _i16(v: float) -> int:
     if not math.isfinite(v):
         return 0
@@ -315,4 +367,5 @@ def _i16(v: float) -> int:
 
 
 __all__ = ["MavLink", "FcStatus", "StatusText", "heartbeat", "odometry", "global_position_int",
-           "local_position_ned", "attitude", "named_value_float", "command_ack", "yaw_ned"]
+           "local_position_ned", "attitude", "named_value_float", "command_ack", "adsb_vehicle",
+           "adsb_icao", "adsb_callsign", "yaw_ned"]

@@ -11,8 +11,9 @@ One :class:`Companion` per process. All decisions happen in :meth:`Companion.ste
    causes, taxi state, clearance request, then either the MPC command
    (checked by runtime assurance, mapped by the calibration) or the safe
    command; every step sends one actuator command;
-3. ODOMETRY to the FC, telemetry to the SOC, heartbeats (1 Hz), STATUSTEXT
-   for events; signing-state persistence; flight-log flush.
+3. ODOMETRY to the FC, telemetry to the SOC, ADSB_VEHICLE for each tracked
+   obstacle (``[telemetry] obstacle_hz``), heartbeats (1 Hz), STATUSTEXT for
+   events; signing-state persistence; flight-log flush.
 
 Clocks (``[clock] source``):
 
@@ -51,8 +52,8 @@ from .config import CompanionConfig
 from .estimator import StateEstimator
 from .failsafe import Body, FailsafeMonitor, RuntimeAssurance
 from .lockstep import DoneFlag, Kind, LockstepError, SimClock, decode, encode_done
-from .links import (FcStatus, MavLink, StatusText, attitude, command_ack, global_position_int,
-                    heartbeat, local_position_ned, named_value_float, odometry)
+from .links import (FcStatus, MavLink, StatusText, adsb_vehicle, attitude, command_ack,
+                    global_position_int, heartbeat, local_position_ned, named_value_float, odometry)
 from .mavlink.clearance import ClearanceCodec, ClearanceError, TaxiClearance
 from .mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, TaxiCommand,
                               classify_command, clearance_request_command, mavlink)
@@ -82,7 +83,7 @@ def clearance_plan(cfg: CompanionConfig, clearance: TaxiClearance, clock_offset:
 #: logged once already (/status, /location, /poses, /mocap), and logging each packet
 #: (~130 a second) cost about a quarter of the companion's CPU
 STREAMED = frozenset({"HEARTBEAT", "ODOMETRY", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE",
-                      "NAMED_VALUE_FLOAT"})
+                      "NAMED_VALUE_FLOAT", "ADSB_VEHICLE"})
 
 
 class Companion:
@@ -99,6 +100,8 @@ class Companion:
         self.params = cfg.controller.params
         self.dt = self.params.dt
         self.estimator = StateEstimator(cfg.links.mocap.body, dict(cfg.obstacles))
+        #: a track older than this is neither avoided by the controller nor reported to the SOC
+        self.obstacle_max_age = cfg.failsafe.mocap_timeout_s * 3
         self.calibration = Calibration(offset=cfg.calibration.throttle_offset,
                                        gain_v=cfg.calibration.gain_v, gain_a=cfg.calibration.gain_a,
                                        rudder_travel_rad=cfg.calibration.rudder_travel_rad,
@@ -126,6 +129,7 @@ class Companion:
         self.t_start = 0.0
         self._next_control: float | None = None
         self._next_telemetry = 0.0
+        self._next_obstacles = 0.0
         self._next_heartbeat = 0.0
         self._next_odometry = 0.0
         self._next_signing = 0.0
@@ -421,7 +425,7 @@ class Companion:
         assert self.taxi is not None and self.monitor is not None and self.taxi.plan is not None
         n = self.params.horizon
         x = np.asarray(self.estimator.state(), float)
-        obstacles = self.estimator.obstacles(now, max_age=self.cfg.failsafe.mocap_timeout_s * 3)
+        obstacles = self.estimator.obstacles(now, max_age=self.obstacle_max_age)
         xref = self.taxi.plan.reference.window(self.taxi.reference_time(now), n)
         if obstacles:
             obs = np.array([predict_constant_velocity(o.position, o.velocity, n, self.dt) for o in obstacles])
@@ -498,6 +502,9 @@ class Companion:
         if now >= self._next_telemetry:
             self._next_telemetry = now + 1.0 / self.cfg.telemetry.rate_hz
             self._telemetry(now)
+        if now >= self._next_obstacles:
+            self._next_obstacles = now + 1.0 / self.cfg.telemetry.obstacle_hz
+            self._report_obstacles(now)
         self._rejections(now)
         if now >= self._next_signing:
             self._next_signing = now + 1.0
@@ -528,6 +535,14 @@ class Companion:
                          if l is not None and l.policy.stats.last_rejection is not None), None)
             what = f" last: {last.message} {last.reason.value}" if last is not None else ""
             self.statustext(mavlink.MAV_SEVERITY_WARNING, f"rejected {new} packet(s), {total} total;{what}", now)
+
+    def _report_obstacles(self, now: float) -> None:
+        """ADSB_VEHICLE for every obstacle the controller would avoid now, except the
+        peers (other aircraft report themselves; a GCS would draw them twice)."""
+        peers = self.cfg.aircraft.peers
+        for o in self.estimator.obstacles(now, max_age=self.obstacle_max_age):
+            if o.name not in peers:
+                self._send(self.soc, adsb_vehicle(self.cfg.geo, o), now)
 
     def _telemetry(self, now: float) -> None:
         assert self.taxi is not None

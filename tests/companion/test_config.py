@@ -163,3 +163,41 @@ def test_deploy_examples_are_valid():
     for f in files:
         cfg = load_config(f, load_keys=False)
         assert cfg.aircraft.id == f.stem
+        # each example reports the boxes, not the other aircraft (they report themselves)
+        assert set(cfg.aircraft.peers) == {n for n in cfg.obstacles if n.startswith("nv")}
+
+
+def test_peers_and_obstacle_rate(tmp_path):
+    peers = BASE.replace("radius = 0.25", 'radius = 0.25\npeers = ["nv2"]', 1)
+    cfg = load_config(write(tmp_path, peers + "[obstacles]\nnv2 = 0.25\nbox = 0.3\n"
+                                              "[telemetry]\nobstacle_hz = 4.0\n"))
+    assert cfg.aircraft.peers == ("nv2",) and cfg.telemetry.obstacle_hz == 4.0
+    assert load_config(write(tmp_path, BASE)).telemetry.obstacle_hz == 2.0  # the default
+    for text, key, problem in [
+            (peers, "aircraft.peers", "not a tracked body"),  # a typo must not hide an aircraft
+            (BASE.replace("radius = 0.25", 'radius = 0.25\npeers = "nv2"', 1), "aircraft.peers", "list"),
+            (BASE.replace("radius = 0.25", 'radius = 0.25\npeers = ["nv2", "nv2"]', 1) + "[obstacles]\nnv2 = 0.2\n",
+             "aircraft.peers", "twice"),
+            (BASE + "[telemetry]\nobstacle_hz = 0\n", "telemetry.obstacle_hz", "out of range")]:
+        with pytest.raises(ConfigError) as err:
+            load_config(write(tmp_path, text))
+        assert key in str(err.value) and problem in str(err.value), str(err.value)
+
+
+def test_obstacles_with_one_adsb_address_are_refused(tmp_path):
+    from companion.links import adsb_icao
+
+    seen: dict[int, str] = {}
+    for i in range(100000):  # a 24-bit hash collides within a few thousand names
+        name = f"b{i}"
+        other = seen.setdefault(adsb_icao(name), name)
+        if other != name:
+            break
+    else:
+        raise AssertionError("no collision found")
+    text = BASE + f"[obstacles]\n{other} = 0.2\n{name} = 0.2\n"
+    with pytest.raises(ConfigError, match=rf"obstacles\.{name}.*same ADS-B address as '{other}'"):
+        load_config(write(tmp_path, text))
+    # as a peer it is not reported, so it needs no address of its own
+    ok = text.replace("radius = 0.25", f'radius = 0.25\npeers = ["{name}"]', 1)
+    assert load_config(write(tmp_path, ok)).aircraft.peers == (name,)

@@ -10,8 +10,10 @@ import socket
 import numpy as np
 import pytest
 
-from companion.links import (FcStatus, MavLink, StatusText, attitude, command_ack, global_position_int,
-                             heartbeat, local_position_ned, named_value_float, odometry, yaw_ned)
+from companion.estimator import Obstacle
+from companion.links import (FcStatus, MavLink, StatusText, adsb_icao, adsb_vehicle, attitude, command_ack,
+                             global_position_int, heartbeat, local_position_ned, named_value_float, odometry,
+                             yaw_ned)
 from companion.mavlink.clearance import GeoReference
 from companion.mavlink.dialect import COMP_ONBOARD_COMPUTER, hold_command, mavlink
 from companion.mavlink.signing import RejectReason, SigningPolicy, fc_link_whitelist
@@ -180,6 +182,58 @@ def test_frames_and_builders():
     assert ack.target_system == 250 and ack.target_component == 190
     hb = heartbeat(6, moving=False, failsafe=True)
     assert hb.custom_mode == 6 and hb.system_status == mavlink.MAV_STATE_CRITICAL
+
+
+def test_adsb_vehicle_fields():
+    # moving North-East at 0.3 m/s (mocap), GEO scale 2: 0.6 m/s geodetic, course 45 deg
+    v = 0.3 / math.sqrt(2)
+    m = adsb_vehicle(GEO, Obstacle("box1", np.array([3.0, -4.0]), np.array([v, v]), 0.3, 1.7))
+    lat, lon = GEO.to_geodetic(3.0, -4.0)
+    assert m.get_type() == "ADSB_VEHICLE"
+    assert m.lat == round(lat * 1e7) and m.lon == round(lon * 1e7)
+    assert m.altitude_type == mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC and m.altitude == 180000
+    assert m.hor_velocity == 60 and m.heading == 4500 and m.ver_velocity == 0
+    assert m.callsign == "box1" and m.tslc == 1  # whole seconds since the last sample
+    assert m.emitter_type == mavlink.ADSB_EMITTER_TYPE_SERVICE_SURFACE
+    want = (mavlink.ADSB_FLAGS_VALID_COORDS | mavlink.ADSB_FLAGS_VALID_ALTITUDE | mavlink.ADSB_FLAGS_VALID_HEADING
+            | mavlink.ADSB_FLAGS_VALID_VELOCITY | mavlink.ADSB_FLAGS_VALID_CALLSIGN)
+    assert m.flags == want
+    # the address: SHA-256 of the name, 24 bits; stable, the same for every aircraft
+    assert m.ICAO_address == adsb_icao("box1") == int(hashlib.sha256(b"box1").hexdigest()[:6], 16)
+    assert adsb_icao("box2") != adsb_icao("box1") and 0 <= adsb_icao("x" * 100) < 1 << 24
+    # moving West (course 270 deg)
+    assert adsb_vehicle(GEO, Obstacle("b", np.zeros(2), np.array([-0.2, 0.0]), 0.3, 0.0)).heading == 27000
+    # at rest: no course (the direction of filter noise), speed still valid
+    still = adsb_vehicle(GEO, Obstacle("b", np.zeros(2), np.array([0.01, -0.02]), 0.3, 0.0))
+    assert not still.flags & mavlink.ADSB_FLAGS_VALID_HEADING and still.flags & mavlink.ADSB_FLAGS_VALID_VELOCITY
+    assert still.heading == 0 and still.hor_velocity == round(math.hypot(0.01, 0.02) * 2 * 100)
+    # a long name: the callsign is its first 8 characters, the address still the full name's
+    a = adsb_vehicle(GEO, Obstacle("pallet_truck_left", np.zeros(2), np.zeros(2), 0.3, 0.0))
+    b = adsb_vehicle(GEO, Obstacle("pallet_truck_right", np.zeros(2), np.zeros(2), 0.3, 0.0))
+    assert a.callsign == b.callsign == "pallet_t" and a.ICAO_address != b.ICAO_address
+    assert adsb_vehicle(GEO, Obstacle("b", np.zeros(2), np.zeros(2), 0.3, 999.0)).tslc == 255  # uint8
+    with pytest.raises(ValueError, match="non-finite"):
+        adsb_vehicle(GEO, Obstacle("b", np.array([math.nan, 0.0]), np.zeros(2), 0.3, 0.0))
+
+
+def test_adsb_vehicle_round_trip_signed_and_keyless(pair):
+    """Signed on the wire; the keyed peer verifies it, and a GCS without the key (plain
+    pymavlink, as MAVProxy uses it) still parses every field."""
+    peer, link = pair
+    gcs = mavlink.MAVLink(None, 255, 190)  # no signing set up
+    sent = adsb_vehicle(GEO, Obstacle("box1", np.array([1.25, 2.5]), np.array([0.0, 0.4]), 0.3, 0.2))
+    assert link.send(sent)
+    got = [m for m in wait_peer(peer) if m.get_type() == "ADSB_VEHICLE"]
+    assert got and got[0].get_signed() and got[0].get_srcSystem() == 3
+    raw = bytes(got[0].get_msgbuf())
+    assert raw[2] & mavlink.MAVLINK_IFLAG_SIGNED
+    keyless = gcs.parse_char(raw)
+    assert keyless is not None and keyless.get_type() == "ADSB_VEHICLE"
+    for m in (got[0], keyless):
+        for f in sent.fieldnames:
+            assert getattr(m, f) == getattr(sent, f), f
+    e, n = GEO.to_enu(keyless.lat / 1e7, keyless.lon / 1e7)
+    assert abs(e - 1.25) < 0.01 and abs(n - 2.5) < 0.01  # degE7 resolution: ~1 cm / scale
 
 
 def test_statustext_chunks():

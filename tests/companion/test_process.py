@@ -255,3 +255,45 @@ def test_mavsdk_reads_companion_telemetry(tmp_path):
     finally:
         gcs.close()
         rig.close()
+
+
+def test_companion_reports_tracked_obstacles_as_adsb_vehicle(tmp_path):
+    """The real process: a moving box is reported to the SOC as ADSB_VEHICLE at
+    [telemetry] obstacle_hz, where the mocap has it; a peer aircraft (nv4) is
+    avoided but not reported; an occluded box stops being reported once its
+    track is older than the controller's obstacle age limit."""
+    from companion.links import adsb_icao
+    from hil.peers import IDENTITY
+
+    rig = Rig(tmp_path, obstacles={"box": 0.2, "nv4": 0.25}, overrides={"aircraft": {"peers": ["nv4"]}},
+              bodies=[Rig.NAME, "box", "nv4"])
+    try:
+        t0 = rig.now()
+        box = lambda t: (2.0 + 0.2 * (t - t0), 1.0)  # East at 0.2 m/s  # noqa: E731
+        shown = {"box": True}
+        rig.others = lambda t: {**({"box": ((box(t)[0] * 1000, box(t)[1] * 1000, 0.0), IDENTITY)}
+                                   if shown["box"] else {}),
+                                "nv4": ((-3000.0, 0.0, 0.0), IDENTITY)}
+        per_s = 1_000_000 // TICK_US
+        rig.start()
+        rig.tick(per_s)  # the mocap client connects, the tracks settle
+        since = len(rig.soc.got)
+        rig.tick(2 * per_s)
+        reports = rig.soc.of("ADSB_VEHICLE", since)
+        assert {m.ICAO_address for m in reports} == {adsb_icao("box")}, [m.callsign for m in reports]
+        assert len(reports) == 4, len(reports)  # 2 Hz (the default obstacle_hz) over 2 s
+        last = reports[-1]
+        assert last.get_signed() and last.callsign == "box" and last.tslc == 0
+        assert last.flags & mavlink.ADSB_FLAGS_VALID_HEADING and abs(last.heading - 9000) < 300  # East
+        assert abs(last.hor_velocity - 20) <= 3
+        e, n = GEO.to_enu(last.lat / 1e7, last.lon / 1e7)
+        # sent within the last 0.5 s of ticks: the box was between box(now - 0.5) and box(now)
+        assert box(rig.now() - 0.55)[0] - 0.05 <= e <= box(rig.now())[0] + 0.05 and abs(n - 1.0) < 0.03, (e, n)
+        shown["box"] = False  # occluded: QTM sends NaN for it
+        rig.tick(per_s)  # > the age limit, 3 x mocap_timeout_s = 0.9 s
+        since = len(rig.soc.got)
+        rig.tick(per_s)
+        assert not rig.soc.of("ADSB_VEHICLE", since)
+        assert rig.stop() == 0, rig.stderr_text()
+    finally:
+        rig.close()
