@@ -68,7 +68,8 @@ class Soc:
         self.web_port = int(server.sockets[0].getsockname()[1]) if server and server.sockets else self.cfg.web.port
         self._started = {"event": "soc started", "web": self.web_url, "mavlink_port": self.mavlink_port,
                          "pid": os.getpid(), "map": self.core.map.source, "clock": self.cfg.clock.source,
-                         "aircraft": {a.id: a.system_id for a in self.cfg.aircraft}}
+                         "aircraft": {a.id: a.system_id for a in self.cfg.aircraft},
+                         "gcs": [str(u) for u in self.cfg.gcs]}
         if self.clock is None:
             self.core.audit.append("system", details=self._started)
             self._tick_task = asyncio.ensure_future(self._ticker())

@@ -14,6 +14,16 @@ Complete example (``*`` = required)::
     endpoint = "udpin://0.0.0.0:14560"   # * one endpoint for every aircraft
     link_timeout_s = 3.0           # no message for this long -> lost-link alert
     heartbeat_hz = 1.0             # SOC HEARTBEAT to every known aircraft
+    obstacle_timeout_s = 2.0       # a tracked obstacle (ADSB_VEHICLE) no aircraft reported
+                                   # for this long leaves the console
+    gcs = ["udpout://127.0.0.1:14550"]   # stock GCSs beside the SOC (QGroundControl, MAVProxy:
+                                   # `mavproxy.py --master=udpin:0.0.0.0:14550`), udpout only;
+                                   # default none. Each gets every MAVLink packet the SOC accepted
+                                   # from an aircraft, unchanged (still signed: a GCS without the
+                                   # keys reads signed MAVLink 2, it cannot verify it) and the
+                                   # SOC's own HEARTBEAT (MAV_TYPE_GCS, system_id / 190,
+                                   # unsigned) at heartbeat_hz. Nothing from a GCS is read:
+                                   # GCS commands to the aircraft do not go through the SOC.
 
     [signing]
     state_file = "soc-signing.json"  # * persisted signing timestamps (per aircraft)
@@ -150,6 +160,8 @@ class SocConfig:
     planning: PlanningConfig
     alerts: AlertConfig
     clock: ClockConfig = ClockConfig()
+    obstacle_timeout_s: float = 2.0
+    gcs: tuple[LinkUrl, ...] = ()
 
     def aircraft_by_sysid(self, sysid: int) -> AircraftEntry | None:
         return next((a for a in self.aircraft if a.system_id == sysid), None)
@@ -157,7 +169,7 @@ class SocConfig:
 
 _SECTIONS: dict[str, set[str]] = {
     "soc": {"system_id"},
-    "mavlink": {"endpoint", "link_timeout_s", "heartbeat_hz"},
+    "mavlink": {"endpoint", "link_timeout_s", "heartbeat_hz", "obstacle_timeout_s", "gcs"},
     "signing": {"state_file"},
     "geo": {"lat", "lon", "alt", "scale"},
     "map": {"scenario", "airport"},
@@ -265,6 +277,8 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
         raise r.fail("mavlink.endpoint", f"must be a udpin:// endpoint (the aircraft send to it), got {url_text!r}")
     link_timeout = r.number(ml, "link_timeout_s", "mavlink.link_timeout_s", 3.0, positive=True)
     hb_hz = r.number(ml, "heartbeat_hz", "mavlink.heartbeat_hz", 1.0, positive=True)
+    obstacle_timeout = r.number(ml, "obstacle_timeout_s", "mavlink.obstacle_timeout_s", 2.0, positive=True)
+    gcs = _gcs(r, ml.get("gcs", []), endpoint)
 
     sg = r.section(doc, "signing", required=True)
     state_file = r.path(sg, "state_file", "signing.state_file")
@@ -340,7 +354,28 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
         slot_tolerance_s=r.number(al, "slot_tolerance_s", "alerts.slot_tolerance_s", 2.0, low=0.0),
     )
     return SocConfig(Path(path), system_id, endpoint, url_text, link_timeout, hb_hz, state_file,
-                     tuple(aircraft), geo, map_src, database, web, accounts, planning, alerts, clock)
+                     tuple(aircraft), geo, map_src, database, web, accounts, planning, alerts, clock,
+                     obstacle_timeout_s=obstacle_timeout, gcs=gcs)
+
+
+def _gcs(r: _R, raw: Any, endpoint: LinkUrl) -> tuple[LinkUrl, ...]:
+    if not isinstance(raw, list):
+        raise r.fail("mavlink.gcs", f"must be a list of udpout:// URLs, got {raw!r}")
+    out = []
+    for i, text in enumerate(raw):
+        where = f"mavlink.gcs[{i}]"
+        if not isinstance(text, str):
+            raise r.fail(where, f"must be a udpout:// URL, got {text!r}")
+        try:
+            url = parse_link_url(text)
+        except ValueError as exc:
+            raise r.fail(where, str(exc)) from None
+        if url.scheme != "udpout":
+            raise r.fail(where, f"must be a udpout:// URL (the SOC sends to the GCS), got {text!r}")
+        if url.port == endpoint.port and url.host in ("127.0.0.1", "localhost", endpoint.host):
+            raise r.fail(where, f"{text!r} is the SOC's own endpoint: the aircraft's packets would come back")
+        out.append(url)
+    return tuple(out)
 
 
 def _clock(r: _R, sec: Mapping[str, Any]) -> ClockConfig:

@@ -9,7 +9,19 @@ GLOBAL_POSITION_INT has come), ``ATTITUDE`` (yaw NED -> heading ENU =
 pi/2 - yaw), ``NAMED_VALUE_FLOAT`` (``state``, ``solve_ms``, ``min_h``,
 ``fallbacks``, ``sig_rej``, ``ra_brakes``), ``STATUSTEXT`` (chunks joined by
 ``id``), ``COMMAND_ACK`` (answers to our commands), the mission protocol (the
-clearance uploads), and ``COMMAND_LONG`` clearance requests (passed on).
+clearance uploads), ``COMMAND_LONG`` clearance requests (passed on), and
+``ADSB_VEHICLE`` (the obstacles each aircraft tracks, ``companion.links.adsb_vehicle``).
+
+Tracked obstacles (:class:`TrackedObstacle`), one per ICAO address (a hash of
+the body's name, the same on every aircraft): lat / lon -> scaled ENU with the
+geo-reference; hor_velocity (cm/s) and heading (course over ground, cdeg CW
+from North) -> ENU velocity when ADSB_FLAGS_VALID_HEADING is set, else only
+the speed. Reports of one body from several aircraft merge: the newest view
+(time received minus ``tslc``) wins, and every reporter is kept with the time
+of its last report. A body no aircraft has reported for ``obstacle_timeout_s``
+is dropped. A report without ADSB_FLAGS_VALID_COORDS or with lat / lon out of
+range is ignored (counted in ``adsb_ignored``), as is a new body beyond
+:data:`MAX_TRACKED`.
 
 Commands (all signed with the aircraft's own key, from the SOC's system id,
 component 190): HOLD / RESUME (``DO_PAUSE_CONTINUE`` 0 / 1), ABORT
@@ -34,6 +46,37 @@ from .mavlink_endpoint import AircraftLink, MavlinkEndpoint
 
 VALUE_NAMES = ("state", "solve_ms", "min_h", "fallbacks", "sig_rej", "ra_brakes")
 CRITICAL_HOLD_S = 5.0  # a CRITICAL STATUSTEXT keeps the failsafe alert this long
+#: tracked obstacles kept at most: bounds the memory a (signed, but faulty) aircraft
+#: inventing bodies could take; real airfields have tens
+MAX_TRACKED = 512
+
+
+def soc_heartbeat() -> Any:
+    """The SOC's HEARTBEAT: a ground control station, no autopilot."""
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                             mavlink.MAV_STATE_ACTIVE, 3)
+
+
+@dataclass
+class TrackedObstacle:
+    """A body the aircraft track (from their ADSB_VEHICLE), scaled ENU."""
+
+    icao: int
+    callsign: str
+    position: tuple[float, float]  # m
+    speed: float | None  # m/s
+    velocity: tuple[float, float] | None  # m/s; None without a valid course
+    heading: float | None  # course, ENU rad CCW from East
+    observed_at: float  # monotonic s: received minus tslc
+    reported_by: str  # the aircraft whose report is shown
+    reporters: dict[str, float] = field(default_factory=dict)  # aircraft id -> last report, monotonic s
+
+    def to_json(self, now: float) -> dict[str, Any]:
+        return {"id": f"{self.icao:06x}", "callsign": self.callsign,
+                "position": [round(self.position[0], 3), round(self.position[1], 3)],
+                "velocity": None if self.velocity is None else [round(v, 3) for v in self.velocity],
+                "speed": self.speed, "heading": self.heading, "reported_by": self.reported_by,
+                "seen_by": sorted(self.reporters), "age_s": max(0.0, now - self.observed_at)}
 
 
 @dataclass
@@ -85,7 +128,7 @@ class Fleet:
                  on_request: Callable[[AircraftTrack, Any, float], None],
                  on_command_ack: Callable[[AircraftTrack, Any, float], None],
                  on_text: Callable[[AircraftTrack, int, str, float], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, obstacle_timeout_s: float = 2.0) -> None:
         self.endpoint = endpoint
         self.geo = geo
         self.on_request = on_request
@@ -95,6 +138,9 @@ class Fleet:
         self.tracks: dict[int, AircraftTrack] = {}
         self.by_id: dict[str, AircraftTrack] = {}
         self.uploads: dict[str, tuple[MissionUploader, Callable[[MissionUploader], None]]] = {}
+        self.obstacle_timeout_s = obstacle_timeout_s
+        self.obstacles: dict[int, TrackedObstacle] = {}
+        self.adsb_ignored = 0
 
     def add(self, aircraft_id: str, system_id: int, key: bytes) -> AircraftTrack:
         link = self.endpoint.add_aircraft(aircraft_id, system_id, key)
@@ -139,6 +185,8 @@ class Fleet:
                     tr.values.pop(name, None)
                 else:
                     tr.values[name] = v
+        elif t == "ADSB_VEHICLE":
+            self._adsb(tr, msg, now)
         elif t == "STATUSTEXT":
             self._statustext(tr, msg, now)
         elif t == "COMMAND_LONG" and int(msg.command) == CMD_CLEARANCE_REQUEST:
@@ -160,6 +208,45 @@ class Fleet:
         if not tr.trail or now - tr.trail[-1][2] >= 0.2:
             tr.trail.append((round(p[0], 3), round(p[1], 3), now))
         tr.last_position_at = now
+
+    def _adsb(self, tr: AircraftTrack, msg: Any, now: float) -> None:
+        flags = int(msg.flags)
+        lat, lon = msg.lat / 1e7, msg.lon / 1e7
+        if not flags & mavlink.ADSB_FLAGS_VALID_COORDS or not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+            self.adsb_ignored += 1
+            return
+        icao = int(msg.ICAO_address)
+        cur = self.obstacles.get(icao)
+        if cur is None and len(self.obstacles) >= MAX_TRACKED:
+            self.adsb_ignored += 1
+            return
+        observed = now - int(msg.tslc)
+        if cur is not None:
+            cur.reporters[tr.id] = now
+            if observed < cur.observed_at:
+                return  # an older view than the one shown
+        speed = msg.hor_velocity / 100.0 / self.geo.scale if flags & mavlink.ADSB_FLAGS_VALID_VELOCITY else None
+        heading = velocity = None
+        if flags & mavlink.ADSB_FLAGS_VALID_HEADING:
+            h = math.pi / 2 - math.radians(msg.heading / 100.0)
+            heading = math.atan2(math.sin(h), math.cos(h))
+            if speed is not None:
+                velocity = (speed * math.cos(heading), speed * math.sin(heading))
+        callsign = msg.callsign if isinstance(msg.callsign, str) else msg.callsign.decode("ascii", "replace")
+        reporters = cur.reporters if cur is not None else {tr.id: now}
+        self.obstacles[icao] = TrackedObstacle(icao, callsign.rstrip("\x00"), self.geo.to_enu(lat, lon), speed,
+                                               velocity, heading, observed, tr.id, reporters)
+
+    def tracked_obstacles(self, now: float) -> list[TrackedObstacle]:
+        """The tracked obstacles, after dropping every report older than ``obstacle_timeout_s``."""
+        limit = now - self.obstacle_timeout_s
+        for icao in list(self.obstacles):
+            ob = self.obstacles[icao]
+            for a in [a for a, t in ob.reporters.items() if t < limit]:
+                del ob.reporters[a]
+            if not ob.reporters:
+                del self.obstacles[icao]
+        return list(self.obstacles.values())
 
     def _statustext(self, tr: AircraftTrack, msg: Any, now: float) -> None:
         text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
@@ -228,11 +315,10 @@ class Fleet:
             self._check_upload(ac)
 
     def heartbeat(self) -> None:
-        hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                               mavlink.MAV_STATE_ACTIVE, 3)
+        hb = soc_heartbeat()
         for tr in self.tracks.values():
             if tr.link.address is not None:
                 tr.link.send(hb)
 
 
-__all__ = ["AircraftTrack", "Fleet", "VALUE_NAMES"]
+__all__ = ["AircraftTrack", "Fleet", "TrackedObstacle", "VALUE_NAMES", "MAX_TRACKED", "soc_heartbeat"]

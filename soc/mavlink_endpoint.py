@@ -15,8 +15,12 @@ counted (we have no key to check them). An aircraft's reply address is the
 source of its last datagram that held at least one correctly signed packet,
 so an unsigned, forged or replayed packet can never redirect our commands.
 
-Every datagram's processing time (parse + the caller's handler) is kept for
-the benchmark (``processing_ms``).
+``forward`` (optional) gets the accepted packets of each datagram, joined,
+byte for byte as received (``soc.gcs``: a stock GCS beside the SOC); rejected
+packets are never forwarded.
+
+Every datagram's processing time (parse + forward + the caller's handler) is
+kept for the benchmark (``processing_ms``).
 """
 from __future__ import annotations
 
@@ -121,8 +125,10 @@ def _header_sysid(data: bytes) -> int | None:
 
 class MavlinkEndpoint(asyncio.DatagramProtocol):
     def __init__(self, url: LinkUrl, *, soc_system: int, store: SigningStateStore | None,
-                 handler: Handler, clock: Callable[[], float] = time.monotonic) -> None:
+                 handler: Handler, clock: Callable[[], float] = time.monotonic,
+                 forward: Callable[[bytes], None] | None = None) -> None:
         self.url = url
+        self.forward = forward
         self.soc_system = soc_system
         self.store = store
         self.handler = handler
@@ -212,6 +218,8 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         if not msgs:
             return
         link.address = (addr[0], int(addr[1]))
+        if self.forward is not None:
+            self.forward(b"".join(m.get_msgbuf() for m in msgs))
         now = self.clock()
         for m in msgs:
             try:

@@ -37,7 +37,8 @@ from companion.mavlink.signing import SigningStateStore
 
 from .config import SocConfig
 from .db import AuditLog
-from .fleet import AircraftTrack, Fleet
+from .fleet import AircraftTrack, Fleet, soc_heartbeat
+from .gcs import GcsOutput
 from .layout import AirfieldMap, load_map
 from .mavlink_endpoint import MavlinkEndpoint
 from .planning import (Alert, ClearancePlanner, Monitor, PlannedClearance, PlanResult, state_name)
@@ -91,12 +92,14 @@ class SocCore:
         self.cfg = cfg
         self.mono, self.wall = mono, wall
         self.map = airfield or load_map(cfg.map.kind, cfg.map.path)
+        self.gcs = GcsOutput(cfg.gcs, cfg.system_id) if cfg.gcs else None  # first: it may not resolve
         self.audit = AuditLog(cfg.database, clock=wall)
         self.store = SigningStateStore(cfg.signing_state_file)
         self.endpoint = MavlinkEndpoint(cfg.endpoint, soc_system=cfg.system_id, store=self.store,
-                                        handler=self._on_message, clock=mono)
+                                        handler=self._on_message, clock=mono,
+                                        forward=self.gcs.forward if self.gcs is not None else None)
         self.fleet = Fleet(self.endpoint, cfg.geo, on_request=self._on_request, on_command_ack=self._on_ack,
-                           on_text=self._on_text, clock=mono)
+                           on_text=self._on_text, clock=mono, obstacle_timeout_s=cfg.obstacle_timeout_s)
         for a in cfg.aircraft:
             self.fleet.add(a.id, a.system_id, a.key)
         self.planner = ClearancePlanner(self.map.scenario, {a.id: a.system_id for a in cfg.aircraft},
@@ -335,6 +338,8 @@ class SocCore:
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0 / self.cfg.heartbeat_hz
             self.fleet.heartbeat()
+            if self.gcs is not None:
+                self.gcs.send(soc_heartbeat())
         if now >= self._next_persist:
             self._next_persist = now + 0.1  # often, so each link's save falls near its own phase
             self.endpoint.persist(now)
@@ -343,6 +348,7 @@ class SocCore:
             self._monitor(now, wall)
 
     def _monitor(self, now: float, wall: float) -> None:
+        self.fleet.tracked_obstacles(now)  # expiry, also while no console asks for snapshots
         for tr in self.fleet.tracks.values():
             if tr.critical_text and now > tr.critical_until:
                 tr.critical_text = ""
@@ -384,17 +390,22 @@ class SocCore:
         return {
             "time": wall, "version": self.version,
             "aircraft": aircraft,
+            "tracked": [o.to_json(now) for o in self.fleet.tracked_obstacles(now)],
             "queue": [e.to_json() for e in self.entries.values()],
             "alerts": [a.to_json() for a in self.monitor.active.values()],
             "schedule": None if plan is None else {"epoch": plan.epoch,
                                                    "intersections": [s.to_json() for s in plan.schedules],
                                                    "conflicts": plan.conflicts},
             "endpoint": {"port": self.endpoint.port if self.endpoint.transport else None,
-                         "unknown_systems": dict(self.endpoint.unknown_system)},
+                         "unknown_systems": dict(self.endpoint.unknown_system),
+                         "adsb_ignored": self.fleet.adsb_ignored,
+                         "gcs": self.gcs.stats() if self.gcs is not None else None},
         }
 
     def close(self) -> None:
         self.endpoint.close()
+        if self.gcs is not None:
+            self.gcs.close()
         self.audit.close()
 
 

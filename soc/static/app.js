@@ -123,6 +123,7 @@ function drawMap() {
 function update(s) {
   if (!MAP) return;
   drawAircraft(s);
+  drawTracked(s);
   drawQueue(s);
   drawHealth(s);
   drawAlerts(s);
@@ -130,7 +131,7 @@ function update(s) {
 }
 function drawAircraft(s) {
   gDyn.innerHTML = "";
-  for (const l of Array.from(gLabels.querySelectorAll(".ac-label"))) l.remove();
+  for (const l of Array.from(gLabels.querySelectorAll(".ac-label, .tr-label"))) l.remove();
   for (const a of s.aircraft) {
     const c = colorOf[a.id] || "#fff";
     const route = a.route || MAP.routes[a.id];
@@ -144,6 +145,19 @@ function drawAircraft(s) {
     el("polygon", {class: "aircraft-body", points: "0.32,0 -0.2,0.2 -0.1,0 -0.2,-0.2", fill: c}, g);
     const t = el("text", {class: "ac-label", x: a.position[0] + 0.3, y: -a.position[1] - 0.25}, gLabels);
     t.textContent = `${a.id} ${a.state_name}`;
+  }
+}
+// the obstacles the aircraft track live (ADSB_VEHICLE), unlike the map's planned ones:
+// a hollow diamond at the reported position, the velocity as a 1 s vector
+function drawTracked(s) {
+  for (const o of s.tracked || []) {
+    const [x, y] = o.position;
+    const g = el("g", {class: "tracked", "data-testid": `tracked-${o.id}`, "data-x": x.toFixed(3), "data-y": y.toFixed(3),
+      "data-callsign": o.callsign}, gDyn);
+    el("polygon", {class: "tracked-body", points: `${x + 0.18},${y} ${x},${y + 0.18} ${x - 0.18},${y} ${x},${y - 0.18}`}, g);
+    if (o.velocity) el("line", {class: "tracked-velocity", x1: x, y1: y, x2: x + o.velocity[0], y2: y + o.velocity[1]}, g);
+    const t = el("text", {class: "tr-label", x: x + 0.22, y: -y + 0.3}, gLabels);
+    t.textContent = `${o.callsign} (${o.seen_by.join(",")}, ${fmt(o.age_s, 1)} s)`;
   }
 }
 

@@ -3,11 +3,17 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import math
 import os
+import socket
 import time
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
+from companion.estimator import Obstacle
+from companion.links import adsb_vehicle
 from companion.mavlink.clearance import ClearanceCodec, GeoReference
 from companion.mavlink.dialect import COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER, clearance_request_command, mavlink
 from companion.mavlink.mission_transfer import MissionReceiver
@@ -27,7 +33,14 @@ def key_of(sysid: int) -> bytes:
     return hashlib.sha256(f"soc test key {sysid}".encode()).digest()
 
 
-def write_config(tmp: Path, *, map_line: str | None = None, extra: str = "") -> Path:
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def write_config(tmp: Path, *, map_line: str | None = None, extra: str = "", mavlink_extra: str = "") -> Path:
+    """``extra``: appended at the end (new sections); ``mavlink_extra``: keys of [mavlink]."""
     for a, s in AIRCRAFT.items():
         (tmp / f"{a}.key").write_text(key_of(s).hex() + "\n")
         os.chmod(tmp / f"{a}.key", 0o600)
@@ -46,6 +59,7 @@ system_id = {SOC_SYS}
 [mavlink]
 endpoint = "udpin://127.0.0.1:0"
 link_timeout_s = 2.0
+{mavlink_extra}
 
 [signing]
 state_file = "state/soc-signing.json"
@@ -118,10 +132,14 @@ class FakeCompanion:
                                                     mavlink.MAV_STATE_STANDBY, 3))
         self.send(mavlink.MAVLink_global_position_int_message(0, int(round(lat * 1e7)), int(round(lon * 1e7)),
                                                               180000, 0, 0, 0, 0, 9000))
-        import math
         self.send(mavlink.MAVLink_attitude_message(0, 0, 0, math.pi / 2 - theta, 0, 0, 0))
         self.send(mavlink.MAVLink_named_value_float_message(0, b"state", float(self.state)))
         self.send(mavlink.MAVLink_named_value_float_message(0, b"solve_ms", 0.5))
+
+    def obstacle(self, name: str, east: float, north: float, ve: float = 0.0, vn: float = 0.0,
+                 age: float = 0.0) -> None:
+        """The companion's ADSB_VEHICLE for a body it tracks (the real builder)."""
+        self.send(adsb_vehicle(GEO, Obstacle(name, np.array([east, north]), np.array([ve, vn]), 0.3, age)))
 
     def request(self) -> None:
         self.send(clearance_request_command(self.sysid, SOC_SYS, COMP_MISSIONPLANNER))

@@ -13,11 +13,13 @@ import time
 
 import pytest
 
+from companion.links import adsb_icao
 from companion.mavlink.dialect import CMD_CLEARANCE_REQUEST, mavlink
 
 from .helpers import AIRCRAFT, PASSWORDS, ROOT, FakeCompanion, load
 
 CHROMIUM = "/usr/bin/chromium"
+CART = "cart1"
 SHOTS = ROOT / "out" / "screenshots"
 
 
@@ -58,9 +60,15 @@ class SocThread:
                 # a small wobble so the markers move even while waiting
                 x, y = self.pos[a]
                 p.telemetry(x + 0.02 * math.sin(k / 5), y)
+                if a == "nv1" and k % 5 == 0:  # 2 Hz: a cart nv1 tracks, rolling East
+                    p.obstacle(CART, *self.cart(k), ve=0.1)
                 if k % 20 == 1 and p.state in (1, 2):
                     p.request()
             time.sleep(0.1)  # the telemetry rate of the stand-ins, not a test decision
+
+    @staticmethod
+    def cart(k: int) -> tuple[float, float]:
+        return (-1.0 + 0.01 * k, 2.0)
 
     def close(self) -> None:
         self._stop.set()
@@ -104,6 +112,15 @@ def test_console_in_chromium(tmp_path):
                 page.wait_for_function(
                     "x0 => document.querySelector('[data-testid=marker-nv1]').getAttribute('data-x') !== x0",
                     arg=x0, timeout=5000)
+                # the cart nv1 tracks is drawn live where nv1 reports it, apart from the map's obstacles
+                cart = page.locator(f"[data-testid=tracked-{adsb_icao(CART):06x}]")
+                cart.wait_for(timeout=5000)
+                assert cart.get_attribute("data-callsign") == CART
+                cx0 = float(cart.get_attribute("data-x"))
+                assert cx0 >= -1.02 and abs(float(cart.get_attribute("data-y")) - 2.0) < 0.02
+                page.wait_for_function(
+                    "([sel, x0]) => parseFloat(document.querySelector(sel).getAttribute('data-x')) > x0 + 0.05",
+                    arg=[f"[data-testid=tracked-{adsb_icao(CART):06x}]", cx0], timeout=5000)
                 page.wait_for_selector("[data-testid=approve-nv2]:not([disabled])", timeout=15000)
                 page.wait_for_selector("#timeline rect", timeout=5000)
                 page.screenshot(path=str(SHOTS / "soc_pending.png"))
