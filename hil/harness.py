@@ -492,7 +492,7 @@ class Harness:
         self.soc_commands: list[dict[str, Any]] = []
         self.soc_final: dict[str, Any] = {}
         if soc == "real" and self.soc_accounts is not None and \
-                any(kind for aid in [a.id for a in self.scenario.aircraft] for _t, kind in self.injector.operator_actions(aid)):
+                any(self.injector.operator_actions(a.id) for a in self.scenario.aircraft):
             raise ValueError("operator faults need the harness's own operator account (no soc_accounts)")
         self.record = Path(record) if record else None
         self.keep_dir = Path(keep_dir) if keep_dir else None
