@@ -377,13 +377,17 @@ class LockstepGroup:
         if not self._waiting and self._event is not None:
             self._event.set()
 
-    async def tick(self, t_us: int, timeout_s: float, alive) -> None:
+    async def tick(self, t_us: int, timeout_s: float, alive, while_waiting: Any = None) -> None:
+        """TICK everyone, run ``while_waiting()`` (work that does not need this tick's outputs,
+        done while the companions compute), then wait for every DONE."""
         self.seq += 1
         pkt = encode_tick(self.seq, int(t_us))
         self._waiting = set(self.addrs)
         self._event = asyncio.Event()
         for a in self.addrs:
             self.transport.sendto(pkt, a)
+        if while_waiting is not None:
+            while_waiting()
         limit = time.monotonic() + timeout_s
         while self._waiting:
             # asyncio.wait, not wait_for: on Python 3.11 wait_for loses a cancellation
@@ -751,7 +755,7 @@ class Harness:
         return crossing_clearance(self.scenario, a.spec, s, self.t_scn + REPLAN_LEAD_S, self.plan.epoch,
                                   a.system_id, clearance_id=a.op.clearance.clearance_id + 1)
 
-    async def _tick(self, timeout_s: float = TICK_TIMEOUT_S) -> None:
+    async def _tick(self, timeout_s: float = TICK_TIMEOUT_S, while_waiting: Any = None) -> None:
         now = self.now()
         joining = await self._companion_faults()
         self._publish_mocap()
@@ -764,7 +768,7 @@ class Harness:
                 a.op.step(now)
         if self._wag is not None:
             self._wag.update()
-        await self.lockstep.tick(self.t_us, STARTUP_TIMEOUT_S if joining else timeout_s, self._alive)
+        await self.lockstep.tick(self.t_us, STARTUP_TIMEOUT_S if joining else timeout_s, self._alive, while_waiting)
         if joining:
             await self._wait_streaming(self._live())
         control_tick = self.k % 10 == 0  # every companion's control grid (0.1 s from T0): one packet each
@@ -862,15 +866,19 @@ class Harness:
             self._step_plants()
             wall_start = time.monotonic()
             outcome, last_progress = None, 0.0
-            while outcome is None:
-                self.k += 1
-                await self._tick()
-                if self.recorder is not None:
-                    self.recorder.tick(self.now())
+
+            def check() -> None:  # on the plant state at k: runs while the companions compute tick k
+                nonlocal outcome, last_progress
                 if self.k >= self.epoch_k:
                     outcome, last_progress = self._check(last_progress)
-                    if outcome is not None:
-                        break
+
+            while outcome is None:
+                self.k += 1
+                await self._tick(while_waiting=check)
+                if self.recorder is not None:
+                    self.recorder.tick(self.now())
+                if outcome is not None:
+                    break
                 self._step_plants()
                 if self.rt_factor is not None:
                     due = wall_start + (self.k * TICK_US / 1e6) / self.rt_factor
