@@ -21,7 +21,10 @@ What runs, each time through :func:`hil.harness.run_scenario` (the code
    flight log), and a control tick the harness completed more than one
    100 ms period after its wall-clock due time.
 
-Numbers depend on what else the machine runs; run it on an idle machine.
+Numbers depend on what else the machine runs; run it on an idle machine. On a
+shared host they also depend on the neighbours (the same code measured x3.4-3.7
+and, an hour later, x2.7-3.1 here): a fixed probe (3000 estimator updates,
+``host_probe_us``) is timed before and after the runs, to compare runs by.
 """
 from __future__ import annotations
 
@@ -47,13 +50,31 @@ def _summary(r: dict[str, Any]) -> dict[str, Any]:
             "realtime": h.get("realtime")}
 
 
+def host_probe_us(n: int = 3000) -> float:
+    """Microseconds per :meth:`companion.estimator.BodyTrack.update` (the companion's hottest path)."""
+    import math
+
+    import numpy as np
+
+    from companion.estimator import BodyTrack
+
+    tr, rot, t = BodyTrack("probe"), np.eye(3), 0.0
+    t0 = time.perf_counter()
+    for k in range(n):
+        t += 0.01
+        tr.update(t, (1000.0 * math.sin(k / 100.0), 5.0 * k, 0.0), rot)
+    return round((time.perf_counter() - t0) / n * 1e6, 1)
+
+
 def run(runs: int = 3, realtime: bool = True) -> dict[str, Any]:
     from hil.harness import run_scenario
 
     t0 = time.monotonic()
+    probe = [host_probe_us()]
     lock = [_summary(run_scenario(PAPER)) for _ in range(runs)]
     soc = _summary(run_scenario(PAPER, soc="real", auto_approve=True))
     rt = _summary(run_scenario(LONG, speed=1.0)) if realtime else None
+    probe.append(host_probe_us())
     speeds = [x["speed"] for x in lock]
     report: dict[str, Any] = {
         "lockstep": {"runs": lock, "speed_median": statistics.median(speeds), "speed_min": min(speeds),
@@ -61,10 +82,12 @@ def run(runs: int = 3, realtime: bool = True) -> dict[str, Any]:
                      "all_completed": all(x["outcome"] == "completed" for x in lock)},
         "lockstep_real_soc": soc,
         "realtime": rt,
+        "host_probe_us": probe,
         "wall_s": round(time.monotonic() - t0, 1),
     }
     lk = report["lockstep"]
-    lines = [f"HIL, {PAPER.name}, lockstep (4 companion processes, QTM / PPM / FC emulators, FMU plants)"]
+    lines = [f"host probe: {probe[0]} us per estimator update before the runs, {probe[1]} us after",
+             f"HIL, {PAPER.name}, lockstep (4 companion processes, QTM / PPM / FC emulators, FMU plants)"]
     for i, x in enumerate(lock, 1):
         lines.append(f"  run {i}: {x['outcome']} comp-time {x['comp_time_s']} s; {x['total_sim_s']} s simulated in "
                      f"{x['wall_s']} s -> x{x['speed']} real time (start-up {x['startup_s']} s, not included); "
