@@ -108,6 +108,7 @@ from companion.safetaxi.scenario import Scenario
 from .faults import Fault, FaultFile, FaultInjector, check_expectations, check_targets, load_faults
 from .mavlink_relay import MavlinkRelay
 from .operator import Action, ScriptedOperator
+from .processes import stop_process_group
 from .scenario_run import (GEO, CompanionSetup, Plan, companion_config, crossing_clearance, hil_signing_key,
                            initial_state, make_plan, system_id_of)
 
@@ -260,23 +261,7 @@ class CompanionProc:
 
     def close(self) -> None:
         """Stop the process and whatever it left in its group (SIGTERM, then SIGKILL)."""
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            except (ProcessLookupError, PermissionError):
-                pass
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-        try:  # whatever the companion left in its group
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            pass
-        try:
-            self.proc.wait(5)
-        except subprocess.TimeoutExpired:
-            pass
+        stop_process_group(self.proc)
         try:
             self.stderr_file.close()
         except Exception:

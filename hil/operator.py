@@ -42,7 +42,7 @@ from companion.mavlink.signing import SigningPolicy
 from companion.mavlink.url import parse_link_url
 from companion.taxi import STATE_NAMES
 
-from .emulators.delay_line import DelayLine
+from .emulators.delay_line import DelayLine, send_due
 
 SOC_SYSTEM_ID = 250
 
@@ -137,12 +137,7 @@ class ScriptedOperator:
         return True
 
     def _flush_out(self) -> None:
-        for msg in self._out.pop_due(self.now):
-            try:
-                self.conn.mav.send(msg)
-            except OSError:
-                continue
-            self.stats.sent += 1
+        self.stats.sent += send_due(self._out, self.now, self.conn.mav.send)
 
     def _note(self, text: str) -> None:
         self.log.append((round(self.t, 3), text))

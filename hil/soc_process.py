@@ -27,13 +27,13 @@ import os
 import re
 import secrets
 import shutil
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any, Optional
 
+from .processes import stop_process_group
 from .scenario_run import GEO, SOC_SYSTEM_ID
 
 HIL_OPERATOR = "hil"
@@ -190,25 +190,8 @@ auto_approve = {"true" if self.auto_approve else "false"}
         if self._http is not None:
             await self._http.close()
             self._http = None
-        code = None
-        if self.proc is not None:
-            if self.proc.poll() is None:
-                try:
-                    os.killpg(self.proc.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-            end = time.monotonic() + 10.0
-            while self.proc.poll() is None and time.monotonic() < end:
-                await asyncio.sleep(0.02)
-            code = self.proc.poll()
-            try:  # whatever is left in its group
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
+        # a blocking wait is fine here: nothing else of the run needs the loop any more
+        code = stop_process_group(self.proc, grace_s=10.0) if self.proc is not None else None
         for f in self._files:
             f.close()
         self._files = []

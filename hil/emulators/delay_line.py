@@ -36,4 +36,17 @@ class DelayLine:
         return out
 
 
-__all__ = ["DelayLine"]
+def send_due(line: DelayLine, now: float, send: Any) -> int:
+    """Send every held message due by ``now`` with ``send(msg)``; returns how many went out
+    (a send that raises ``OSError``, e.g. no peer yet, loses that message, as a link would)."""
+    sent = 0
+    for msg in line.pop_due(now):
+        try:
+            send(msg)
+        except OSError:
+            continue
+        sent += 1
+    return sent
+
+
+__all__ = ["DelayLine", "send_due"]

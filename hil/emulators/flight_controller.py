@@ -51,7 +51,7 @@ from companion.mavlink.dialect import COMP_AUTOPILOT, mavlink
 from companion.mavlink.signing import SigningPolicy
 from companion.mavlink.url import parse_link_url
 
-from .delay_line import DelayLine
+from .delay_line import DelayLine, send_due
 
 #: ArduPilot Rover flight modes (``custom_mode``).
 ROVER_MODES = {0: "MANUAL", 1: "ACRO", 3: "STEERING", 4: "HOLD", 5: "LOITER", 6: "FOLLOW",
@@ -175,12 +175,7 @@ class FlightControllerEmulator:
         return True
 
     def _flush_out(self) -> None:
-        for msg in self._out.pop_due(self.now):
-            try:
-                self.conn.mav.send(msg)
-            except OSError:
-                continue
-            self.stats.sent += 1
+        self.stats.sent += send_due(self._out, self.now, self.conn.mav.send)
 
     def receive(self) -> list[Any]:
         out = []
