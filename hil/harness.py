@@ -57,8 +57,12 @@ The harness owns simulation time, on the Unix scale from a fixed start
 truth at t, (2) lets the FC emulators and operators process what arrived and
 send what is due at t, (3) sends TICK(t) to every companion and waits for all
 DONEs, (4) reads the actuator bytes the companions wrote (stamped t), (5)
-steps every plant from t to t + 10 ms with the converters' pulse widths and
-checks the outcome. No wall-clock sleep decides anything; wall-clock waits
+steps every plant from t to t + 10 ms with the converters' pulse widths (the
+outcome on the plant state at t is checked while the companions compute, in
+(3)). A camera faster than 100 Hz (``mocap_hz``, e.g. 240) is served by
+stepping the plants in sub-steps to each frame time in between and
+publishing those frames there: the companions have them before TICK(t + 10
+ms). No wall-clock sleep decides anything; wall-clock waits
 are only bounded waits for something that must happen (a DONE, a pty's
 bytes, start-up).
 
@@ -123,6 +127,8 @@ DEPLOYMENT_STEP_BUDGET_MS = 100.0  # the control period: a step longer than this
 EPOCH_UNKNOWN_K = 1 << 40  # the scenario's start tick before the real SOC has planned (far in the future)
 SOC_PLAN_TIMEOUT_S = 30.0  # simulation time: the real SOC must have planned by then
 SOC_MODES = ("scripted", "real")
+MOCAP_HZ = 100.0  # QTM camera frequency by default: one frame per lockstep tick
+MAX_MOCAP_HZ = 1000.0
 REPLAN_LEAD_S = 0.5  # a re-clearance starts this long after it is made (upload + approval take ~0.2 s)
 
 
@@ -443,7 +449,7 @@ class Harness:
                  faults: Any = None, record: Optional[str | os.PathLike] = None,
                  keep_dir: Optional[str | os.PathLike] = None, verbose: bool = False, soc: str = "scripted",
                  auto_approve: bool = True, web_port: int = 0, soc_accounts: Optional[str | os.PathLike] = None,
-                 on_console: Any = None) -> None:
+                 on_console: Any = None, mocap_hz: float = MOCAP_HZ) -> None:
         self.scenario_path = Path(scenario_path)
         self.scenario: Scenario = load_scenario(self.scenario_path)
         self.method = method
@@ -471,6 +477,11 @@ class Harness:
         if soc == "real" and method != "safetaxi":
             raise ValueError(f"the real SOC plans SAFE-TAXI clearances only; run {method} with the scripted SOC")
         self.soc_mode = soc
+        if not MOCAP_HZ <= float(mocap_hz) <= MAX_MOCAP_HZ:
+            raise ValueError(f"mocap rate {mocap_hz!r} Hz: use {MOCAP_HZ:.0f} .. {MAX_MOCAP_HZ:.0f} "
+                             f"(the lockstep tick is {1e6 / TICK_US:.0f} Hz; frames in between come from sub-steps)")
+        self.mocap_hz = float(mocap_hz)
+        self._frame_j = 0  # the next camera frame to capture (frame j at j / mocap_hz from T0)
         self.auto_approve = auto_approve
         self.web_port = int(web_port)
         self.soc_accounts = Path(soc_accounts) if soc_accounts else None
@@ -551,7 +562,7 @@ class Harness:
             self.plan = make_plan(sc, self.method, self.epoch_unix)
         system_ids = {spec.id: system_id_of(i) for i, spec in enumerate(sc.aircraft)}
         bodies = [a.id for a in sc.aircraft] + list(self.obstacles)
-        self.qtm = QtmServer("127.0.0.1", 0, bodies)
+        self.qtm = QtmServer("127.0.0.1", 0, bodies, frequency_hz=self.mocap_hz)
         await self.qtm.start()
         for spec in sc.aircraft:
             a = AircraftSim(spec, system_ids[spec.id], hil_signing_key(sc.seed, spec.id),
@@ -655,10 +666,22 @@ class Harness:
                                    + a.comp.stderr_tail())
 
     # ------------------------------------------------------------ one tick
+    def _frame_us(self, j: int) -> int:
+        """Capture time of camera frame j, microseconds since T0."""
+        return int(round(j * 1e6 / self.mocap_hz))
+
     def _publish_mocap(self) -> None:
-        """Capture tick k's frame (plant truth through the mocap faults, QTM mm) and
-        deliver every captured frame that is due, in capture order."""
-        t = self.t_scn
+        """Capture the camera frame due at this tick's time (every tick at 100 Hz; at a higher
+        camera rate the frames between ticks are captured in ``_step_plants``)."""
+        if self._frame_us(self._frame_j) <= self.k * TICK_US:
+            self._capture(self._frame_us(self._frame_j), self.now())
+            self._frame_j += 1
+
+    def _capture(self, ts_us: int, log_t: float) -> None:
+        """Capture one frame at ``ts_us`` (plant truth, which is at that time, through the mocap
+        faults, QTM mm) and deliver every captured frame that is due, in capture order.
+        ``log_t``: the harness time it reaches the companions by (for the recording)."""
+        t = (ts_us - self.epoch_k * TICK_US) / 1e6  # scenario time of the capture
         truth: dict[str, Any] = {}
         for aid, a in self.aircraft.items():
             px, py, th, _v = a.state
@@ -674,13 +697,13 @@ class Harness:
                  if not self.injector.mocap_hidden(name, t)}
         self.frame += 1  # QTM numbers every camera frame, also a lost one
         if not self.injector.frame_dropped(t):
-            late = int(round(self.injector.mocap_latency(t) * 1e6 / TICK_US))
-            self._mocap_queue.append((self.k + late, self.frame, self.k * TICK_US, poses))
-        while self._mocap_queue and self._mocap_queue[0][0] <= self.k:
-            _due, fn, ts_us, p = self._mocap_queue.popleft()
-            self.qtm.publish(fn, ts_us, p)  # stamped with the capture time, as QTM does
+            late_us = int(round(self.injector.mocap_latency(t) * 1e6))
+            self._mocap_queue.append((ts_us + late_us, self.frame, ts_us, poses))
+        while self._mocap_queue and self._mocap_queue[0][0] <= ts_us:
+            _due, fn, ts, p = self._mocap_queue.popleft()
+            self.qtm.publish(fn, ts, p)  # stamped with the capture time, as QTM does
             if self.recorder is not None:
-                self.recorder.mocap(self.now(), fn, ts_us, p)
+                self.recorder.mocap(log_t, fn, ts, p)
 
     def _live(self) -> int:
         return sum(1 for a in self.aircraft.values() if not a.down)
@@ -763,14 +786,27 @@ class Harness:
                 self.ppm_late += 1
 
     def _step_plants(self) -> None:
+        """Every plant from this tick to the next with the pulse widths on the PPM outputs now;
+        in sub-steps at a camera rate above 100 Hz, capturing each frame in between (the
+        companions get those before the next TICK, as mocap faster than their loop)."""
         now = self.now()
-        dt = TICK_US / 1e6
-        t_plant = self.k * dt
+        t0_us, t1_us = self.k * TICK_US, (self.k + 1) * TICK_US
+        cuts = []
+        while self._frame_us(self._frame_j) < t1_us:
+            cuts.append(self._frame_us(self._frame_j))
+            self._frame_j += 1
         for aid, a in self.aircraft.items():
             pw = a.ppm.output(now)
             a.plant.set_inputs(pw[0], pw[3], self.injector.wind(aid, self.t_scn))
-            a.plant.step(t_plant, dt)
-            a.state = tuple(float(v) for v in a.plant.state())
+        t_plant = self.k * (TICK_US / 1e6)  # plant time: seconds since T0
+        t_us = t0_us
+        for end_us in cuts + [t1_us]:
+            for a in self.aircraft.values():
+                a.plant.step(t_plant + (t_us - t0_us) / 1e6, (end_us - t_us) / 1e6)
+                a.state = tuple(float(v) for v in a.plant.state())
+            if end_us < t1_us:
+                self._capture(end_us, (T0_US + t1_us) / 1e6)
+            t_us = end_us
 
     # ------------------------------------------------------------ outcome
     def _safety(self) -> tuple[float, float]:

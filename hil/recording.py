@@ -9,9 +9,10 @@ simulated clock; scenario time 0 is ``prelude_s`` after the start.
 
 Metadata records
 ----------------
-* ``safetaxi.hil.run`` (written first): key ``json`` holds ``{"format",
+* ``safetaxi.hil.run`` (written when the file is closed: with the real SOC the
+  scenario's start is known only once it planned): key ``json`` holds ``{"format",
   "version", "scenario_file", "scenario_text", "method", "faults", "t0_us",
-  "tick_us", "epoch_k", "prelude_s", "aircraft": [{"id", "system_id"}],
+  "tick_us", "epoch_k", "prelude_s", "mocap_hz", "aircraft": [{"id", "system_id"}],
   "bodies", "signing"}`` -- everything a replay (:mod:`hil.replay`) needs to
   regenerate each companion's config and to check and re-sign the recorded
   signed packets (the HIL test keys derive from the scenario's seed,
@@ -26,7 +27,10 @@ Channels (``{id}`` = aircraft id, ``{link}`` = ``fc`` | ``soc``)
   timestamp), ``bodies`` {name: {``position_mm`` [x, y, z] QTM mm,
   ``rotation`` R[row][col] body -> QTM global} or ``null`` when occluded}.
   The numbers are the float32 values that went on the wire (shortest repr),
-  so a replay re-publishes exactly the same bytes;
+  so a replay re-publishes exactly the same bytes. Logged at the tick before
+  whose TICK the companions had it: a camera faster than 100 Hz
+  (``mocap_hz``) puts several frames on one tick, stamped with their capture
+  times;
 * ``/mocap/tf`` (``foxglove.FrameTransforms``): the same frame for Foxglove's
   3D panel: ``map`` (ENU, metres) -> ``mocap/<body>`` per visible body;
 * ``/plant/{id}`` (``safetaxi.PlantState``): FMU plant truth at the tick:
@@ -227,6 +231,7 @@ class Recorder:
                 "faults": [{"kind": f.kind, "fault": f.describe(), "t0": f.t0, "t1": f.t1}
                            for f in h.fault_list],
                 "t0_us": T0_US, "tick_us": TICK_US, "epoch_k": h.epoch_k, "prelude_s": PRELUDE_S,
+                "mocap_hz": h.mocap_hz,
                 "aircraft": [{"id": aid, "system_id": a.system_id} for aid, a in h.aircraft.items()],
                 "bodies": list(h.qtm.bodies),
                 "signing": "hil.scenario_run.hil_signing_key(seed, aircraft id): HIL test keys"}

@@ -91,7 +91,7 @@ class Recording:
     run: dict[str, Any]
     scenario: Scenario
     #: tick -> (QTM frame number, QTM timestamp us, poses {body: (position_mm, rotation)}; occluded ones absent)
-    frames: dict[int, tuple[int, int, dict[str, Any]]]
+    frames: dict[int, list[tuple[int, int, dict[str, Any]]]]  # tick -> frames delivered before its TICK
     #: (aircraft, link) -> [(tick, raw packet)] the peer sent to the companion, in recorded order
     inputs: dict[tuple[str, str], list[tuple[int, bytes]]]
     #: aircraft -> [(sim time us, pulse widths)] the companion wrote
@@ -156,7 +156,7 @@ def load_recording(path: str | Path) -> Recording:
             if ids != [a.id for a in scenario.aircraft]:
                 raise RecordingError(f"{p}: recorded aircraft {ids} are not the scenario's")
             bodies = set(run["bodies"])
-            frames: dict[int, tuple[int, int, dict[str, Any]]] = {}
+            frames: dict[int, list[tuple[int, int, dict[str, Any]]]] = {}
             inputs: dict[tuple[str, str], list[tuple[int, bytes]]] = {(a, l): [] for a in ids for l in LINKS}
             ppm: dict[str, list[tuple[int, tuple[int, ...]]]] = {a: [] for a in ids}
             keys = {a: hil_signing_key(scenario.seed, a) for a in ids}
@@ -174,7 +174,7 @@ def load_recording(path: str | Path) -> Recording:
                     poses = {name: (tuple(float(v) for v in b["position_mm"]),
                                     tuple(tuple(float(v) for v in row) for row in b["rotation"]))
                              for name, b in d["bodies"].items() if b is not None}
-                    frames[k] = (int(d["frame"]), int(d["timestamp_us"]), poses)
+                    frames.setdefault(k, []).append((int(d["frame"]), int(d["timestamp_us"]), poses))
                 elif ch.topic.startswith("/ppm/"):
                     ppm[ch.topic.split("/")[2]].append((m.log_time // 1000, tuple(int(v) for v in d["values_us"])))
                 else:
@@ -270,7 +270,7 @@ async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
         return (rec.t0_us + k * rec.tick_us) / 1e6
 
     tmp = Path(tempfile.mkdtemp(prefix="safetaxi-replay-", dir=keep_dir))
-    qtm = QtmServer("127.0.0.1", 0, list(rec.run["bodies"]))
+    qtm = QtmServer("127.0.0.1", 0, list(rec.run["bodies"]), frequency_hz=float(rec.run.get("mocap_hz", 100.0)))
     lockstep = LockstepGroup([])
     craft: dict[str, _Aircraft] = {}
     wall0 = time.monotonic()
@@ -300,8 +300,7 @@ async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
         ppm_late = 0
         wall_start = wall0
         for k in range(rec.last_k + 1):
-            if k in rec.frames:
-                frame, ts, poses = rec.frames[k]
+            for frame, ts, poses in sorted(rec.frames.get(k, ()), key=lambda f: f[0]):
                 qtm.publish(frame, ts, poses)
             for aid, a in craft.items():
                 for link in LINKS:
@@ -329,7 +328,7 @@ async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
         return {
             "replayed": {aid: [(int(round(t * 1e6)), v) for t, v, _u in a.ppm.parser_packets]
                          for aid, a in craft.items()},
-            "inputs": {"mocap_frames": len(rec.frames), "mocap_frames_sent": qtm.frames_sent,
+            "inputs": {"mocap_frames": sum(len(f) for f in rec.frames.values()), "mocap_frames_sent": qtm.frames_sent,
                        "mavlink_packets": sum(len(v) for v in rec.inputs.values()),
                        "mavlink_sent": sum(p.sent for a in craft.values() for p in a.peers.values()),
                        "mavlink_undelivered": sum(p.undelivered for a in craft.values() for p in a.peers.values())},

@@ -138,6 +138,7 @@ def hil_run(
                                       help="--soc real: the SOC approves every clearance itself (unattended runs)"),
     web_port: int = typer.Option(0, help="--soc real: the console's port (0 = any free port)"),
     soc_accounts: Optional[Path] = typer.Option(None, help="--soc real: your SOC accounts file (the harness then only watches)"),
+    mocap_hz: float = typer.Option(100.0, help="the emulated QTM camera frequency, 100 .. 1000 Hz (e.g. 240)"),
 ) -> None:
     """Run a scenario through companions, emulators and FMU plants; non-zero exit when a pass criterion fails.
 
@@ -148,7 +149,7 @@ def hil_run(
     raise typer.Exit(run(str(scenario), None if faults is None else str(faults), speed,
                          None if record is None else str(record), None if junit is None else str(junit),
                          as_json, method, soc=soc, auto_approve=auto_approve, web_port=web_port,
-                         soc_accounts=None if soc_accounts is None else str(soc_accounts)))
+                         soc_accounts=None if soc_accounts is None else str(soc_accounts), mocap_hz=mocap_hz))
 
 
 @hil_app.command("replay")

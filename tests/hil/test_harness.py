@@ -150,3 +150,26 @@ def test_bad_inputs_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "fault[0]: aircraft: 'nv9'" in err
     assert hil_run(str(PAPER), faults=None, speed="fast", record=None, junit=None, as_json=False) == 2
+
+
+def test_240_hz_camera(tmp_path):
+    """The QTM option of 240 Hz: frames between the 100 Hz ticks come from plant sub-steps,
+    every companion gets all of them (its own flight log shows the 4.17 ms spacing), and the
+    run still completes as at 100 Hz."""
+    import numpy as np
+
+    from companion.flightlog import read_messages
+
+    r = run_scenario(PAPER, mocap_hz=240.0, keep_dir=tmp_path)
+    h = r["hil"]
+    assert r["outcome"] == "completed" and r["collisions"] == 0
+    assert h["links"]["qtm"]["frames_published"] == pytest.approx(h["total_sim_s"] * 240, abs=2)
+    # to all four companions (but the first frame or so, before each one's stream started)
+    assert 4 * (h["links"]["qtm"]["frames_published"] - 2) <= h["links"]["qtm"]["frames_sent"] \
+        <= 4 * h["links"]["qtm"]["frames_published"]
+    assert h["deadline_misses"] == 0
+    logs = sorted(tmp_path.glob("*/nv2/log/*.mcap"))
+    t = np.array([m.log_time for f in logs for _s, ch, m in read_messages(str(f)) if ch.topic == "/mocap"]) / 1e9
+    gaps = np.diff(t)
+    assert len(t) == pytest.approx(h["links"]["qtm"]["frames_published"], abs=2)
+    assert np.median(gaps) == pytest.approx(1 / 240, abs=1e-5) and gaps.max() < 1 / 200
