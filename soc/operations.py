@@ -25,6 +25,7 @@ still in progress are fixed and checked for conflicts.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -73,6 +74,7 @@ class ClearanceEntry:
     decided_at: float | None = None
     error: str = ""
     uploaded_at: float | None = None  # monotonic s: the aircraft accepted the upload (MISSION_ACK)
+    start: tuple[float, float] | None = None  # ENU m: it asked from here, along its route (e.g. a restart)
 
     def to_json(self) -> dict[str, Any]:
         c = self.planned.clearance if self.planned else None
@@ -164,10 +166,15 @@ class SocCore:
 
     def _new_entry(self, tr: AircraftTrack, wall: float, now: float) -> None:
         e = ClearanceEntry(tr.id, tr.system_id, wall)
+        route_start = self.planner.specs[tr.id].waypoints[0]
+        if tr.position is not None and \
+                math.dist(tr.position, route_start) > self.cfg.alerts.route_tolerance_m:
+            e.start = (float(tr.position[0]), float(tr.position[1]))  # not at the start: plan the rest
         self.entries[tr.id] = e
         self.history.append(e)
         self.audit.append("request", aircraft=tr.id, details={"system_id": tr.system_id,
-                                                              "state": state_name(tr.state)})
+                                                              "state": state_name(tr.state),
+                                                              "from_position": e.start})
         self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_IN_PROGRESS)
         if self._batch_due is None:
             self._batch_due = now + self.cfg.planning.batch_window_s
@@ -206,7 +213,8 @@ class SocCore:
                  if e.status == "approved" and e.planned is not None
                  and e.planned.epoch + e.planned.clearance.waypoints[-1].t > wall]
         try:
-            result = self.planner.plan(batch, epoch=wall, first_clearance_id=self._next_clearance_id, fixed=fixed)
+            result = self.planner.plan(batch, epoch=wall, first_clearance_id=self._next_clearance_id, fixed=fixed,
+                                       starts={a: self.entries[a].start for a in batch if self.entries[a].start})
         except Exception as exc:
             log.exception("planning failed")
             for a in batch:

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -57,10 +57,11 @@ from companion.safetaxi.planner import (IntersectionPlan, eta_references, plan_i
                                         route_of, safetaxi_references)
 from companion.safetaxi.reference import Reference
 from companion.safetaxi.route import Route
-from companion.safetaxi.scenario import Scenario
+from companion.safetaxi.scenario import AircraftSpec, Scenario
 from companion.taxi import STATE_NAMES
 
 MAX_CLEARANCE_ID = 16_777_215
+REST_MIN_SEGMENT_M = 0.3  # a corner closer than this ahead of a re-planned aircraft is dropped
 WAYPOINT_SPACING = 0.5  # m between clearance waypoints on straight parts
 
 #: taxi state codes (companion.taxi.TaxiState order)
@@ -229,21 +230,40 @@ class ClearancePlanner:
         self.start_delay_s = float(start_delay_s)
         self.specs = {s.id: s for s in scenario.aircraft}
 
-    def batch_scenario(self, aircraft: Iterable[str]) -> Scenario:
+    def batch_scenario(self, aircraft: Iterable[str], starts: Mapping[str, Sequence[float]] | None = None) -> Scenario:
         ids = list(aircraft)
+        starts = starts or {}
         # a route's own start_time (a scenario map's staggered starts) counts from the batch's start
-        specs = tuple(dataclasses.replace(self.specs[a], start_time=self.start_delay_s + self.specs[a].start_time)
+        specs = tuple(self.rest_of_route(a, starts[a]) if a in starts else
+                      dataclasses.replace(self.specs[a], start_time=self.start_delay_s + self.specs[a].start_time)
                       for a in ids)
         return dataclasses.replace(self.scenario, aircraft=specs)
 
+    def rest_of_route(self, aircraft: str, position: Sequence[float]) -> AircraftSpec:
+        """The map's route from where an aircraft stands (ENU m; e.g. restarted mid-route):
+        its point on the route, then the route's corners still ahead, starting at the batch's
+        start. ``ValueError`` when less than the goal tolerance is left."""
+        spec = self.specs[aircraft]
+        route = route_of(spec, self.scenario.controller.phi_max)
+        s = float(route.project(np.asarray(position, float)))
+        if route.length - s <= self.scenario.goal_tolerance:
+            raise ValueError(f"{aircraft} is at its goal: nothing left to clear")
+        here = route.point_at(s)
+        ahead = [tuple(w) for w in spec.waypoints[1:] if route.project(np.asarray(w, float)) > s + REST_MIN_SEGMENT_M]
+        if not ahead:
+            ahead = [tuple(spec.waypoints[-1])]
+        return dataclasses.replace(spec, waypoints=((float(here[0]), float(here[1])), *ahead),
+                                   start_time=self.start_delay_s)
+
     def plan(self, aircraft: Iterable[str], *, epoch: float, first_clearance_id: int,
-             fixed: Iterable[PlannedClearance] = ()) -> PlanResult:
-        """Clearances for a batch of aircraft (ids of the map's routes)."""
+             fixed: Iterable[PlannedClearance] = (), starts: Mapping[str, Sequence[float]] | None = None) -> PlanResult:
+        """Clearances for a batch of aircraft (ids of the map's routes); ``starts``: aircraft that
+        are somewhere along their route, planned from there (:meth:`rest_of_route`)."""
         ids = [a for a in self.specs if a in set(aircraft)]  # map order: deterministic
         if not ids:
             raise ValueError("nothing to plan")
         epoch = round(float(epoch), 3)
-        sc = self.batch_scenario(ids)
+        sc = self.batch_scenario(ids, starts)
         plans = plan_intersections(sc)
         refs = safetaxi_references(sc, plans)
         index = {x.id: k for k, x in enumerate(self.scenario.intersections)}

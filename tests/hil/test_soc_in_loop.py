@@ -49,7 +49,7 @@ def test_paper_scenario_planned_and_approved_by_the_real_soc():
     assert again["soc"]["plan_epoch_unix"] == soc["plan_epoch_unix"]
 
 
-@pytest.mark.parametrize("fault_file", ["operator_hold.toml", "soc_link_cut.toml"])
+@pytest.mark.parametrize("fault_file", ["operator_hold.toml", "soc_link_cut.toml", "companion_kill.toml"])
 def test_faults_through_the_real_soc(fault_file):
     r = run_scenario(PAPER, soc="real", auto_approve=True, faults=FAULTS / fault_file)
     bad = [c for c in criteria(r) if not c["ok"]]
@@ -58,6 +58,11 @@ def test_faults_through_the_real_soc(fault_file):
     cmds = r["soc"]["commands"]
     assert cmds and all(c["status"] == 200 for c in cmds), cmds  # the console API accepted the operator's commands
     assert r["soc"]["audit_rows"]["command"] >= 4 + len(cmds)  # 4 approvals + the scripted commands
+    if fault_file == "companion_kill.toml":
+        # the restarted nv2 asked again from mid-route: the SOC planned the rest of its route
+        assert r["soc"]["audit_rows"]["plan"] == 5 and r["outcome"] == "completed"
+        names = [n for _t, n in next(a for a in r["aircraft"] if a["id"] == "nv2")["states"]]
+        assert names[names.index("holding"):][:4] == ["holding", "ready", "cleared", "taxiing"], names
     if fault_file == "soc_link_cut.toml":
         soc_link = r["hil"]["links"]["nv3"]["soc"]
         assert soc_link["dropped_in"] > 0 and soc_link["dropped_out"] > 0

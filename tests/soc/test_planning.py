@@ -146,3 +146,22 @@ def test_airport_layout_is_drawn_and_bounded():
     assert len(j["taxiways"]) == 8 and len(j["holding_points"]) == 4 and j["bounds"] == [-8.0, 8.0, -8.0, 8.0]
     assert set(j["routes"]) == set(AIRCRAFT) and len(j["obstacles"]) == 2
     assert isinstance(m.bounds, MapBounds)
+
+
+def test_rest_of_route_from_where_the_aircraft_stands():
+    """An aircraft that asks again mid-route (e.g. its companion restarted) is planned from its
+    point on the route: before the intersection it gets a slot, past it none."""
+    m = load_map("scenario", SCEN)
+    planner = ClearancePlanner(m.scenario, AIRCRAFT, start_delay_s=2.0)
+    goal = m.scenario.aircraft[1].waypoints[-1]  # nv2: north, then out to the north-west
+    past = planner.plan(["nv2"], epoch=EPOCH, first_clearance_id=1, starts={"nv2": (-1.2, 1.25)})
+    c = past.clearances["nv2"].clearance
+    first = np.array([c.waypoints[0].east, c.waypoints[0].north])
+    assert np.linalg.norm(first - np.array([-1.225, 1.225])) < 0.05  # its projection on the exit arm
+    assert (c.waypoints[-1].east, c.waypoints[-1].north) == pytest.approx(goal)
+    assert c.slots == () and c.waypoints[0].t == pytest.approx(2.0)
+    before = planner.plan(["nv2"], epoch=EPOCH, first_clearance_id=2, starts={"nv2": (0.1, -3.0)})
+    cb = before.clearances["nv2"].clearance
+    assert len(cb.slots) == 1 and cb.waypoints[0].north == pytest.approx(-3.0, abs=0.01)
+    with pytest.raises(ValueError, match="at its goal"):
+        planner.plan(["nv2"], epoch=EPOCH, first_clearance_id=3, starts={"nv2": goal})
