@@ -2,7 +2,7 @@
 against the emulators and FMU plants, in lockstep.
 
 Budget: the whole file runs in about 2 minutes on the 2-core machine (each
-paper-scenario run is ~30 s of simulated time at ~1.5-2.5x real time)."""
+paper-scenario run is ~30 s of simulated time at ~3x real time; `safetaxi bench hil` measures it)."""
 from __future__ import annotations
 
 import asyncio
