@@ -143,10 +143,9 @@ def test_soc_link_lost_stop_and_hold_until_back_and_resumed(make_rig):
 
 
 # ------------------------------------------------------------------ controller
-def test_solver_failure_safe_stop_counted_in_telemetry(make_rig):
-    """A solver budget no solve can meet (1 us): every step falls back to braking;
-    solver_fail_limit (3) consecutive brakes -> failsafe ``solver``."""
-    rig = make_rig(overrides={"controller": {"deadline_s": 1e-6}})
+def _approve_until_failsafe(rig) -> list[str]:
+    """Start, upload and approve a clearance, then tick until the state is failsafe (6);
+    returns the STATUSTEXTs since the approval."""
     rig.start()
     rig.tick(50)
     up = upload(rig, clearance(rig))
@@ -155,7 +154,14 @@ def test_solver_failure_safe_stop_counted_in_telemetry(make_rig):
     since = len(rig.soc.got)
     approve(rig)
     assert rig.tick_until(lambda: rig.state() == 6.0, 50), rig.soc.nvf("state", since)
-    texts = rig.soc.texts(since)
+    return rig.soc.texts(since)
+
+
+def test_solver_failure_safe_stop_counted_in_telemetry(make_rig):
+    """A solver budget no solve can meet (1 us): every step falls back to braking;
+    solver_fail_limit (3) consecutive brakes -> failsafe ``solver``."""
+    rig = make_rig(overrides={"controller": {"deadline_s": 1e-6}})
+    texts = _approve_until_failsafe(rig)
     assert any("safe stop" in t and "solver" in t for t in texts), texts
     assert any("failsafe" in t and "solver" in t for t in texts), texts
     rig.tick(10)
@@ -168,15 +174,7 @@ def test_solver_failure_safe_stop_counted_in_telemetry(make_rig):
 def test_missed_step_deadline_safe_stop(make_rig):
     """A control step longer than ``step_deadline_s`` (1 us here: every one) -> failsafe ``deadline``."""
     rig = make_rig(overrides={"failsafe": {"step_deadline_s": 1e-6}})
-    rig.start()
-    rig.tick(50)
-    up = upload(rig, clearance(rig))
-    assert up.done, up.error
-    rig.tick(5)
-    since = len(rig.soc.got)
-    approve(rig)
-    assert rig.tick_until(lambda: rig.state() == 6.0, 50), rig.soc.nvf("state", since)
-    texts = rig.soc.texts(since)
+    texts = _approve_until_failsafe(rig)
     assert any("safe stop" in t and "deadline" in t for t in texts), texts
     rig.tick(5)
     assert safe(rig)
