@@ -1,8 +1,3 @@
-"""SAFE-TAXI companion: the program on each aircraft's companion computer, and the
-shared algorithms in ``companion.safetaxi``."""
-import os
-
-# The controller's linear algebra is on 30 x 30 matrices: BLAS threads only add
-# latency and steal the other core from the rest of the companion.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+"""The SAFE-TAXI companion: the program on each aircraft's companion computer
+(``python -m companion --config FILE``). It imports the shared layer
+(:mod:`safetaxi`) and nothing of the SOC or the harness."""

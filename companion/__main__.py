@@ -7,11 +7,15 @@ a supervisor (systemd ``Restart=on-failure``) retries.
 """
 from __future__ import annotations
 
-import argparse
-import asyncio
-import logging
-import sys
-from typing import Sequence
+from safetaxi.threads import limit_blas_threads
+
+limit_blas_threads()  # before anything imports numpy
+
+import argparse  # noqa: E402
+import asyncio  # noqa: E402
+import logging  # noqa: E402
+import sys  # noqa: E402
+from typing import Sequence  # noqa: E402
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -47,7 +47,7 @@ Complete example (every key; those marked * are required)::
     [clock]
     source = "monotonic"           # or "lockstep://127.0.0.1:17000"
 
-    [controller]                   # MpcParams overrides (companion.safetaxi.mpc)
+    [controller]                   # MpcParams overrides (safetaxi.core.mpc)
     dt = 0.1
     horizon = 15
     d_safe = 0.35
@@ -98,13 +98,14 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from .links import adsb_icao
-from .lockstep import parse_lockstep_url
-from .mavlink.clearance import GeoReference, MapBounds
-from .mavlink.signing import KeyFileError, load_key
-from .mavlink.url import LinkUrl, parse_link_url
+from safetaxi.constants import SOC_SYSTEM_ID
+from safetaxi.wire.mavlink.telemetry import adsb_icao
+from safetaxi.wire.lockstep import parse_lockstep_url
+from safetaxi.wire.mavlink.clearance import GeoReference, MapBounds
+from safetaxi.wire.mavlink.signing import KeyFileError, load_key
+from safetaxi.wire.mavlink.url import LinkUrl, parse_link_url
 from .mocap import MocapUrl, parse_mocap_url
-from .safetaxi.mpc import MpcParams
+from safetaxi.core.mpc import MpcParams
 
 
 class ConfigError(Exception):
@@ -136,7 +137,7 @@ class LinksConfig:
     mocap: MocapUrl
     actuators: str
     fc_system_id: int = 1
-    soc_system_id: int = 250
+    soc_system_id: int = SOC_SYSTEM_ID
     fc_url: str = ""
     soc_url: str = ""
 

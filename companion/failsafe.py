@@ -4,7 +4,7 @@ Two parts:
 
 * :class:`RuntimeAssurance` -- checks the command about to be sent. From the
   current state x it applies the command u for one control period with the
-  kinematic model (``companion.safetaxi.model.step``), then the backup
+  kinematic model (``safetaxi.core.model.step``), then the backup
   controller (full braking, rudder centred, speed never below 0) until the
   look-ahead ``horizon_s`` ends, and predicts every tracked body at constant
   velocity over the same steps. If at any step the centre distance to a body
@@ -51,7 +51,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .safetaxi.model import predict_constant_velocity, step
+from safetaxi.core.model import predict_constant_velocity, step
 
 MOCAP_STALE = "mocap_stale"
 FC_LOST = "fc_lost"

@@ -19,7 +19,7 @@ Clocks (``[clock] source``):
 
 * ``monotonic``: wall time; the loop wakes on mocap frames, on MAVLink input
   and at least every 10 ms, and runs ``step(clock.now())``.
-* ``lockstep://HOST:PORT``: :mod:`companion.lockstep`. The clock moves only
+* ``lockstep://HOST:PORT``: :mod:`safetaxi.wire.lockstep`. The clock moves only
   on TICKs; each TICK lets the asyncio loop deliver pending mocap bytes, runs
   one ``step`` at the TICK's time, then answers DONE. Simulation time is on the
   Unix time scale, so clearance times compare with it directly.
@@ -39,7 +39,6 @@ import logging
 import math
 import os
 import signal
-import socket
 import time
 from collections import Counter
 from typing import Any
@@ -47,20 +46,21 @@ from typing import Any
 import numpy as np
 
 from .calibration import Calibration
-from .clock import MonotonicClock
+from safetaxi.clock import MonotonicClock
 from .config import CompanionConfig
 from .estimator import StateEstimator
 from .failsafe import Body, FailsafeMonitor, RuntimeAssurance
-from .lockstep import DoneFlag, Kind, LockstepError, SimClock, decode, encode_done
-from .links import (FcStatus, MavLink, StatusText, adsb_vehicle, attitude, command_ack,
-                    global_position_int, heartbeat, local_position_ned, named_value_float, odometry)
-from .mavlink.clearance import ClearanceCodec, ClearanceError, TaxiClearance
-from .mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, TaxiCommand,
+from safetaxi.wire.lockstep import LockstepFollower, SimClock
+from .links import FcStatus, MavLink
+from safetaxi.wire.mavlink.telemetry import (StatusText, adsb_vehicle, attitude, command_ack, global_position_int,
+                                             heartbeat, local_position_ned, named_value_float, odometry)
+from safetaxi.wire.mavlink.clearance import ClearanceCodec, ClearanceError, TaxiClearance
+from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, TaxiCommand,
                               classify_command, clearance_request_command, mavlink)
-from .mavlink.mission_transfer import MissionReceiver
-from .mavlink.signing import SigningStateStore, fc_link_whitelist
-from .safetaxi.controller import MpcController
-from .safetaxi.model import predict_constant_velocity
+from safetaxi.wire.mavlink.mission_transfer import MissionReceiver
+from safetaxi.wire.mavlink.signing import SigningStateStore, fc_link_whitelist
+from safetaxi.core.controller import MpcController
+from safetaxi.core.model import predict_constant_velocity
 from .taxi import PlannedRoute, TaxiState, TaxiStateMachine, clearance_reference
 
 log = logging.getLogger("companion")
@@ -154,7 +154,7 @@ class Companion:
         self.marker.parent.mkdir(parents=True, exist_ok=True)
         self.marker.write_text(f"{os.getpid()}\n")
         try:
-            from .flightlog import FlightLog
+            from safetaxi.files.flightlog import FlightLog
 
             self.flightlog = FlightLog(cfg.log.dir, cfg.log.max_bytes, self.clock, name=cfg.aircraft.id)
         except ImportError:
@@ -656,60 +656,30 @@ class Companion:
 
     async def _run_lockstep(self, loop: asyncio.AbstractEventLoop) -> None:
         assert self._stop is not None
-        host, port = self.cfg.clock.lockstep_host, self.cfg.clock.lockstep_port
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.bind((host, port))
-        sock.setblocking(False)
-        self.lockstep_port = sock.getsockname()[1]
-        queue: asyncio.Queue = asyncio.Queue()
-
-        def readable() -> None:
-            while True:
-                try:
-                    data, addr = sock.recvfrom(256)
-                except (BlockingIOError, InterruptedError):
-                    return
-                except OSError:
-                    return
-                queue.put_nowait((data, addr))
-
-        loop.add_reader(sock.fileno(), readable)
-        self.bad_ticks = 0
-        clock: SimClock = self.clock  # type: ignore[assignment]
+        follower = LockstepFollower(self.cfg.clock.lockstep_host, self.cfg.clock.lockstep_port, self.clock,
+                                    self._on_tick)
+        self.lockstep_port = follower.port
+        task = asyncio.ensure_future(follower.run())
+        stop = asyncio.ensure_future(self._stop.wait())
         try:
-            while not self._stop.is_set():
-                get = asyncio.ensure_future(queue.get())
-                stop = asyncio.ensure_future(self._stop.wait())
-                done, _ = await asyncio.wait({get, stop}, return_when=asyncio.FIRST_COMPLETED)
-                if get not in done:
-                    get.cancel()
-                    break
-                stop.cancel()
-                data, addr = get.result()
-                try:
-                    msg = decode(data)
-                except LockstepError:
-                    self.bad_ticks += 1
-                    continue
-                if msg.kind is not Kind.TICK:
-                    self.bad_ticks += 1
-                    continue
-                flag = clock.accept(msg)
-                if flag is DoneFlag.PROCESSED and self.taxi is None:
-                    self._start_clock(clock.now())
-                if flag is DoneFlag.PROCESSED:
-                    # one loop pass: the mocap bytes were in the socket before the TICK (the harness
-                    # writes them first, loopback delivers at once), so the pass that woke us for the
-                    # TICK has run their read callback too; this pass lets qtm_rt finish its parse
-                    await asyncio.sleep(0)
-                    self.step(clock.now())
-                try:
-                    sock.sendto(encode_done(msg.seq, msg.t_us, flag), addr)
-                except OSError as exc:
-                    log.warning("lockstep: cannot answer DONE: %s", exc)
+            await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
+            if task.done():
+                task.result()  # a follower that ended on its own raised: let it be seen
         finally:
-            loop.remove_reader(sock.fileno())
-            sock.close()
+            for f in (task, stop):
+                f.cancel()
+            await asyncio.gather(task, stop, return_exceptions=True)
+            self.bad_ticks = follower.bad
+            follower.close()
+
+    async def _on_tick(self, now: float, first: bool) -> None:
+        if first:
+            self._start_clock(now)
+        # one loop pass: the mocap bytes were in the socket before the TICK (the harness
+        # writes them first, loopback delivers at once), so the pass that woke us for the
+        # TICK has run their read callback too; this pass lets qtm_rt finish its parse
+        await asyncio.sleep(0)
+        self.step(now)
 
     async def shutdown(self) -> None:
         if self._closed:

@@ -18,7 +18,7 @@ taxiing / cleared (clearance held) > ready (pose OK) > waiting_for_mocap. The
 aircraft moves only in ``taxiing``; in every other state the runtime sends the
 safe command.
 
-Which standard MAVLink message means what (see :mod:`companion.mavlink.dialect`)
+Which standard MAVLink message means what (see :mod:`safetaxi.wire.mavlink.dialect`)
 ------------------------------------------------------------------------------
 * clearance request, companion -> SOC: ``COMMAND_LONG``
   ``MAV_CMD_ARM_AUTHORIZATION_REQUEST`` (3001), param1 = our system id; sent
@@ -60,19 +60,17 @@ way. Both are reported (the slot times then no longer hold: the SOC sees it).
 """
 from __future__ import annotations
 
-import enum
-import math
 from dataclasses import dataclass
 from typing import Iterable
 
 import numpy as np
 
-from .mavlink.clearance import TaxiClearance
-from .mavlink.dialect import TaxiCommand, mavlink
+from safetaxi.wire.mavlink.clearance import TaxiClearance
+from safetaxi.wire.mavlink.dialect import TaxiCommand, TaxiState, mavlink
 from .failsafe import CAUSES, DEADLINE, SOLVER
-from .safetaxi.planner import TURN_RADIUS_FACTOR
-from .safetaxi.reference import Reference, route_reference, timing_knots
-from .safetaxi.route import Route, eta
+from safetaxi.core.planner import route_through
+from safetaxi.core.reference import Reference, route_reference, timing_knots
+from safetaxi.core.route import Route, eta
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -85,25 +83,6 @@ IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
 # aircraft stopped ahead), and latching it would turn every such wait into a deadlock.
 TRANSIENT_CAUSES = frozenset({SOLVER, DEADLINE})
 LATCHING_CAUSES = frozenset(CAUSES) - TRANSIENT_CAUSES
-
-
-class TaxiState(str, enum.Enum):
-    WAITING_FOR_MOCAP = "waiting_for_mocap"
-    READY = "ready"
-    CLEARED = "cleared"
-    TAXIING = "taxiing"
-    HOLDING = "holding"
-    ARRIVED = "arrived"
-    FAILSAFE = "failsafe"
-
-    @property
-    def code(self) -> int:
-        return _CODES[self]
-
-
-_CODES = {s: i for i, s in enumerate(TaxiState)}
-#: state names by telemetry code (what an observer of ``NAMED_VALUE_FLOAT state`` decodes with)
-STATE_NAMES = tuple(s.value for s in TaxiState)
 
 
 @dataclass(frozen=True)
@@ -126,10 +105,8 @@ class PlannedRoute:
 
 # ----------------------------------------------------- clearance -> reference
 def clearance_route(clearance: TaxiClearance, *, length: float, phi_max: float) -> Route:
-    """The cleared waypoints with corners rounded as ``planner.route_of`` does."""
-    pts = np.array([[w.east, w.north] for w in clearance.waypoints], float)
-    keep = [0] + [i for i in range(1, len(pts)) if np.linalg.norm(pts[i] - pts[i - 1]) > 1e-6]
-    return Route(pts[keep]).rounded(TURN_RADIUS_FACTOR * length / math.tan(phi_max))
+    """The cleared waypoints as the route the planner planned (``planner.route_through``)."""
+    return route_through([(w.east, w.north) for w in clearance.waypoints], length, phi_max)
 
 
 def clearance_reference(clearance: TaxiClearance, *, length: float, phi_max: float, speed: float,
@@ -371,5 +348,5 @@ class TaxiStateMachine:
         return DENIED, f"{kind.value} is not a command for the aircraft"
 
 
-__all__ = ["TaxiState", "STATE_NAMES", "Event", "PlannedRoute", "clearance_route", "clearance_reference",
+__all__ = ["TaxiState", "Event", "PlannedRoute", "clearance_route", "clearance_reference",
            "TaxiStateMachine", "ACCEPTED", "TEMPORARILY_REJECTED", "DENIED"]

@@ -102,7 +102,7 @@ def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep"
             junit: Optional[str] = None, as_json: bool = False, method: str = "safetaxi", soc: str = "scripted",
             auto_approve: bool = False, web_port: int = 0, soc_accounts: Optional[str] = None,
             mocap_hz: float = 100.0) -> int:
-    from companion.safetaxi.scenario import ScenarioError
+    from safetaxi.core.scenario import ScenarioError
 
     from .faults import FaultError
     from .harness import run_scenario
@@ -138,7 +138,7 @@ def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep"
     if as_json:
         print(json.dumps(result, indent=2))
     else:
-        from safetaxi_cli.simulate import table
+        from safetaxi.cli.simulate import table
 
         h = result["hil"]
         print(table([result]))

@@ -25,7 +25,7 @@ The SOC (``soc``)
 * ``"scripted"`` (default): a :class:`ScriptedOperator` per aircraft in the
   harness uploads the harness's own plan (``scenario_run.make_plan``; every
   method) and approves it; fault files' operator actions are its commands.
-* ``"real"``: the real SOC process (``hil.soc_process``: ``python -m soc.app``
+* ``"real"``: the real SOC process (``hil.soc_process``: ``python -m soc``
   on the lockstep clock) plans SAFE-TAXI clearances from the companions'
   requests, uploads them and waits for an operator's approval (or approves
   them itself, ``auto_approve``); a :class:`MavlinkRelay` on each SOC link
@@ -53,7 +53,7 @@ does not advance while a process boots, so a restart is reproducible.
 Time (lockstep)
 ---------------
 The harness owns simulation time, on the Unix scale from a fixed start
-(``T0_US``): each 10 ms tick it (1) publishes the mocap frame of the plant
+(``SIM_START_US``): each 10 ms tick it (1) publishes the mocap frame of the plant
 truth at t, (2) lets the FC emulators and operators process what arrived and
 send what is due at t, (3) sends TICK(t) to every companion and waits for all
 DONEs, (4) reads the actuator bytes the companions wrote (stamped t), (5)
@@ -103,11 +103,13 @@ from typing import Any, Optional
 
 import numpy as np
 
-from companion.lockstep import Kind, LockstepError, decode, encode_tick
-from companion.protocols import ppm as ppm_proto
-from companion.safetaxi.closed_loop import PROGRESS_SPEED
-from companion.scenario_file import load_scenario
-from companion.safetaxi.scenario import Scenario
+from safetaxi.constants import HIL_TICK_US, SIM_START_US
+from safetaxi.paths import program_env
+from safetaxi.wire.lockstep import LockstepDriver
+from safetaxi.wire import ppm as ppm_proto
+from safetaxi.core.closed_loop import PROGRESS_SPEED
+from safetaxi.files.scenario_file import load_scenario
+from safetaxi.core.scenario import Scenario
 
 from .faults import Fault, FaultFile, FaultInjector, check_expectations, check_targets, load_faults
 from .mavlink_relay import MavlinkRelay
@@ -116,9 +118,6 @@ from .processes import stop_process_group
 from .scenario_run import (GEO, CompanionSetup, Plan, companion_config, crossing_clearance, hil_signing_key,
                            initial_state, make_plan, system_id_of)
 
-ROOT = Path(__file__).resolve().parents[1]
-T0_US = 1_700_000_000_000_000  # simulation start, Unix microseconds (fixed: reproducible)
-TICK_US = 10_000  # 100 Hz: plants, mocap frames, companion ticks
 PRELUDE_S = 3.0
 IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 STARTUP_TIMEOUT_S = 120.0  # wall: imports + solver set-up of every companion on a loaded machine
@@ -292,7 +291,7 @@ def spawn_companion(setup: CompanionSetup) -> CompanionProc:
     d = setup.dir
     err_path = d / "stderr.txt"
     err = open(err_path, "ab")
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = program_env()
     proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(d / f"{setup.aircraft.id}.toml")],
                             cwd=str(d), env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
                             start_new_session=True)
@@ -314,93 +313,6 @@ async def stop_companions(comps: list[CompanionProc], timeout_s: float = 20.0) -
             await asyncio.sleep(0.02)
         codes[c.aircraft] = c.proc.poll()
     return codes
-
-
-class _DoneProtocol(asyncio.DatagramProtocol):
-    def __init__(self, owner: "LockstepGroup") -> None:
-        self.owner = owner
-
-    def datagram_received(self, data: bytes, addr: tuple) -> None:
-        try:
-            msg = decode(data)
-        except LockstepError:
-            self.owner.bad += 1
-            return
-        if msg.kind is Kind.DONE:
-            self.owner._on_done(addr, msg)
-
-
-class LockstepGroup:
-    """TICK every companion, wait for every DONE (asyncio; re-sends on loss)."""
-
-    def __init__(self, addrs: list[tuple[str, int]], *, resend_s: float = 0.25) -> None:
-        self.addrs = [(h, int(p)) for h, p in addrs]
-        self.resend_s = resend_s
-        self.seq = 0
-        self.bad = 0
-        self.resends = 0
-        self.rejected = 0
-        self._waiting: set[tuple[str, int]] = set()
-        self._event: Optional[asyncio.Event] = None
-        self.transport: Any = None
-
-    def leave(self, addr: tuple[str, int]) -> None:
-        """A member that is gone (a killed companion): no TICK goes to it, no DONE is awaited."""
-        self.addrs.remove(addr)
-
-    def join(self, addr: tuple[str, int]) -> None:
-        """A (re)started member: from the next tick on it gets TICKs and its DONE is awaited
-        (the first one after its start-up: the caller gives that tick a start-up timeout)."""
-        self.addrs.append(addr)
-
-    async def open(self) -> None:
-        loop = asyncio.get_running_loop()
-        self.transport, _ = await loop.create_datagram_endpoint(lambda: _DoneProtocol(self),
-                                                                local_addr=("127.0.0.1", 0))
-
-    def _on_done(self, addr: tuple, msg: Any) -> None:
-        a = (addr[0], int(addr[1]))
-        if msg.seq != self.seq or a not in self._waiting:
-            return
-        if msg.flags == 2:
-            self.rejected += 1
-        self._waiting.discard(a)
-        if not self._waiting and self._event is not None:
-            self._event.set()
-
-    async def tick(self, t_us: int, timeout_s: float, alive, while_waiting: Any = None) -> None:
-        """TICK everyone, run ``while_waiting()`` (work that does not need this tick's outputs,
-        done while the companions compute), then wait for every DONE."""
-        self.seq += 1
-        pkt = encode_tick(self.seq, int(t_us))
-        self._waiting = set(self.addrs)
-        self._event = asyncio.Event()
-        for a in self.addrs:
-            self.transport.sendto(pkt, a)
-        if while_waiting is not None:
-            while_waiting()
-        limit = time.monotonic() + timeout_s
-        while self._waiting:
-            # asyncio.wait, not wait_for: on Python 3.11 wait_for loses a cancellation
-            # (Ctrl-C) that arrives just as the event is set, and the run would go on.
-            waiter = asyncio.ensure_future(self._event.wait())
-            try:
-                done, _ = await asyncio.wait({waiter}, timeout=self.resend_s)
-            finally:
-                waiter.cancel()
-            if not done:
-                alive()
-                if time.monotonic() > limit:
-                    raise HarnessError(f"no DONE for TICK seq {self.seq} from {sorted(self._waiting)} "
-                                       f"within {timeout_s:.0f} s")
-                for a in list(self._waiting):
-                    self.resends += 1
-                    self.transport.sendto(pkt, a)
-
-    def close(self) -> None:
-        if self.transport is not None:
-            self.transport.close()
-            self.transport = None
 
 
 # ====================================================================== the harness
@@ -479,7 +391,7 @@ class Harness:
         self.soc_mode = soc
         if not MOCAP_HZ <= float(mocap_hz) <= MAX_MOCAP_HZ:
             raise ValueError(f"mocap rate {mocap_hz!r} Hz: use {MOCAP_HZ:.0f} .. {MAX_MOCAP_HZ:.0f} "
-                             f"(the lockstep tick is {1e6 / TICK_US:.0f} Hz; frames in between come from sub-steps)")
+                             f"(the lockstep tick is {1e6 / HIL_TICK_US:.0f} Hz; frames in between come from sub-steps)")
         self.mocap_hz = float(mocap_hz)
         self._frame_j = 0  # the next camera frame to capture (frame j at j / mocap_hz from T0)
         self.auto_approve = auto_approve
@@ -487,7 +399,7 @@ class Harness:
         self.soc_accounts = Path(soc_accounts) if soc_accounts else None
         self.on_console = on_console
         self.soc: Any = None  # hil.soc_process.SocProcess
-        self.soc_lockstep: Optional[LockstepGroup] = None
+        self.soc_lockstep: Optional[LockstepDriver] = None
         self.soc_actions: list[tuple[float, str, str, int]] = []  # (scenario time, aircraft, command, fault)
         self.soc_commands: list[dict[str, Any]] = []
         self.soc_final: dict[str, Any] = {}
@@ -500,11 +412,11 @@ class Harness:
         self.tmp: Optional[Path] = None
         self.aircraft: dict[str, AircraftSim] = {}
         self.qtm: Any = None
-        self.lockstep: Optional[LockstepGroup] = None
+        self.lockstep: Optional[LockstepDriver] = None
         self.k = 0
         self.frame = 0
         self.plan: Optional[Plan] = None
-        self.epoch_k = int(round(PRELUDE_S * 1e6 / TICK_US))
+        self.epoch_k = int(round(PRELUDE_S * 1e6 / HIL_TICK_US))
         self.obstacles = {o.id: ObstacleBody(np.array(o.position, float), np.array(o.velocity, float), o.radius)
                           for o in self.scenario.obstacles}
         for i, f in self.injector.of_kind("obstacle"):
@@ -529,7 +441,7 @@ class Harness:
     # ------------------------------------------------------------ time
     @property
     def t_us(self) -> int:
-        return T0_US + self.k * TICK_US
+        return SIM_START_US + self.k * HIL_TICK_US
 
     def now(self) -> float:
         return self.t_us / 1e6
@@ -537,12 +449,12 @@ class Harness:
     @property
     def t_scn(self) -> float:
         """Scenario time (0 = the clearances' epoch)."""
-        return (self.k - self.epoch_k) * TICK_US / 1e6
+        return (self.k - self.epoch_k) * HIL_TICK_US / 1e6
 
     @property
     def epoch_unix(self) -> float:
         """Unix (simulation) time of scenario time 0."""
-        return (T0_US + self.epoch_k * TICK_US) / 1e6
+        return (SIM_START_US + self.epoch_k * HIL_TICK_US) / 1e6
 
     # ------------------------------------------------------------ set-up
     async def _setup(self) -> None:
@@ -594,7 +506,7 @@ class Harness:
         self.soc_actions.sort()
         if self.method == "wait-and-go":
             self._wag = _WaitAndGoSoc(self)
-        self.lockstep = LockstepGroup([])
+        self.lockstep = LockstepDriver()
         await self.lockstep.open()
         extra = {oid: o.radius for oid, o in self.obstacles.items() if o.fault is not None}
         addrs = []
@@ -606,7 +518,7 @@ class Harness:
                                    _free_udp_port(), d, d / "signing.key", extra_obstacles=extra)
             a.comp = start_companion(sc, setup, a.key)
             addrs.append(a.comp.addr)
-        self.lockstep.addrs = addrs
+        self.lockstep.members = addrs
         if self.record is not None:
             from .recording import Recorder
 
@@ -627,7 +539,7 @@ class Harness:
                               lockstep_port=port, auto_approve=self.auto_approve, web_port=self.web_port,
                               accounts_file=self.soc_accounts)
         await self.soc.start()
-        self.soc_lockstep = LockstepGroup([("127.0.0.1", port)])
+        self.soc_lockstep = LockstepDriver([("127.0.0.1", port)])
         await self.soc_lockstep.open()
         if self.on_console is not None:
             self.on_console(self.soc)
@@ -637,7 +549,7 @@ class Harness:
         now = self.now()
         for a in self.aircraft.values():
             a.op.step(now)
-        await self.soc_lockstep.tick(self.t_us, timeout_s, self._alive)
+        await self.soc_lockstep.tick(self.t_us, timeout_s, on_wait=self._alive)
         for a in self.aircraft.values():
             a.op.step(now)
         if self.epoch_k == EPOCH_UNKNOWN_K and self.k % 10 == 0:
@@ -645,8 +557,8 @@ class Harness:
             sched = st.get("schedule")
             if sched and sched.get("epoch") is not None:
                 t0 = float(sched["epoch"]) + self.soc.start_delay_s
-                self.epoch_k = int(round((t0 * 1e6 - T0_US) / TICK_US))
-            elif self.k * TICK_US / 1e6 > SOC_PLAN_TIMEOUT_S:
+                self.epoch_k = int(round((t0 * 1e6 - SIM_START_US) / HIL_TICK_US))
+            elif self.k * HIL_TICK_US / 1e6 > SOC_PLAN_TIMEOUT_S:
                 raise HarnessError(f"the SOC planned no clearance within {SOC_PLAN_TIMEOUT_S:.0f} s "
                                    f"(simulation time):\n{self.soc.stderr_tail()}")
         t = self.t_scn
@@ -673,7 +585,7 @@ class Harness:
     def _publish_mocap(self) -> None:
         """Capture the camera frame due at this tick's time (every tick at 100 Hz; at a higher
         camera rate the frames between ticks are captured in ``_step_plants``)."""
-        if self._frame_us(self._frame_j) <= self.k * TICK_US:
+        if self._frame_us(self._frame_j) <= self.k * HIL_TICK_US:
             self._capture(self._frame_us(self._frame_j), self.now())
             self._frame_j += 1
 
@@ -681,7 +593,7 @@ class Harness:
         """Capture one frame at ``ts_us`` (plant truth, which is at that time, through the mocap
         faults, QTM mm) and deliver every captured frame that is due, in capture order.
         ``log_t``: the harness time it reaches the companions by (for the recording)."""
-        t = (ts_us - self.epoch_k * TICK_US) / 1e6  # scenario time of the capture
+        t = (ts_us - self.epoch_k * HIL_TICK_US) / 1e6  # scenario time of the capture
         truth: dict[str, Any] = {}
         for aid, a in self.aircraft.items():
             px, py, th, _v = a.state
@@ -755,7 +667,7 @@ class Harness:
         """The SOC's re-clearance of an aircraft that lost its clearance: the rest of its
         route from where it stands (as mocap sees it), starting REPLAN_LEAD_S from now,
         without a slot (the aircraft's D-CBF separates it from the others)."""
-        from companion.safetaxi.planner import route_of
+        from safetaxi.core.planner import route_of
 
         a = self.aircraft[aid]
         route = route_of(a.spec, self.scenario.controller.phi_max)
@@ -776,7 +688,8 @@ class Harness:
                 a.op.step(now)
         if self._wag is not None:
             self._wag.update()
-        await self.lockstep.tick(self.t_us, STARTUP_TIMEOUT_S if joining else timeout_s, self._alive, while_waiting)
+        await self.lockstep.tick(self.t_us, STARTUP_TIMEOUT_S if joining else timeout_s, on_wait=self._alive,
+                                 while_waiting=while_waiting)
         if joining:
             await self._wait_streaming(self._live())
         control_tick = self.k % 10 == 0  # every companion's control grid (0.1 s from T0): one packet each
@@ -790,7 +703,7 @@ class Harness:
         in sub-steps at a camera rate above 100 Hz, capturing each frame in between (the
         companions get those before the next TICK, as mocap faster than their loop)."""
         now = self.now()
-        t0_us, t1_us = self.k * TICK_US, (self.k + 1) * TICK_US
+        t0_us, t1_us = self.k * HIL_TICK_US, (self.k + 1) * HIL_TICK_US
         cuts = []
         while self._frame_us(self._frame_j) < t1_us:
             cuts.append(self._frame_us(self._frame_j))
@@ -798,14 +711,14 @@ class Harness:
         for aid, a in self.aircraft.items():
             pw = a.ppm.output(now)
             a.plant.set_inputs(pw[0], pw[3], self.injector.wind(aid, self.t_scn))
-        t_plant = self.k * (TICK_US / 1e6)  # plant time: seconds since T0
+        t_plant = self.k * (HIL_TICK_US / 1e6)  # plant time: seconds since T0
         t_us = t0_us
         for end_us in cuts + [t1_us]:
             for a in self.aircraft.values():
                 a.plant.step(t_plant + (t_us - t0_us) / 1e6, (end_us - t_us) / 1e6)
                 a.state = tuple(float(v) for v in a.plant.state())
             if end_us < t1_us:
-                self._capture(end_us, (T0_US + t1_us) / 1e6)
+                self._capture(end_us, (SIM_START_US + t1_us) / 1e6)
             t_us = end_us
 
     # ------------------------------------------------------------ outcome
@@ -902,7 +815,7 @@ class Harness:
                     break
                 self._step_plants()
                 if self.rt_factor is not None:
-                    due = wall_start + (self.k * TICK_US / 1e6) / self.rt_factor
+                    due = wall_start + (self.k * HIL_TICK_US / 1e6) / self.rt_factor
                     delay = due - time.monotonic()
                     if delay > 0:
                         await asyncio.sleep(delay)
@@ -993,12 +906,12 @@ class Harness:
         return {**a.op.summary(), "statustexts": [[t, text] for t, text in a.op.texts]}
 
     def _has_taxied(self, a: AircraftSim) -> bool:
-        from companion.taxi import TaxiState
+        from safetaxi.wire.mavlink.dialect import TaxiState
 
         return any(code == TaxiState.TAXIING.code for _t, code in a.op.states)
 
     def _flight_logs(self, a: AircraftSim) -> dict[str, Any]:
-        from companion.flightlog import read_messages
+        from safetaxi.files.flightlog import read_messages
 
         solve, step, sources = [], [], Counter()
         first_tracked: dict[str, float] = {}  # obstacle body -> scenario time the controller first had it
@@ -1050,8 +963,8 @@ class Harness:
                 if k != "mpc":
                     fallbacks[k] += v
         lat = [x for a in self.aircraft.values() for x in a.ppm.latencies]
-        sim_s = (self.k - self.epoch_k) * TICK_US / 1e6
-        total_sim_s = self.k * TICK_US / 1e6
+        sim_s = (self.k - self.epoch_k) * HIL_TICK_US / 1e6
+        total_sim_s = self.k * HIL_TICK_US / 1e6
         run_wall = self.wall.get("run_s", float("nan"))
         links: dict[str, Any] = {"qtm": {"frames_published": self.qtm.frames_published,
                                          "frames_sent": self.qtm.frames_sent,
@@ -1089,7 +1002,7 @@ class Harness:
             "hil": {
                 "speed": "lockstep" if self.rt_factor is None else self.rt_factor,
                 "sim_time_s": round(sim_s, 2),
-                "prelude_s": round(self.epoch_k * TICK_US / 1e6, 2),
+                "prelude_s": round(self.epoch_k * HIL_TICK_US / 1e6, 2),
                 "total_sim_s": round(total_sim_s, 2),
                 "wall_time_s": _r(run_wall, 2),
                 "wall_setup_s": _r(self.wall.get("setup_s"), 2),
@@ -1165,7 +1078,7 @@ class _WaitAndGoSoc:
     STOP_RADIUS, STOP_SPEED = 0.15, 0.05
 
     def __init__(self, h: Harness) -> None:
-        from companion.safetaxi.planner import route_of
+        from safetaxi.core.planner import route_of
 
         self.h = h
         plans = h.plan.intersections
@@ -1218,4 +1131,4 @@ def run_scenario(scenario_path: str | os.PathLike, method: str = "safetaxi", spe
     return asyncio.run(h.run())
 
 
-__all__ = ["Harness", "HarnessError", "run_scenario", "T0_US", "TICK_US", "PRELUDE_S"]
+__all__ = ["Harness", "HarnessError", "run_scenario", "PRELUDE_S"]

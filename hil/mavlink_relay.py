@@ -23,8 +23,7 @@ import socket
 from collections import Counter
 from typing import Any, Callable, Optional
 
-from companion.mavlink.dialect import mavlink
-from companion.taxi import STATE_NAMES
+from safetaxi.wire.mavlink.dialect import mavlink, state_name
 
 from .emulators.delay_line import DelayLine
 
@@ -142,7 +141,7 @@ class MavlinkRelay:
                 "dropped_in": self.dropped["in"], "dropped_out": self.dropped["out"],
                 "delayed_in": self._held["in"].delayed, "delayed_out": self._held["out"].delayed,
                 "statustexts": [[round(t - time_offset, 3), text] for t, text in self.texts],
-                "states": [[round(t - time_offset, 3), STATE_NAMES[c] if 0 <= c < len(STATE_NAMES) else c] for t, c in self.states]}
+                "states": [[round(t - time_offset, 3), state_name(c)] for t, c in self.states]}
 
     def close(self) -> None:
         self._up.close()

@@ -34,17 +34,17 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
-from companion.mavlink.clearance import ClearanceCodec, GeoReference, TaxiClearance
-from companion.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER,
-                                       abort_command, clearance_ack, hold_command, mavlink, resume_command)
-from companion.mavlink.mission_transfer import MissionUploader
-from companion.mavlink.signing import SigningPolicy
-from companion.mavlink.url import parse_link_url
-from companion.taxi import STATE_NAMES
+from safetaxi.constants import SOC_SYSTEM_ID
+from safetaxi.wire.mavlink.clearance import ClearanceCodec, GeoReference, TaxiClearance
+from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER,
+                                       abort_command, clearance_ack, hold_command, mavlink, resume_command,
+                                       state_name)
+from safetaxi.wire.mavlink.mission_transfer import MissionUploader
+from safetaxi.wire.mavlink.signing import SigningPolicy
+from safetaxi.wire.mavlink.url import parse_link_url
 
 from .emulators.delay_line import DelayLine, send_due
 
-SOC_SYSTEM_ID = 250
 
 
 @dataclass(frozen=True)
@@ -124,7 +124,7 @@ class ScriptedOperator:
 
     def state_name(self) -> str:
         s = self.state
-        return STATE_NAMES[s] if s is not None and 0 <= s < len(STATE_NAMES) else "unknown"
+        return state_name(s)
 
     def send(self, msg: Any) -> bool:
         if self._closed or not self._peer_known:
@@ -244,7 +244,7 @@ class ScriptedOperator:
             self.telemetry[mtype] += 1
 
     def _clearance_lost(self, code: int) -> None:
-        self._note(f"aircraft reports {STATE_NAMES[code]}: clearance "
+        self._note(f"aircraft reports {state_name(code)}: clearance "
                    f"{self.clearance.clearance_id if self.clearance else '-'} no longer on board")
         self.on_board = self.approved = False
         if self.replan is not None:
@@ -297,7 +297,7 @@ class ScriptedOperator:
                 "approvals": s.approvals, "rejections": s.rejections, "replans": self.replans,
                 "delayed_in": self._in.delayed, "delayed_out": self._out.delayed,
                 "signing_rejected": self.policy.stats.total_rejected,
-                "states": [[t, STATE_NAMES[c] if 0 <= c < len(STATE_NAMES) else c] for t, c in self.states]}
+                "states": [[t, state_name(c)] for t, c in self.states]}
 
     def close(self) -> None:
         if not self._closed:
@@ -308,4 +308,4 @@ class ScriptedOperator:
                 pass
 
 
-__all__ = ["ScriptedOperator", "Action", "SOC_SYSTEM_ID", "STATE_NAMES"]
+__all__ = ["ScriptedOperator", "Action"]

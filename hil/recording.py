@@ -4,7 +4,7 @@ MCAP profile: none (``profile=""``, library ``safetaxi-hil``); every channel
 has message encoding ``json`` and a ``jsonschema`` schema (Foxglove's
 well-known schemas where one fits, named as Foxglove names them); chunks are
 zstd-compressed. Log time = publish time = the lockstep simulation time in ns
-on the Unix scale (``T0_US`` + k ticks), so Foxglove shows the run on the
+on the Unix scale (``SIM_START_US`` + k ticks), so Foxglove shows the run on the
 simulated clock; scenario time 0 is ``prelude_s`` after the start.
 
 Metadata records
@@ -54,7 +54,7 @@ Channels (``{id}`` = aircraft id, ``{link}`` = ``fc`` | ``soc``)
   for an instantaneous operator action);
 * ``/log`` (``foxglove.Log``): the harness's events (fault phases, the
   outcome) for Foxglove's Log panel;
-* ``/{id}/...``: each companion's own flight log (:mod:`companion.flightlog`:
+* ``/{id}/...``: each companion's own flight log (:mod:`safetaxi.files.flightlog`:
   ``/{id}/mocap``, ``/{id}/controller``, ``/{id}/actuators``,
   ``/{id}/mavlink/soc/in``, ``/{id}/poses``, ``/{id}/events`` ...), merged in
   after the run with its schemas and times unchanged.
@@ -68,8 +68,9 @@ from typing import Any, Optional
 
 import numpy as np
 
-from companion.flightlog import FOXGLOVE_SCHEMAS, LOG_LEVELS, foxglove_time, read_messages, to_jsonable
-from companion.mavlink.dialect import mavlink
+from safetaxi.constants import HIL_TICK_US, SIM_START_US
+from safetaxi.files.flightlog import FOXGLOVE_SCHEMAS, LOG_LEVELS, foxglove_time, read_messages, to_jsonable
+from safetaxi.wire.mavlink.dialect import mavlink
 
 FORMAT = "safetaxi-hil-recording"
 VERSION = 1
@@ -223,14 +224,14 @@ class Recorder:
                              else _LinkTap(self, aid, "soc", a.op.conn))
 
     def _run_info(self) -> dict[str, Any]:
-        from .harness import PRELUDE_S, T0_US, TICK_US
+        from .harness import PRELUDE_S
 
         h = self.h
         return {"format": FORMAT, "version": VERSION, "scenario_file": h.scenario_path.name,
                 "scenario_text": h.scenario_path.read_text(), "method": h.method,
                 "faults": [{"kind": f.kind, "fault": f.describe(), "t0": f.t0, "t1": f.t1}
                            for f in h.fault_list],
-                "t0_us": T0_US, "tick_us": TICK_US, "epoch_k": h.epoch_k, "prelude_s": PRELUDE_S,
+                "t0_us": SIM_START_US, "tick_us": HIL_TICK_US, "epoch_k": h.epoch_k, "prelude_s": PRELUDE_S,
                 "mocap_hz": h.mocap_hz,
                 "aircraft": [{"id": aid, "system_id": a.system_id} for aid, a in h.aircraft.items()],
                 "bodies": list(h.qtm.bodies),

@@ -70,8 +70,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-from companion.mavlink.signing import unix_to_signing_timestamp
-from companion.safetaxi.scenario import Scenario, parse_scenario
+from safetaxi.wire.lockstep import LockstepDriver
+from safetaxi.wire.mavlink.signing import unix_to_signing_timestamp
+from safetaxi.core.scenario import Scenario, parse_scenario
 
 from .recording import FORMAT, LINKS, META_RESULT, META_RUN, PPM_CHANNELS, VERSION, packet_info, read_metadata
 from .scenario_run import CompanionSetup, hil_signing_key
@@ -260,7 +261,7 @@ class _Aircraft:
 async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
     from hil.emulators.qtm_server import QtmServer
 
-    from .harness import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, ActuatorPort, HarnessError, LockstepGroup,
+    from .harness import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, ActuatorPort, HarnessError,
                           _free_udp_port, start_companion, stop_companions)
 
     sc = rec.scenario
@@ -271,7 +272,7 @@ async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
 
     tmp = Path(tempfile.mkdtemp(prefix="safetaxi-replay-", dir=keep_dir))
     qtm = QtmServer("127.0.0.1", 0, list(rec.run["bodies"]), frequency_hz=float(rec.run.get("mocap_hz", 100.0)))
-    lockstep = LockstepGroup([])
+    lockstep = LockstepDriver()
     craft: dict[str, _Aircraft] = {}
     wall0 = time.monotonic()
     try:
@@ -287,7 +288,7 @@ async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
             setup = CompanionSetup(spec, a.system_id, a.peers["fc"].port, a.peers["soc"].port, qtm.port,
                                    a.ppm.device, _free_udp_port(), d, d / "signing.key")
             a.comp = start_companion(sc, setup, a.key)
-        lockstep.addrs = [a.comp.addr for a in craft.values()]
+        lockstep.members = [a.comp.addr for a in craft.values()]
 
         def alive() -> None:
             for a in craft.values():
@@ -308,7 +309,8 @@ async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
                     peer.drain()
                     while queue and queue[-1][0] == k:
                         peer.deliver(queue.pop()[1], shift)
-            await lockstep.tick(rec.t0_us + k * rec.tick_us, STARTUP_TIMEOUT_S if k == 0 else TICK_TIMEOUT_S, alive)
+            await lockstep.tick(rec.t0_us + k * rec.tick_us, STARTUP_TIMEOUT_S if k == 0 else TICK_TIMEOUT_S,
+                                on_wait=alive)
             control_tick = k % 10 == 0  # the companions' 0.1 s control grid from T0, as in the harness
             for a in craft.values():
                 if not a.ppm.collect(control_tick and k > 0):

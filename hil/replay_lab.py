@@ -5,7 +5,7 @@ recorded timestamps, through a :class:`~hil.emulators.qtm_server.QtmServer` on
 an ephemeral port into a real :class:`~companion.mocap.QtmClient` (Qualisys'
 ``qtm_rt`` SDK) feeding a :class:`~companion.estimator.StateEstimator`.
 
-Simulated time, lockstep: a :class:`~companion.clock.ManualClock` is the
+Simulated time, lockstep: a :class:`~safetaxi.clock.ManualClock` is the
 companion's clock. For every recorded frame the clock is set to the frame's
 time (plus ``latency_s``), the frame is published with its recorded QTM
 timestamp, and the replay waits until the client has handed it to the
@@ -35,7 +35,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from companion.clock import ManualClock
+from safetaxi.clock import ManualClock
 from companion.estimator import FilterParams, StateEstimator
 from companion.mocap import QtmClient
 from hil.emulators.qtm_server import QtmServer

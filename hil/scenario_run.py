@@ -31,16 +31,15 @@ from typing import Any
 
 import numpy as np
 
-from companion.mavlink.clearance import GeoReference, IntersectionSlot, MapBounds, TaxiClearance, Waypoint
-from companion.safetaxi.planner import IntersectionPlan, plan_intersections, route_of, zone_timings
-from companion.safetaxi.reference import timing_knots
-from companion.safetaxi.route import Route
-from companion.safetaxi.scenario import AircraftSpec, Scenario
-from companion.taxi import clearance_route
+from safetaxi.constants import LAB_ORIGIN, SOC_SYSTEM_ID
+from safetaxi.wire.mavlink.clearance import GeoReference, IntersectionSlot, MapBounds, TaxiClearance, Waypoint
+from safetaxi.core.planner import IntersectionPlan, plan_intersections, route_of, route_through, zone_timings
+from safetaxi.core.reference import timing_knots
+from safetaxi.core.route import Route
+from safetaxi.core.scenario import AircraftSpec, Scenario
 
 METHODS = ("safetaxi", "naive", "wait-and-go")
-SOC_SYSTEM_ID = 250
-GEO = GeoReference(40.4237, -86.9212, 180.0, 1.0)  # Purdue airport, as in the companion docs
+GEO = GeoReference(*LAB_ORIGIN, 1.0)
 MAP_MARGIN_M = 5.0
 
 
@@ -56,7 +55,7 @@ def hil_signing_key(seed: int, aircraft_id: str) -> bytes:
     so that a recording (:mod:`hil.recording`), which carries the scenario
     text, also carries what a replay needs to check and re-sign the recorded
     signed packets. Anyone with the scenario file knows these keys; a
-    deployment key comes from a key file (:func:`companion.mavlink.signing.load_key`)."""
+    deployment key comes from a key file (:func:`safetaxi.wire.mavlink.signing.load_key`)."""
     return hashlib.sha256(f"SAFE-TAXI HIL test key, never for deployment\0{int(seed)}\0{aircraft_id}".encode()).digest()
 
 
@@ -116,7 +115,7 @@ def _clearance_from_knots(spec: AircraftSpec, scenario: Scenario, route: Route, 
 
     wps = build(pts)
     c = TaxiClearance(aircraft_id, clearance_id, epoch, wps, slots)
-    got = clearance_route(c, length=spec.length, phi_max=phi_max)
+    got = route_through([(w.east, w.north) for w in c.waypoints], spec.length, phi_max)
     if not _same_route(got, route):
         # the extra points changed the corner rounding: the corners' waypoints only
         keep = [x for x in pts if any(np.allclose(x[1], b) for b in base)]

@@ -1,4 +1,4 @@
-"""The real SOC in the loop: ``python -m soc.app CONFIG`` as its own process, on
+"""The real SOC in the loop: ``python -m soc CONFIG`` as its own process, on
 the harness's lockstep clock, with an operator account the harness logs in with.
 
     soc = SocProcess(run_dir, scenario_path, [(id, system_id, key_file), ...],
@@ -23,7 +23,6 @@ so the harness only watches.
 from __future__ import annotations
 
 import asyncio
-import os
 import re
 import secrets
 import shutil
@@ -32,6 +31,8 @@ import sys
 import time
 from pathlib import Path
 from typing import Any, Optional
+
+from safetaxi.paths import program_env
 
 from .processes import stop_process_group
 from .scenario_run import GEO, SOC_SYSTEM_ID
@@ -60,7 +61,7 @@ class SocProcess:
         self.auto_approve = auto_approve
         self.web_host, self.web_port = web_host, int(web_port)
         self.start_delay_s = START_DELAY_S if auto_approve else MANUAL_START_DELAY_S
-        from soc.auth import add_account
+        from safetaxi.files.accounts import add_account
 
         self.accounts_file = self.dir / "accounts.json"
         if accounts_file is not None:
@@ -124,9 +125,8 @@ auto_approve = {"true" if self.auto_approve else "false"}
         self.write_config()
         out, err = open(self._out_path, "wb"), open(self._err_path, "wb")
         self._files = [out, err]
-        root = Path(__file__).resolve().parents[1]
-        env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-        self.proc = subprocess.Popen([sys.executable, "-m", "soc.app", str(self.config_path)], cwd=str(self.dir),
+        env = program_env()
+        self.proc = subprocess.Popen([sys.executable, "-m", "soc", str(self.config_path)], cwd=str(self.dir),
                                      env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
                                      start_new_session=True)
         end = time.monotonic() + timeout_s

@@ -14,8 +14,8 @@ mkdir -p out
 # Compile the controller's generated code once, before tests start several companion
 # processes at the same moment (each would otherwise compile it on its own).
 .venv/bin/python -c "
-from companion.safetaxi.mpc import DcbfMpc, MpcParams
-from companion.safetaxi.mpc_native import make_solver
+from safetaxi.core.mpc import DcbfMpc, MpcParams
+from safetaxi.core.mpc_native import make_solver
 for cap in (4, 8):
     DcbfMpc(MpcParams(), 0.5, cap); make_solver(MpcParams(), 0.5, cap)
 "

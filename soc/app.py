@@ -11,7 +11,7 @@ runs until SIGINT / SIGTERM and returns 0 (2 for a bad configuration).
 
 Clocks (``[clock] source``): ``system`` -- monotonic time for timeouts, Unix
 time for plans and the audit trail, the core ticked every 50 ms. ``lockstep://
-HOST:PORT`` -- the HIL harness's simulation time (``companion.lockstep``, Unix
+HOST:PORT`` -- the HIL harness's simulation time (``safetaxi.wire.lockstep``, Unix
 scale): the SOC binds HOST:PORT; on each TICK it sets its clock, handles every
 MAVLink datagram that arrived before it (held until then, see
 ``MavlinkEndpoint.deferred``), runs the core's tick and answers DONE; so the
@@ -24,7 +24,6 @@ import asyncio
 import logging
 import os
 import signal
-import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ from aiohttp import web
 
 from .auth import AccountError, Authenticator
 from .config import ConfigError, SocConfig, load_config
-from companion.lockstep import DoneFlag, Kind, LockstepError, SimClock, decode, encode_done
+from safetaxi.wire.lockstep import LockstepFollower, SimClock
 
 from .operations import SocCore
 from .web import make_app
@@ -54,7 +53,7 @@ class Soc:
         self.app = make_app(self.core, self.auth, update_hz=cfg.web.update_hz)
         self.runner: web.AppRunner | None = None
         self._tick_task: asyncio.Task | None = None
-        self._lockstep: socket.socket | None = None
+        self._lockstep: LockstepFollower | None = None
         self.web_port = 0
         self._started: dict[str, object] = {}
 
@@ -75,11 +74,9 @@ class Soc:
             self._tick_task = asyncio.ensure_future(self._ticker())
         else:  # the start is audited at the first TICK, when the SOC has a time
             self.core.endpoint.deferred = []
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sock.bind((self.cfg.clock.lockstep_host, self.cfg.clock.lockstep_port))
-            sock.setblocking(False)
-            self._lockstep = sock
-            self._tick_task = asyncio.ensure_future(self._lockstep_ticker(sock))
+            self._lockstep = LockstepFollower(self.cfg.clock.lockstep_host, self.cfg.clock.lockstep_port,
+                                              self.clock, self._on_tick)
+            self._tick_task = asyncio.ensure_future(self._lockstep.run())
 
     @property
     def mavlink_port(self) -> int:
@@ -100,32 +97,14 @@ class Soc:
                 log.exception("SOC tick failed")
             await asyncio.sleep(TICK_S)
 
-    async def _lockstep_ticker(self, sock: socket.socket) -> None:
-        loop = asyncio.get_running_loop()
-        clock = self.clock
-        assert clock is not None
-        while True:
-            data, addr = await loop.sock_recvfrom(sock, 256)
-            try:
-                msg = decode(data)
-            except LockstepError:
-                continue
-            if msg.kind is not Kind.TICK:
-                continue
-            first = not clock.started
-            flag = clock.accept(msg)
-            if flag is DoneFlag.PROCESSED:
-                if first:
-                    self.core.audit.append("system", details=self._started)
-                try:
-                    self.core.endpoint.drain()
-                    self.core.tick()
-                except Exception:
-                    log.exception("SOC tick failed")
-            try:
-                sock.sendto(encode_done(msg.seq, msg.t_us, flag), addr)
-            except OSError as exc:
-                log.warning("lockstep: cannot answer DONE: %s", exc)
+    def _on_tick(self, now: float, first: bool) -> None:
+        if first:
+            self.core.audit.append("system", details=self._started)
+        try:
+            self.core.endpoint.drain()
+            self.core.tick()
+        except Exception:
+            log.exception("SOC tick failed")
 
     async def stop(self) -> None:
         if self._tick_task is not None:
@@ -179,11 +158,6 @@ def run_soc(config: SocConfig | str | os.PathLike[str]) -> int:
     except OSError as exc:  # e.g. the port is taken
         print(f"error: {exc}", file=sys.stderr)
         return 1
-
-
-if __name__ == "__main__":  # python -m soc.app CONFIG
-    logging.basicConfig(level=logging.INFO)
-    sys.exit(run_soc(sys.argv[1]) if len(sys.argv) == 2 else 2)
 
 
 __all__ = ["Soc", "serve", "run_soc"]

@@ -57,7 +57,7 @@ Complete example (``*`` = required)::
 
     [clock]
     source = "system"              # or "lockstep://127.0.0.1:PORT": simulation time from the HIL
-                                   # harness (companion.lockstep TICK/DONE); every SOC time then is it
+                                   # harness (safetaxi.wire.lockstep TICK/DONE); every SOC time then is it
 
     [planning]
     start_delay_s = 5.0            # a planned batch starts this long after planning (plus each
@@ -81,10 +81,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from companion.lockstep import parse_lockstep_url
-from companion.mavlink.clearance import GeoReference
-from companion.mavlink.signing import KeyFileError, load_key
-from companion.mavlink.url import LinkUrl, parse_link_url
+from safetaxi.wire.lockstep import parse_lockstep_url
+from safetaxi.wire.mavlink.clearance import GeoReference
+from safetaxi.wire.mavlink.signing import KeyFileError, load_key
+from safetaxi.wire.mavlink.url import LinkUrl, parse_link_url
 
 
 class ConfigError(Exception):

@@ -37,24 +37,18 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from companion.mavlink.clearance import GeoReference
-from companion.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, abort_command,
+from safetaxi.wire.mavlink.clearance import GeoReference
+from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, abort_command,
                                        clearance_ack, hold_command, mavlink, resume_command)
-from companion.mavlink.mission_transfer import MissionUploader
+from safetaxi.wire.mavlink.mission_transfer import MissionUploader
+from safetaxi.wire.mavlink.telemetry import VALUE_NAMES, StatusTextAssembler, heading_enu, soc_heartbeat, text_of
 
 from .mavlink_endpoint import AircraftLink, MavlinkEndpoint
 
-VALUE_NAMES = ("state", "solve_ms", "min_h", "fallbacks", "sig_rej", "ra_brakes")
 CRITICAL_HOLD_S = 5.0  # a CRITICAL STATUSTEXT keeps the failsafe alert this long
 #: tracked obstacles kept at most: bounds the memory a (signed, but faulty) aircraft
 #: inventing bodies could take; real airfields have tens
 MAX_TRACKED = 512
-
-
-def soc_heartbeat() -> Any:
-    """The SOC's HEARTBEAT: a ground control station, no autopilot."""
-    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                             mavlink.MAV_STATE_ACTIVE, 3)
 
 
 @dataclass
@@ -97,7 +91,7 @@ class AircraftTrack:
     trail: collections.deque = field(default_factory=lambda: collections.deque(maxlen=150))
     critical_text: str = ""
     critical_until: float = 0.0
-    _chunks: dict[int, list[str]] = field(default_factory=dict)
+    _texts: StatusTextAssembler = field(default_factory=StatusTextAssembler)
     messages: int = 0
 
     def health(self, now: float, link_timeout: float) -> dict[str, Any]:
@@ -163,20 +157,19 @@ class Fleet:
             ve, vn = msg.vy / 100.0 / self.geo.scale, msg.vx / 100.0 / self.geo.scale
             tr.speed = math.hypot(ve, vn)
             if tr.heading is None and msg.hdg != 65535:
-                tr.heading = math.pi / 2 - math.radians(msg.hdg / 100.0)
+                tr.heading = heading_enu(math.radians(msg.hdg / 100.0))
         elif t == "LOCAL_POSITION_NED":
             tr.local_position = (float(msg.y), float(msg.x))
             if tr.last_position_at is None or tr.position is None or self._gpi_stale(tr, now):
                 self._position(tr, tr.local_position, now)
         elif t == "ATTITUDE":
-            y = math.pi / 2 - float(msg.yaw)
-            tr.heading = math.atan2(math.sin(y), math.cos(y))
+            tr.heading = heading_enu(msg.yaw)
         elif t == "HEARTBEAT":
             if msg.get_srcComponent() == COMP_ONBOARD_COMPUTER:
                 tr.state = int(msg.custom_mode)
                 tr.heartbeat_status = int(msg.system_status)
         elif t == "NAMED_VALUE_FLOAT":
-            name = msg.name.rstrip("\x00") if isinstance(msg.name, str) else msg.name.decode("ascii", "replace").rstrip("\x00")
+            name = text_of(msg.name)
             if name in VALUE_NAMES:
                 v = _finite(msg.value)
                 if name == "state" and v is not None:
@@ -228,13 +221,12 @@ class Fleet:
         speed = msg.hor_velocity / 100.0 / self.geo.scale if flags & mavlink.ADSB_FLAGS_VALID_VELOCITY else None
         heading = velocity = None
         if flags & mavlink.ADSB_FLAGS_VALID_HEADING:
-            h = math.pi / 2 - math.radians(msg.heading / 100.0)
-            heading = math.atan2(math.sin(h), math.cos(h))
+            heading = heading_enu(math.radians(msg.heading / 100.0))
             if speed is not None:
                 velocity = (speed * math.cos(heading), speed * math.sin(heading))
-        callsign = msg.callsign if isinstance(msg.callsign, str) else msg.callsign.decode("ascii", "replace")
+        callsign = text_of(msg.callsign)
         reporters = cur.reporters if cur is not None else {tr.id: now}
-        self.obstacles[icao] = TrackedObstacle(icao, callsign.rstrip("\x00"), self.geo.to_enu(lat, lon), speed,
+        self.obstacles[icao] = TrackedObstacle(icao, callsign, self.geo.to_enu(lat, lon), speed,
                                                velocity, heading, observed, tr.id, reporters)
 
     def tracked_obstacles(self, now: float) -> list[TrackedObstacle]:
@@ -249,15 +241,9 @@ class Fleet:
         return list(self.obstacles.values())
 
     def _statustext(self, tr: AircraftTrack, msg: Any, now: float) -> None:
-        text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
-        text = text.rstrip("\x00")
-        mid = int(getattr(msg, "id", 0) or 0)
-        if mid:
-            parts = tr._chunks.setdefault(mid, [])
-            parts.append(text)
-            if len(text) >= 50 and len(parts) < 4:
-                return
-            text = "".join(tr._chunks.pop(mid))
+        text = tr._texts.feed(msg)
+        if text is None:
+            return
         sev = int(msg.severity)
         tr.texts.append((time.time(), sev, text))
         if sev <= mavlink.MAV_SEVERITY_CRITICAL:
@@ -321,4 +307,4 @@ class Fleet:
                 tr.link.send(hb)
 
 
-__all__ = ["AircraftTrack", "Fleet", "TrackedObstacle", "VALUE_NAMES", "MAX_TRACKED", "soc_heartbeat"]
+__all__ = ["AircraftTrack", "Fleet", "TrackedObstacle", "MAX_TRACKED"]

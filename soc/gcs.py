@@ -21,8 +21,8 @@ import logging
 import socket
 from typing import Any, Sequence
 
-from companion.mavlink.dialect import COMP_MISSIONPLANNER, mavlink
-from companion.mavlink.url import LinkUrl
+from safetaxi.wire.mavlink.dialect import COMP_MISSIONPLANNER, mavlink
+from safetaxi.wire.mavlink.url import LinkUrl
 
 log = logging.getLogger("soc.gcs")
 

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.mavlink.clearance import MapBounds
-from companion.safetaxi.scenario import Scenario, ScenarioError, parse_scenario
-from companion.scenario_file import load_scenario, read_toml
+from safetaxi.wire.mavlink.clearance import MapBounds
+from safetaxi.core.scenario import Scenario, ScenarioError, parse_scenario
+from safetaxi.files.scenario_file import load_scenario, read_toml
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ pymavlink's ``mavutil`` UDP connection has one parser and so one signing key
 for all peers. The SOC needs a key per aircraft (a stolen key of one aircraft
 must not let anyone command the others), so the endpoint owns the UDP socket
 and keeps one pymavlink ``MAVLink`` codec per aircraft system id, each with
-its own :class:`companion.mavlink.signing.SigningPolicy` (the companion's
+its own :class:`safetaxi.wire.mavlink.signing.SigningPolicy` (the companion's
 policy: HMAC checked first, replay table persisted per aircraft in the SOC's
 signing state file, nothing accepted unsigned, MAVLink 1 refused).
 
@@ -31,9 +31,9 @@ import socket
 import time
 from typing import Any, Callable
 
-from companion.mavlink.dialect import COMP_MISSIONPLANNER, mavlink
-from companion.mavlink.signing import SigningPolicy, SigningStateStore
-from companion.mavlink.url import LinkUrl
+from safetaxi.wire.mavlink.dialect import COMP_MISSIONPLANNER, mavlink
+from safetaxi.wire.mavlink.signing import SigningPolicy, SigningStateStore
+from safetaxi.wire.mavlink.url import LinkUrl
 
 log = logging.getLogger("soc.mavlink")
 

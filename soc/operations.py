@@ -30,11 +30,10 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from companion.mavlink.clearance import ClearanceCodec, ClearanceError
-from companion.mavlink.dialect import (CMD_ARM_DISARM, CMD_PAUSE_CONTINUE,
-                                       mavlink)
-from companion.mavlink.mission_transfer import MissionUploader, result_name
-from companion.mavlink.signing import SigningStateStore
+from safetaxi.wire.mavlink.clearance import ClearanceCodec, ClearanceError
+from safetaxi.wire.mavlink.dialect import CMD_ARM_DISARM, CMD_PAUSE_CONTINUE, mavlink, state_name
+from safetaxi.wire.mavlink.mission_transfer import MissionUploader, result_name
+from safetaxi.wire.mavlink.signing import SigningStateStore
 
 from .config import SocConfig
 from .db import AuditLog
@@ -42,7 +41,7 @@ from .fleet import AircraftTrack, Fleet, soc_heartbeat
 from .gcs import GcsOutput
 from .layout import AirfieldMap, load_map
 from .mavlink_endpoint import MavlinkEndpoint
-from .planning import (Alert, ClearancePlanner, Monitor, PlannedClearance, PlanResult, state_name)
+from .planning import Alert, ClearancePlanner, Monitor, PlannedClearance, PlanResult
 
 log = logging.getLogger("soc")
 

@@ -52,20 +52,18 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from companion.mavlink.clearance import IntersectionSlot, TaxiClearance, Waypoint
-from companion.safetaxi.planner import (IntersectionPlan, eta_references, plan_intersections,
+from safetaxi.wire.mavlink.clearance import IntersectionSlot, TaxiClearance, Waypoint
+from safetaxi.core.planner import (IntersectionPlan, eta_references, plan_intersections, route_through,
                                         route_of, safetaxi_references)
-from companion.safetaxi.reference import Reference
-from companion.safetaxi.route import Route
-from companion.safetaxi.scenario import AircraftSpec, Scenario
-from companion.taxi import STATE_NAMES
+from safetaxi.core.reference import Reference
+from safetaxi.core.route import Route
+from safetaxi.core.scenario import AircraftSpec, Scenario
+from safetaxi.wire.mavlink.dialect import TaxiState
 
 MAX_CLEARANCE_ID = 16_777_215
 REST_MIN_SEGMENT_M = 0.3  # a corner closer than this ahead of a re-planned aircraft is dropped
 WAYPOINT_SPACING = 0.5  # m between clearance waypoints on straight parts
 
-#: taxi state codes (companion.taxi.TaxiState order)
-STATE_TAXIING, STATE_FAILSAFE = 3, 6
 
 
 @dataclass
@@ -178,8 +176,6 @@ def clearance_points(spec: Any, route: Route, zones: list[tuple[float, float]], 
     conflict zone's entry and exit point, so the companion's timing passes
     through the resolved slot times exactly. Zone points that would change the
     rounding (on an arc) fall back to the dense sampling (``dense_points``)."""
-    from companion.taxi import clearance_route
-
     wps = np.array(spec.waypoints, float)
     items = [(0.0, wps[0])] + [(route.project(w), w) for w in wps[1:-1]] + [(route.length, wps[-1])]
     for s_in, s_out in zones:
@@ -190,7 +186,7 @@ def clearance_points(spec: Any, route: Route, zones: list[tuple[float, float]], 
     pts = np.array([p for _s, p in items])
     ss = np.array([s for s, _p in items])
     c = TaxiClearance(1, 0, 0.0, tuple(Waypoint(float(p[0]), float(p[1]), float(i)) for i, p in enumerate(pts)), ())
-    got = clearance_route(c, length=spec.length, phi_max=phi_max)
+    got = route_through([(w.east, w.north) for w in c.waypoints], spec.length, phi_max)
     probe = np.linspace(0.0, route.length, 200)
     if abs(got.length - route.length) > 0.01 or \
             float(np.max(np.linalg.norm(got.points_at(probe) - route.points_at(probe), axis=1))) > 0.01:
@@ -355,13 +351,13 @@ class Monitor:
             if ac.last_seen is not None and now_mono - ac.last_seen > self.link_timeout:
                 found[("lost_link", ac.id)] = Alert("lost_link", ac.id,
                                                     f"no message for {now_mono - ac.last_seen:.1f} s", now_unix)
-            if ac.state == STATE_FAILSAFE or ac.critical_text:
+            if ac.state == TaxiState.FAILSAFE.code or ac.critical_text:
                 found[("failsafe", ac.id)] = Alert("failsafe", ac.id, ac.critical_text or "failsafe state", now_unix)
             pc = clearances.get(ac.id)
             if pc is None or ac.position is None:
                 continue
             p = np.array(ac.position[:2], float)
-            if ac.state == STATE_TAXIING:
+            if ac.state == TaxiState.TAXIING.code:
                 s = pc.route.project(p)
                 d = float(np.linalg.norm(pc.route.point_at(s) - p))
                 if d > self.route_tol:
@@ -398,11 +394,5 @@ class Monitor:
         return self.active.pop((kind, aircraft), None)
 
 
-def state_name(code: int | None) -> str:
-    if code is None or not 0 <= code < len(STATE_NAMES):
-        return "unknown"
-    return STATE_NAMES[code]
-
-
 __all__ = ["PlannedClearance", "IntersectionSchedule", "PlanResult", "ClearancePlanner", "Alert", "Monitor",
-           "dense_points", "times_at", "along_route_distance", "state_name", "STATE_NAMES", "MAX_CLEARANCE_ID"]
+           "dense_points", "times_at", "along_route_distance", "MAX_CLEARANCE_ID"]

@@ -18,15 +18,7 @@ rate (10 Hz). Receivers have their own timeouts (PPM converter: failsafe
 after 1.0 s without a valid packet; ArduPilot RC override: RC_OVERRIDE_TIME,
 default 3 s), so send at >= 2 Hz even when the command does not change.
 
-URLs (:func:`open_actuators`)::
-
-    ppm:/dev/ttyACM0?baud=57600&mode=2000          companion.actuators.ppm
-    mavlink-rc:?sysid=1&compid=1&throttle=3&rudder=4&rudder_sign=-1
-                                                   companion.actuators.mavlink_rc
-                                                   (needs connection=<pymavlink conn>)
-    dronecan:virtual:CHANNEL?node=N&esc=0&actuator=0
-    dronecan:udp_multicast:239.74.163.2?node=N     companion.actuators.dronecan
-    null:                                          NullActuators (records, sends nothing)
+Backends are opened by URL: :func:`companion.actuators.interface.open_actuators`.
 """
 from __future__ import annotations
 
@@ -35,14 +27,7 @@ from abc import ABC, abstractmethod
 from typing import Any, Optional
 from urllib.parse import parse_qs
 
-__all__ = [
-    "ActuatorBus",
-    "ActuatorError",
-    "NullActuators",
-    "open_actuators",
-    "parse_query",
-    "clamp_command",
-]
+__all__ = ["ActuatorBus", "ActuatorError", "parse_query", "clamp_command"]
 
 
 class ActuatorError(RuntimeError):
@@ -107,19 +92,6 @@ class ActuatorBus(ABC):
         self.close()
 
 
-class NullActuators(ActuatorBus):
-    """Sends nothing; keeps every command in :attr:`history` (dry runs, tests)."""
-
-    scheme = "null"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.history: list[tuple[float, float]] = []
-
-    def _send(self, throttle: float, rudder: float) -> None:
-        self.history.append((throttle, rudder))
-
-
 def parse_query(url: str, query: str, allowed: dict[str, type]) -> dict[str, Any]:
     """Parse ``a=1&b=x`` with per-key types; ``ValueError`` naming the URL on any problem."""
     out: dict[str, Any] = {}
@@ -140,35 +112,3 @@ def parse_query(url: str, query: str, allowed: dict[str, type]) -> dict[str, Any
             raise ValueError(f"actuator URL {url!r}: option {key}={vals[0]!r} is not a valid "
                              f"{typ.__name__}") from None
     return out
-
-
-def open_actuators(url: str, **deps: Any) -> ActuatorBus:
-    """Open the actuator backend named by ``url`` (see module docstring).
-
-    ``deps`` are handed to the backend: ``serial=`` (an open pyserial-like
-    object) for ``ppm:``, ``connection=`` (pymavlink connection, required) for
-    ``mavlink-rc:``, ``bus=`` (an open python-can bus) for ``dronecan:``.
-    Raises ``ValueError`` naming the URL for a malformed or unknown URL.
-    """
-    if not isinstance(url, str) or ":" not in url:
-        raise ValueError(f"actuator URL {url!r}: expected 'scheme:...' "
-                         "(ppm:, mavlink-rc:, dronecan:, null:)")
-    scheme = url.split(":", 1)[0].lower()
-    if scheme == "ppm":
-        from companion.actuators.ppm import PpmActuators
-        return PpmActuators.from_url(url, **deps)
-    if scheme == "mavlink-rc":
-        from companion.actuators.mavlink_rc import MavlinkRcActuators
-        return MavlinkRcActuators.from_url(url, **deps)
-    if scheme == "dronecan":
-        from companion.actuators.dronecan import DroneCanActuators
-        return DroneCanActuators.from_url(url, **deps)
-    if scheme == "null":
-        rest = url.split(":", 1)[1]
-        if rest.strip("/"):
-            raise ValueError(f"actuator URL {url!r}: 'null:' takes no arguments")
-        if deps:
-            raise ValueError(f"actuator URL {url!r}: unexpected arguments {sorted(deps)}")
-        return NullActuators()
-    raise ValueError(f"actuator URL {url!r}: unknown scheme {scheme!r} "
-                     "(expected ppm:, mavlink-rc:, dronecan: or null:)")

@@ -43,7 +43,7 @@ from __future__ import annotations
 from typing import Any
 
 from companion.actuators.base import ActuatorBus, ActuatorError, parse_query
-from companion.protocols.ppm import axis_to_us, throttle_to_us
+from safetaxi.wire.ppm import axis_to_us, throttle_to_us
 
 __all__ = ["MavlinkRcActuators", "UINT16_MAX", "IGNORE_1_8", "RELEASE_1_8",
            "IGNORE_9_18", "RELEASE_9_18", "NUM_CHANNELS"]

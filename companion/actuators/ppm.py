@@ -1,4 +1,4 @@
-"""PPM converter backend: pyserial + the 14-byte packets of :mod:`companion.protocols.ppm`.
+"""PPM converter backend: pyserial + the 14-byte packets of :mod:`safetaxi.wire.ppm`.
 
 URL: ``ppm:/dev/ttyACM0?baud=57600&mode=2000`` (``ppm:///dev/ttyACM0`` too).
 Options: ``baud`` (default 57600, the converter's rate), ``mode`` (the mode
@@ -26,7 +26,7 @@ from __future__ import annotations
 from typing import Any, Optional
 
 from companion.actuators.base import ActuatorBus, ActuatorError, parse_query
-from companion.protocols import ppm
+from safetaxi.wire import ppm
 
 __all__ = ["PpmActuators", "parse_ppm_url"]
 

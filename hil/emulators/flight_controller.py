@@ -22,7 +22,7 @@ station can tell over MAVLink 2:
 * ``ODOMETRY`` accepted and counted (last one kept, rate over the run);
 * MAVLink 2 signing with the aircraft's key (``key``): outgoing packets
   signed, unsigned / wrongly signed / replayed packets rejected and counted
-  (:class:`companion.mavlink.signing.SigningPolicy`). ``key=None`` is an FC
+  (:class:`safetaxi.wire.mavlink.signing.SigningPolicy`). ``key=None`` is an FC
   whose signing is not set up (everything unsigned, accepted), which is what
   a stock ground station such as MAVSDK talks to.
 
@@ -36,7 +36,7 @@ is handled; outgoing: before it is written), in order
 (:class:`hil.emulators.delay_line.DelayLine`), the link-delay fault.
 
 The link is a pymavlink connection from a link URL
-(:mod:`companion.mavlink.url`): ``udpin://127.0.0.1:0`` (the companion's
+(:mod:`safetaxi.wire.mavlink.url`): ``udpin://127.0.0.1:0`` (the companion's
 ``links.fc = udpout:...`` sends to :attr:`port`) or ``udpout://HOST:PORT``
 (towards a ground station listening there).
 """
@@ -47,9 +47,9 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
-from companion.mavlink.dialect import COMP_AUTOPILOT, mavlink
-from companion.mavlink.signing import SigningPolicy
-from companion.mavlink.url import parse_link_url
+from safetaxi.wire.mavlink.dialect import COMP_AUTOPILOT, mavlink
+from safetaxi.wire.mavlink.signing import SigningPolicy
+from safetaxi.wire.mavlink.url import parse_link_url
 
 from .delay_line import DelayLine, send_due
 

@@ -13,7 +13,7 @@ Two layers:
     ``rx_overflow_bytes``);
   - the loop: every ``poll_interval`` (20 ms) after boot the firmware drains
     the buffer through the byte-wise parser
-    (:class:`companion.protocols.ppm.PacketParser`); the last valid packet of a
+    (:class:`safetaxi.wire.ppm.PacketParser`); the last valid packet of a
     poll sets the channel values; then the watchdog is checked: once more than
     1.0 s has passed since the poll that accepted the last valid packet it
     switches to the failsafe values (one ``watchdog_trips`` per switch);
@@ -52,7 +52,7 @@ import tty
 from dataclasses import dataclass
 from typing import Callable, Deque, Optional
 
-from companion.protocols import ppm
+from safetaxi.wire import ppm
 
 RX_BUFFER_SIZE = 64  # Arduino HardwareSerial receive buffer, bytes
 

@@ -10,7 +10,7 @@ a real QTM::
     ...  # cb(packet): info, bodies = packet.get_6d(); bodies[i] = (position, rotation)
     await conn.stream_frames_stop()
 
-The binary encoding lives in :mod:`companion.protocols.qtm_frame`. The
+The binary encoding lives in :mod:`safetaxi.wire.qtm_frame`. The
 harness owns time: a frame exists only when it calls :meth:`QtmServer.publish`
 (or :class:`FramePacer` does, from an injected ``now()``), so lockstep runs
 are deterministic. :meth:`QtmServer.publish` must be called from the thread
@@ -54,7 +54,7 @@ import logging
 from dataclasses import dataclass
 from typing import Callable, Mapping, Optional, Sequence
 
-from companion.protocols import qtm_frame as qf
+from safetaxi.wire import qtm_frame as qf
 
 LOG = logging.getLogger(__name__)
 

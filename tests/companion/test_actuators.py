@@ -7,13 +7,14 @@ import uuid
 
 import pytest
 
-from companion.actuators import ActuatorError, NullActuators, open_actuators
+from companion.actuators import ActuatorError, open_actuators
+from companion.actuators.null import NullActuators
 from companion.actuators.dronecan import ESC_MAX, DroneCanActuators
 from companion.actuators.mavlink_rc import IGNORE_1_8, IGNORE_9_18, RELEASE_1_8, MavlinkRcActuators
 from companion.actuators.ppm import PpmActuators
 from companion.calibration import Calibration
-from companion.clock import ManualClock
-from companion.protocols import ppm
+from safetaxi.clock import ManualClock
+from safetaxi.wire import ppm
 from hil.emulators.ppm_converter import PtyPpmConverter
 
 

@@ -6,7 +6,7 @@ import math
 import pytest
 
 from companion.calibration import SAFE_COMMAND, Calibration
-from companion.protocols import ppm
+from safetaxi.wire import ppm
 
 
 def test_defaults_match_plant():

@@ -185,7 +185,7 @@ def test_peers_and_obstacle_rate(tmp_path):
 
 
 def test_obstacles_with_one_adsb_address_are_refused(tmp_path):
-    from companion.links import adsb_icao
+    from safetaxi.wire.mavlink.telemetry import adsb_icao
 
     seen: dict[int, str] = {}
     for i in range(100000):  # a 24-bit hash collides within a few thousand names

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.clock import ManualClock
+from safetaxi.clock import ManualClock
 from companion.failsafe import (ACTUATOR, DEADLINE, FC_LOST, MOCAP_STALE, SOC_LOST, SOLVER, Body,
                                 FailsafeMonitor, RuntimeAssurance)
 

@@ -1,4 +1,4 @@
-"""companion.flightlog: write, rotate, read back (CRC-validated), survive a kill."""
+"""safetaxi.files.flightlog: write, rotate, read back (CRC-validated), survive a kill."""
 from __future__ import annotations
 
 import json
@@ -11,8 +11,8 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from companion.clock import ManualClock
-from companion.flightlog import FOXGLOVE_SCHEMAS, FlightLog, read_messages
+from safetaxi.clock import ManualClock
+from safetaxi.files.flightlog import FOXGLOVE_SCHEMAS, FlightLog, read_messages
 
 
 def read_all(path):
@@ -118,7 +118,7 @@ def test_flush_every_second_and_kill(tmp_path):
 
 
 def test_mavlink_helper_and_errors(tmp_path):
-    from companion.mavlink.dialect import mavlink
+    from safetaxi.wire.mavlink.dialect import mavlink
 
     mav = mavlink.MAVLink(None, srcSystem=42, srcComponent=191)
     msg = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)

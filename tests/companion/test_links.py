@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 
 from companion.estimator import Obstacle
-from companion.links import (FcStatus, MavLink, StatusText, adsb_icao, adsb_vehicle, attitude, command_ack,
-                             global_position_int, heartbeat, local_position_ned, named_value_float, odometry,
-                             yaw_ned)
-from companion.mavlink.clearance import GeoReference
-from companion.mavlink.dialect import COMP_ONBOARD_COMPUTER, hold_command, mavlink
-from companion.mavlink.signing import RejectReason, SigningPolicy, fc_link_whitelist
-from companion.mavlink.url import parse_link_url
+from companion.links import FcStatus, MavLink
+from safetaxi.wire.mavlink.telemetry import (StatusText, adsb_icao, adsb_vehicle, attitude, command_ack,
+                                             global_position_int, heartbeat, local_position_ned, named_value_float,
+                                             odometry, yaw_ned)
+from safetaxi.wire.mavlink.clearance import GeoReference
+from safetaxi.wire.mavlink.dialect import COMP_ONBOARD_COMPUTER, hold_command, mavlink
+from safetaxi.wire.mavlink.signing import RejectReason, SigningPolicy, fc_link_whitelist
+from safetaxi.wire.mavlink.url import parse_link_url
 
 KEY = hashlib.sha256(b"links test").digest()
 WRONG = hashlib.sha256(b"not our key").digest()

@@ -1,12 +1,13 @@
 """Lockstep codec, SimClock rules and the harness driver over real UDP."""
 from __future__ import annotations
 
+import asyncio
 import socket
 import threading
 
 import pytest
 
-from companion.lockstep import (SIZE, DoneFlag, Kind, LockstepDriver, LockstepError, Message, SimClock,
+from safetaxi.wire.lockstep import (SIZE, DoneFlag, Kind, LockstepDriver, LockstepError, Message, SimClock,
                                 decode, encode_done, encode_tick)
 
 
@@ -64,13 +65,21 @@ def test_driver_against_a_companion_stand_in():
 
     th = threading.Thread(target=serve, daemon=True)
     th.start()
-    drv = LockstepDriver("127.0.0.1", srv.getsockname()[1], timeout_s=5, resend_s=0.05)
+    member = ("127.0.0.1", srv.getsockname()[1])
+    drv = LockstepDriver([member], timeout_s=5, resend_s=0.05)
+
+    async def drive() -> None:
+        await drv.open()
+        try:
+            assert (await drv.tick(1_000))[member].flags == DoneFlag.DUPLICATE  # the re-sent TICK was a duplicate
+            assert (await drv.tick(2_000))[member].flags == DoneFlag.PROCESSED
+        finally:
+            drv.close()
+
     try:
-        assert drv.tick(1_000).flags == DoneFlag.DUPLICATE  # the re-sent TICK was a duplicate
-        assert drv.tick(2_000).flags == DoneFlag.PROCESSED
+        asyncio.run(drive())
         assert clock.now() == pytest.approx(0.002)
     finally:
-        drv.close()
         th.join(5)
         srv.close()
 
@@ -78,10 +87,17 @@ def test_driver_against_a_companion_stand_in():
 def test_driver_times_out_bounded():
     srv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     srv.bind(("127.0.0.1", 0))
-    drv = LockstepDriver("127.0.0.1", srv.getsockname()[1], timeout_s=0.2, resend_s=0.05)
+    drv = LockstepDriver([("127.0.0.1", srv.getsockname()[1])], timeout_s=0.2, resend_s=0.05)
+
+    async def drive() -> None:
+        await drv.open()
+        try:
+            await drv.tick(1)
+        finally:
+            drv.close()
+
     try:
         with pytest.raises(TimeoutError):
-            drv.tick(1)
+            asyncio.run(drive())
     finally:
-        drv.close()
         srv.close()

@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("qtm_rt")
 
-from companion.clock import ManualClock  # noqa: E402
+from safetaxi.clock import ManualClock  # noqa: E402
 from companion.estimator import StateEstimator  # noqa: E402
 from companion.mocap import MocapError, QtmClient, parse_mocap_url  # noqa: E402
 from hil.emulators.qtm_server import QtmServer  # noqa: E402

@@ -6,7 +6,7 @@ Peers: ``hil.emulators.qtm_server.QtmServer`` (the companion's real ``qtm_rt``
 client connects to it), ``hil.emulators.ppm_converter.PtyPpmConverter`` (the
 PPM converter firmware behind a pty, checked for throttle), and pymavlink
 peers on 127.0.0.1 UDP for the FC and the SOC, signed with a test key (the
-shared peers live in ``hil.peers``; failsafes and signing at process level are
+shared peers live in ``hil.rigs.companion_rig``; failsafes and signing at process level are
 in ``test_process_failsafes.py`` and ``test_process_security.py``).
 """
 from __future__ import annotations
@@ -22,10 +22,12 @@ from typing import Any
 
 import pytest
 
-from companion.mavlink.clearance import ClearanceCodec, TaxiClearance, Waypoint
-from companion.mavlink.dialect import (CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE, COMP_ONBOARD_COMPUTER,
+from safetaxi.wire.mavlink.clearance import ClearanceCodec, TaxiClearance, Waypoint
+from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE, COMP_ONBOARD_COMPUTER,
                                        clearance_ack, hold_command, mavlink, resume_command)
-from hil.peers import GEO, ROOT, SOC_SYS, TICK_US, Rig, download, free_udp_port, upload
+from hil.rigs.companion_rig import GEO, Rig, download, free_udp_port, upload
+from safetaxi.constants import RIG_TICK_US, SOC_SYSTEM_ID
+from safetaxi.paths import program_env
 
 AIRCRAFT = Rig.AIRCRAFT
 WALL_LIMIT_S = 45.0  # bounded: no single scenario may take longer
@@ -51,7 +53,7 @@ def test_companion_process_lockstep(rig: Rig):
     assert hb.get_signed()
     assert rig.state() == 1.0  # ready
     reqs = [m for m in rig.soc.of("COMMAND_LONG") if m.command == CMD_CLEARANCE_REQUEST]
-    assert reqs and reqs[0].param1 == AIRCRAFT and reqs[0].target_system == SOC_SYS
+    assert reqs and reqs[0].param1 == AIRCRAFT and reqs[0].target_system == SOC_SYSTEM_ID
     # telemetry >= 5 Hz in standard messages
     gpi = rig.soc.of("GLOBAL_POSITION_INT")
     assert len(gpi) >= 5
@@ -106,7 +108,7 @@ def test_companion_process_lockstep(rig: Rig):
     since = len(rig.soc.got)
     rig.tick(1, before=lambda: rig.soc.send(hold_command(AIRCRAFT)))
     acks = [m for m in rig.soc.of("COMMAND_ACK", since) if m.command == CMD_PAUSE_CONTINUE]
-    assert acks and acks[0].result == mavlink.MAV_RESULT_ACCEPTED and acks[0].target_system == SOC_SYS
+    assert acks and acks[0].result == mavlink.MAV_RESULT_ACCEPTED and acks[0].target_system == SOC_SYSTEM_ID
     n = len(rig.throttles)
     rig.tick(5)
     assert rig.throttles[-1] == 1000, rig.throttles[n - 3:]
@@ -133,7 +135,7 @@ def test_companion_process_lockstep(rig: Rig):
     rig.pose = lambda t: None
     k0 = rig.k
     assert rig.tick_until(lambda: rig.state() == 6.0, 40)
-    assert (rig.k - k0) * TICK_US / 1e6 <= 0.3 + 0.1 + 0.1 + 0.02  # timeout + control period + telemetry
+    assert (rig.k - k0) * RIG_TICK_US / 1e6 <= 0.3 + 0.1 + 0.1 + 0.02  # timeout + control period + telemetry
     assert any("mocap_stale" in m.text for m in rig.soc.of("STATUSTEXT", since))
     rig.tick(5)
     assert rig.throttles[-1] == 1000
@@ -153,7 +155,7 @@ def test_companion_process_lockstep(rig: Rig):
     assert rig.ppm.firmware.current_values(rig.now() + 0.05)[0] == 1000
     logs = list((rig.tmp / "log").glob("*.mcap"))
     assert logs
-    from companion.flightlog import read_messages
+    from safetaxi.files.flightlog import read_messages
 
     topics = {ch.topic for _s, ch, _m in read_messages(str(logs[0]))}
     assert {"/controller", "/actuators", "/signing", "/mocap"} <= topics, topics
@@ -164,7 +166,7 @@ def test_companion_process_lockstep(rig: Rig):
 def test_bad_config_exits_2_with_one_line(tmp_path):
     cfg = tmp_path / "bad.toml"
     cfg.write_text('[aircraft]\nid = "nv1"\nsystem_id = 0\nlength = 0.5\nradius = 0.2\n')
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env = program_env()
     p = subprocess.run([sys.executable, "-m", "companion", "--config", str(cfg)], env=env,
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2
@@ -262,8 +264,8 @@ def test_companion_reports_tracked_obstacles_as_adsb_vehicle(tmp_path):
     [telemetry] obstacle_hz, where the mocap has it; a peer aircraft (nv4) is
     avoided but not reported; an occluded box stops being reported once its
     track is older than the controller's obstacle age limit."""
-    from companion.links import adsb_icao
-    from hil.peers import IDENTITY
+    from safetaxi.wire.mavlink.telemetry import adsb_icao
+    from hil.rigs.companion_rig import IDENTITY
 
     rig = Rig(tmp_path, obstacles={"box": 0.2, "nv4": 0.25}, overrides={"aircraft": {"peers": ["nv4"]}},
               bodies=[Rig.NAME, "box", "nv4"])
@@ -274,7 +276,7 @@ def test_companion_reports_tracked_obstacles_as_adsb_vehicle(tmp_path):
         rig.others = lambda t: {**({"box": ((box(t)[0] * 1000, box(t)[1] * 1000, 0.0), IDENTITY)}
                                    if shown["box"] else {}),
                                 "nv4": ((-3000.0, 0.0, 0.0), IDENTITY)}
-        per_s = 1_000_000 // TICK_US
+        per_s = 1_000_000 // RIG_TICK_US
         rig.start()
         rig.tick(per_s)  # the mocap client connects, the tracks settle
         since = len(rig.soc.got)

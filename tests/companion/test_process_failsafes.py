@@ -1,6 +1,6 @@
 """Failsafes, runtime assurance, restart and bad input of the REAL companion
 process (``python -m companion``), in lockstep: the test owns simulation time
-(``hil.peers.Rig``: QtmServer, PtyPpmConverter, signed FC / SOC pymavlink
+(``hil.rigs.companion_rig.Rig``: QtmServer, PtyPpmConverter, signed FC / SOC pymavlink
 peers, ``LockstepDriver``), so no sleep decides an outcome; every wait is a
 bounded number of ticks (20 ms of simulation time each) or a bounded wall wait.
 
@@ -17,12 +17,13 @@ from pathlib import Path
 
 import pytest
 
-from companion.mavlink.clearance import IntersectionSlot, TaxiClearance, Waypoint
-from companion.mavlink.dialect import CMD_PAUSE_CONTINUE, mavlink, resume_command
-from hil.peers import GEO, IDENTITY, TICK_US, Rig, approve, download, start_taxiing, upload
+from safetaxi.wire.mavlink.clearance import IntersectionSlot, TaxiClearance, Waypoint
+from safetaxi.wire.mavlink.dialect import CMD_PAUSE_CONTINUE, mavlink, resume_command
+from hil.rigs.companion_rig import GEO, IDENTITY, Rig, approve, download, start_taxiing, upload
+from safetaxi.constants import RIG_TICK_US
 
 AIRCRAFT = Rig.AIRCRAFT
-TICK_S = TICK_US / 1e6
+TICK_S = RIG_TICK_US / 1e6
 DT = 0.1  # control period
 TELEMETRY_S = 0.1  # state NAMED_VALUE_FLOAT period
 IDLE, NEUTRAL = 1000, 1500
@@ -73,7 +74,7 @@ def resume(rig: Rig) -> int | None:
 
 
 def log_records(rig: Rig, topic: str) -> list[dict]:
-    from companion.flightlog import read_messages
+    from safetaxi.files.flightlog import read_messages
 
     out = []
     for path in sorted(Path(rig.tmp / "log").glob("*.mcap")):
@@ -293,7 +294,7 @@ def test_clearance_with_slot_in_the_past_is_refused_and_state_kept(make_rig):
     n = len(rig.throttles)
     rig.tick(10)
     assert max(rig.throttles[n:]) > IDLE and rig.state() == 3.0
-    from companion.mavlink.clearance import ClearanceCodec
+    from safetaxi.wire.mavlink.clearance import ClearanceCodec
 
     dl = download(rig)
     assert dl.done and ClearanceCodec(GEO).decode(dl.items).clearance_id == 2

@@ -1,4 +1,4 @@
-"""MAVLink 2 signing of the REAL companion process, in lockstep (``hil.peers.Rig``).
+"""MAVLink 2 signing of the REAL companion process, in lockstep (``hil.rigs.companion_rig.Rig``).
 
 A command from the SOC signed with the wrong key, a replayed signed command
 (the captured bytes of one the companion accepted, re-sent unchanged) and a
@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from companion.mavlink.clearance import TaxiClearance, Waypoint
-from companion.mavlink.dialect import CMD_PAUSE_CONTINUE, hold_command, mavlink, resume_command
-from companion.mavlink.signing import RejectReason
-from hil.peers import Rig, start_taxiing
+from safetaxi.wire.mavlink.clearance import TaxiClearance, Waypoint
+from safetaxi.wire.mavlink.dialect import CMD_PAUSE_CONTINUE, hold_command, mavlink, resume_command
+from safetaxi.wire.mavlink.signing import RejectReason
+from hil.rigs.companion_rig import Rig, start_taxiing
 
 AIRCRAFT = Rig.AIRCRAFT
 COMPANION_STREAM = (1, AIRCRAFT, 191)  # (link id, system, component) of the companion's signed packets
@@ -51,7 +51,7 @@ def pause_acks(rig: Rig, since: int) -> list:
 
 def rejected_by_reason(rig: Rig) -> dict[str, int]:
     """The SOC link's rejection counts per reason, from the last ``/signing`` record."""
-    from companion.flightlog import read_messages
+    from safetaxi.files.flightlog import read_messages
 
     last = None
     for path in sorted(Path(rig.tmp / "log").glob("*.mcap")):

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.mavlink.clearance import TaxiClearance, Waypoint
-from companion.mavlink.dialect import TaxiCommand, mavlink
+from safetaxi.wire.mavlink.clearance import TaxiClearance, Waypoint
+from safetaxi.wire.mavlink.dialect import TaxiCommand, mavlink
 from companion.taxi import (ACCEPTED, DENIED, TEMPORARILY_REJECTED, TaxiState, TaxiStateMachine,
                             clearance_reference)
 

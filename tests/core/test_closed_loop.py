@@ -7,9 +7,9 @@ import tomllib
 import numpy as np
 import pytest
 
-from companion.safetaxi.closed_loop import simulate
-from companion.safetaxi.scenario import parse_scenario
-from companion.scenario_file import load_scenario
+from safetaxi.core.closed_loop import simulate
+from safetaxi.core.scenario import parse_scenario
+from safetaxi.files.scenario_file import load_scenario
 
 from .test_scenario import PAPER
 
@@ -79,7 +79,7 @@ def test_collision_detected():
 
 def test_cli_json_fields():
     done = subprocess.run(
-        [sys.executable, "-m", "safetaxi_cli.main", "simulate", str(PAPER), "--method", "safetaxi", "--json"],
+        [sys.executable, "-m", "safetaxi.cli", "simulate", str(PAPER), "--method", "safetaxi", "--json"],
         capture_output=True, text=True, check=True,
     )
     lines = done.stdout.strip().splitlines()
@@ -95,7 +95,7 @@ def test_cli_json_fields():
 
 def test_cli_plots(tmp_path):
     subprocess.run(
-        [sys.executable, "-m", "safetaxi_cli.main", "simulate", str(PAPER), "--method", "safetaxi", "--plot", str(tmp_path)],
+        [sys.executable, "-m", "safetaxi.cli", "simulate", str(PAPER), "--method", "safetaxi", "--plot", str(tmp_path)],
         capture_output=True, text=True, check=True,
     )
     names = {p.name for p in tmp_path.glob("*.png")}

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.safetaxi.conflict import conflict_sets, resolve
+from safetaxi.core.conflict import conflict_sets, resolve
 
 
 def test_paper_four_aircraft_all_in_conflict():

@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.safetaxi.minsnap import N_COEF, SNAP, PiecewisePolynomial, min_snap
+from safetaxi.core.minsnap import N_COEF, SNAP, PiecewisePolynomial, min_snap
 
 
 @st.composite

@@ -4,9 +4,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.safetaxi.controller import MpcController
-from companion.safetaxi.model import DCBF_FIRST_STEP, barrier, dcbf, predict_constant_velocity, rollout
-from companion.safetaxi.mpc import DcbfMpc, MpcParams, Status
+from safetaxi.core.controller import MpcController
+from safetaxi.core.model import DCBF_FIRST_STEP, barrier, dcbf, predict_constant_velocity, rollout
+from safetaxi.core.mpc import DcbfMpc, MpcParams, Status
 
 P = MpcParams()
 N = P.horizon

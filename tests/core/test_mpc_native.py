@@ -14,12 +14,12 @@ import math
 import numpy as np
 import pytest
 
-from companion.safetaxi import mpc_native
-from companion.safetaxi.controller import MpcController
-from companion.safetaxi.model import predict_constant_velocity, rollout, step
-from companion.safetaxi.mpc import DcbfMpc, MpcParams, Status
-from companion.safetaxi.mpc_native import NativeDcbfMpc, NativeUnavailable, make_solver
-from companion.safetaxi.mpc_reference import IpoptReference
+from safetaxi.core import mpc_native
+from safetaxi.core.controller import MpcController
+from safetaxi.core.model import predict_constant_velocity, rollout, step
+from safetaxi.core.mpc import DcbfMpc, MpcParams, Status
+from safetaxi.core.mpc_native import NativeDcbfMpc, NativeUnavailable, make_solver
+from safetaxi.core.mpc_reference import IpoptReference
 
 from .test_mpc import check_plan, straight_ref
 

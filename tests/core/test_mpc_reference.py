@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from companion.safetaxi.mpc import DcbfMpc, MpcParams
-from companion.safetaxi.mpc_reference import (
+from safetaxi.core.mpc import DcbfMpc, MpcParams
+from safetaxi.core.mpc_reference import (
     BaselineResult,
     FatropWarm,
     IpoptReference,

@@ -1,9 +1,9 @@
 """Conflict-aware references: slots as boundary conditions, rest at the ends, no reversing."""
 import numpy as np
 
-from companion.safetaxi.planner import plan_intersections, route_of, safetaxi_references
-from companion.safetaxi.route import Route, eta
-from companion.scenario_file import load_scenario
+from safetaxi.core.planner import plan_intersections, route_of, safetaxi_references
+from safetaxi.core.route import Route, eta
+from safetaxi.files.scenario_file import load_scenario
 
 from .test_scenario import PAPER
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from companion.safetaxi.scenario import ScenarioError, parse_scenario
-from companion.scenario_file import load_scenario
+from safetaxi.core.scenario import ScenarioError, parse_scenario
+from safetaxi.files.scenario_file import load_scenario
 
 PAPER = Path(__file__).resolve().parents[2] / "fixtures" / "scenarios" / "paper_intersection.toml"
 
@@ -68,7 +68,7 @@ def test_cli_reports_one_line_and_exits_2(tmp_path):
     bad = tmp_path / "bad.toml"
     data = PAPER.read_text().replace('speed = 0.5\nlength', 'speed = "fast"\nlength', 1)
     bad.write_text(data)
-    done = subprocess.run([sys.executable, "-m", "safetaxi_cli.main", "simulate", str(bad)], capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", "safetaxi.cli", "simulate", str(bad)], capture_output=True, text=True)
     assert done.returncode == 2
     assert "Traceback" not in done.stderr
     assert done.stderr.strip().splitlines() == [f"error: {bad}: aircraft[0].speed: must be a number, got 'fast'"]

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from soc.auth import add_account
+from safetaxi.files.accounts import add_account
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"
@@ -55,7 +55,7 @@ def test_operator_approves_a_hil_run_in_chromium(tmp_path):
     add_account(accounts, "carol", "operator", PASSWORDS["carol"])
     add_account(accounts, "dave", "viewer", PASSWORDS["dave"])
     # speed 2: the 15 s the SOC leaves for approval are 7.5 s of wall time
-    proc = subprocess.Popen([sys.executable, "-m", "safetaxi_cli.main", "hil", "run", str(SCENARIO), "--soc", "real",
+    proc = subprocess.Popen([sys.executable, "-m", "safetaxi.cli", "hil", "run", str(SCENARIO), "--soc", "real",
                              "--soc-accounts", str(accounts), "--speed", "2", "--json"],
                             cwd=str(ROOT), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:

@@ -10,10 +10,10 @@ import time
 
 import pytest
 
-from companion.links import odometry
-from companion.mavlink.dialect import COMP_ONBOARD_COMPUTER, mavlink
-from companion.mavlink.signing import SigningPolicy
-from companion.mavlink.url import parse_link_url
+from safetaxi.wire.mavlink.telemetry import odometry
+from safetaxi.wire.mavlink.dialect import COMP_ONBOARD_COMPUTER, mavlink
+from safetaxi.wire.mavlink.signing import SigningPolicy
+from safetaxi.wire.mavlink.url import parse_link_url
 from hil.emulators.flight_controller import MODE_GUIDED, MODE_HOLD, FlightControllerEmulator
 
 KEY = hashlib.sha256(b"fc emulator test").digest()

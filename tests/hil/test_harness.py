@@ -158,7 +158,7 @@ def test_240_hz_camera(tmp_path):
     run still completes as at 100 Hz."""
     import numpy as np
 
-    from companion.flightlog import read_messages
+    from safetaxi.files.flightlog import read_messages
 
     r = run_scenario(PAPER, mocap_hz=240.0, keep_dir=tmp_path)
     h = r["hil"]

@@ -1,7 +1,7 @@
 """The lab's own rosbag2 MCAP recording as a mocap source, through the QTM emulator.
 
 A real Qualisys recording (CogniPilot cubs2, /cub1/pose PoseStamped at ~100 Hz,
-first 30 s, see /work/shared/recordings/README.txt) is streamed with its
+first 30 s, see ../shared/recordings/README.txt next to the checkout) is streamed with its
 recorded timing and dropouts through hil.emulators.qtm_server.QtmServer into the
 real companion.mocap.QtmClient (Qualisys' qtm_rt SDK) and StateEstimator.
 """
@@ -18,9 +18,10 @@ pytest.importorskip("mcap_ros2", reason="mcap-ros2-support is needed to decode C
 
 from companion.estimator import heading_from_rotation  # noqa: E402
 from hil.replay_lab import replay_file  # noqa: E402
+from safetaxi.paths import SOURCE_ROOT  # noqa: E402
 from hil.rosbag_source import body_from_topic, quaternion_to_matrix, read_rosbag_poses  # noqa: E402
 
-RECORDINGS = Path("/work/shared/recordings")
+RECORDINGS = SOURCE_ROOT.parent / "shared" / "recordings"  # ../shared/recordings, beside the checkout
 MCAP = RECORDINGS / "cubs2_cub_stabilize_2025_11_13_flight_first30s.mcap"
 NPZ = RECORDINGS / "cubs2_cub_stabilize_2025_11_13_flight_first30s.npz"
 

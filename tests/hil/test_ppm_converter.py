@@ -7,8 +7,8 @@ import time
 
 import pytest
 
-from companion.clock import ManualClock
-from companion.protocols import ppm
+from safetaxi.clock import ManualClock
+from safetaxi.wire import ppm
 from hil.emulators.ppm_converter import PpmFirmware, PtyPpmConverter
 
 CMD = (1180, 1500, 1400, 1650, 2000)

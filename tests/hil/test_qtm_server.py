@@ -9,8 +9,8 @@ import xml.etree.ElementTree as ET
 
 import pytest
 
-from companion.clock import ManualClock
-from companion.protocols import qtm_frame as qf
+from safetaxi.clock import ManualClock
+from safetaxi.wire import qtm_frame as qf
 from hil.emulators.qtm_server import FramePacer, QtmServer
 
 qtm_rt = pytest.importorskip("qtm_rt")

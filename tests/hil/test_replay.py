@@ -31,7 +31,7 @@ from hil.replay import TOLERANCE_US, hil_replay, load_recording, replay  # noqa:
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "fixtures" / "recordings" / "paper_intersection.mcap"
 SCENARIO = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"
-LAB = Path("/work/shared/recordings/cubs2_cub_stabilize_2025_11_13_flight_first30s.mcap")
+LAB = ROOT.parent / "shared" / "recordings" / "cubs2_cub_stabilize_2025_11_13_flight_first30s.mcap"  # ../shared
 
 
 def _copy_recording(src: Path, dst: Path, *, until_s: float | None = None, message=None, run=None) -> None:
@@ -109,7 +109,7 @@ def test_shifted_mocap_body_diverges_where_it_was_shifted(tmp_path):
 
 # ---------------------------------------------------------------- bad files
 def _run_cli(path: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "safetaxi_cli.main", "hil", "replay", str(path)],
+    return subprocess.run([sys.executable, "-m", "safetaxi.cli", "hil", "replay", str(path)],
                           capture_output=True, text=True, timeout=120, cwd=ROOT)
 
 

@@ -5,8 +5,8 @@ import select
 import socket
 from typing import Any, Callable
 
-from companion.mavlink.dialect import mavlink
-from companion.mavlink.url import parse_link_url
+from safetaxi.wire.mavlink.dialect import mavlink
+from safetaxi.wire.mavlink.url import parse_link_url
 
 
 class Links:

@@ -5,11 +5,11 @@ import math
 
 import pytest
 
-from companion.mavlink.clearance import (
+from safetaxi.wire.mavlink.clearance import (
     ClearanceCodec, ClearanceError, GeoReference, IntersectionSlot, MapBounds, TaxiClearance,
     Waypoint, slot_seq, time_seq, waypoint_seq,
 )
-from companion.mavlink.dialect import mavlink
+from safetaxi.wire.mavlink.dialect import mavlink
 
 from .helpers import Wire
 

@@ -5,8 +5,8 @@ import os
 
 import pytest
 
-from companion.mavlink import dialect
-from companion.mavlink.dialect import TaxiCommand, classify_command, mavlink, mavutil
+from safetaxi.wire.mavlink import dialect
+from safetaxi.wire.mavlink.dialect import TaxiCommand, classify_command, mavlink, mavutil
 
 from .helpers import Wire
 

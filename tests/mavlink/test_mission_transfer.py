@@ -7,10 +7,10 @@ from typing import Any, Callable
 
 import pytest
 
-from companion.mavlink import dialect
-from companion.mavlink.clearance import ClearanceCodec, ClearanceError, GeoReference, MapBounds
-from companion.mavlink.dialect import mavlink
-from companion.mavlink.mission_transfer import (
+from safetaxi.wire.mavlink import dialect
+from safetaxi.wire.mavlink.clearance import ClearanceCodec, ClearanceError, GeoReference, MapBounds
+from safetaxi.wire.mavlink.dialect import mavlink
+from safetaxi.wire.mavlink.mission_transfer import (
     MissionDownloader, MissionReceiver, MissionUploader, TransferState,
 )
 

@@ -9,9 +9,9 @@ import time
 
 import pytest
 
-from companion.mavlink import dialect
-from companion.mavlink.dialect import mavlink
-from companion.mavlink.signing import (
+from safetaxi.wire.mavlink import dialect
+from safetaxi.wire.mavlink.dialect import mavlink
+from safetaxi.wire.mavlink.signing import (
     KeyFileError, LinkState, RejectReason, SigningPolicy, SigningStateError, SigningStateStore,
     UnsignedAllow, fc_link_whitelist, load_key, parse_key, unix_to_signing_timestamp,
 )
@@ -79,7 +79,7 @@ def test_key_world_readable_warns(tmp_path, caplog):
     p = tmp_path / "k.bin"
     p.write_bytes(KEY)
     os.chmod(p, 0o644)
-    with caplog.at_level(logging.WARNING, logger="companion.mavlink.signing"):
+    with caplog.at_level(logging.WARNING, logger="safetaxi.wire.mavlink.signing"):
         assert load_key(p) == KEY
     assert "chmod 600" in caplog.text
 
@@ -173,7 +173,7 @@ def test_signed_command_is_accepted_and_answer_is_signed(links):
 def test_unsigned_command_rejected_and_counted(links, caplog):
     rx, pol = _companion(links)
     tx, _ = _soc(links, rx, sign=False)
-    with caplog.at_level(logging.WARNING, logger="companion.mavlink.signing"):
+    with caplog.at_level(logging.WARNING, logger="safetaxi.wire.mavlink.signing"):
         tx.mav.send(dialect.abort_command(AIRCRAFT))
         got = pump(rx)
     assert [m.get_type() for m in got] == ["BAD_DATA"]

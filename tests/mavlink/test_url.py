@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from companion.mavlink.url import LinkUrl, parse_link_url
+from safetaxi.wire.mavlink.url import LinkUrl, parse_link_url
 
 
 @pytest.mark.parametrize(

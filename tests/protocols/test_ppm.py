@@ -6,7 +6,7 @@ import struct
 
 import pytest
 
-from companion.protocols import ppm
+from safetaxi.wire import ppm
 
 
 def test_constants_match_the_firmware():

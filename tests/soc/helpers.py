@@ -13,13 +13,13 @@ from typing import Any, Callable
 import numpy as np
 
 from companion.estimator import Obstacle
-from companion.links import adsb_vehicle
-from companion.mavlink.clearance import ClearanceCodec, GeoReference
-from companion.mavlink.dialect import COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER, clearance_request_command, mavlink
-from companion.mavlink.mission_transfer import MissionReceiver
-from companion.mavlink.signing import SigningPolicy
-from companion.mavlink.url import parse_link_url
-from soc.auth import add_account
+from safetaxi.wire.mavlink.telemetry import adsb_vehicle
+from safetaxi.wire.mavlink.clearance import ClearanceCodec, GeoReference
+from safetaxi.wire.mavlink.dialect import COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER, clearance_request_command, mavlink
+from safetaxi.wire.mavlink.mission_transfer import MissionReceiver
+from safetaxi.wire.mavlink.signing import SigningPolicy
+from safetaxi.wire.mavlink.url import parse_link_url
+from safetaxi.files.accounts import add_account
 from soc.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]

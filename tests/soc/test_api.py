@@ -10,7 +10,7 @@ import time
 
 import aiohttp
 
-from companion.mavlink.dialect import CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE, mavlink
+from safetaxi.wire.mavlink.dialect import CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE, mavlink
 from soc.app import Soc
 from soc.db import export_audit
 

@@ -13,8 +13,8 @@ import time
 
 import pytest
 
-from companion.links import adsb_icao
-from companion.mavlink.dialect import CMD_CLEARANCE_REQUEST, mavlink
+from safetaxi.wire.mavlink.telemetry import adsb_icao
+from safetaxi.wire.mavlink.dialect import CMD_CLEARANCE_REQUEST, mavlink
 
 from .helpers import AIRCRAFT, PASSWORDS, ROOT, FakeCompanion, load
 

@@ -12,7 +12,7 @@ import statistics
 
 import pytest
 
-from companion.mavlink.dialect import mavlink, mavutil
+from safetaxi.wire.mavlink.dialect import mavlink, mavutil
 from soc.config import ConfigError
 from soc.operations import SocCore
 

@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from companion.mavlink.clearance import ClearanceCodec, MapBounds
-from companion.safetaxi.planner import plan_intersections, safetaxi_references
+from safetaxi.wire.mavlink.clearance import ClearanceCodec, MapBounds
+from safetaxi.core.planner import plan_intersections, safetaxi_references
 from companion.taxi import clearance_reference
 from soc.config import ConfigError, load_config
 from soc.layout import load_map

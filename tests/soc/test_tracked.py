@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import asyncio
 
-from companion.links import adsb_icao, adsb_vehicle
-from companion.mavlink.dialect import COMP_ONBOARD_COMPUTER
-from companion.mavlink.url import parse_link_url
+from safetaxi.wire.mavlink.telemetry import adsb_icao, adsb_vehicle
+from safetaxi.wire.mavlink.dialect import COMP_ONBOARD_COMPUTER
+from safetaxi.wire.mavlink.url import parse_link_url
 from soc.operations import SocCore
 
 from .helpers import GEO, FakeCompanion, key_of, load, wait_for

@@ -1,0 +1,1 @@
+"""The ``safetaxi`` command (:mod:`.main`)."""

@@ -1,0 +1,249 @@
+"""The ``safetaxi`` command line (typer).
+
+Subcommands: ``simulate`` (the paper's comparison), ``companion`` (the flight
+program), ``hil run`` (the harness), ``hil replay`` / ``hil replay-lab`` (recordings), ``soc`` (the operation center), ``bench``
+(committed benchmarks). Each imports its package lazily so
+the flight install needs none of the others.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from safetaxi.threads import limit_blas_threads
+
+app = typer.Typer(
+    no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False, help="SAFE-TAXI: multi-UAS safe auto-taxiing."
+)
+bench_app = typer.Typer(help="Committed benchmarks (figures for the README).")
+app.add_typer(bench_app, name="bench")
+soc_app = typer.Typer(help="The Smart Operation Center: central planner, live console, approvals, audit trail.")
+app.add_typer(soc_app, name="soc")
+hil_app = typer.Typer(help="Hardware-in-the-loop: the exact companion program against emulated hardware.")
+app.add_typer(hil_app, name="hil")
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def simulate(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    method: str = typer.Option("all", help="safetaxi | wait-and-go | naive | all"),
+    as_json: bool = typer.Option(False, "--json", help="one JSON object per method, one per line"),
+    plot: Optional[Path] = typer.Option(None, help="write PNG figures into this directory"),
+) -> None:
+    """Closed-loop simulation of a scenario with one or all methods."""
+    from safetaxi.core.closed_loop import METHODS
+    from safetaxi.core.scenario import ScenarioError
+    from safetaxi.files.scenario_file import load_scenario
+
+    from .simulate import run_methods, table
+
+    methods = list(METHODS) if method == "all" else [method]
+    if any(m not in METHODS for m in methods):
+        _fail(f"--method must be one of {', '.join(METHODS)} or all, got {method!r}")
+    try:
+        sc = load_scenario(scenario)
+    except ScenarioError as exc:
+        _fail(str(exc))
+    results = run_methods(sc, methods, progress=sys.stderr.isatty())
+    if as_json:
+        for r in results:
+            typer.echo(json.dumps(r.summary()))
+    else:
+        typer.echo(table([r.summary() for r in results]))
+    if plot is not None:
+        from .plots import write_plots
+
+        for path in write_plots(sc, results, plot):
+            typer.echo(f"wrote {path}", err=True)
+
+
+@app.command()
+def companion(
+    config: Path = typer.Option(..., "--config", help="the aircraft's companion TOML configuration"),
+    check: bool = typer.Option(False, "--check", help="validate the configuration and exit"),
+) -> None:
+    """The companion program (one per aircraft): the same entry point as ``python -m companion``."""
+    from companion.__main__ import main as companion_main
+
+    raise typer.Exit(companion_main(["--config", str(config)] + (["--check"] if check else [])))
+
+
+@soc_app.callback(invoke_without_command=True)
+def soc(
+    ctx: typer.Context,
+    config: Optional[Path] = typer.Option(None, "--config", help="SOC TOML configuration (see soc/config.py)"),
+) -> None:
+    """Run the SOC: MAVLink endpoint for every aircraft, planner, web console, audit database."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if config is None:
+        _fail("--config FILE is required (see soc/config.py for the format)")
+    from soc.app import run_soc
+
+    raise typer.Exit(run_soc(config))
+
+
+@soc_app.command("export-audit")
+def soc_export_audit(
+    db: Path = typer.Option(..., "--db", help="the SOC's audit database (SQLite)"),
+    fmt: str = typer.Option("csv", "--format", help="csv | json"),
+    out: Optional[Path] = typer.Option(None, "--out", help="output file (default: stdout)"),
+) -> None:
+    """Write the audit trail as CSV or JSON."""
+    from soc.db import export_audit
+
+    if fmt not in ("csv", "json"):
+        _fail(f"--format must be csv or json, got {fmt!r}")
+    if not db.exists():
+        _fail(f"{db}: no such database")
+    n = export_audit(db, fmt, None if out is None else out)
+    typer.echo(f"{n} audit rows", err=True)
+
+
+@soc_app.command("add-user")
+def soc_add_user(
+    accounts: Path = typer.Option(..., "--accounts", help="the SOC's accounts file (JSON, argon2 hashes)"),
+    username: str = typer.Option(..., "--user"),
+    role: str = typer.Option("operator", help="operator | viewer"),
+    password: str = typer.Option(..., prompt=True, hide_input=True, confirmation_prompt=True),
+) -> None:
+    """Create or replace a local operator / viewer account."""
+    from safetaxi.files.accounts import add_account
+
+    try:
+        add_account(accounts, username, role, password)
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(f"account {username!r} ({role}) saved in {accounts}")
+
+
+@hil_app.command("run")
+def hil_run(
+    scenario: Path = typer.Argument(..., help="scenario TOML file"),
+    faults: Optional[Path] = typer.Option(None, help="fault file (fixtures/faults/*.toml)"),
+    speed: str = typer.Option("lockstep", help="lockstep | a real-time factor (1 = wall-clock speed)"),
+    record: Optional[Path] = typer.Option(None, help="write an MCAP recording of the run"),
+    junit: Optional[Path] = typer.Option(None, help="write a JUnit XML report"),
+    method: str = typer.Option("safetaxi", help="safetaxi | wait-and-go | naive"),
+    as_json: bool = typer.Option(False, "--json", help="the result as one JSON object"),
+    soc: str = typer.Option("scripted", help="scripted (the harness's operator) | real (the SOC process and its console)"),
+    auto_approve: bool = typer.Option(False, "--auto-approve",
+                                      help="--soc real: the SOC approves every clearance itself (unattended runs)"),
+    web_port: int = typer.Option(0, help="--soc real: the console's port (0 = any free port)"),
+    soc_accounts: Optional[Path] = typer.Option(None, help="--soc real: your SOC accounts file (the harness then only watches)"),
+    mocap_hz: float = typer.Option(100.0, help="the emulated QTM camera frequency, 100 .. 1000 Hz (e.g. 240)"),
+) -> None:
+    """Run a scenario through companions, emulators and FMU plants; non-zero exit when a pass criterion fails.
+
+    With --soc real the console's address is printed first; approve the clearances there (use --speed 1
+    to watch in real time) or pass --auto-approve. The results table is printed at the end."""
+    from hil.cli import hil_run as run
+
+    raise typer.Exit(run(str(scenario), None if faults is None else str(faults), speed,
+                         None if record is None else str(record), None if junit is None else str(junit),
+                         as_json, method, soc=soc, auto_approve=auto_approve, web_port=web_port,
+                         soc_accounts=None if soc_accounts is None else str(soc_accounts), mocap_hz=mocap_hz))
+
+
+@hil_app.command("replay")
+def hil_replay(
+    recording: Path = typer.Argument(..., help="an MCAP recording made by 'safetaxi hil run --record'"),
+    tolerance_us: int = typer.Option(2, "--tolerance-us", help="largest per-channel PPM deviation accepted, us"),
+    as_json: bool = typer.Option(False, "--json", help="the report as one JSON object"),
+) -> None:
+    """Feed a recording's inputs into the exact companion (open loop) and compare its PPM outputs; exit 0 within
+    tolerance, 1 diverged, 2 bad file."""
+    from hil.replay import hil_replay as run
+
+    raise typer.Exit(run(str(recording), tolerance_us, as_json))
+
+
+@hil_app.command("replay-lab")
+def hil_replay_lab(
+    recording: Path = typer.Argument(..., help="a lab rosbag2 MCAP with PoseStamped mocap topics"),
+    body: Optional[str] = typer.Option(None, help="own aircraft body (default: the first pose topic's body)"),
+    topic: Optional[list[str]] = typer.Option(None, help="PoseStamped topic (repeatable; default all)"),
+    as_json: bool = typer.Option(False, "--json", help="the report as one JSON object"),
+) -> None:
+    """Stream a lab mocap recording through the QTM emulator into the companion's qtm-rt client and estimator."""
+    from hil.replay_lab import hil_replay_lab as run
+
+    raise typer.Exit(run(str(recording), body, topic or None, as_json))
+
+
+@bench_app.callback(invoke_without_command=True)
+def bench(
+    ctx: typer.Context,
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+) -> None:
+    """The core benchmark: every MPC solve of the paper scenario, and the planner."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from safetaxi.bench.core import run
+
+    report = run()
+    typer.echo(json.dumps(report, indent=2) if as_json else report["text"])
+
+
+@bench_app.command("mpc")
+def bench_mpc(
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    plot: Optional[Path] = typer.Option(Path("out/bench"), help="directory for the scaling plot (PNG)"),
+) -> None:
+    """The real-time D-CBF MPC: ours vs CasADi Opti + IPOPT defaults and fatrop, and the scaling table."""
+    from safetaxi.bench.mpc import run, scaling_plot
+
+    report = run()
+    if plot is not None:
+        report["plot"] = str(scaling_plot(report, plot))
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
+@bench_app.command("companion")
+def bench_companion(as_json: bool = typer.Option(False, "--json", help="machine-readable output")) -> None:
+    """The companion process: mocap-in to actuator-out latency, CPU, RSS, start-up."""
+    from safetaxi.bench.companion import run
+
+    report = run()
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
+@bench_app.command("soc")
+def bench_soc(as_json: bool = typer.Option(False, "--json", help="machine-readable output")) -> None:
+    """The SOC under 50 aircraft of signed telemetry at 10 Hz: processing time, loss, console rate."""
+    from safetaxi.bench.soc import run
+
+    report = run()
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
+@bench_app.command("hil")
+def bench_hil(
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    runs: int = typer.Option(3, min=1, help="lockstep runs of the paper scenario"),
+    realtime: bool = typer.Option(True, help="also the ~60 s real-time run"),
+) -> None:
+    """The full HIL stack: lockstep speed (target >= 3x real time) and a 60 s real-time run's missed deadlines."""
+    from safetaxi.bench.hil import run
+
+    report = run(runs=runs, realtime=realtime)
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
+def main() -> None:
+    """The console entry point: the BLAS thread limit first (nothing here has imported numpy yet)."""
+    limit_blas_threads()
+    app()

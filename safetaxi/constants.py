@@ -1,0 +1,28 @@
+"""Well-known constants, in one place: what the programs, the harness and the tests agree on.
+
+Times are integer microseconds where they go on the wire (the lockstep channel),
+positions geodetic degrees and metres.
+"""
+from __future__ import annotations
+
+#: Simulation start of every lockstep run, on the Unix time scale (2023-11-14 22:13:20 UTC):
+#: fixed, so a run is reproducible and a clearance's absolute slot times mean the same in
+#: every run (the lockstep channel carries Unix-scale times, ``safetaxi.wire.lockstep``).
+SIM_START_US = 1_700_000_000_000_000
+
+#: The HIL harness's lockstep tick: 100 Hz, the plants' step, one QTM frame at the default
+#: camera rate, and a tenth of the companions' 0.1 s control period.
+HIL_TICK_US = 10_000
+
+#: The process-test rig's tick (``hil.rigs.companion_rig``): 50 Hz, one mocap frame each;
+#: twice the harness's, so a process test covers a second in 50 round trips.
+RIG_TICK_US = 20_000
+
+#: The SOC's MAVLink system id unless configured otherwise (its clearance service is
+#: component 190, MAV_COMP_ID_MISSIONPLANNER): the companion's ``[links] soc_system_id``
+#: and the SOC's ``[soc] system_id`` default to it.
+SOC_SYSTEM_ID = 250
+
+#: The geodetic origin (lat deg, lon deg, ellipsoidal height m) of the ENU frame of the HIL
+#: runs and the examples: Purdue University Airport (KLAF), where the paper's lab is.
+LAB_ORIGIN = (40.4237, -86.9212, 180.0)
