@@ -1,23 +1,28 @@
-"""Closed-loop simulation of n aircraft and m obstacles (the paper's Sec. IV-A comparison).
+"""Closed-loop simulation of n aircraft and m obstacles (``safetaxi simulate``): the paper's
+Sec. IV-A comparison and the campaigns.
 
-Every aircraft runs its own D-CBF MPC (decentralized): its obstacles are the
-scenario's obstacles, predicted with their known dynamics (eq. (2)), and every
-other aircraft, predicted at its current velocity; nothing else is shared.
-The plant is eq. (1) itself. Outcomes:
+Every aircraft runs its own D-CBF MPC (decentralized): its obstacles are the scenario's
+obstacles, predicted with their known dynamics (eq. (2)), and every other aircraft, predicted
+at its current velocity, also when parked at its goal; nothing else is shared. Every command
+passes the safety net (:mod:`safetaxi.core.safety_net`) before it is applied. The plant is
+eq. (1) itself. The methods:
 
-* ``completed``: every aircraft within ``goal_tolerance`` of its goal;
-* ``collision``: some clearance (centre distance minus both radii) < 0;
-* ``deadlock``: for ``deadlock_time`` no aircraft that has started and not
-  arrived moved faster than ``PROGRESS_SPEED``;
-* ``timeout``: ``max_time`` reached first.
+* ``safetaxi``: every conflict of every route resolved before anyone moves
+  (:mod:`safetaxi.core.coordination`; a scenario with no safe and live order is *refused*, with
+  the reason); each aircraft follows its planned reference; the coordinator releases its holds
+  as the leaders pass their gates, and the aircraft's order guard re-times its reference when
+  it must wait (:mod:`safetaxi.core.order_guard`); when an aircraft is behind or ahead of its
+  plan by more than ``replan_tolerance_s``, the planner re-plans every aircraft from where it
+  is -- the same code the SOC runs;
+* ``wait-and-go``: stop at each conflict zone's entry, cross one at a time by priority
+  (:mod:`safetaxi.core.wait_and_go`);
+* ``naive``: every aircraft at its own ETA, no conflict resolution.
 
-Metrics (definitions in the README): comp-time = time at which the last
-aircraft reaches its goal; acc-var of an aircraft = variance of its
-longitudinal acceleration (v_{k+1} - v_k) / dt over the steps from its start
-to its arrival; avg-acc-var = mean over aircraft.
+How the run ended, and why, is decided by :class:`safetaxi.core.outcome.OutcomeMonitor`.
 """
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable
@@ -25,13 +30,22 @@ from typing import Callable
 import numpy as np
 
 from .controller import MpcController
+from .coordination import Agent, CoordinationPlan, Unresolvable, coordinate
 from .model import predict_constant_velocity, step
-from .planner import IntersectionPlan, eta_references, plan_intersections, safetaxi_references
+from .order_guard import Coordinator, GuardHold, OrderGuard
+from .outcome import AircraftInfo, OutcomeMonitor
+from .planner import (IntersectionPlan, coordinate_scenario, coordination_params, eta_references,
+                      intersections_of, plan_intersections, plan_reference, route_of)
+from .reference import Reference
+from .route import Route
+from .safety_net import Body, SafetyNet
 from .scenario import Scenario
 from .wait_and_go import WaitAndGo
 
 METHODS = ("safetaxi", "wait-and-go", "naive")
-PROGRESS_SPEED = 0.02  # m/s
+#: a re-plan keeps the order of a conflict either aircraft is within its stopping distance plus
+#: this (m) of: it is already acting on it
+ENGAGED_M = 1.0
 
 
 @dataclass
@@ -44,14 +58,6 @@ class AircraftTrace:
     xref: list[np.ndarray] = field(default_factory=list)
     arrival_s: float | None = None
 
-    def acc_var(self, dt: float, start: float) -> float | None:
-        t = np.array(self.t)
-        v = np.array(self.x)[:, 3]
-        end = self.arrival_s if self.arrival_s is not None else t[-1]
-        acc = np.diff(v) / dt
-        mask = (t[:-1] >= start) & (t[:-1] < end)
-        return float(np.var(acc[mask])) if mask.any() else None
-
 
 @dataclass
 class SimResult:
@@ -61,26 +67,40 @@ class SimResult:
     t_end: float
     traces: dict[str, AircraftTrace]
     obstacles: dict[str, np.ndarray]  # id -> (K, 2) positions
-    min_clearance: list[float]  # per step
-    min_h: list[float]  # per step
-    collisions: int
-    passing_order: dict[str, list[str]]  # observed zone entry order
+    monitor: OutcomeMonitor
     planned_order: dict[str, list[str]]
-    plans: list[IntersectionPlan]
+    plans: list[IntersectionPlan]  # Alg. 1 per intersection (the paper's Fig. 3)
     solve_ms: list[float]
     events: Counter
     dt: float
     start_times: dict[str, float]
+    refusal: dict | None = None  # why a scenario was refused (outcome "refused")
+    replans: int = 0
+    hold_stops: int = 0  # re-timings to stop at a hold
+
+    @property
+    def min_clearance(self) -> list[float]:
+        return self.monitor.min_clearance
+
+    @property
+    def min_h(self) -> list[float]:
+        return self.monitor.min_h
+
+    @property
+    def collisions(self) -> int:
+        return 1 if self.outcome == "collision" else 0
+
+    @property
+    def passing_order(self) -> dict[str, list[str]]:
+        return self.monitor.passing_order()
 
     @property
     def comp_time_s(self) -> float | None:
-        if self.outcome != "completed":
-            return None
-        return max(tr.arrival_s for tr in self.traces.values())
+        return self.monitor.comp_time
 
     @property
     def acc_vars(self) -> dict[str, float | None]:
-        return {i: tr.acc_var(self.dt, self.start_times[i]) for i, tr in self.traces.items()}
+        return {i: self.monitor.acc_var(i, self.dt) for i in self.traces}
 
     @property
     def avg_acc_var(self) -> float | None:
@@ -89,31 +109,39 @@ class SimResult:
 
     def summary(self) -> dict:
         ms = np.array(self.solve_ms) if self.solve_ms else np.array([np.nan])
+        m = self.monitor
         return {
             "scenario": self.scenario,
             "method": self.method,
             "outcome": self.outcome,
             "comp_time_s": _round(self.comp_time_s),
             "avg_acc_var": _round(self.avg_acc_var, 4),
-            "min_clearance_m": _round(min(self.min_clearance), 4),
-            "min_cbf_h": _round(min(self.min_h), 5),
+            "min_clearance_m": _round(min(m.min_clearance), 4) if m.min_clearance else None,
+            "min_cbf_h": _round(min(m.min_h), 5) if m.min_h else None,
             "collisions": self.collisions,
             "passing_order": self.passing_order,
+            "planned_order": self.planned_order,
             "solve_ms": {
                 "median": _round(float(np.median(ms)), 3),
                 "p99": _round(float(np.percentile(ms, 99)), 3),
                 "max": _round(float(np.max(ms)), 3),
             },
             "fallbacks": dict(sorted(self.events.items())),
+            "incidents": [i.to_json() for i in m.violations],
+            "struck_while_stopped": [i.to_json() for i in m.struck_while_stopped],
+            "stuck": [s.to_json() for s in m.stuck],
+            "refusal": self.refusal,
+            "replans": self.replans,
+            "hold_stops": self.hold_stops,
             "aircraft": [
-                {"id": i, "arrival_s": _round(tr.arrival_s), "acc_var": _round(self.acc_vars[i], 4)}
-                for i, tr in self.traces.items()
+                {"id": i, "arrival_s": _round(m.arrivals.get(i)), "acc_var": _round(self.acc_vars[i], 4)}
+                for i in self.traces
             ],
         }
 
 
 def _round(v, nd=2):
-    return None if v is None else round(float(v), nd)
+    return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else round(float(v), nd)
 
 
 def initial_state(spec) -> np.ndarray:
@@ -122,117 +150,244 @@ def initial_state(spec) -> np.ndarray:
     return np.array([wp[0, 0], wp[0, 1], np.arctan2(d[1], d[0]), 0.0])
 
 
+# ------------------------------------------------------------------------ the methods
+class _Fixed:
+    """References that never change (naive MPC-CBF)."""
+
+    def __init__(self, refs: dict[str, Reference]) -> None:
+        self.refs = refs
+        self.replans = self.hold_stops = 0
+
+    def step(self, t: float, x: dict[str, np.ndarray], arrived: set[str]) -> tuple[dict[str, Reference], dict[str, str]]:
+        return self.refs, {}
+
+
+class _WaitAndGo:
+    def __init__(self, coordinator: WaitAndGo, refs: dict[str, Reference]) -> None:
+        self.coordinator, self.refs = coordinator, refs
+        self.replans = self.hold_stops = 0
+
+    def step(self, t: float, x: dict[str, np.ndarray], arrived: set[str]) -> tuple[dict[str, Reference], dict[str, str]]:
+        self.refs.update(self.coordinator.update(t, x))
+        return self.refs, self.coordinator.reasons()
+
+
+class _SafeTaxi:
+    """The planned references, their order guards, the coordinator's releases and re-planning."""
+
+    def __init__(self, scenario: Scenario, plan: CoordinationPlan, routes: dict[str, Route]) -> None:
+        self.scenario, self.routes = scenario, routes
+        self.params = coordination_params(scenario)
+        self.inters = intersections_of(scenario)
+        self.specs = {s.id: s for s in scenario.aircraft}
+        self.progress = {a: 0.0 for a in routes}
+        self.replans = 0
+        self._stops_before = 0
+        self.last_replan = -math.inf
+        self._install(plan, {a: 0.0 for a in routes})
+
+    @property
+    def hold_stops(self) -> int:
+        return self._stops_before + sum(g.stops for g in self.guards.values())
+
+    def _install(self, plan: CoordinationPlan, offsets: dict[str, float]) -> None:
+        dt = self.scenario.dt
+        self.plan, self.offsets = plan, offsets
+        # an aircraft left out of a re-plan (parked, or at its goal) keeps its reference
+        self.guards: dict[str, OrderGuard] = {a: g for a, g in getattr(self, "guards", {}).items()
+                                              if a not in plan.agents}
+        holds: dict[str, list[tuple[int, str, float]]] = {}
+        for a in plan.agents:
+            off = offsets[a]
+            spec = self.specs[a]
+            gh = [GuardHold(k, off + h.s, plan.time_at(a, h.s)) for k, h in enumerate(plan.holds[a])]
+            self.guards[a] = OrderGuard(self.routes[a], plan_reference(plan, a, dt, s0=off), gh,
+                                        spec.speed, self.scenario.planner.accel, dt)
+            holds[a] = [(k, h.leader, offsets[h.leader] + h.gate) for k, h in enumerate(plan.holds[a])]
+        self.coordinator = Coordinator(self.routes, holds, progress=dict(self.progress))
+
+    def step(self, t: float, x: dict[str, np.ndarray], arrived: set[str]) -> tuple[dict[str, Reference], dict[str, str]]:
+        for f, ks in self.coordinator.observe({a: x[a][:2] for a in x}).items():
+            for k in ks:
+                self.guards[f].release(k)
+        self.progress = dict(self.coordinator.progress)
+        refs, reasons = {}, {}
+        for a, g in self.guards.items():
+            refs[a] = g.update(t)
+            if g.stopping_for is not None and a in self.plan.holds:
+                reasons[a] = f"holding for {self.plan.holds[a][g.stopping_for].leader}"
+        self._maybe_replan(t, x, arrived)
+        return refs, reasons
+
+    def _engaged(self, x: dict[str, np.ndarray], offsets: dict[str, float]):
+        """For a re-plan: the leader of each conflict either aircraft is already acting on (the
+        follower near its hold or the leader near its entry): those orders stay."""
+        old = []
+        for k, (c, lead) in enumerate(zip(self.plan.conflicts, self.plan.leaders)):
+            ranges = {w: (self.offsets[w] + c.range_of(w)[0], self.offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
+            old.append((frozenset((c.a, c.b)), ranges, lead))
+
+        def keep(c) -> str | None:
+            for pair, ranges, lead in old:
+                if pair != frozenset((c.a, c.b)):
+                    continue
+                new = {w: (offsets[w] + c.range_of(w)[0], offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
+                if not all(new[w][0] <= ranges[w][1] + 1e-6 and ranges[w][0] <= new[w][1] + 1e-6 for w in pair):
+                    continue
+                near = any(self.progress[w] >= ranges[w][0] - self.params.stop_m(float(x[w][3])) - ENGAGED_M
+                           for w in pair)
+                if near:
+                    return lead
+            return None
+
+        return keep
+
+    def lateness(self, t: float, arrived: set[str]) -> dict[str, float]:
+        """How far behind (+) or ahead (-) of its plan each moving aircraft is, s."""
+        out = {}
+        for a in self.plan.agents:
+            if a in arrived or t < self.specs[a].start_time:
+                continue
+            out[a] = t - self.plan.time_at(a, self.progress[a] - self.offsets[a])
+        return out
+
+    def _maybe_replan(self, t: float, x: dict[str, np.ndarray], arrived: set[str]) -> None:
+        p = self.scenario.planner
+        late = self.lateness(t, arrived)
+        if not late or max(abs(v) for v in late.values()) <= p.replan_tolerance_s:
+            return
+        if t - self.last_replan < p.replan_interval_s:
+            return
+        self.last_replan = t
+        agents, offsets = [], {}
+        for a in self.plan.agents:
+            route, s = self.routes[a], self.progress[a]
+            if a in arrived or route.length - s < 0.05:
+                continue
+            spec = self.specs[a]
+            agents.append(Agent(a, route.between(s, route.length), spec.priority, spec.speed,
+                                self.scenario.planner.accel, spec.radius, max(t, spec.start_time),
+                                max(float(x[a][3]), 0.0)))
+            offsets[a] = s
+        try:
+            plan = coordinate(agents, self.inters, self.params, keep=self._engaged(x, offsets))
+        except Unresolvable:
+            return  # the current plan's holds still keep the order
+        self._stops_before = self.hold_stops
+        self.replans += 1
+        self._install(plan, offsets)
+
+
+# ------------------------------------------------------------------------ the loop
 def simulate(scenario: Scenario, method: str, progress: Callable[[float], None] | None = None) -> SimResult:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     dt = scenario.dt
     n_h = scenario.controller.horizon
-    plans = plan_intersections(scenario)
-    eta_refs = eta_references(scenario, plans)
-    coordinator = None
-    if method == "safetaxi":
-        refs = safetaxi_references(scenario, plans)
-    elif method == "naive":
-        refs = eta_refs
-    else:
-        coordinator = WaitAndGo(scenario, plans[0] if plans else None)
-        refs = coordinator.initial_references(eta_refs)
-
     specs = {s.id: s for s in scenario.aircraft}
     ids = list(specs)
-    ctrl = {i: MpcController(scenario.controller, specs[i].length, capacity=scenario.max_obstacles) for i in ids}
-    x = {i: initial_state(specs[i]) for i in ids}
+    routes = {i: route_of(specs[i], scenario.controller.phi_max) for i in ids}
+    plans = plan_intersections(scenario)
+    monitor = OutcomeMonitor(
+        {i: AircraftInfo(specs[i].radius, tuple(specs[i].waypoints[-1]), specs[i].start_time) for i in ids},
+        {o.id: o.radius for o in scenario.obstacles}, scenario.controller.d_safe, scenario.goal_tolerance,
+        scenario.deadlock_time, scenario.max_time,
+        [(i.id, tuple(i.center), i.radius) for i in scenario.intersections])
     traces = {i: AircraftTrace(i) for i in ids}
-    goals = {i: np.array(specs[i].waypoints[-1]) for i in ids}
+    planned = {p.intersection.id: p.passing_order for p in plans}
+    if method == "safetaxi":
+        try:
+            plan = coordinate_scenario(scenario)
+        except Unresolvable as exc:
+            monitor.outcome = "refused"
+            return SimResult(scenario.name, method, "refused", 0.0, traces, {}, monitor, planned, plans, [],
+                             Counter(), dt, {i: specs[i].start_time for i in ids},
+                             refusal={"reason": exc.reason, "aircraft": list(exc.aircraft),
+                                      "where": [list(w) for w in exc.where]})
+        driver = _SafeTaxi(scenario, plan, routes)
+        planned = plan.passing_order
+    elif method == "naive":
+        driver = _Fixed(eta_references(scenario, plans))
+    else:
+        wag = WaitAndGo(scenario, routes)
+        driver = _WaitAndGo(wag, wag.initial_references())
+        planned = {}
+
+    ctrl = {i: MpcController(scenario.controller, specs[i].length, capacity=scenario.max_obstacles) for i in ids}
+    c = scenario.controller
+    horizon_s = c.v_max / c.beta_max + 2 * dt  # the backup can always finish braking inside it
+    nets = {i: SafetyNet(length=specs[i].length, d_safe=c.d_safe, dt=dt, beta_max=c.beta_max, horizon_s=horizon_s)
+            for i in ids}
+    x = {i: initial_state(specs[i]) for i in ids}
     obs_pos = {o.id: np.array(o.position, float) for o in scenario.obstacles}
     obs_vel = {o.id: np.array(o.velocity, float) for o in scenario.obstacles}
     obs_rad = {o.id: o.radius for o in scenario.obstacles}
-    obs_hist = {o: [] for o in obs_pos}
-    d_safe = scenario.controller.d_safe
-    entered: dict[str, list[str]] = {p.intersection.id: [] for p in plans}
+    obs_hist: dict[str, list[np.ndarray]] = {o: [] for o in obs_pos}
     solve_ms: list[float] = []
-    min_clear: list[float] = []
-    min_h: list[float] = []
     events: Counter = Counter()
-    collisions = 0
-    last_progress = 0.0
-    outcome = "timeout"
+    reasons: dict[str, str] = {}
     steps = int(round(scenario.max_time / dt))
     t = 0.0
     for k in range(steps + 1):
         t = k * dt
         for o in obs_pos:
             obs_hist[o].append(obs_pos[o].copy())
-        clear, hmin = _safety(x, specs, obs_pos, obs_rad, d_safe)
-        min_clear.append(clear)
-        min_h.append(hmin)
-        if clear < 0:
-            collisions += 1
-            outcome = "collision"
+        outcome = monitor.step(t, x, {o: (obs_pos[o], obs_vel[o]) for o in obs_pos}, reasons)
+        if outcome is not None:
             _record(traces, x, t, None)
             break
-        for i in ids:
-            if traces[i].arrival_s is None and np.linalg.norm(x[i][:2] - goals[i]) <= scenario.goal_tolerance:
-                traces[i].arrival_s = t
-            for p in plans:
-                c = np.array(p.intersection.center)
-                if i not in entered[p.intersection.id] and np.linalg.norm(x[i][:2] - c) < p.intersection.radius:
-                    entered[p.intersection.id].append(i)
-        if all(tr.arrival_s is not None for tr in traces.values()):
-            outcome = "completed"
-            _record(traces, x, t, None)
-            break
-        active = [i for i in ids if traces[i].arrival_s is None and t >= specs[i].start_time]
-        waiting_to_start = any(t < specs[i].start_time for i in ids)
-        if waiting_to_start or any(x[i][3] > PROGRESS_SPEED for i in active):
-            last_progress = t
-        elif t - last_progress >= scenario.deadlock_time:
-            outcome = "deadlock"
-            _record(traces, x, t, None)
-            break
-        if k == steps:
-            _record(traces, x, t, None)
-            break
-        if coordinator is not None:
-            refs.update(coordinator.update(t, x))
-
+        arrived = set(monitor.arrivals)
+        refs, reasons = driver.step(t, x, arrived)
         u = {}
         for i in ids:
-            obstacles, radii = [], []
+            tr = traces[i]
+            if i in arrived:  # parked at its goal: brakes, stays a body the others keep clear of
+                u[i] = nets[i].brake(x[i])
+                tr.source.append("parked")
+                tr.xref.append(x[i].copy())
+                continue
+            obstacles, radii, bodies = [], [], []
             for o in obs_pos:
                 obstacles.append(predict_constant_velocity(obs_pos[o], obs_vel[o], n_h, dt))
                 radii.append(obs_rad[o])
+                bodies.append(Body(o, obs_pos[o], obs_vel[o], obs_rad[o]))
             for j in ids:
                 if j != i:
-                    vj = x[j][3] * np.array([np.cos(x[j][2]), np.sin(x[j][2])])
+                    vj = (0.0 if j in arrived else x[j][3]) * np.array([np.cos(x[j][2]), np.sin(x[j][2])])
                     obstacles.append(predict_constant_velocity(x[j][:2], vj, n_h, dt))
                     radii.append(specs[j].radius)
+                    bodies.append(Body(j, x[j][:2], vj, specs[j].radius, decel=c.beta_max))
             xref = refs[i].window(t, n_h)
             cmd = ctrl[i].control(x[i], xref, np.array(obstacles).reshape(-1, n_h + 1, 2), np.array(radii))
             solve_ms.append(cmd.result.solve_ms)
+            verdict = nets[i].check(x[i], cmd.u, bodies)
+            source = cmd.source if verdict.safe else "safety_net"
             if cmd.source != "mpc":
                 events[cmd.source] += 1
                 events[cmd.result.status.value] += 1
-            u[i] = cmd.u
-            tr = traces[i]
-            tr.source.append(cmd.source)
+                reasons.setdefault(i, f"solver: {cmd.result.status.value} -> {cmd.source}")
+            if not verdict.safe:
+                events["safety_net"] += 1
+                reasons[i] = f"safety net: {verdict.body} in {verdict.t_hit:.1f} s"
+            u[i] = verdict.u
+            tr.source.append(source)
             tr.xref.append(xref[0])
         _record(traces, x, t, u)
         for i in ids:
             x[i] = step(x[i], u[i], dt, specs[i].length)
+            x[i][3] = max(x[i][3], 0.0)
         for o in obs_pos:
             obs_pos[o] = obs_pos[o] + dt * obs_vel[o]
         if progress is not None:
             progress(t)
-
-    planned = {p.intersection.id: p.passing_order for p in plans}
-    if method == "wait-and-go" and plans:
-        planned = {plans[0].intersection.id: list(coordinator.grants)}
+    outcome = monitor.outcome or "timeout"
+    for i, tr in traces.items():
+        tr.arrival_s = monitor.arrivals.get(i)
     return SimResult(
         scenario=scenario.name, method=method, outcome=outcome, t_end=t, traces=traces,
-        obstacles={o: np.array(v) for o, v in obs_hist.items()}, min_clearance=min_clear, min_h=min_h,
-        collisions=collisions, passing_order=entered, planned_order=planned, plans=plans, solve_ms=solve_ms,
-        events=events, dt=dt, start_times={i: specs[i].start_time for i in ids},
+        obstacles={o: np.array(v) for o, v in obs_hist.items()}, monitor=monitor, planned_order=planned,
+        plans=plans, solve_ms=solve_ms, events=events, dt=dt, start_times={i: specs[i].start_time for i in ids},
+        replans=driver.replans, hold_stops=driver.hold_stops,
     )
 
 
@@ -241,20 +396,3 @@ def _record(traces, x, t, u) -> None:
         tr.t.append(t)
         tr.x.append(x[i].copy())
         tr.u.append(np.zeros(2) if u is None else u[i])
-
-
-def _safety(x, specs, obs_pos, obs_rad, d_safe) -> tuple[float, float]:
-    """Minimum clearance (m) and minimum D-CBF value h over all pairs at this instant."""
-    ids = list(x)
-    clear, hmin = np.inf, np.inf
-    for a, i in enumerate(ids):
-        p = x[i][:2]
-        for j in ids[a + 1:]:
-            dist = float(np.linalg.norm(p - x[j][:2]))
-            clear = min(clear, dist - specs[i].radius - specs[j].radius)
-            hmin = min(hmin, dist**2 - (specs[j].radius + d_safe) ** 2, dist**2 - (specs[i].radius + d_safe) ** 2)
-        for o, pos in obs_pos.items():
-            dist = float(np.linalg.norm(p - pos))
-            clear = min(clear, dist - specs[i].radius - obs_rad[o])
-            hmin = min(hmin, dist**2 - (obs_rad[o] + d_safe) ** 2)
-    return clear, hmin

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .conflict import Resolution, resolve
+from .coordination import Agent, CoordinationParams, CoordinationPlan, coordinate
+from .coordination import Intersection as CoordIntersection
 from .reference import Reference, ZoneTiming, route_reference, timing_knots
 from .route import Route, eta
 from .scenario import AircraftSpec, Intersection, Scenario
@@ -98,3 +100,35 @@ def safetaxi_references(scenario: Scenario, plans: list[IntersectionPlan]) -> di
 def eta_references(scenario: Scenario, plans: list[IntersectionPlan]) -> dict[str, Reference]:
     """References at each aircraft's own ETA (no conflict resolution): the naive baseline."""
     return {s.id: reference_for(s, scenario, zone_timings(s, plans, resolved=False)) for s in scenario.aircraft}
+
+
+# ------------------------------------------------------------------ whole-route coordination
+def coordination_params(scenario: Scenario) -> CoordinationParams:
+    p = scenario.planner
+    return CoordinationParams(d_safe=scenario.controller.d_safe, margin_m=p.margin_m, gap_s=p.gap_s,
+                              separation=p.separation, delta_t_safe=p.delta_t_safe, seed=scenario.seed)
+
+
+def intersections_of(scenario: Scenario) -> list[CoordIntersection]:
+    return [CoordIntersection(i.id, tuple(i.center), i.radius) for i in scenario.intersections]
+
+
+def agents_of(scenario: Scenario) -> list[Agent]:
+    """Every aircraft of a scenario as the coordinator sees it: its whole route, from its start."""
+    phi = scenario.controller.phi_max
+    return [Agent(s.id, route_of(s, phi), s.priority, s.speed, scenario.planner.accel, s.radius, s.start_time)
+            for s in scenario.aircraft]
+
+
+def coordinate_scenario(scenario: Scenario) -> CoordinationPlan:
+    """Every conflict of every route resolved (:func:`safetaxi.core.coordination.coordinate`);
+    ``Unresolvable`` if no order of passing is safe and live."""
+    return coordinate(agents_of(scenario), intersections_of(scenario), coordination_params(scenario))
+
+
+def plan_reference(plan: CoordinationPlan, who: str, dt: float, s0: float = 0.0) -> Reference:
+    """The planned reference of one aircraft: its ETA law with the plan's delays at its holds.
+    ``s0``: where the agent's route starts along the aircraft's whole route (a re-plan)."""
+    a = plan.agents[who]
+    s_k, t_k = plan.knots(who)
+    return route_reference(a.route, s_k, t_k, dt, v0=a.v0, s0=s0)

@@ -34,11 +34,24 @@ _MIN_GAP = 0.05  # m: a knot this close to another one is dropped
 
 @dataclass(frozen=True)
 class Reference:
-    """State references x_bar sampled at t0 + k dt, held at the ends (at rest)."""
+    """State references x_bar sampled at t0 + k dt, held at the ends (at rest), and the arc
+    length of each sample along the route it was built on (``s0`` + the sub-route's own)."""
 
     t0: float
     dt: float
     states: np.ndarray  # (K, 4)
+    s: np.ndarray  # (K,) m along the route
+
+    def index(self, t: float) -> int:
+        return int(np.clip(round((t - self.t0) / self.dt), 0, len(self.states) - 1))
+
+    def progress(self, t: float) -> tuple[float, float, float]:
+        """Arc length, speed and acceleration of the reference at t (held at the ends)."""
+        k = self.index(t)
+        v = float(self.states[k, 3]) if self.t0 - 1e-9 <= t <= self.t_end + 1e-9 else 0.0
+        k1 = min(k + 1, len(self.states) - 1)
+        a = (float(self.states[k1, 3]) - float(self.states[k, 3])) / self.dt if k1 > k else 0.0
+        return float(self.s[k]), v, a
 
     @property
     def t_end(self) -> float:
@@ -62,7 +75,7 @@ class ZoneTiming:
 
 
 def timing_knots(
-    route: Route, speed: float, accel: float, t_start: float, zones: list[ZoneTiming]
+    route: Route, speed: float, accel: float, t_start: float, zones: list[ZoneTiming], v0: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Knots (s_k, t_k) of the timing law along a route.
 
@@ -71,7 +84,8 @@ def timing_knots(
     full delay, knots before it a share that grows with their arc length since
     the previous zone along a smoothstep (3f^2 - 2f^3), so the aircraft slows
     down smoothly instead of hurrying and waiting and is back at its operating
-    speed when it enters the zone.
+    speed when it enters the zone. ``v0``: the speed at the route's start (0: at rest; a
+    re-timed reference starts where the aircraft is, at its speed).
     """
     s_all = [0.0, route.length]
     extra = [z.s_in for z in zones] + [z.s_out for z in zones] + list(np.arange(KNOT_SPACING, route.length, KNOT_SPACING))
@@ -79,11 +93,12 @@ def timing_knots(
         if min(abs(s - x) for x in s_all) > _MIN_GAP:
             s_all.append(s)
     s_all = np.array(sorted(s_all))
-    times = eta(s_all, speed, accel, t_start)
+    zones = sorted(zones, key=lambda z: z.s_in)
+    times = eta(s_all, speed, accel, t_start, v0)
     times[-1] += speed / (2 * accel)  # decelerate to rest at the goal
     shift = np.zeros_like(s_all)
     anchor_s, anchor_d = 0.0, 0.0
-    for z in sorted(zones, key=lambda z: z.s_in):
+    for z in zones:
         total = anchor_d + z.delay
         span = max(z.s_in - anchor_s, 1e-9)
         ramp = (s_all > anchor_s) & (s_all < z.s_in)
@@ -94,12 +109,18 @@ def timing_knots(
     return s_all, times + shift
 
 
-def route_reference(route: Route, s_knots: np.ndarray, t_knots: np.ndarray, dt: float) -> Reference:
-    """Minimum-snap timing through the knots, at rest at both ends, sampled every dt on the route."""
-    poly = min_snap(np.asarray(s_knots, float)[:, None], np.asarray(t_knots, float))
+def route_reference(route: Route, s_knots: np.ndarray, t_knots: np.ndarray, dt: float,
+                    v0: float = 0.0, a0: float = 0.0, s0: float = 0.0) -> Reference:
+    """Minimum-snap timing through the knots, sampled every dt on the route: starting at speed
+    ``v0`` and acceleration ``a0`` (default: at rest), at rest at the goal. ``s0``: where the
+    route starts along a longer one (a re-timed reference's sub-route), for ``Reference.s``."""
+    start = np.array([[v0], [a0], [0.0]])
+    poly = min_snap(np.asarray(s_knots, float)[:, None], np.asarray(t_knots, float), start_derivatives=start)
     n = int(np.ceil((t_knots[-1] - t_knots[0]) / dt - 1e-9)) + 1
     t = np.minimum(t_knots[0] + dt * np.arange(n), t_knots[-1])  # the last sample is the goal, at rest
     s = np.maximum.accumulate(np.clip(poly.evaluate(t)[:, 0], 0.0, route.length))
-    v = np.maximum(poly.evaluate(t, 1)[:, 0], 0.0)
+    # the speed of the s actually sampled (monotone, clipped), so that position and speed agree
+    v = np.maximum(np.gradient(s, dt), 0.0) if len(s) > 1 else np.zeros(1)
+    v[-1] = 0.0
     states = np.column_stack([route.points_at(s), route.headings_at(s), v])
-    return Reference(float(t_knots[0]), dt, states)
+    return Reference(float(t_knots[0]), dt, states, s + s0)

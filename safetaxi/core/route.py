@@ -1,8 +1,8 @@
 """Route geometry and ETA-based slots (SAFE-TAXI Sec. III-B inputs).
 
 A route is the polyline through an aircraft's waypoints (ENU, m). The ETA at
-arc length s assumes the aircraft leaves at rest, accelerates at ``accel``
-(m/s^2) to its operating speed and holds it:
+arc length s assumes the aircraft leaves at rest (or at ``v0``), accelerates at
+``accel`` (m/s^2) to its operating speed and holds it; from rest:
 
     eta(s) = t0 + s / speed + speed / (2 accel)     (s >= speed^2 / (2 accel))
     eta(s) = t0 + sqrt(2 s / accel)                 (otherwise)
@@ -145,10 +145,12 @@ class Route:
         return None
 
 
-def eta(s: float | np.ndarray, speed: float, accel: float, t0: float = 0.0) -> np.ndarray:
-    """ETA at arc length s from rest (trapezoidal start, see module doc)."""
+def eta(s: float | np.ndarray, speed: float, accel: float, t0: float = 0.0, v0: float = 0.0) -> np.ndarray:
+    """ETA at arc length s, starting at speed ``v0`` (0: from rest; see module doc), accelerating
+    at ``accel`` up to the operating ``speed``."""
     s = np.asarray(s, dtype=float)
-    s_acc = speed * speed / (2 * accel)
-    cruise = s / speed + speed / (2 * accel)
-    ramp = np.sqrt(2 * np.maximum(s, 0.0) / accel)
+    v0 = min(max(float(v0), 0.0), speed)
+    s_acc = (speed * speed - v0 * v0) / (2 * accel)
+    cruise = (speed - v0) / accel + (s - s_acc) / speed
+    ramp = (np.sqrt(v0 * v0 + 2 * accel * np.maximum(s, 0.0)) - v0) / accel
     return t0 + np.where(s >= s_acc, cruise, ramp)

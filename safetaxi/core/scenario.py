@@ -52,8 +52,13 @@ class ObstacleSpec:
 
 @dataclass(frozen=True)
 class PlannerParams:
-    delta_t_safe: float = 2.5  # s between consecutive entries into a conflict zone
+    delta_t_safe: float = 2.5  # s between consecutive entries into a conflict zone (separation "delta_t_safe")
     accel: float = 0.5  # m/s^2 assumed when estimating ETAs from rest
+    separation: str = "geometry"  # "geometry" (from each conflict's geometry) or "delta_t_safe" (the paper's eq.)
+    margin_m: float = 0.15  # m added to max(r_i, r_j) + d_safe: the separation of two routes
+    gap_s: float = 1.0  # s a follower is planned to reach its hold after its leader passed the gate
+    replan_tolerance_s: float = 1.5  # s behind or ahead of its plan that makes the planner re-plan
+    replan_interval_s: float = 2.0  # s at least between two re-plans
 
 
 @dataclass(frozen=True)
@@ -207,7 +212,14 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
     planner = PlannerParams(
         delta_t_safe=pt.number("delta_t_safe", PlannerParams.delta_t_safe, nonneg=True),
         accel=pt.number("accel", PlannerParams.accel, positive=True),
+        separation=pt.string("separation", PlannerParams.separation),
+        margin_m=pt.number("margin_m", PlannerParams.margin_m, nonneg=True),
+        gap_s=pt.number("gap_s", PlannerParams.gap_s, nonneg=True),
+        replan_tolerance_s=pt.number("replan_tolerance_s", PlannerParams.replan_tolerance_s, positive=True),
+        replan_interval_s=pt.number("replan_interval_s", PlannerParams.replan_interval_s, positive=True),
     )
+    if planner.separation not in ("geometry", "delta_t_safe"):
+        raise ScenarioError(source, "planner.separation", f"{planner.separation!r}: use \"geometry\" or \"delta_t_safe\"")
     pt.done()
 
     intersections = []

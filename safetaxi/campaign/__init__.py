@@ -1,0 +1,1 @@
+"""``safetaxi campaign``: randomized scenario families run with every method, and their report."""

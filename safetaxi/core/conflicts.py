@@ -1,0 +1,135 @@
+"""Where two routes conflict: the regions of their coordination space (s_a, s_b) in which the
+two aircraft would be closer than their separation.
+
+Two aircraft on fixed routes a and b are at arc lengths (s_a, s_b). They conflict wherever
+||p_a(s_a) - p_b(s_b)|| < sep, with the separation
+
+    sep = max(r_a, r_b) + d_safe + margin,
+
+i.e. the D-CBF radius one of them keeps from the other (``r_j + d_safe``, the larger of the
+two) plus a tracking margin, so that two aircraft outside each other's conflict region never
+even constrain each other's D-CBF. Both routes are sampled every ``step`` metres; the pairs of
+samples closer than ``sep`` are the *cells*; their connected components (8-neighbourhood on
+the sample grid) are the conflicts. Each :class:`Conflict` is one such component: a crossing
+(two routes through one point: a compact blob), a shared segment used in the same direction
+(a band along the diagonal: in-trail), or one used in opposite directions (a band along the
+anti-diagonal: head-on), or a route passing close to another's start or goal.
+
+What is done with them (who goes first, where the other one waits) is
+:mod:`safetaxi.core.coordination`; here is only the geometry.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .route import Route
+
+#: kinds of conflict, by the shape of the region
+CROSSING, SAME_DIRECTION, OPPOSITE = "crossing", "same_direction", "opposite"
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """One connected region of the coordination space of aircraft ``a`` and ``b``."""
+
+    a: str
+    b: str
+    sep: float  # m, the separation used
+    cells: np.ndarray  # (K, 2): arc lengths (s_a, s_b) of sample pairs closer than sep, m
+    where: tuple[float, float]  # ENU point of the closest pair (for reports), m
+    kind: str
+
+    @property
+    def a_range(self) -> tuple[float, float]:
+        return float(self.cells[:, 0].min()), float(self.cells[:, 0].max())
+
+    @property
+    def b_range(self) -> tuple[float, float]:
+        return float(self.cells[:, 1].min()), float(self.cells[:, 1].max())
+
+    def range_of(self, who: str) -> tuple[float, float]:
+        return self.a_range if who == self.a else self.b_range
+
+    def other(self, who: str) -> str:
+        return self.b if who == self.a else self.a
+
+    def axis(self, who: str) -> int:
+        return 0 if who == self.a else 1
+
+
+def sample_step(sep: float) -> float:
+    """The sampling step for a separation: fine enough that no conflict is missed between
+    samples (at most a quarter of the separation), no finer than 2 cm."""
+    return max(0.02, min(0.1, sep / 4.0))
+
+
+def samples(route: Route, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arc lengths every ``step`` (the end included) and the points there."""
+    n = max(2, int(math.ceil(route.length / step)) + 1)
+    s = np.linspace(0.0, route.length, n)
+    return s, route.points_at(s)
+
+
+def pair_conflicts(a: str, route_a: Route, b: str, route_b: Route, sep: float) -> list[Conflict]:
+    """Every conflict of two routes (empty when they never come within ``sep``)."""
+    step = sample_step(sep)
+    sa, pa = samples(route_a, step)
+    sb, pb = samples(route_b, step)
+    # a quick reject on the bounding boxes before building the trees
+    if np.any(pa.min(axis=0) - sep > pb.max(axis=0)) or np.any(pb.min(axis=0) - sep > pa.max(axis=0)):
+        return []
+    pairs = cKDTree(pa).query_ball_tree(cKDTree(pb), sep)
+    cells = [(i, j) for i, js in enumerate(pairs) for j in js]
+    if not cells:
+        return []
+    out = []
+    for comp in _components(cells):
+        idx = np.array(comp)
+        ia, ib = idx[:, 0], idx[:, 1]
+        d = np.linalg.norm(pa[ia] - pb[ib], axis=1)
+        k = int(np.argmin(d))
+        where = 0.5 * (pa[ia[k]] + pb[ib[k]])
+        out.append(Conflict(a, b, float(sep), np.column_stack([sa[ia], sb[ib]]),
+                            (float(where[0]), float(where[1])), _kind(sa[ia], sb[ib], sep)))
+    return out
+
+
+def _components(cells: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
+    """Connected components of grid cells (8-neighbourhood), by union-find."""
+    index = {c: k for k, c in enumerate(cells)}
+    parent = list(range(len(cells)))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for (i, j), k in index.items():
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                n = index.get((i + di, j + dj))
+                if n is not None:
+                    ra, rb = find(k), find(n)
+                    if ra != rb:
+                        parent[ra] = rb
+    groups: dict[int, list[tuple[int, int]]] = {}
+    for c, k in index.items():
+        groups.setdefault(find(k), []).append(c)
+    return sorted(groups.values(), key=lambda g: min(g))
+
+
+def _kind(sa: np.ndarray, sb: np.ndarray, sep: float) -> str:
+    """A region longer than a few separations along both routes is a shared segment; its
+    direction is the sign of the correlation of the two arc lengths."""
+    if np.ptp(sa) < 3.0 * sep or np.ptp(sb) < 3.0 * sep:
+        return CROSSING
+    c = np.corrcoef(sa, sb)[0, 1] if np.ptp(sa) > 0 and np.ptp(sb) > 0 else 0.0
+    return SAME_DIRECTION if c > 0 else OPPOSITE
+
+
+__all__ = ["Conflict", "CROSSING", "SAME_DIRECTION", "OPPOSITE", "pair_conflicts", "sample_step", "samples"]

@@ -1,0 +1,584 @@
+"""Whole-route conflict resolution: who goes first at every conflict, where the other one
+holds, and when each aircraft is planned to pass.
+
+The paper resolves one intersection at a time (Alg. 1, its future work being "global
+conflict resolution"); here every conflict of every pair of routes is resolved together, so
+that shared segments used in both directions, aircraft following each other, starts and goals
+near another route and routes through several intersections are resolved before anyone moves,
+and what cannot be resolved is refused with the reason.
+
+The model
+---------
+* The conflicts of two routes are the regions of their coordination space where the two
+  aircraft would be closer than their separation (:mod:`safetaxi.core.conflicts`).
+* At each conflict one aircraft *leads*: it passes freely. The other *follows*: it may enter
+  the region only after the leader has passed a *gate*. A region is cut along the follower's
+  route into blocks of ``block_m``; for each block the gate is the farthest point of the
+  leader's route that is still within the separation of the block, and the follower holds
+  short of the block (``hold_margin_m`` before it) until the leader is past that gate. At a
+  crossing that is one hold and one gate (the leader clears the crossing, then the follower
+  enters); along a shared segment in the same direction the gates advance block by block (the
+  follower trails the leader by about a separation: in-trail spacing); along one used in
+  opposite directions the first gate is at the far end (one direction at a time). While it
+  holds, the follower is outside every block the leader has not passed, and the leader only
+  moves forward, so the two are never within their separation.
+* Who leads: at a conflict inside a declared intersection, the paper's passing order v*
+  (Alg. 1 on the ETA slots); elsewhere the higher priority, then the earlier arrival at the
+  conflict, then the scenario seed's draw. Some choices are forced: an aircraft that starts
+  inside a conflict must lead there (it cannot hold short of where it stands), one whose goal
+  lies inside a conflict must follow (parked at its goal it never passes the gate).
+* Deadlock freedom: every hold waits for a gate, every gate is an event on the leader's route
+  that follows the leader's own earlier holds; the plan is executable iff this event graph is
+  acyclic (each aircraft only moves forward). A cyclic choice is repaired by letting the other
+  aircraft lead at one conflict of the cycle (never a forced one); if no choice is acyclic the
+  scenario is refused, naming the aircraft and places of the cycle.
+* Timing (``separation = "geometry"``): each aircraft's ETA law (from its start, at its
+  operating speed; :func:`safetaxi.core.route.eta`) is delayed at its holds just enough that it
+  reaches each hold ``gap_s`` after its leader reaches the gate, in topological order of the
+  event graph; the separation in time comes from the geometry of each conflict (lengths,
+  radii, d_safe, speeds), not from one hand-tuned constant. ``separation = "delta_t_safe"``
+  keeps the paper's eq. (timeslots) for the intersections instead (slots of consecutive
+  aircraft ``delta_t_safe`` apart, :mod:`safetaxi.core.conflict`); the holds and gates then
+  still order the aircraft at run time.
+
+The run-time half (who is past which gate, releasing the holds, re-timing a reference that
+must hold) is :mod:`safetaxi.core.order_guard`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from .conflict import resolve
+from .conflicts import Conflict, pair_conflicts
+from .reference import ZoneTiming, timing_knots
+from .route import Route, eta
+
+GEOMETRY, DELTA_T_SAFE = "geometry", "delta_t_safe"
+MAX_TIMING_PASSES = 6
+SEARCH_BUDGET = 4000  # orientations tried by the deadlock-free search before giving up
+SEPARATION_MODES = (GEOMETRY, DELTA_T_SAFE)
+
+
+@dataclass(frozen=True)
+class Agent:
+    """An aircraft as the coordinator sees it: the rest of its route, from where it stands
+    (arc length 0) to its goal."""
+
+    id: str
+    route: Route
+    priority: int
+    speed: float  # operating speed, m/s
+    accel: float  # ETA-law acceleration, m/s^2
+    radius: float  # m
+    start_time: float = 0.0  # s: when it may start (re-planning: now)
+    v0: float = 0.0  # m/s: its speed there (re-planning a moving aircraft)
+
+
+@dataclass(frozen=True)
+class Intersection:
+    id: str
+    center: tuple[float, float]
+    radius: float
+
+
+@dataclass(frozen=True)
+class CoordinationParams:
+    d_safe: float = 0.35  # m, the D-CBF safety distance
+    margin_m: float = 0.15  # m, added to the separation: tracking error
+    block_m: float = 0.5  # m, block length along a follower's route
+    hold_margin_m: float = 0.05  # m, a follower holds this far short of a block
+    hold_decel: float = 0.5  # m/s^2, the deceleration of a stop at a hold (the order guard's)
+    react_s: float = 0.2  # s travelled before that stop begins (the guard's trigger margin)
+    gap_s: float = 0.5  # s, a follower is planned to reach its hold this long after the gate
+    separation: str = GEOMETRY
+    delta_t_safe: float = 2.5  # s, the paper's eq. (timeslots), mode "delta_t_safe" only
+    seed: int = 0
+
+    def separation_m(self, ra: float, rb: float) -> float:
+        return max(ra, rb) + self.d_safe + self.margin_m
+
+    def stop_m(self, v0: float) -> float:
+        """How far ahead an aircraft at speed ``v0`` can still hold short of a conflict."""
+        return self.hold_margin_m + v0 * v0 / (2.0 * self.hold_decel) + v0 * self.react_s
+
+
+@dataclass(frozen=True)
+class Hold:
+    """``aircraft`` may not pass arc length ``s`` of its route before ``leader`` is past arc
+    length ``gate`` of its own (the two stay outside their separation while it waits)."""
+
+    aircraft: str
+    s: float  # m along the follower's route
+    leader: str
+    gate: float  # m along the leader's route
+    conflict: int  # index into CoordinationPlan.conflicts
+    where: tuple[float, float]  # ENU of the hold point, m
+
+
+class Unresolvable(ValueError):
+    """A set of routes no order of passing makes safe and live; ``aircraft`` and ``where``
+    name what is in the way."""
+
+    def __init__(self, reason: str, aircraft: Sequence[str], where: Sequence[tuple[float, float]] = ()) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.aircraft = tuple(aircraft)
+        self.where = tuple(where)
+
+
+@dataclass
+class CoordinationPlan:
+    agents: dict[str, Agent]
+    conflicts: list[Conflict]
+    leaders: list[str]  # per conflict: who leads
+    holds: dict[str, list[Hold]]  # per follower, by arc length
+    delays: dict[str, list[tuple[float, float]]]  # per aircraft: (arc length m, delay added there s)
+    passing_order: dict[str, list[str]]  # per intersection: the planned order of every aircraft through it
+    forced: list[str] = field(default_factory=list)  # why a conflict's leader was forced, per conflict ("" = chosen)
+
+    def zones(self, who: str) -> list[ZoneTiming]:
+        """``who``'s delays as the reference's timing knots take them."""
+        return [ZoneTiming(s, s, d) for s, d in self.delays.get(who, [])]
+
+    def knots(self, who: str) -> tuple[np.ndarray, np.ndarray]:
+        """The timing knots (s_k, t_k) of ``who``'s planned reference."""
+        a = self.agents[who]
+        return timing_knots(a.route, a.speed, a.accel, a.start_time, self.zones(who), a.v0)
+
+    def time_at(self, who: str, s: float) -> float:
+        """When ``who``'s planned reference reaches arc length ``s``."""
+        s_k, t_k = self.knots(who)
+        return float(np.interp(s, s_k, t_k))
+
+
+# ----------------------------------------------------------------------- resolution
+def coordinate(agents: Sequence[Agent], intersections: Sequence[Intersection] = (),
+               params: CoordinationParams = CoordinationParams(),
+               keep: Callable[[Conflict], str | None] | None = None) -> CoordinationPlan:
+    """Resolve every conflict of the agents' routes (module text); :class:`Unresolvable` if none
+    of the choices is safe and live. ``keep(conflict)``: a leader a re-plan must keep (the
+    order the aircraft are already acting on there), or None to choose afresh."""
+    if params.separation not in SEPARATION_MODES:
+        raise ValueError(f"separation {params.separation!r}: use {' or '.join(SEPARATION_MODES)}")
+    by_id = {a.id: a for a in agents}
+    if len(by_id) != len(agents):
+        raise ValueError("agent ids must be unique")
+    conflicts = _conflicts(list(agents), params)
+    orders = _intersection_orders(list(agents), intersections, params)
+    tie = np.random.default_rng(params.seed).random(len(agents))
+    tie_of = {a.id: float(tie[k]) for k, a in enumerate(agents)}
+    leaders, forced = [], []
+    for c in conflicts:
+        leader, why = _forced_leader(c, by_id, params)
+        if leader is None and keep is not None:
+            leader = keep(c)
+            why = "the order in force" if leader is not None else ""
+        if leader is None:
+            leader = _default_leader(c, by_id, orders, intersections, tie_of)
+        leaders.append(leader)
+        forced.append(why)
+    leaders = _acyclic(conflicts, leaders, forced, by_id, params, tie_of)
+    holds = _holds(conflicts, leaders, by_id, params)
+    delays = _delays(by_id, holds, conflicts, leaders, intersections, params)
+    order = _passing_orders(by_id, intersections, orders, holds, delays)
+    return CoordinationPlan(by_id, conflicts, leaders, holds, delays, order, forced)
+
+
+def _conflicts(agents: list[Agent], params: CoordinationParams) -> list[Conflict]:
+    out: list[Conflict] = []
+    for i, a in enumerate(agents):
+        for b in agents[i + 1:]:
+            sep = params.separation_m(a.radius, b.radius)
+            out.extend(pair_conflicts(a.id, a.route, b.id, b.route, sep))
+    return out
+
+
+def _starts_inside(c: Conflict, who: str, stop_m: float) -> bool:
+    """Too close to the conflict (or in it) to hold short of it."""
+    lo, _hi = c.range_of(who)
+    return lo <= stop_m + 1e-6
+
+
+def _ends_inside(c: Conflict, who: str, agent: Agent) -> bool:
+    _lo, hi = c.range_of(who)
+    return hi >= agent.route.length - 1e-6
+
+
+def _forced_leader(c: Conflict, by_id: Mapping[str, Agent], params: CoordinationParams) -> tuple[str | None, str]:
+    """A leader the geometry forces, with why; (None, "") if free. ``Unresolvable`` when both are forced."""
+    a, b = by_id[c.a], by_id[c.b]
+    must_lead = {x.id for x in (a, b) if _starts_inside(c, x.id, params.stop_m(x.v0))}
+    must_follow = {x.id for x in (a, b) if _ends_inside(c, x.id, x)}
+    where = [c.where]
+    if len(must_lead) == 2:
+        raise Unresolvable(f"{a.id} and {b.id} both start within {c.sep:.2f} m of the other's route "
+                           f"near ({c.where[0]:.2f}, {c.where[1]:.2f}) (or too close to stop short of it): "
+                           "neither can hold short", (a.id, b.id), where)
+    if len(must_follow) == 2:
+        raise Unresolvable(f"{a.id} and {b.id} both end within {c.sep:.2f} m of the other's route near "
+                           f"({c.where[0]:.2f}, {c.where[1]:.2f}): whoever parks first blocks the other",
+                           (a.id, b.id), where)
+    if must_lead & must_follow:
+        x = (must_lead & must_follow).pop()
+        raise Unresolvable(f"{x} starts and ends within {c.sep:.2f} m of {c.other(x)}'s route near "
+                           f"({c.where[0]:.2f}, {c.where[1]:.2f})", (a.id, b.id), where)
+    if must_lead:  # (a follower forced by its goal is then the other one: consistent)
+        x = next(iter(must_lead))
+        return x, f"{x} starts inside the conflict"
+    if must_follow:
+        x = next(iter(must_follow))
+        return c.other(x), f"{x} ends inside the conflict"
+    return None, ""
+
+
+def _entry_eta(c: Conflict, who: str, agent: Agent) -> float:
+    lo, _hi = c.range_of(who)
+    return agent.start_time + float(eta(lo, agent.speed, agent.accel, 0.0, agent.v0))
+
+
+def _default_leader(c: Conflict, by_id: Mapping[str, Agent], orders: Mapping[str, list[str]],
+                    intersections: Sequence[Intersection], tie: Mapping[str, float]) -> str:
+    a, b = by_id[c.a], by_id[c.b]
+    for inter in intersections:
+        order = orders.get(inter.id, [])
+        if a.id in order and b.id in order and math.dist(c.where, inter.center) <= inter.radius:
+            return a.id if order.index(a.id) < order.index(b.id) else b.id
+    key = {x.id: (x.priority, _entry_eta(c, x.id, x), tie[x.id]) for x in (a, b)}
+    return min(key, key=key.get)
+
+
+def _intersection_orders(agents: list[Agent], intersections: Sequence[Intersection],
+                         params: CoordinationParams) -> dict[str, list[str]]:
+    """Alg. 1's passing order v* per intersection, from the ETA slots of the routes crossing it."""
+    out: dict[str, list[str]] = {}
+    for inter in intersections:
+        ids, t_in, t_out, prio = [], [], [], []
+        for a in agents:
+            crossing = a.route.zone_crossing(np.array(inter.center), inter.radius)
+            if crossing is None:
+                continue
+            ids.append(a.id)
+            t_in.append(a.start_time + float(eta(crossing[0], a.speed, a.accel, 0.0, a.v0)))
+            t_out.append(a.start_time + float(eta(crossing[1], a.speed, a.accel, 0.0, a.v0)))
+            prio.append(a.priority)
+        if ids:
+            res = resolve(np.array(t_in), np.array(t_out), np.array(prio, float), params.delta_t_safe, params.seed)
+            out[inter.id] = [ids[k] for k in res.order]
+    return out
+
+
+# ------------------------------------------------------------------ holds and gates
+def _blocks(c: Conflict, leader: str, params: CoordinationParams) -> list[tuple[float, float]]:
+    """(follower's block entry, leader's gate) pairs along the follower's route, gates increasing."""
+    fa, la = c.axis(c.other(leader)), c.axis(leader)
+    f_s, l_s = c.cells[:, fa], c.cells[:, la]
+    lo = float(f_s.min())
+    k = np.floor((f_s - lo) / params.block_m).astype(int)
+    out: list[tuple[float, float]] = []
+    best = -math.inf
+    for block in np.unique(k):
+        sel = k == block
+        gate = float(l_s[sel].max())
+        if gate > best + 1e-9:
+            out.append((float(f_s[sel].min()), gate))
+            best = gate
+    return out
+
+
+def _conflict_holds(k: int, c: Conflict, leader: str, by_id: Mapping[str, Agent],
+                    params: CoordinationParams) -> list[Hold]:
+    follower = c.other(leader)
+    route = by_id[follower].route
+    out = []
+    for entry, gate in _blocks(c, leader, params):
+        s = max(0.0, entry - params.hold_margin_m)
+        p = route.point_at(s)
+        out.append(Hold(follower, s, leader, gate, k, (float(p[0]), float(p[1]))))
+    return out
+
+
+def _holds(conflicts: list[Conflict], leaders: list[str], by_id: Mapping[str, Agent],
+           params: CoordinationParams) -> dict[str, list[Hold]]:
+    holds: dict[str, list[Hold]] = {a: [] for a in by_id}
+    for k, (c, leader) in enumerate(zip(conflicts, leaders)):
+        for h in _conflict_holds(k, c, leader, by_id, params):
+            holds[h.aircraft].append(h)
+    for v in holds.values():
+        v.sort(key=lambda h: (h.s, h.gate))
+    return holds
+
+
+# ------------------------------------------------------------------ deadlock freedom
+def _event_graph(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]):
+    """Nodes (aircraft, s, kind) in route order; edges route-order and gate -> hold."""
+    events: dict[str, set[tuple[float, int]]] = {a: set() for a in by_id}
+    for hs in holds.values():
+        for h in hs:
+            events[h.aircraft].add((h.s, 0))  # 0: a hold (comes before a gate at the same s)
+            events[h.leader].add((h.gate, 1))
+    nodes: list[tuple[str, float, int]] = []
+    index: dict[tuple[str, float, int], int] = {}
+    succ: list[list[tuple[int, Hold | None]]] = []
+    for a in by_id:
+        prev = None
+        for s, kind in sorted(events[a]):
+            node = (a, s, kind)
+            index[node] = len(nodes)
+            nodes.append(node)
+            succ.append([])
+            if prev is not None:
+                succ[prev].append((index[node], None))
+            prev = index[node]
+    for hs in holds.values():
+        for h in hs:
+            succ[index[(h.leader, h.gate, 1)]].append((index[(h.aircraft, h.s, 0)], h))
+    return nodes, succ
+
+
+def find_cycle(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> list[Hold] | None:
+    """The holds on a cycle of the event graph (a deadlock), or None if it is acyclic."""
+    nodes, succ = _event_graph(holds, by_id)
+    colour = [0] * len(nodes)  # 0 new, 1 on the stack, 2 done
+    parent: dict[int, tuple[int, Hold | None]] = {}
+    for root in range(len(nodes)):
+        if colour[root]:
+            continue
+        stack = [(root, iter(succ[root]))]
+        colour[root] = 1
+        while stack:
+            v, it = stack[-1]
+            nxt = next(it, None)
+            if nxt is None:
+                colour[v] = 2
+                stack.pop()
+                continue
+            w, hold = nxt
+            if colour[w] == 0:
+                colour[w] = 1
+                parent[w] = (v, hold)
+                stack.append((w, iter(succ[w])))
+            elif colour[w] == 1:  # back edge: the cycle w -> ... -> v -> w
+                cycle = [hold] if hold is not None else []
+                x = v
+                while x != w:
+                    px, h = parent[x]
+                    if h is not None:
+                        cycle.append(h)
+                    x = px
+                return [h for h in cycle if h is not None]
+    return None
+
+
+def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], by_id: Mapping[str, Agent],
+             params: CoordinationParams, tie: Mapping[str, float]) -> list[str]:
+    """Leaders whose event graph is acyclic: the per-conflict choice if it is; else the nearest
+    acyclic one a bounded depth-first search finds (free conflicts in order of arrival, each
+    trying its own choice first; a partial choice with a cycle is abandoned, since adding holds
+    never breaks a cycle); else one total order of the aircraft for every free conflict (no
+    cycle can come from one: the first aircraft never waits, and so on down the order), made
+    consistent with the forced ones. ``Unresolvable`` if none is."""
+    blocks: dict[tuple[int, str], list[Hold]] = {}
+
+    def holds_of(assign: Mapping[int, str]) -> dict[str, list[Hold]]:
+        out: dict[str, list[Hold]] = {a: [] for a in by_id}
+        for k, lead in assign.items():
+            if (k, lead) not in blocks:
+                blocks[(k, lead)] = _conflict_holds(k, conflicts[k], lead, by_id, params)
+            for h in blocks[(k, lead)]:
+                out[h.aircraft].append(h)
+        for v in out.values():
+            v.sort(key=lambda h: (h.s, h.gate))
+        return out
+
+    full = dict(enumerate(leaders))
+    first_cycle = find_cycle(holds_of(full), by_id)
+    if first_cycle is None:
+        return leaders
+    fixed = {k: leaders[k] for k in range(len(conflicts)) if forced[k]}
+    if find_cycle(holds_of(fixed), by_id) is None:
+        free = sorted((k for k in range(len(conflicts)) if not forced[k]),
+                      key=lambda k: min(_entry_eta(conflicts[k], w, by_id[w]) for w in (conflicts[k].a, conflicts[k].b)))
+        budget = [SEARCH_BUDGET]
+
+        def search(assign: dict[int, str], rest: list[int]) -> dict[int, str] | None:
+            if not rest:
+                return assign
+            k, others = rest[0], rest[1:]
+            for lead in (leaders[k], conflicts[k].other(leaders[k])):
+                budget[0] -= 1
+                if budget[0] < 0:
+                    return None
+                trial = {**assign, k: lead}
+                if find_cycle(holds_of(trial), by_id) is None:
+                    found = search(trial, others)
+                    if found is not None:
+                        return found
+            return None
+
+        found = search(fixed, free)
+        if found is not None:
+            return [found[k] for k in range(len(conflicts))]
+        rank = _total_order(conflicts, forced, leaders, by_id, tie)
+        if rank is not None:
+            ordered = [lead if forced[k] else min((c.a, c.b), key=rank.__getitem__)
+                       for k, (c, lead) in enumerate(zip(conflicts, leaders))]
+            if find_cycle(holds_of(dict(enumerate(ordered))), by_id) is None:
+                return ordered
+    else:
+        first_cycle = find_cycle(holds_of(fixed), by_id)
+    cycle = first_cycle or []
+    who = sorted({h.aircraft for h in cycle} | {h.leader for h in cycle})
+    where = [h.where for h in cycle]
+    places = ", ".join(f"{h.aircraft} holding at ({h.where[0]:.2f}, {h.where[1]:.2f}) for {h.leader}" for h in cycle)
+    raise Unresolvable(f"no order of passing is free of deadlock: {places}", who, where)
+
+
+def _total_order(conflicts: list[Conflict], forced: list[str], leaders: list[str], by_id: Mapping[str, Agent],
+                 tie: Mapping[str, float]) -> dict[str, int] | None:
+    """Rank of each aircraft in one order of passing: priority, then the earliest arrival at
+    any of its conflicts, then the seed's draw, subject to the forced leaders (a topological
+    order of "forced leader before follower"); None if the forced ones contradict each other."""
+    first: dict[str, float] = {}
+    for c in conflicts:
+        for who in (c.a, c.b):
+            first[who] = min(first.get(who, math.inf), _entry_eta(c, who, by_id[who]))
+    key = {a: (by_id[a].priority, first.get(a, math.inf), tie[a]) for a in by_id}
+    before: dict[str, set[str]] = {a: set() for a in by_id}  # aircraft that must come before
+    for k, c in enumerate(conflicts):
+        if forced[k]:
+            before[c.other(leaders[k])].add(leaders[k])
+    order: list[str] = []
+    left = set(by_id)
+    while left:
+        free = [a for a in left if not (before[a] & left)]
+        if not free:
+            return None
+        a = min(free, key=key.__getitem__)
+        order.append(a)
+        left.discard(a)
+    return {a: k for k, a in enumerate(order)}
+
+
+# ------------------------------------------------------------------ timing
+def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflicts: list[Conflict],
+            leaders: list[str], intersections: Sequence[Intersection],
+            params: CoordinationParams) -> dict[str, list[tuple[float, float]]]:
+    """Delays (arc length, seconds) per aircraft: the least that make each aircraft reach each
+    hold ``gap_s`` after its leader passes the gate (geometry), or the paper's slots.
+
+    A delay slows the reference down over the whole stretch before its hold (the timing knots'
+    smoothstep), which can make the same aircraft later at a gate before that hold: the pass
+    over the event graph is repeated with the times of the previous pass until nothing moves
+    (a few passes; what is left over the run-time holds absorb)."""
+    if params.separation == DELTA_T_SAFE:
+        return _slot_delays(by_id, intersections, params)
+    nodes, succ = _event_graph(holds, by_id)
+    order = _topological(nodes, succ)
+    delays: dict[str, list[tuple[float, float]]] = {a: [] for a in by_id}
+    for _ in range(MAX_TIMING_PASSES):
+        new: dict[str, list[tuple[float, float]]] = {a: [] for a in by_id}
+
+        def time(who: str, s: float, later: bool) -> float:
+            # the delays decided in this pass (all before s in topological order); a gate also
+            # feels the ramp of its aircraft's next delays, known from the previous pass
+            zones = new[who] + ([d for d in delays[who] if d[0] > s + 1e-12] if later else [])
+            return _time_at(by_id[who], zones, s)
+
+        for v in order:
+            who, s, kind = nodes[v]
+            if kind != 0:
+                continue
+            need = max(time(h.leader, h.gate, True) + params.gap_s
+                       for h in holds[who] if math.isclose(h.s, s, abs_tol=1e-12))
+            late = need - time(who, s, False)
+            if late > 1e-3:
+                new[who].append((s, late))
+        if all(_close(new[a], delays[a]) for a in by_id):
+            return new
+        delays = new
+    return delays
+
+
+def _time_at(agent: Agent, delays: list[tuple[float, float]], s: float) -> float:
+    s_k, t_k = timing_knots(agent.route, agent.speed, agent.accel, agent.start_time,
+                            [ZoneTiming(x, x, d) for x, d in sorted(delays)], agent.v0)
+    return float(np.interp(s, s_k, t_k))
+
+
+def _close(a: list[tuple[float, float]], b: list[tuple[float, float]]) -> bool:
+    return len(a) == len(b) and all(abs(x[0] - y[0]) < 1e-9 and abs(x[1] - y[1]) < 1e-3 for x, y in zip(a, b))
+
+
+def _topological(nodes: list, succ: list[list[tuple[int, Hold | None]]]) -> list[int]:
+    indeg = [0] * len(nodes)
+    for v in range(len(nodes)):
+        for w, _h in succ[v]:
+            indeg[w] += 1
+    ready = sorted((v for v in range(len(nodes)) if indeg[v] == 0), reverse=True)
+    out = []
+    while ready:
+        v = ready.pop()
+        out.append(v)
+        for w, _h in succ[v]:
+            indeg[w] -= 1
+            if indeg[w] == 0:
+                ready.append(w)
+    return out
+
+
+def _slot_delays(by_id: Mapping[str, Agent], intersections: Sequence[Intersection],
+                 params: CoordinationParams) -> dict[str, list[tuple[float, float]]]:
+    """The paper's eq. (timeslots): per intersection, each aircraft's zone entry at least
+    ``delta_t_safe`` after the previous one's in the passing order v*; the delay is applied at
+    the zone entry (incremental along the route)."""
+    agents = list(by_id.values())
+    out: dict[str, list[tuple[float, float]]] = {a: [] for a in by_id}
+    total: dict[str, float] = {a: 0.0 for a in by_id}
+    for inter in sorted(intersections, key=lambda i: i.id):
+        ids, s_in, t_in, t_out, prio = [], [], [], [], []
+        for a in agents:
+            crossing = a.route.zone_crossing(np.array(inter.center), inter.radius)
+            if crossing is None:
+                continue
+            ids.append(a.id)
+            s_in.append(crossing[0])
+            t0 = a.start_time + total[a.id]
+            t_in.append(t0 + float(eta(crossing[0], a.speed, a.accel, 0.0, a.v0)))
+            t_out.append(t0 + float(eta(crossing[1], a.speed, a.accel, 0.0, a.v0)))
+            prio.append(a.priority)
+        if not ids:
+            continue
+        res = resolve(np.array(t_in), np.array(t_out), np.array(prio, float), params.delta_t_safe, params.seed)
+        for k, who in enumerate(ids):
+            d = float(res.t_in[k] - res.eta_in[k])
+            if d > 1e-6:
+                out[who].append((float(s_in[k]), d))
+                total[who] += d
+    for v in out.values():
+        v.sort()
+    return out
+
+
+def _passing_orders(by_id: Mapping[str, Agent], intersections: Sequence[Intersection],
+                    orders: Mapping[str, list[str]], holds: Mapping[str, list[Hold]],
+                    delays: Mapping[str, list[tuple[float, float]]]) -> dict[str, list[str]]:
+    """Every aircraft of every intersection, in the order they are planned to enter it."""
+    plan = CoordinationPlan(dict(by_id), [], [], dict(holds), dict(delays), {})
+    out: dict[str, list[str]] = {}
+    for inter in intersections:
+        entries = []
+        for a in by_id.values():
+            crossing = a.route.zone_crossing(np.array(inter.center), inter.radius)
+            if crossing is not None:
+                entries.append((plan.time_at(a.id, crossing[0]), orders.get(inter.id, []).index(a.id)
+                                if a.id in orders.get(inter.id, []) else 0, a.id))
+        out[inter.id] = [who for _t, _k, who in sorted(entries)]
+    return out
+
+
+__all__ = ["Agent", "Intersection", "CoordinationParams", "CoordinationPlan", "Hold", "Unresolvable",
+           "coordinate", "find_cycle", "GEOMETRY", "DELTA_T_SAFE", "SEPARATION_MODES"]
