@@ -30,22 +30,20 @@ from typing import Callable
 import numpy as np
 
 from .controller import MpcController
-from .coordination import Agent, CoordinationPlan, Unresolvable, coordinate
+from .coordination import Unresolvable
 from .model import predict_constant_velocity, step
-from .order_guard import Coordinator, GuardHold, OrderGuard
+from .order_guard import OrderGuard
 from .outcome import AircraftInfo, OutcomeMonitor
-from .planner import (IntersectionPlan, coordinate_scenario, coordination_params, eta_references,
-                      intersections_of, plan_intersections, plan_reference, route_of)
+from .planner import (IntersectionPlan, coordination_params, eta_references, intersections_of, members_of,
+                      plan_intersections, route_of)
 from .reference import Reference
 from .route import Route
 from .safety_net import Body, SafetyNet
 from .scenario import Scenario
+from .traffic import Traffic
 from .wait_and_go import WaitAndGo
 
 METHODS = ("safetaxi", "wait-and-go", "naive")
-#: a re-plan keeps the order of a conflict either aircraft is within its stopping distance plus
-#: this (m) of: it is already acting on it
-ENGAGED_M = 1.0
 
 
 @dataclass
@@ -173,109 +171,43 @@ class _WaitAndGo:
 
 
 class _SafeTaxi:
-    """The planned references, their order guards, the coordinator's releases and re-planning."""
+    """Each aircraft's order guard on its flight plan; the traffic's releases and re-plans."""
 
-    def __init__(self, scenario: Scenario, plan: CoordinationPlan, routes: dict[str, Route]) -> None:
-        self.scenario, self.routes = scenario, routes
-        self.params = coordination_params(scenario)
-        self.inters = intersections_of(scenario)
+    def __init__(self, scenario: Scenario, traffic: Traffic, routes: dict[str, Route]) -> None:
+        self.scenario, self.traffic, self.routes = scenario, traffic, routes
         self.specs = {s.id: s for s in scenario.aircraft}
-        self.progress = {a: 0.0 for a in routes}
-        self.replans = 0
+        self.guards: dict[str, OrderGuard] = {}
         self._stops_before = 0
-        self.last_replan = -math.inf
-        self._install(plan, {a: 0.0 for a in routes})
+        self._take_plans()
+
+    @property
+    def replans(self) -> int:
+        return self.traffic.replans
 
     @property
     def hold_stops(self) -> int:
         return self._stops_before + sum(g.stops for g in self.guards.values())
 
-    def _install(self, plan: CoordinationPlan, offsets: dict[str, float]) -> None:
-        dt = self.scenario.dt
-        self.plan, self.offsets = plan, offsets
-        # an aircraft left out of a re-plan (parked, or at its goal) keeps its reference
-        self.guards: dict[str, OrderGuard] = {a: g for a, g in getattr(self, "guards", {}).items()
-                                              if a not in plan.agents}
-        holds: dict[str, list[tuple[int, str, float]]] = {}
-        for a in plan.agents:
-            off = offsets[a]
-            spec = self.specs[a]
-            gh = [GuardHold(k, off + h.s, plan.time_at(a, h.s)) for k, h in enumerate(plan.holds[a])]
-            self.guards[a] = OrderGuard(self.routes[a], plan_reference(plan, a, dt, s0=off), gh,
-                                        spec.speed, self.scenario.planner.accel, dt)
-            holds[a] = [(k, h.leader, offsets[h.leader] + h.gate) for k, h in enumerate(plan.holds[a])]
-        self.coordinator = Coordinator(self.routes, holds, progress=dict(self.progress))
+    def _take_plans(self) -> None:
+        self._stops_before = self.hold_stops if self.guards else 0
+        for a, fp in self.traffic.flight_plans.items():  # one left out of a re-plan keeps its guard
+            self.guards[a] = OrderGuard(self.routes[a], fp.reference, [h.guard_hold for h in fp.holds],
+                                        self.specs[a].speed, self.scenario.planner.accel, self.scenario.dt)
 
     def step(self, t: float, x: dict[str, np.ndarray], arrived: set[str]) -> tuple[dict[str, Reference], dict[str, str]]:
-        for f, ks in self.coordinator.observe({a: x[a][:2] for a in x}).items():
+        up = self.traffic.observe(t, {a: x[a][:2] for a in x}, {a: float(x[a][3]) for a in x}, arrived)
+        if up.replanned:
+            self._take_plans()
+        for a, ks in up.releases.items():
             for k in ks:
-                self.guards[f].release(k)
-        self.progress = dict(self.coordinator.progress)
+                self.guards[a].release(k)
         refs, reasons = {}, {}
         for a, g in self.guards.items():
             refs[a] = g.update(t)
-            if g.stopping_for is not None and a in self.plan.holds:
-                reasons[a] = f"holding for {self.plan.holds[a][g.stopping_for].leader}"
-        self._maybe_replan(t, x, arrived)
+            fp = self.traffic.flight_plans.get(a)
+            if g.stopping_for is not None and fp is not None and g.stopping_for < len(fp.holds):
+                reasons[a] = f"holding for {fp.holds[g.stopping_for].leader}"
         return refs, reasons
-
-    def _engaged(self, x: dict[str, np.ndarray], offsets: dict[str, float]):
-        """For a re-plan: the leader of each conflict either aircraft is already acting on (the
-        follower near its hold or the leader near its entry): those orders stay."""
-        old = []
-        for k, (c, lead) in enumerate(zip(self.plan.conflicts, self.plan.leaders)):
-            ranges = {w: (self.offsets[w] + c.range_of(w)[0], self.offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
-            old.append((frozenset((c.a, c.b)), ranges, lead))
-
-        def keep(c) -> str | None:
-            for pair, ranges, lead in old:
-                if pair != frozenset((c.a, c.b)):
-                    continue
-                new = {w: (offsets[w] + c.range_of(w)[0], offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
-                if not all(new[w][0] <= ranges[w][1] + 1e-6 and ranges[w][0] <= new[w][1] + 1e-6 for w in pair):
-                    continue
-                near = any(self.progress[w] >= ranges[w][0] - self.params.stop_m(float(x[w][3])) - ENGAGED_M
-                           for w in pair)
-                if near:
-                    return lead
-            return None
-
-        return keep
-
-    def lateness(self, t: float, arrived: set[str]) -> dict[str, float]:
-        """How far behind (+) or ahead (-) of its plan each moving aircraft is, s."""
-        out = {}
-        for a in self.plan.agents:
-            if a in arrived or t < self.specs[a].start_time:
-                continue
-            out[a] = t - self.plan.time_at(a, self.progress[a] - self.offsets[a])
-        return out
-
-    def _maybe_replan(self, t: float, x: dict[str, np.ndarray], arrived: set[str]) -> None:
-        p = self.scenario.planner
-        late = self.lateness(t, arrived)
-        if not late or max(abs(v) for v in late.values()) <= p.replan_tolerance_s:
-            return
-        if t - self.last_replan < p.replan_interval_s:
-            return
-        self.last_replan = t
-        agents, offsets = [], {}
-        for a in self.plan.agents:
-            route, s = self.routes[a], self.progress[a]
-            if a in arrived or route.length - s < 0.05:
-                continue
-            spec = self.specs[a]
-            agents.append(Agent(a, route.between(s, route.length), spec.priority, spec.speed,
-                                self.scenario.planner.accel, spec.radius, max(t, spec.start_time),
-                                max(float(x[a][3]), 0.0)))
-            offsets[a] = s
-        try:
-            plan = coordinate(agents, self.inters, self.params, keep=self._engaged(x, offsets))
-        except Unresolvable:
-            return  # the current plan's holds still keep the order
-        self._stops_before = self.hold_stops
-        self.replans += 1
-        self._install(plan, offsets)
 
 
 # ------------------------------------------------------------------------ the loop
@@ -297,15 +229,17 @@ def simulate(scenario: Scenario, method: str, progress: Callable[[float], None] 
     planned = {p.intersection.id: p.passing_order for p in plans}
     if method == "safetaxi":
         try:
-            plan = coordinate_scenario(scenario)
+            traffic = Traffic(members_of(scenario), intersections_of(scenario), coordination_params(scenario),
+                              dt=dt, replan_tolerance_s=scenario.planner.replan_tolerance_s,
+                              replan_interval_s=scenario.planner.replan_interval_s)
         except Unresolvable as exc:
             monitor.outcome = "refused"
             return SimResult(scenario.name, method, "refused", 0.0, traces, {}, monitor, planned, plans, [],
                              Counter(), dt, {i: specs[i].start_time for i in ids},
                              refusal={"reason": exc.reason, "aircraft": list(exc.aircraft),
                                       "where": [list(w) for w in exc.where]})
-        driver = _SafeTaxi(scenario, plan, routes)
-        planned = plan.passing_order
+        driver = _SafeTaxi(scenario, traffic, routes)
+        planned = traffic.passing_order()
     elif method == "naive":
         driver = _Fixed(eta_references(scenario, plans))
     else:

@@ -12,8 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .conflict import Resolution, resolve
-from .coordination import Agent, CoordinationParams, CoordinationPlan, coordinate
+from .coordination import CoordinationParams
 from .coordination import Intersection as CoordIntersection
+from .traffic import Member
 from .reference import Reference, ZoneTiming, route_reference, timing_knots
 from .route import Route, eta
 from .scenario import AircraftSpec, Intersection, Scenario
@@ -113,22 +114,8 @@ def intersections_of(scenario: Scenario) -> list[CoordIntersection]:
     return [CoordIntersection(i.id, tuple(i.center), i.radius) for i in scenario.intersections]
 
 
-def agents_of(scenario: Scenario) -> list[Agent]:
-    """Every aircraft of a scenario as the coordinator sees it: its whole route, from its start."""
+def members_of(scenario: Scenario) -> list[Member]:
+    """Every aircraft of a scenario as the traffic plans it: its whole route, from its start."""
     phi = scenario.controller.phi_max
-    return [Agent(s.id, route_of(s, phi), s.priority, s.speed, scenario.planner.accel, s.radius, s.start_time)
+    return [Member(s.id, route_of(s, phi), s.priority, s.speed, scenario.planner.accel, s.radius, s.start_time)
             for s in scenario.aircraft]
-
-
-def coordinate_scenario(scenario: Scenario) -> CoordinationPlan:
-    """Every conflict of every route resolved (:func:`safetaxi.core.coordination.coordinate`);
-    ``Unresolvable`` if no order of passing is safe and live."""
-    return coordinate(agents_of(scenario), intersections_of(scenario), coordination_params(scenario))
-
-
-def plan_reference(plan: CoordinationPlan, who: str, dt: float, s0: float = 0.0) -> Reference:
-    """The planned reference of one aircraft: its ETA law with the plan's delays at its holds.
-    ``s0``: where the agent's route starts along the aircraft's whole route (a re-plan)."""
-    a = plan.agents[who]
-    s_k, t_k = plan.knots(who)
-    return route_reference(a.route, s_k, t_k, dt, v0=a.v0, s0=s0)

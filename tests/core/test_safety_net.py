@@ -1,0 +1,88 @@
+"""The safety net and the outcome monitor: a command that would leave no way to stop with
+h >= 0 is replaced by braking; what no command could have avoided is reported apart."""
+import math
+
+import pytest
+
+from safetaxi.core.outcome import COLLISION, STRUCK, AircraftInfo, OutcomeMonitor
+from safetaxi.core.safety_net import Body, SafetyNet
+
+NET = SafetyNet(length=0.5, d_safe=0.35, dt=0.1, beta_max=1.0, horizon_s=1.2)
+
+
+def test_a_command_with_room_to_stop_passes():
+    v = NET.check([0, 0, 0, 0.5], [0.0, 0.5], [Body("box", (3.0, 0.0), (0, 0), 0.25)])
+    assert v.safe and v.u[1] == 0.5 and v.min_h > 0
+
+
+def test_a_command_that_leaves_no_room_is_replaced_by_braking():
+    # 0.5 m/s, box 0.9 m ahead: stopping takes 0.125 m + the step; h must stay >= 0 (0.6 m)
+    v = NET.check([0, 0, 0, 0.5], [0.0, 1.0], [Body("box", (0.85, 0.0), (0, 0), 0.25)])
+    assert not v.safe and v.body == "box" and v.u[1] < 0 and v.u[0] == 0.0
+
+
+def test_a_leader_that_may_stop_is_checked_braking_too():
+    # at 1 m/s, 1.1 m behind a leader at 0.3 m/s: enough room if it keeps going (it is 1.46 m
+    # ahead when we have stopped 0.6 m on), not if it brakes now (1.145 m: 0.545 < 0.6)
+    ahead = Body("lead", (1.1, 0.0), (0.3, 0.0), 0.25)
+    assert NET.check([0, 0, 0, 1.0], [0.0, 0.0], [ahead]).safe
+    braking = Body("lead", (1.1, 0.0), (0.3, 0.0), 0.25, decel=1.0)
+    assert not NET.check([0, 0, 0, 1.0], [0.0, 0.0], [braking]).safe
+
+
+def test_nan_state_or_command_brakes():
+    assert not NET.check([0, 0, math.nan, 0.3], [0, 0], []).safe
+    assert not NET.check([0, 0, 0, 0.3], [math.nan, 0], []).safe
+
+
+def monitor(**kw):
+    return OutcomeMonitor({"a": AircraftInfo(0.25, (9.0, 0.0)), "b": AircraftInfo(0.25, (-9.0, 0.0))},
+                          {"cart": 0.2}, 0.35, 0.15, kw.get("deadlock_time", 5.0), 60.0)
+
+
+def test_a_centimetre_of_overlap_is_a_collision_with_its_details():
+    m = monitor()
+    out = m.step(1.0, {"a": [0, 0, 0, 0.3], "b": [0.49, 0, math.pi, 0.2]}, {})
+    assert out == COLLISION
+    inc = m.collided
+    assert inc.bodies == ("a", "b") and inc.t == 1.0 and inc.min_clearance == pytest.approx(-0.01)
+    assert inc.speeds == (0.3, 0.2)
+
+
+def test_struck_while_stopped_is_reported_apart_and_does_not_end_the_run():
+    m = monitor()
+    # the aircraft is at rest; the cart moves into it
+    out = m.step(1.0, {"a": [0, 0, 0, 0.0], "b": [-5, 0, 0, 0.0]}, {"cart": ((0.5, 0.0), (-0.3, 0.0))})
+    assert out is None
+    assert [i.kind for i in m.incidents] == [STRUCK] and m.violations == []
+    assert m.min_h[-1] > 0  # left out of min h
+    # a moving aircraft that gets too close is not "struck"
+    m2 = monitor()
+    m2.step(1.0, {"a": [0, 0, 0, 0.4], "b": [-5, 0, 0, 0.0]}, {"cart": ((0.5, 0.0), (0.0, 0.0))})
+    assert m2.violations and m2.min_h[-1] < 0
+
+
+def test_deadlock_names_who_is_stuck_but_not_while_a_cart_moves_near():
+    m = monitor(deadlock_time=2.0)
+    still = {"a": [0, 0, 0, 0.0], "b": [-5, 0, 0, 0.0]}
+    cart = {"cart": ((0.0, 1.5), (0.1, 0.0))}
+    for k in range(40):
+        assert m.step(k * 0.1, still, cart, {"a": "waiting for cart1"}) is None
+    for k in range(40, 80):
+        out = m.step(k * 0.1, still, {}, {"a": "holding for b"})
+        if out:
+            break
+    assert out == "deadlock"
+    assert {s.aircraft for s in m.stuck} == {"a", "b"}
+    reasons = {s.aircraft: s.reason for s in m.stuck}
+    assert reasons["a"] == "holding for b" and "from its goal" in reasons["b"]
+
+
+def test_completed_only_when_everyone_arrived_and_passing_order_has_everyone():
+    m = OutcomeMonitor({"a": AircraftInfo(0.25, (1.0, 0.0)), "b": AircraftInfo(0.25, (0.0, 1.0))},
+                       {}, 0.35, 0.15, 5.0, 60.0, [("X", (0.0, 0.0), 0.5)])
+    m.step(0.0, {"a": [0.1, 0.0, 0, 0.5], "b": [0.0, -3, 0, 0.5]}, {})
+    m.step(1.0, {"a": [1.0, 0.0, 0, 0.0], "b": [0.0, 0.2, 0, 0.5]}, {})
+    assert m.passing_order() == {"X": ["a", "b"]}
+    assert m.step(2.0, {"a": [1.0, 0.0, 0, 0.0], "b": [0.0, 1.0, 0, 0.0]}, {}) == "completed"
+    assert m.comp_time == 2.0
