@@ -17,8 +17,8 @@ stay off the entry points), with starts staggered by up to 3 s and priorities 1-
   another leaves by (the leaver's goal beyond the arriver's start, or both goals on the shared
   arm: then no order is possible and the case must be refused);
 * ``chain``: a taxiway through 2-3 intersections 6 m apart, 3-6 aircraft along it and across it;
-* ``intrail``: 2-5 aircraft queued on one taxiway, following each other to goals ahead (some
-  joining from a side link), the farthest goal for the one in front;
+* ``intrail``: 2-5 aircraft queued on one taxiway through an intersection, following each
+  other to goals ahead (the farthest for the one in front), with 0-2 aircraft crossing there;
 * ``late_priority``: 3-4 aircraft crossing one intersection and a priority-1 aircraft that
   starts late, arriving while they cross;
 * ``walkers``: one intersection, 2-4 aircraft, 2-4 carts and walkers of random speed (0.05-0.4
@@ -224,24 +224,28 @@ def chain(seed: int) -> dict[str, Any]:
 def intrail(seed: int) -> dict[str, Any]:
     rng = np.random.default_rng([5, seed])
     doc = _base(f"intrail-{seed}", seed, 120.0)
+    c = (2.5, 0.0)
+    _intersection(doc, "X1", c)
     n = int(rng.integers(2, 6))
     gap = float(rng.uniform(1.2, 1.8))
-    first_goal = float(rng.uniform(3.0, 4.0))
-    turn = rng.random() < 0.5
-    for k in range(n):
+    first_goal = float(rng.uniform(6.5, 7.5))
+    turn = rng.random() < 0.4
+    for k in range(n):  # a queue on the taxiway through X1, to goals ahead: the one in front goes farthest
         x0 = -k * gap
-        d = first_goal + (n - 1 - k) * 1.4  # queued to goals ahead: the one in front goes farthest
-        if turn:  # along the taxiway, then left onto the next one at the origin
-            corner = [(0.0, 0.0)] if k > 0 else []
-            start = (x0, 0.0) if k > 0 else (-0.6, 0.0)
-            wps = [start, *corner, (d * math.cos(math.pi / 4), d * math.sin(math.pi / 4))]
+        d = first_goal + (n - 1 - k) * 1.4
+        if turn:  # left at X1 onto the taxiway to the north-east
+            r = d - c[0]
+            wps = [(x0, 0.0), c, (c[0] + r * math.cos(math.pi / 4), r * math.sin(math.pi / 4))]
         else:
             wps = [(x0, 0.0), (d, 0.0)]
         _aircraft(doc, f"a{k + 1}", wps, rng, start_time=float(rng.uniform(0.0, 1.0)))
-    if rng.random() < 0.5 and not turn:  # one crosses the queue's taxiway from a side link
-        xj = float(rng.uniform(0.5, 2.0))
-        _aircraft(doc, f"a{n + 1}", [(xj, -3.5), (xj, 0.0), (xj + 1.5, 0.0), (xj + 1.5, 3.0)], rng)
-    return doc
+    m = int(rng.integers(0, 3))
+    side = rng.choice([-1.0, 1.0])
+    t0 = float(rng.uniform(0.0, 6.0))
+    for j in range(m):  # crossing traffic through X1, queued too: the front one goes farthest
+        _aircraft(doc, f"x{j + 1}", [(c[0], side * (4.5 + 1.4 * j)), c, (c[0], -side * (3.0 + 1.4 * (m - 1 - j)))],
+                  rng, start_time=t0 + 0.5 * j)
+    return _drop_conflicting_starts(doc)
 
 
 def late_priority(seed: int) -> dict[str, Any]:

@@ -53,12 +53,11 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .conflict import resolve
-from .conflicts import Conflict, pair_conflicts
+from .conflicts import SAME_DIRECTION, Conflict, pair_conflicts
 from .reference import ZoneTiming, timing_knots
 from .route import Route, eta
 
 GEOMETRY, DELTA_T_SAFE = "geometry", "delta_t_safe"
-MAX_TIMING_PASSES = 6
 SEARCH_BUDGET = 4000  # orientations tried by the deadlock-free search before giving up
 SEPARATION_MODES = (GEOMETRY, DELTA_T_SAFE)
 
@@ -89,11 +88,13 @@ class Intersection:
 class CoordinationParams:
     d_safe: float = 0.35  # m, the D-CBF safety distance
     margin_m: float = 0.15  # m, added to the separation: tracking error
-    block_m: float = 0.5  # m, block length along a follower's route
+    block_m: float = 0.5  # m, block length along a follower's route (crossings, head-on segments)
+    trail_block_m: float = 0.25  # m, the same along a segment shared in the same direction (in-trail)
     hold_margin_m: float = 0.05  # m, a follower holds this far short of a block
-    hold_decel: float = 0.5  # m/s^2, the deceleration of a stop at a hold (the order guard's)
+    hold_decel: float = 0.7  # m/s^2, the deceleration of a stop at a hold (the order guard's)
     react_s: float = 0.2  # s travelled before that stop begins (the guard's trigger margin)
-    gap_s: float = 0.5  # s, a follower is planned to reach its hold this long after the gate
+    gap_s: float = 1.0  # s, a follower is planned to reach its hold this long after the gate
+    trail_gap_s: float = 0.6  # s, the same in-trail (a late release costs a slow-down, not a crossing)
     separation: str = GEOMETRY
     delta_t_safe: float = 2.5  # s, the paper's eq. (timeslots), mode "delta_t_safe" only
     seed: int = 0
@@ -109,7 +110,13 @@ class CoordinationParams:
 @dataclass(frozen=True)
 class Hold:
     """``aircraft`` may not pass arc length ``s`` of its route before ``leader`` is past arc
-    length ``gate`` of its own (the two stay outside their separation while it waits)."""
+    length ``gate`` of its own (the two stay outside their separation while it waits).
+
+    ``trail``: a block after the first of an in-trail conflict. Behind its leader on the same
+    path the follower cannot get there first (its D-CBF and safety net keep it back), so such a
+    hold may be released as soon as the leader, moving, is about to pass its gate
+    (:class:`safetaxi.core.order_guard.Coordinator`): a follower trails a leader that is a
+    little late without stopping and going, and still stops smoothly behind one that stops."""
 
     aircraft: str
     s: float  # m along the follower's route
@@ -117,6 +124,7 @@ class Hold:
     gate: float  # m along the leader's route
     conflict: int  # index into CoordinationPlan.conflicts
     where: tuple[float, float]  # ENU of the hold point, m
+    trail: bool = False
 
 
 class Unresolvable(ValueError):
@@ -136,13 +144,13 @@ class CoordinationPlan:
     conflicts: list[Conflict]
     leaders: list[str]  # per conflict: who leads
     holds: dict[str, list[Hold]]  # per follower, by arc length
-    delays: dict[str, list[tuple[float, float]]]  # per aircraft: (arc length m, delay added there s)
+    delays: dict[str, list[ZoneTiming]]  # per aircraft: the delay added at each of its holds
     passing_order: dict[str, list[str]]  # per intersection: the planned order of every aircraft through it
     forced: list[str] = field(default_factory=list)  # why a conflict's leader was forced, per conflict ("" = chosen)
 
     def zones(self, who: str) -> list[ZoneTiming]:
         """``who``'s delays as the reference's timing knots take them."""
-        return [ZoneTiming(s, s, d) for s, d in self.delays.get(who, [])]
+        return list(self.delays.get(who, []))
 
     def knots(self, who: str) -> tuple[np.ndarray, np.ndarray]:
         """The timing knots (s_k, t_k) of ``who``'s planned reference."""
@@ -277,7 +285,8 @@ def _blocks(c: Conflict, leader: str, params: CoordinationParams) -> list[tuple[
     fa, la = c.axis(c.other(leader)), c.axis(leader)
     f_s, l_s = c.cells[:, fa], c.cells[:, la]
     lo = float(f_s.min())
-    k = np.floor((f_s - lo) / params.block_m).astype(int)
+    block = params.trail_block_m if c.kind == SAME_DIRECTION else params.block_m
+    k = np.floor((f_s - lo) / block).astype(int)
     out: list[tuple[float, float]] = []
     best = -math.inf
     for block in np.unique(k):
@@ -294,10 +303,11 @@ def _conflict_holds(k: int, c: Conflict, leader: str, by_id: Mapping[str, Agent]
     follower = c.other(leader)
     route = by_id[follower].route
     out = []
-    for entry, gate in _blocks(c, leader, params):
+    for n, (entry, gate) in enumerate(_blocks(c, leader, params)):
         s = max(0.0, entry - params.hold_margin_m)
         p = route.point_at(s)
-        out.append(Hold(follower, s, leader, gate, k, (float(p[0]), float(p[1]))))
+        out.append(Hold(follower, s, leader, gate, k, (float(p[0]), float(p[1])),
+                        trail=n > 0 and c.kind == SAME_DIRECTION))
     return out
 
 
@@ -466,51 +476,40 @@ def _total_order(conflicts: list[Conflict], forced: list[str], leaders: list[str
 # ------------------------------------------------------------------ timing
 def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflicts: list[Conflict],
             leaders: list[str], intersections: Sequence[Intersection],
-            params: CoordinationParams) -> dict[str, list[tuple[float, float]]]:
-    """Delays (arc length, seconds) per aircraft: the least that make each aircraft reach each
-    hold ``gap_s`` after its leader passes the gate (geometry), or the paper's slots.
+            params: CoordinationParams) -> dict[str, list[ZoneTiming]]:
+    """Delays per aircraft: the least that make each aircraft reach each hold ``gap_s`` after
+    its leader passes the gate (geometry), or the paper's slots.
 
-    A delay slows the reference down over the whole stretch before its hold (the timing knots'
-    smoothstep), which can make the same aircraft later at a gate before that hold: the pass
-    over the event graph is repeated with the times of the previous pass until nothing moves
-    (a few passes; what is left over the run-time holds absorb)."""
+    One pass over the event graph in topological order is exact: a delay slows the reference
+    down only after the aircraft's last gate before that hold (``ZoneTiming.ramp_from``), so
+    the time at a gate depends only on the delays of the holds before it, which the order
+    has already fixed."""
     if params.separation == DELTA_T_SAFE:
         return _slot_delays(by_id, intersections, params)
     nodes, succ = _event_graph(holds, by_id)
-    order = _topological(nodes, succ)
-    delays: dict[str, list[tuple[float, float]]] = {a: [] for a in by_id}
-    for _ in range(MAX_TIMING_PASSES):
-        new: dict[str, list[tuple[float, float]]] = {a: [] for a in by_id}
-
-        def time(who: str, s: float, later: bool) -> float:
-            # the delays decided in this pass (all before s in topological order); a gate also
-            # feels the ramp of its aircraft's next delays, known from the previous pass
-            zones = new[who] + ([d for d in delays[who] if d[0] > s + 1e-12] if later else [])
-            return _time_at(by_id[who], zones, s)
-
-        for v in order:
-            who, s, kind = nodes[v]
-            if kind != 0:
-                continue
-            need = max(time(h.leader, h.gate, True) + params.gap_s
-                       for h in holds[who] if math.isclose(h.s, s, abs_tol=1e-12))
-            late = need - time(who, s, False)
-            if late > 1e-3:
-                new[who].append((s, late))
-        if all(_close(new[a], delays[a]) for a in by_id):
-            return new
-        delays = new
+    gaps = [params.trail_gap_s if c.kind == SAME_DIRECTION else params.gap_s for c in conflicts]
+    gates: dict[str, list[float]] = {a: [] for a in by_id}
+    for hs in holds.values():
+        for h in hs:
+            gates[h.leader].append(h.gate)
+    delays: dict[str, list[ZoneTiming]] = {a: [] for a in by_id}
+    for v in _topological(nodes, succ):
+        who, s, kind = nodes[v]
+        if kind != 0:
+            continue
+        need = max(_time_at(by_id[h.leader], delays[h.leader], h.gate) + gaps[h.conflict]
+                   for h in holds[who] if math.isclose(h.s, s, abs_tol=1e-12))
+        late = need - _time_at(by_id[who], delays[who], s)
+        if late > 1e-3:
+            ramp_from = max((g for g in gates[who] if g < s - 1e-12), default=0.0)
+            delays[who].append(ZoneTiming(s, s, late, ramp_from))
     return delays
 
 
-def _time_at(agent: Agent, delays: list[tuple[float, float]], s: float) -> float:
+def _time_at(agent: Agent, delays: list[ZoneTiming], s: float) -> float:
     s_k, t_k = timing_knots(agent.route, agent.speed, agent.accel, agent.start_time,
-                            [ZoneTiming(x, x, d) for x, d in sorted(delays)], agent.v0)
+                            sorted(delays, key=lambda z: z.s_in), agent.v0)
     return float(np.interp(s, s_k, t_k))
-
-
-def _close(a: list[tuple[float, float]], b: list[tuple[float, float]]) -> bool:
-    return len(a) == len(b) and all(abs(x[0] - y[0]) < 1e-9 and abs(x[1] - y[1]) < 1e-3 for x, y in zip(a, b))
 
 
 def _topological(nodes: list, succ: list[list[tuple[int, Hold | None]]]) -> list[int]:
@@ -531,12 +530,12 @@ def _topological(nodes: list, succ: list[list[tuple[int, Hold | None]]]) -> list
 
 
 def _slot_delays(by_id: Mapping[str, Agent], intersections: Sequence[Intersection],
-                 params: CoordinationParams) -> dict[str, list[tuple[float, float]]]:
+                 params: CoordinationParams) -> dict[str, list[ZoneTiming]]:
     """The paper's eq. (timeslots): per intersection, each aircraft's zone entry at least
     ``delta_t_safe`` after the previous one's in the passing order v*; the delay is applied at
     the zone entry (incremental along the route)."""
     agents = list(by_id.values())
-    out: dict[str, list[tuple[float, float]]] = {a: [] for a in by_id}
+    out: dict[str, list[ZoneTiming]] = {a: [] for a in by_id}
     total: dict[str, float] = {a: 0.0 for a in by_id}
     for inter in sorted(intersections, key=lambda i: i.id):
         ids, s_in, t_in, t_out, prio = [], [], [], [], []
@@ -556,16 +555,16 @@ def _slot_delays(by_id: Mapping[str, Agent], intersections: Sequence[Intersectio
         for k, who in enumerate(ids):
             d = float(res.t_in[k] - res.eta_in[k])
             if d > 1e-6:
-                out[who].append((float(s_in[k]), d))
+                out[who].append(ZoneTiming(float(s_in[k]), float(s_in[k]), d))
                 total[who] += d
     for v in out.values():
-        v.sort()
+        v.sort(key=lambda z: z.s_in)
     return out
 
 
 def _passing_orders(by_id: Mapping[str, Agent], intersections: Sequence[Intersection],
                     orders: Mapping[str, list[str]], holds: Mapping[str, list[Hold]],
-                    delays: Mapping[str, list[tuple[float, float]]]) -> dict[str, list[str]]:
+                    delays: Mapping[str, list[ZoneTiming]]) -> dict[str, list[str]]:
     """Every aircraft of every intersection, in the order they are planned to enter it."""
     plan = CoordinationPlan(dict(by_id), [], [], dict(holds), dict(delays), {})
     out: dict[str, list[str]] = {}

@@ -34,6 +34,8 @@ HOLD_DECEL = CoordinationParams.hold_decel
 #: the stop is triggered this much (m) before the stopping distance would run out
 HOLD_MARGIN_M = 0.05
 STOP_SEARCH_STEPS = 30  # durations tried for a smooth stop (each 15 % longer)
+#: an in-trail hold is released when the moving leader will be past its gate within this (s)
+TRAIL_LOOKAHEAD_S = 1.5
 
 
 @dataclass(frozen=True)
@@ -168,12 +170,14 @@ class Coordinator:
     """Watches every aircraft's progress along its route and releases the holds whose leader
     is past its gate; measures how far each aircraft is behind (or ahead of) its plan.
 
-    ``routes``: each aircraft's route; ``holds``: per follower, (hold index, leader, gate).
-    Progress only grows: the projection of the aircraft's position onto its route, searched
-    near the last progress so that a route passing near itself is not mistaken."""
+    ``routes``: each aircraft's route; ``holds``: per follower, (hold index, leader, gate,
+    trail). Progress only grows: the projection of the aircraft's position onto its route,
+    searched near the last progress so that a route passing near itself is not mistaken. An
+    in-trail hold (``trail``) is released already when the leader, moving, will be past the
+    gate within ``TRAIL_LOOKAHEAD_S`` at its speed (the follower cannot overtake it)."""
 
     routes: Mapping[str, Route]
-    holds: Mapping[str, Sequence[tuple[int, str, float]]]
+    holds: Mapping[str, Sequence[tuple[int, str, float, bool]]]
     progress: dict[str, float] = field(default_factory=dict)
     released: dict[str, set[int]] = field(default_factory=dict)
 
@@ -182,16 +186,20 @@ class Coordinator:
             self.progress.setdefault(a, 0.0)
             self.released.setdefault(a, set())
 
-    def observe(self, positions: Mapping[str, Sequence[float]]) -> dict[str, list[int]]:
-        """Update progress from positions (ENU m); return the holds newly released, per follower."""
+    def observe(self, positions: Mapping[str, Sequence[float]],
+                speeds: Mapping[str, float] | None = None) -> dict[str, list[int]]:
+        """Update progress from positions (ENU m) and speeds (m/s); return the holds newly
+        released, per follower."""
         for a, p in positions.items():
             if a in self.routes and p is not None and all(math.isfinite(float(x)) for x in p):
                 self.progress[a] = max(self.progress[a], project_near(self.routes[a], np.asarray(p, float),
                                                                        self.progress[a]))
         out: dict[str, list[int]] = {}
+        speeds = speeds or {}
         for f, hs in self.holds.items():
-            for index, leader, gate in hs:
-                if index not in self.released[f] and self.progress.get(leader, 0.0) >= gate - 1e-6:
+            for index, leader, gate, trail in hs:
+                ahead = TRAIL_LOOKAHEAD_S * max(float(speeds.get(leader, 0.0)), 0.0) if trail else 0.0
+                if index not in self.released[f] and self.progress.get(leader, 0.0) + ahead >= gate - 1e-6:
                     self.released[f].add(index)
                     out.setdefault(f, []).append(index)
         return out

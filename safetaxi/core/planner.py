@@ -107,7 +107,8 @@ def eta_references(scenario: Scenario, plans: list[IntersectionPlan]) -> dict[st
 def coordination_params(scenario: Scenario) -> CoordinationParams:
     p = scenario.planner
     return CoordinationParams(d_safe=scenario.controller.d_safe, margin_m=p.margin_m, gap_s=p.gap_s,
-                              separation=p.separation, delta_t_safe=p.delta_t_safe, seed=scenario.seed)
+                              trail_gap_s=p.trail_gap_s, separation=p.separation, delta_t_safe=p.delta_t_safe,
+                              seed=scenario.seed)
 
 
 def intersections_of(scenario: Scenario) -> list[CoordIntersection]:

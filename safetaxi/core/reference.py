@@ -15,9 +15,12 @@ polynomial reference followable by a car-like vehicle:
 
 State references [px, py, theta, v] sampled every dt: position on the route
 at s(t), heading = route tangent at s(t) (defined even at rest, so no heading
-swings at low speed), v = ds/dt. Should the polynomial dip backwards between
-knots, s is kept monotone (a taxiing aircraft does not reverse) and v clipped
-at 0.
+swings at low speed), v = ds/dt. Where a delay stretches the timing, knots
+are added so that no two are more than ``KNOT_MAX_DT`` apart (a polynomial
+through knots of very different durations rings). The sampled s is kept
+monotone (a taxiing aircraft does not reverse) and never ahead of the next
+knot before that knot's time: a hold point is a knot, so the reference is
+never early at a hold.
 """
 from __future__ import annotations
 
@@ -29,7 +32,9 @@ from .minsnap import min_snap
 from .route import Route, eta
 
 KNOT_SPACING = 0.5  # m between timing knots along a route
-_MIN_GAP = 0.05  # m: a knot this close to another one is dropped
+_MIN_GAP = 0.05  # m: a spacing knot this close to another one is dropped
+_SAME = 1e-3  # m: a zone's knot this close to another one is the same knot
+KNOT_MAX_DT = 1.5  # s: the longest time between two timing knots
 
 
 @dataclass(frozen=True)
@@ -67,11 +72,17 @@ class Reference:
 
 @dataclass(frozen=True)
 class ZoneTiming:
-    """A conflict zone on a route: arc lengths of entry and exit, and the time delay to apply."""
+    """A conflict zone on a route: arc lengths of entry and exit, and the time delay to apply.
+
+    ``ramp_from``: the arc length after which the slow-down for this delay may begin (the
+    previous zone's entry if that is later). A plan puts it at the aircraft's last gate before
+    the zone: others wait for it to pass there, so it passes on its earlier timing and slows
+    down only after."""
 
     s_in: float
     s_out: float
     delay: float = 0.0
+    ramp_from: float = 0.0
 
 
 def timing_knots(
@@ -82,31 +93,50 @@ def timing_knots(
     Times are the ETAs (``route.eta``, plus the time to stop at the goal)
     pushed back by each zone's delay: knots at or after a zone's entry take the
     full delay, knots before it a share that grows with their arc length since
-    the previous zone along a smoothstep (3f^2 - 2f^3), so the aircraft slows
+    the previous zone (or the zone's ``ramp_from``) along a smoothstep
+    (3f^2 - 2f^3), so the aircraft slows
     down smoothly instead of hurrying and waiting and is back at its operating
     speed when it enters the zone. ``v0``: the speed at the route's start (0: at rest; a
     re-timed reference starts where the aircraft is, at its speed).
     """
     s_all = [0.0, route.length]
-    extra = [z.s_in for z in zones] + [z.s_out for z in zones] + list(np.arange(KNOT_SPACING, route.length, KNOT_SPACING))
-    for s in extra:
-        if min(abs(s - x) for x in s_all) > _MIN_GAP:
+    # the zones' own knots are kept (a hold is reached at its time); the law's spacing knots
+    # give way to them
+    own = [x for z in zones for x in (z.s_in, z.s_out, z.ramp_from) if 0.0 < x < route.length]
+    for s, gap in [(x, _SAME) for x in own] + [(x, _MIN_GAP) for x in np.arange(KNOT_SPACING, route.length, KNOT_SPACING)]:
+        if min(abs(s - x) for x in s_all) > gap:
             s_all.append(s)
     s_all = np.array(sorted(s_all))
     zones = sorted(zones, key=lambda z: z.s_in)
-    times = eta(s_all, speed, accel, t_start, v0)
-    times[-1] += speed / (2 * accel)  # decelerate to rest at the goal
-    shift = np.zeros_like(s_all)
+    times = _law(s_all, route.length, speed, accel, t_start, zones, v0)
+    # where a delay stretches a knot interval, more knots: a polynomial through knots of very
+    # different durations rings (runs ahead of the law, then back)
+    long = np.flatnonzero(np.diff(times) > KNOT_MAX_DT)
+    if len(long):
+        extra_s = [np.linspace(s_all[k], s_all[k + 1], int(np.ceil((times[k + 1] - times[k]) / KNOT_MAX_DT)) + 1)[1:-1]
+                   for k in long]
+        s_all = np.sort(np.concatenate([s_all, *extra_s]))
+        times = _law(s_all, route.length, speed, accel, t_start, zones, v0)
+    return s_all, times
+
+
+def _law(s: np.ndarray, length: float, speed: float, accel: float, t_start: float,
+         zones: list[ZoneTiming], v0: float) -> np.ndarray:
+    """The timing law at arc lengths ``s``: the ETA, to rest at the goal, plus the zones' delays."""
+    times = eta(s, speed, accel, t_start, v0)
+    times[s >= length - 1e-12] += speed / (2 * accel)  # decelerate to rest at the goal
+    shift = np.zeros_like(s)
     anchor_s, anchor_d = 0.0, 0.0
     for z in zones:
         total = anchor_d + z.delay
+        anchor_s = min(max(anchor_s, z.ramp_from), z.s_in)
         span = max(z.s_in - anchor_s, 1e-9)
-        ramp = (s_all > anchor_s) & (s_all < z.s_in)
-        f = (s_all[ramp] - anchor_s) / span
+        ramp = (s > anchor_s) & (s < z.s_in)
+        f = (s[ramp] - anchor_s) / span
         shift[ramp] = anchor_d + z.delay * f * f * (3.0 - 2.0 * f)
-        shift[s_all >= z.s_in - 1e-9] = total
+        shift[s >= z.s_in - 1e-9] = total
         anchor_s, anchor_d = z.s_in, total
-    return s_all, times + shift
+    return times + shift
 
 
 def route_reference(route: Route, s_knots: np.ndarray, t_knots: np.ndarray, dt: float,
@@ -118,9 +148,14 @@ def route_reference(route: Route, s_knots: np.ndarray, t_knots: np.ndarray, dt: 
     poly = min_snap(np.asarray(s_knots, float)[:, None], np.asarray(t_knots, float), start_derivatives=start)
     n = int(np.ceil((t_knots[-1] - t_knots[0]) / dt - 1e-9)) + 1
     t = np.minimum(t_knots[0] + dt * np.arange(n), t_knots[-1])  # the last sample is the goal, at rest
-    s = np.maximum.accumulate(np.clip(poly.evaluate(t)[:, 0], 0.0, route.length))
-    # the speed of the s actually sampled (monotone, clipped), so that position and speed agree
-    v = np.maximum(np.gradient(s, dt), 0.0) if len(s) > 1 else np.zeros(1)
+    raw = poly.evaluate(t)[:, 0]
+    # never ahead of the next knot before its time (a hold point is a knot: never early there)
+    # and never backwards
+    upper = np.asarray(s_knots, float)[np.clip(np.searchsorted(t_knots, t - 1e-9), 0, len(s_knots) - 1)]
+    s = np.maximum.accumulate(np.clip(np.minimum(raw, upper), 0.0, route.length))
+    # the polynomial's own speed where s is the polynomial; where s was held (a dip the monotone
+    # clip removed) the aircraft stands, so position and speed agree
+    v = np.where(s == raw, np.maximum(poly.evaluate(t, order=1)[:, 0], 0.0), 0.0)
     v[-1] = 0.0
     states = np.column_stack([route.points_at(s), route.headings_at(s), v])
     return Reference(float(t_knots[0]), dt, states, s + s0)

@@ -57,6 +57,7 @@ class PlannerParams:
     separation: str = "geometry"  # "geometry" (from each conflict's geometry) or "delta_t_safe" (the paper's eq.)
     margin_m: float = 0.15  # m added to max(r_i, r_j) + d_safe: the separation of two routes
     gap_s: float = 1.0  # s a follower is planned to reach its hold after its leader passed the gate
+    trail_gap_s: float = 0.6  # s the same for a follower in-trail (same direction on a shared segment)
     replan_tolerance_s: float = 1.5  # s behind or ahead of its plan that makes the planner re-plan
     replan_interval_s: float = 2.0  # s at least between two re-plans
 
@@ -215,6 +216,7 @@ def parse_scenario(data: dict, source: str = "<scenario>") -> Scenario:
         separation=pt.string("separation", PlannerParams.separation),
         margin_m=pt.number("margin_m", PlannerParams.margin_m, nonneg=True),
         gap_s=pt.number("gap_s", PlannerParams.gap_s, nonneg=True),
+        trail_gap_s=pt.number("trail_gap_s", PlannerParams.trail_gap_s, nonneg=True),
         replan_tolerance_s=pt.number("replan_tolerance_s", PlannerParams.replan_tolerance_s, positive=True),
         replan_interval_s=pt.number("replan_interval_s", PlannerParams.replan_interval_s, positive=True),
     )

@@ -55,6 +55,7 @@ class PlannedHold:
     leader: str
     gate: float
     where: tuple[float, float]  # ENU m
+    trail: bool = False  # in-trail: released when the moving leader is about to pass the gate
 
     @property
     def guard_hold(self) -> GuardHold:
@@ -106,10 +107,10 @@ class Traffic:
             off = offsets[a]
             s_k, t_k = plan.knots(a)
             ref = route_reference(agent.route, s_k, t_k, self.dt, v0=agent.v0, s0=off)
-            hs = tuple(PlannedHold(k, off + h.s, plan.time_at(a, h.s), h.leader, offsets[h.leader] + h.gate, h.where)
-                       for k, h in enumerate(plan.holds[a]))
+            hs = tuple(PlannedHold(k, off + h.s, plan.time_at(a, h.s), h.leader, offsets[h.leader] + h.gate, h.where,
+                                   h.trail) for k, h in enumerate(plan.holds[a]))
             self.flight_plans[a] = FlightPlan(a, self.version, off, ref, hs)
-            holds[a] = [(h.index, h.leader, h.gate) for h in hs]
+            holds[a] = [(h.index, h.leader, h.gate, h.trail) for h in hs]
         self.coordinator = Coordinator({a: m.route for a, m in self.members.items()}, holds,
                                        progress=dict(self.progress))
 
@@ -121,10 +122,10 @@ class Traffic:
                 arrived: set[str]) -> Update:
         """Progress from the positions (ENU m); the holds released now; a re-plan if one is due
         (then ``flight_plans`` hold the new plan, and releases refer to it)."""
-        up = Update(self.coordinator.observe(positions))
+        up = Update(self.coordinator.observe(positions, speeds))
         self.progress = dict(self.coordinator.progress)
         if self._replan(t, speeds, arrived):
-            up = Update(self.coordinator.observe(positions), replanned=True)
+            up = Update(self.coordinator.observe(positions, speeds), replanned=True)
         return up
 
     def lateness(self, t: float, arrived: set[str]) -> dict[str, float]:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from safetaxi.core.closed_loop import simulate
+from safetaxi.core.outcome import AT_REST
 from safetaxi.core.scenario import parse_scenario
 from safetaxi.files.scenario_file import load_scenario
 
@@ -37,7 +38,11 @@ def test_table_one_ordering(results):
 def test_safetaxi_solver_never_falls_back_on_the_paper_scenario(results):
     st = results["safetaxi"]
     assert not st.events
-    assert all(s == "mpc" for tr in st.traces.values() for s in tr.source)
+    # until it arrives each aircraft is driven by the MPC; after that it is parked (braked, zero command)
+    for tr in st.traces.values():
+        driven = tr.source[: tr.source.index("parked")] if "parked" in tr.source else tr.source
+        assert driven and set(driven) == {"mpc"}
+        assert set(tr.source[len(driven):]) <= {"parked"}
 
 
 def test_metrics_definitions(results):
@@ -68,13 +73,18 @@ def test_timeout_detected():
     assert r.outcome == "timeout" and r.comp_time_s is None
 
 
-def test_collision_detected():
+def test_a_cart_driving_into_a_stopped_aircraft_is_reported_as_struck_while_stopped():
     data = tomllib.loads(PAPER.read_text())
     data["aircraft"] = data["aircraft"][:1]
-    # A cart driving straight at the aircraft faster than it can give way (no reversing).
+    # a cart driving straight at the aircraft faster than it can give way (it cannot reverse)
     data["obstacle"] = [{"id": "rogue", "position": [-2.5, 0.0], "velocity": [-0.6, 0.0], "radius": 0.2}]
     r = simulate(parse_scenario(data, "rogue"), "safetaxi")
-    assert r.outcome == "collision" and r.collisions == 1 and min(r.min_clearance) < 0
+    (hit,) = r.monitor.struck_while_stopped
+    assert hit.bodies == ("nv1", "rogue") and hit.min_clearance < 0  # the bodies did touch
+    assert hit.speeds[0] < AT_REST and hit.speeds[1] == pytest.approx(0.6)  # the aircraft had stopped
+    assert hit.position == pytest.approx((-4.0, 0.0), abs=0.05) and 0.0 < hit.t < 3.0
+    assert r.summary()["struck_while_stopped"][0]["bodies"] == ["nv1", "rogue"]
+    assert r.outcome != "collision" and not r.monitor.violations  # not the aircraft's doing
 
 
 def test_cli_json_fields():

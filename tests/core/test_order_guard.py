@@ -67,7 +67,7 @@ def test_later_holds_keep_their_planned_times_after_a_late_release():
 def test_coordinator_releases_by_progress_and_never_backwards():
     routes = {"lead": route_through([(0, 0), (10, 0)], 0.5, math.pi / 6),
               "follow": route_through([(0, -5), (0, 5)], 0.5, math.pi / 6)}
-    c = Coordinator(routes, {"follow": [(0, "lead", 4.0)]})
+    c = Coordinator(routes, {"follow": [(0, "lead", 4.0, False)]})
     assert c.observe({"lead": (3.9, 0.0)}) == {}
     assert c.observe({"lead": (4.05, 0.0)}) == {"follow": [0]}
     assert c.observe({"lead": (0.0, 0.0)}) == {}  # a jump back does not undo progress
