@@ -128,6 +128,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Optional, Sequence
 
+from safetaxi.files.results import ExpectationCheck, RunResult
+
 KINDS = ("mocap_dropout", "mocap_noise", "mocap_latency", "mocap_frame_drop", "link_loss", "link_delay",
          "ppm_unplugged", "companion_kill", "gust", "obstacle", "operator")
 ACTIONS = ("hold", "resume", "abort", "deny", "approve")
@@ -511,26 +513,26 @@ def _speeds_after(trace: list[tuple[float, float]], t0: float) -> list[tuple[flo
     return [(t, v) for t, v in trace if t >= t0 - 1e-9]
 
 
-def check_expectations(fault: Fault, result: dict, speeds: dict[str, list[tuple[float, float]]],
+def check_expectations(fault: Fault, result: RunResult, speeds: dict[str, list[tuple[float, float]]],
                        states: dict[str, list[tuple[float, str]]],
-                       resumes: dict[str, list[float]]) -> list[dict[str, Any]]:
+                       resumes: dict[str, list[float]]) -> list[ExpectationCheck]:
     """Verdicts of one fault's expectations. ``speeds``: aircraft -> [(t, true v)];
     ``states``: aircraft -> [(t, taxi state)] as the SOC saw them; ``resumes``:
     aircraft -> times of resume actions; ``result``: the run's result (outcome,
-    min_clearance_m, hil.obstacles)."""
+    min_clearance_m, hil.obstacles; its faults not yet)."""
     who = [a for a in speeds if fault.applies(a)]
     out = []
     for e in fault.expect:
         name, _, arg = e.partition(":")
         ok, detail = True, ""
         if name == "no_collision":
-            ok = result.get("outcome") != "collision"
-            detail = result.get("outcome", "")
+            ok = result.outcome != "collision"
+            detail = result.outcome
         elif name == "completed":
-            ok = result.get("outcome") == "completed"
-            detail = result.get("outcome", "")
+            ok = result.outcome == "completed"
+            detail = result.outcome
         elif name == "min_clearance":
-            got = result.get("min_clearance_m")
+            got = result.min_clearance_m
             ok = got is not None and got >= float(arg) - 1e-9
             detail = f"min clearance {got} m"
         elif name == "stops_within":
@@ -581,15 +583,15 @@ def check_expectations(fault: Fault, result: dict, speeds: dict[str, list[tuple[
                 else:
                     detail += f"{a}: {name} at {seen[0]:.2f} s; "
         elif name == "tracked":
-            ob = result.get("hil", {}).get("obstacles", {}).get(fault.params.get("id"), {})
-            first = ob.get("first_tracked_s") or {}
+            ob = result.hil.obstacles.get(fault.params.get("id")) if result.hil is not None else None
+            first = ob.first_tracked_s if ob is not None else {}
             early = {a: t for a, t in first.items() if t < fault.t0 - 1e-6}
             ok = bool(first) and not early
             detail = ("tracked by " + ", ".join(f"{a} from {t:.2f} s" for a, t in sorted(first.items()))
                       if first else "no controller tracked it")
             if early:
                 detail += f"; before it appeared: {early}"
-        out.append({"expect": e, "ok": ok, "detail": detail.strip().rstrip(";")})
+        out.append(ExpectationCheck(e, ok, detail.strip().rstrip(";")))
     return out
 
 

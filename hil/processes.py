@@ -1,11 +1,42 @@
-"""Stopping what the harness started: each child runs in its own process group
-(``start_new_session=True``), so whatever it forked goes with it."""
+"""The programs the harness runs, as processes: starting a companion, stopping it, and
+stopping whatever it forked with it.
+
+Each child runs in its own process group (``start_new_session=True``), so a stop or a
+kill reaches everything it started. Bounds on the wall clock here are bounds on a
+process that must answer (start-up, a tick), never what decides a result.
+"""
 from __future__ import annotations
 
+import asyncio
 import os
 import signal
+import socket
 import subprocess
-from typing import Optional
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Optional
+
+from safetaxi.core.scenario import Scenario
+from safetaxi.paths import program_env
+
+from .scenario_run import CompanionSetup, companion_config
+
+STARTUP_TIMEOUT_S = 120.0  # wall: imports + solver set-up of every companion on a loaded machine
+TICK_TIMEOUT_S = 20.0  # wall: one tick of every companion
+
+
+class HarnessError(RuntimeError):
+    """A program the harness runs failed or did not answer in time."""
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
 
 
 def stop_process_group(proc: subprocess.Popen, grace_s: float = 5.0) -> Optional[int]:
@@ -33,4 +64,89 @@ def stop_process_group(proc: subprocess.Popen, grace_s: float = 5.0) -> Optional
     return code
 
 
-__all__ = ["stop_process_group"]
+@dataclass
+class CompanionProc:
+    """One running ``python -m companion``, its stderr in a file of its state directory."""
+
+    aircraft: str
+    setup: CompanionSetup
+    proc: subprocess.Popen
+    stderr_path: Path
+    stderr_file: IO[bytes]
+    addr: tuple[str, int]  # its lockstep address
+
+    @property
+    def log_dir(self) -> Path:
+        """Its flight logs (a restart adds files to the same directory)."""
+        return self.setup.dir / "log"
+
+    def stderr_tail(self, n: int = 2000) -> str:
+        try:
+            self.stderr_file.flush()
+            return self.stderr_path.read_text(errors="replace")[-n:]
+        except OSError:
+            return ""
+
+    def kill(self) -> None:
+        """SIGKILL of its group (a fault: no shutdown of its own), reaped at once."""
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            raise HarnessError(f"companion {self.aircraft} (pid {self.proc.pid}) survived SIGKILL") from None
+        self.stderr_file.close()
+
+    def close(self) -> None:
+        """Stop the process and whatever it left in its group (SIGTERM, then SIGKILL)."""
+        stop_process_group(self.proc)
+        try:
+            self.stderr_file.close()
+        except Exception:
+            pass
+
+
+def start_companion(scenario: Scenario, setup: CompanionSetup, key: bytes) -> CompanionProc:
+    """``python -m companion`` with the harness's generated config, in its own process group.
+
+    Writes the key file and the config into ``setup.dir`` (the process's
+    working directory: its signing state and flight log end up there)."""
+    setup.key_file.write_text(key.hex() + "\n")
+    os.chmod(setup.key_file, 0o600)
+    (setup.dir / f"{setup.aircraft.id}.toml").write_text(companion_config(scenario, setup))
+    return spawn_companion(setup)
+
+
+def spawn_companion(setup: CompanionSetup) -> CompanionProc:
+    """``python -m companion`` with the config already in ``setup.dir`` (a restart: the same
+    config and state dir; stderr appended, so a restart's output follows the killed process's)."""
+    d = setup.dir
+    err_path = d / "stderr.txt"
+    err = open(err_path, "ab")
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(d / f"{setup.aircraft.id}.toml")],
+                            cwd=str(d), env=program_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=err, start_new_session=True)
+    return CompanionProc(setup.aircraft.id, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
+
+
+async def stop_companions(comps: list[CompanionProc], timeout_s: float = 20.0) -> dict[str, Optional[int]]:
+    """SIGTERM every companion (its shutdown sends the safe command), then wait; exit codes (None: still running)."""
+    for c in comps:
+        if c.proc.poll() is None:
+            try:
+                os.killpg(c.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    codes: dict[str, Optional[int]] = {}
+    end = time.monotonic() + timeout_s
+    for c in comps:
+        while c.proc.poll() is None and time.monotonic() < end:
+            await asyncio.sleep(0.02)
+        codes[c.aircraft] = c.proc.poll()
+    return codes
+
+
+__all__ = ["HarnessError", "STARTUP_TIMEOUT_S", "TICK_TIMEOUT_S", "free_udp_port", "stop_process_group",
+           "CompanionProc", "start_companion", "spawn_companion", "stop_companions"]

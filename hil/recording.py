@@ -18,7 +18,7 @@ Metadata records
   signed packets (the HIL test keys derive from the scenario's seed,
   :func:`hil.scenario_run.hil_signing_key`);
 * ``safetaxi.hil.result`` (written last, absent if the run failed): key
-  ``json`` holds the run's result dict (:func:`hil.harness.run_scenario`).
+  ``json`` holds the run's result (:meth:`safetaxi.files.results.RunResult.to_json`).
 
 Channels (``{id}`` = aircraft id, ``{link}`` = ``fc`` | ``soc``)
 ------------------------------------------------------------------
@@ -63,14 +63,18 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
 from safetaxi.constants import HIL_TICK_US, SIM_START_US
 from safetaxi.files.flightlog import FOXGLOVE_SCHEMAS, LOG_LEVELS, foxglove_time, read_messages, to_jsonable
+from safetaxi.files.results import RunResult
 from safetaxi.wire.mavlink.dialect import mavlink
+
+from .faults import Fault
 
 FORMAT = "safetaxi-hil-recording"
 VERSION = 1
@@ -193,49 +197,85 @@ class _RelayTap:
             self.rec.mavlink(self.aircraft, "soc", to, bytes(msg.get_msgbuf()), msg)
 
 
+@dataclass(frozen=True)
+class RunInfo:
+    """The run a recording is of: the ``safetaxi.hil.run`` metadata (module text)."""
+
+    scenario_path: Path
+    method: str
+    faults: Sequence[Fault]
+    epoch_k: int  # the tick of scenario time 0
+    prelude_s: float
+    mocap_hz: float
+    aircraft: Sequence[tuple[str, int]]  # (id, MAVLink system id)
+    bodies: Sequence[str]  # the QTM bodies, aircraft and obstacles
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format": FORMAT, "version": VERSION, "scenario_file": self.scenario_path.name,
+                "scenario_text": self.scenario_path.read_text(), "method": self.method,
+                "faults": [{"kind": f.kind, "fault": f.describe(), "t0": f.t0, "t1": f.t1} for f in self.faults],
+                "t0_us": SIM_START_US, "tick_us": HIL_TICK_US, "epoch_k": self.epoch_k, "prelude_s": self.prelude_s,
+                "mocap_hz": self.mocap_hz,
+                "aircraft": [{"id": aid, "system_id": sysid} for aid, sysid in self.aircraft],
+                "bodies": list(self.bodies),
+                "signing": "hil.scenario_run.hil_signing_key(seed, aircraft id): HIL test keys"}
+
+
+@dataclass(frozen=True)
+class AircraftTap:
+    """Where the recorder reads one aircraft: its links' ends at the emulated peers, its
+    plant and its PPM converter."""
+
+    fc_conn: Any  # the FC emulator's pymavlink connection
+    soc_conn: Any  # the scripted SOC's pymavlink connection, or None ...
+    soc_relay: Any  # ... and the relay to the real SOC instead (its ``tap`` is set)
+    plant_state: Callable[[], Sequence[float]]  # the plant truth now: px, py, theta, v
+    pulse_us: Callable[[], Sequence[int]]  # the converter's output that drove the plant
+    ppm_packets: Sequence[tuple[float, tuple[int, ...], bool]]  # every packet read so far (grows)
+    log_dir: Callable[[], Optional[Path]]  # its companion's flight logs (None: never started)
+
+
+@dataclass(frozen=True)
+class RunTaps:
+    """Everything the recorder reads of the run it records."""
+
+    now: Callable[[], float]  # simulation time, Unix s
+    scenario_time: Callable[[], float]
+    faults: Sequence[Fault]
+    bodies: Sequence[str]
+    aircraft: Mapping[str, AircraftTap]
+    run_info: Callable[[], RunInfo]  # called at the end: with the real SOC, scenario time 0 is known late
+
+
 class Recorder:
-    """Writes the recording of one :class:`hil.harness.Harness` run (see module text).
+    """Writes the recording of one HIL run (see module text), reading it through ``taps``.
 
     The harness calls :meth:`mocap` when it publishes a frame, :meth:`tick`
     after every lockstep tick, and :meth:`finish` with the result once the
     companions stopped; :meth:`close` (also on an exception) merges the
     companions' flight logs and completes the file."""
 
-    def __init__(self, path: str | Path, harness: Any) -> None:
+    def __init__(self, path: str | Path, taps: RunTaps) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.h = harness
+        self.taps = taps
         self._f = open(self.path, "wb")
         self.w = Writer(self._f, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
         self.w.start(profile="", library=LIBRARY)
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[str, int] = {}
-        self._seen_packets: dict[str, int] = {aid: 0 for aid in harness.aircraft}
+        self._seen_packets: dict[str, int] = {aid: 0 for aid in taps.aircraft}
         self._fault_phase: dict[int, int] = {}  # fault index -> phases written (0, 1 start/at, 2 end)
-        self._t_last = harness.now()
+        self._t_last = taps.now()
         self._closed = False
         self._merged = False
-        self.taps: list[Any] = []
-        for aid, a in harness.aircraft.items():
-            self.taps.append(_LinkTap(self, aid, "fc", a.fc.conn))
-            self.taps.append(_RelayTap(self, aid, a.op) if harness.soc is not None
-                             else _LinkTap(self, aid, "soc", a.op.conn))
-
-    def _run_info(self) -> dict[str, Any]:
-        from .harness import PRELUDE_S
-
-        h = self.h
-        return {"format": FORMAT, "version": VERSION, "scenario_file": h.scenario_path.name,
-                "scenario_text": h.scenario_path.read_text(), "method": h.method,
-                "faults": [{"kind": f.kind, "fault": f.describe(), "t0": f.t0, "t1": f.t1}
-                           for f in h.fault_list],
-                "t0_us": SIM_START_US, "tick_us": HIL_TICK_US, "epoch_k": h.epoch_k, "prelude_s": PRELUDE_S,
-                "mocap_hz": h.mocap_hz,
-                "aircraft": [{"id": aid, "system_id": a.system_id} for aid, a in h.aircraft.items()],
-                "bodies": list(h.qtm.bodies),
-                "signing": "hil.scenario_run.hil_signing_key(seed, aircraft id): HIL test keys"}
+        self.link_taps: list[Any] = []
+        for aid, a in taps.aircraft.items():
+            self.link_taps.append(_LinkTap(self, aid, "fc", a.fc_conn))
+            self.link_taps.append(_RelayTap(self, aid, a.soc_relay) if a.soc_relay is not None
+                                  else _LinkTap(self, aid, "soc", a.soc_conn))
 
     # ------------------------------------------------------------ low level
     def _schema_id(self, name: str, encoding: str, data: bytes) -> int:
@@ -276,7 +316,7 @@ class Recorder:
     def mocap(self, t: float, frame: int, timestamp_us: int, poses: dict[str, Any]) -> None:
         bodies: dict[str, Any] = {}
         tf = []
-        for name in self.h.qtm.bodies:
+        for name in self.taps.bodies:
             p = poses.get(name)
             if p is None:
                 bodies[name] = None
@@ -295,29 +335,28 @@ class Recorder:
             fields = {k: v for k, v in msg.to_dict().items() if k != "mavpackettype"}
         except Exception:  # BAD_DATA and the like: the raw bytes say it all
             fields = {}
-        self._write(f"/mavlink/{aircraft}/{link}/{direction}", "safetaxi.MavlinkPacket", self.h.now(),
+        self._write(f"/mavlink/{aircraft}/{link}/{direction}", "safetaxi.MavlinkPacket", self.taps.now(),
                     {"hex": raw.hex(), "type": mtype, **packet_info(raw), "fields": fields})
 
     def tick(self, t: float) -> None:
-        h = self.h
         tf = []
-        for aid, a in h.aircraft.items():
-            px, py, th, v = (float(x) for x in a.state)
+        for aid, a in self.taps.aircraft.items():
+            px, py, th, v = (float(x) for x in a.plant_state())
             self._write(f"/plant/{aid}", "safetaxi.PlantState", t,
                         {"x_m": round(px, 6), "y_m": round(py, 6), "theta_rad": round(th, 6), "v_mps": round(v, 6),
-                         "pulse_us": list(a.ppm.last_output)})
+                         "pulse_us": list(a.pulse_us())})
             c, s = math.cos(th), math.sin(th)
             tf.append((f"truth/{aid}", px, py, 0.0, ((c, -s, 0.0), (s, c, 0.0), (0.0, 0.0, 1.0))))
             seen = self._seen_packets[aid]
-            for t_in, vals, unplugged in a.ppm.parser_packets[seen:]:
+            for t_in, vals, unplugged in a.ppm_packets[seen:]:
                 self._write(f"/ppm/{aid}/packets", "safetaxi.PpmPacket", t_in,
                             {"values_us": list(vals), "unplugged": unplugged})
-            self._seen_packets[aid] = len(a.ppm.parser_packets)
+            self._seen_packets[aid] = len(a.ppm_packets)
         self._write("/plant/tf", "foxglove.FrameTransforms", t, self._transforms(t, tf))
-        self._faults(t, h.t_scn)
+        self._faults(t, self.taps.scenario_time())
 
     def _faults(self, t: float, t_scn: float) -> None:
-        for i, f in enumerate(self.h.fault_list):
+        for i, f in enumerate(self.taps.faults):
             done = self._fault_phase.get(i, 0)
             instant = f.t1 <= f.t0
             if done == 0 and t_scn >= f.t0 - 1e-9:
@@ -333,20 +372,21 @@ class Recorder:
                 self._log(t, f"fault end: {f.describe()}", "warning")
             self._fault_phase[i] = done
 
-    def finish(self, result: dict[str, Any]) -> None:
+    def finish(self, result: RunResult) -> None:
         """The run's outcome and result (after the companions stopped), then :meth:`close`."""
-        self._log(self._t_last, f"outcome: {result.get('outcome')}", "info")
-        self.w.add_metadata(META_RESULT, {"json": json.dumps(to_jsonable(result))})
+        self._log(self._t_last, f"outcome: {result.outcome}", "info")
+        self.w.add_metadata(META_RESULT, {"json": json.dumps(to_jsonable(result.to_json()))})
         self.close()
 
     # ------------------------------------------------------------ flight logs
     def _merge_flight_logs(self) -> None:
         """Each companion's flight log under ``/<id>``: schemas, channels and times as logged."""
         self._merged = True
-        for aid, a in self.h.aircraft.items():
-            if a.comp is None:
+        for aid, a in self.taps.aircraft.items():
+            log_dir = a.log_dir()
+            if log_dir is None:
                 continue
-            for path in sorted((a.comp.setup.dir / "log").glob("*.mcap")):
+            for path in sorted(log_dir.glob("*.mcap")):
                 ids: dict[int, int] = {}
                 try:
                     for schema, ch, m in read_messages(str(path)):
@@ -365,7 +405,7 @@ class Recorder:
         self._closed = True
         try:
             # at the end: with the real SOC the scenario's start (epoch_k) is known only once it planned
-            self.w.add_metadata(META_RUN, {"json": json.dumps(self._run_info())})
+            self.w.add_metadata(META_RUN, {"json": json.dumps(self.taps.run_info().to_json())})
             if not self._merged:
                 self._merge_flight_logs()
             self.w.finish()
@@ -381,5 +421,5 @@ def read_metadata(reader: Any, name: str) -> Optional[dict[str, Any]]:
     return None
 
 
-__all__ = ["Recorder", "CHANNELS", "SCHEMAS", "FORMAT", "VERSION", "META_RUN", "META_RESULT", "LINKS",
+__all__ = ["Recorder", "RunTaps", "AircraftTap", "RunInfo", "CHANNELS", "SCHEMAS", "FORMAT", "VERSION", "META_RUN", "META_RESULT", "LINKS",
            "DIRECTIONS", "PPM_CHANNELS", "packet_info", "quaternion_from_matrix", "read_metadata"]

@@ -6,7 +6,7 @@
 What runs
 ---------
 One ``python -m companion`` per recorded aircraft, started exactly as the
-harness starts it (:func:`hil.harness.start_companion`: the same generated
+harness starts it (:func:`hil.processes.start_companion`: the same generated
 config from the recording's scenario text, lockstep clock, its HIL test key).
 Its inputs are the recording's, at their recorded simulation times, on real
 sockets and ptys:
@@ -18,7 +18,7 @@ sockets and ptys:
   (``/mavlink/<id>/<link>/to_companion``), each from a UDP socket on the port
   its ``links.fc`` / ``links.soc`` point at, to the address the companion
   sends from (learnt from its first datagram, as the emulators do);
-* its PPM converter on a pty (:class:`hil.harness.ActuatorPort`), read after
+* its PPM converter on a pty (:class:`hil.actuator_port.ActuatorPort`), read after
   every tick as the harness reads it.
 
 No plant: the replay is open loop. The companion's outputs are compared, not
@@ -70,10 +70,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
+from safetaxi.core.scenario import Scenario, parse_scenario
+from safetaxi.files.results import RunResult
 from safetaxi.wire.lockstep import LockstepDriver
 from safetaxi.wire.mavlink.signing import unix_to_signing_timestamp
-from safetaxi.core.scenario import Scenario, parse_scenario
 
+from .actuator_port import ActuatorPort
+from .processes import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError, free_udp_port, start_companion,
+                        stop_companions)
 from .recording import FORMAT, LINKS, META_RESULT, META_RUN, PPM_CHANNELS, VERSION, packet_info, read_metadata
 from .scenario_run import CompanionSetup, hil_signing_key
 
@@ -98,7 +102,7 @@ class Recording:
     #: aircraft -> [(sim time us, pulse widths)] the companion wrote
     ppm: dict[str, list[tuple[int, tuple[int, ...]]]]
     last_k: int
-    result: Optional[dict[str, Any]] = None
+    result: Optional[RunResult] = None  # the recorded run's
 
     @property
     def t0_us(self) -> int:
@@ -151,7 +155,8 @@ def load_recording(path: str | Path) -> Recording:
             if run.get("format") != FORMAT or run.get("version") != VERSION:
                 raise RecordingError(f"{p}: unsupported recording format {run.get('format')!r} version "
                                      f"{run.get('version')!r} (this replay reads {FORMAT!r} version {VERSION})")
-            result = read_metadata(reader, META_RESULT)
+            stored = read_metadata(reader, META_RESULT)
+            result = RunResult.from_json(stored) if stored is not None else None
             scenario = parse_scenario(tomllib.loads(run["scenario_text"]), f"{p}:{run['scenario_file']}")
             ids = [a["id"] for a in run["aircraft"]]
             if ids != [a.id for a in scenario.aircraft]:
@@ -261,9 +266,6 @@ class _Aircraft:
 async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
     from hil.emulators.qtm_server import QtmServer
 
-    from .harness import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, ActuatorPort, HarnessError,
-                          _free_udp_port, start_companion, stop_companions)
-
     sc = rec.scenario
     k = 0
 
@@ -286,7 +288,7 @@ async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
             d = tmp / spec.id
             d.mkdir()
             setup = CompanionSetup(spec, a.system_id, a.peers["fc"].port, a.peers["soc"].port, qtm.port,
-                                   a.ppm.device, _free_udp_port(), d, d / "signing.key")
+                                   a.ppm.device, free_udp_port(), d, d / "signing.key")
             a.comp = start_companion(sc, setup, a.key)
         lockstep.members = [a.comp.addr for a in craft.values()]
 

@@ -32,6 +32,7 @@ import statistics
 import time
 from typing import Any
 
+from safetaxi.files.results import RunResult
 from safetaxi.paths import FIXTURES, PAPER_SCENARIO
 
 LONG = FIXTURES / "scenarios" / "paper_intersection_long.toml"
@@ -39,14 +40,14 @@ TARGET_SPEED = 3.0
 TARGET_REALTIME_S = 60.0
 
 
-def _summary(r: dict[str, Any]) -> dict[str, Any]:
-    h = r["hil"]
-    return {"outcome": r["outcome"], "comp_time_s": r["comp_time_s"], "sim_time_s": h["sim_time_s"],
-            "total_sim_s": h["total_sim_s"],
-            "wall_s": h["wall_time_s"], "startup_s": h["wall_startup_s"], "speed": h["real_time_factor"],
-            "deadline_misses": h["deadline_misses"], "control_steps": h["control_steps"],
-            "step_ms_max": h["step_ms"]["max"], "trace_sha256": h["trace_sha256"],
-            "realtime": h.get("realtime")}
+def _summary(r: RunResult) -> dict[str, Any]:
+    h = r.hil
+    return {"outcome": r.outcome, "comp_time_s": r.comp_time_s, "sim_time_s": h.sim_time_s,
+            "total_sim_s": h.total_sim_s,
+            "wall_s": h.wall_time_s, "startup_s": h.wall_startup_s, "speed": h.real_time_factor,
+            "deadline_misses": h.deadline_misses, "control_steps": h.control_steps,
+            "step_ms_max": h.step_ms.max, "trace_sha256": h.trace_sha256,
+            "realtime": h.realtime.to_json() if h.realtime is not None else None}
 
 
 def host_probe_us(n: int = 3000) -> float:

@@ -16,9 +16,9 @@ import pytest
 pytest.importorskip("fmpy")
 pytest.importorskip("qtm_rt")
 
-from hil.cli import criteria, write_junit  # noqa: E402
 from hil.faults import load_faults  # noqa: E402
 from hil.harness import run_scenario  # noqa: E402
+from safetaxi.files.results import RunResult, write_junit  # noqa: E402
 
 from .cleanliness import alive, children, open_endpoints  # noqa: E402
 
@@ -34,32 +34,32 @@ def test_every_fault_kind_has_a_fixture():
     assert kinds == set(KINDS), set(KINDS) - kinds
 
 
-def _evidence(ff, r: dict) -> None:
+def _evidence(ff, r: RunResult) -> None:
     """What each kind leaves in the run's own counters, beyond its injected count."""
-    links = r["hil"]["links"]
-    for f, rep in zip(ff.faults, r["faults"]):
-        who = [a for a in links if a not in ("qtm", "lockstep") and f.applies(a)]
+    links = r.hil.links
+    for f, rep in zip(ff.faults, r.faults):
+        who = [a for a in links.aircraft if f.applies(a)]
         if f.kind == "link_delay":
-            side = links[who[0]][f.params["link"]]
+            side = getattr(links.aircraft[who[0]], f.params["link"])
             assert side["delayed_in"] > 0 and side["delayed_out"] > 0, side
         elif f.kind == "mocap_frame_drop":
             # a frame is captured every 10 ms from the prelude's start; the lost ones are never published
-            in_window = round(r["hil"]["sim_time_s"] / 0.01)
-            captured = in_window + round(r["hil"]["prelude_s"] / 0.01) + 1
-            assert links["qtm"]["frames_published"] + rep["injected"] == captured, (links["qtm"], rep)
-            assert 0.7 * f.params["drop"] < rep["injected"] / in_window < 1.3 * f.params["drop"], rep
+            in_window = round(r.hil.sim_time_s / 0.01)
+            captured = in_window + round(r.hil.prelude_s / 0.01) + 1
+            assert links.qtm.frames_published + rep.injected == captured, (links.qtm, rep)
+            assert 0.7 * f.params["drop"] < rep.injected / in_window < 1.3 * f.params["drop"], rep
         elif f.kind == "companion_kill":
             (aid,) = who
-            killed = r["hil"]["killed_companion_pids"][aid]
-            assert len(killed) == 1 and killed[0] != r["hil"]["companion_pids"][aid]
-            soc = links[aid]["soc"]
+            killed = r.hil.killed_companion_pids[aid]
+            assert len(killed) == 1 and killed[0] != r.hil.companion_pids[aid]
+            soc = links.aircraft[aid].soc
             assert soc["replans"] == 1 and soc["uploads"]["done"] == 2, soc  # the re-clearance went up
-            assert links[aid]["ppm"]["watchdog_trips"] >= 1  # the converter idled the motor
+            assert links.aircraft[aid].ppm.watchdog_trips >= 1  # the converter idled the motor
         elif f.kind == "obstacle":
-            ob = r["hil"]["obstacles"][f.params["id"]]
-            assert ob["min_clearance_m"] is not None and ob["min_clearance_m"] > 0, ob
+            ob = r.hil.obstacles[f.params["id"]]
+            assert ob.min_clearance_m is not None and ob.min_clearance_m > 0, ob
     if ff.max_time is not None:
-        assert r["hil"]["sim_time_s"] <= ff.max_time + 0.011
+        assert r.hil.sim_time_s <= ff.max_time + 0.011
 
 
 @pytest.mark.parametrize("path", FAULT_FILES, ids=lambda p: p.stem)
@@ -72,26 +72,26 @@ def test_fault_file(path: Path, tmp_path: Path, monkeypatch):
     ff = load_faults(path)
     assert ff.faults and ff.description
     r = run_scenario(PAPER, faults=path)
-    print(f"\n{path.stem}: {r['outcome']} at {r['hil']['sim_time_s']} s, comp-time {r['comp_time_s']} s, "
-          f"min clearance {r['min_clearance_m']} m, wall {r['hil']['wall_time_s']} s")
-    for f in r["faults"]:
-        print(f"  {f['fault']}: injected {f['injected']}; "
-              + "; ".join(f"{c['expect']} {'ok' if c['ok'] else 'FAILED'} {c['detail']}" for c in f["checks"]))
-    assert [f["fault"] for f in r["faults"]] == [f.describe() for f in ff.faults]
-    for f in r["faults"]:
-        assert f["injected"] > 0, f"{f['fault']} was never injected"
-        assert f["checks"] and all(c["ok"] for c in f["checks"]), f
-    checks = criteria(r)
-    assert all(c["ok"] for c in checks), [c for c in checks if not c["ok"]]
+    print(f"\n{path.stem}: {r.outcome} at {r.hil.sim_time_s} s, comp-time {r.comp_time_s} s, "
+          f"min clearance {r.min_clearance_m} m, wall {r.hil.wall_time_s} s")
+    for f in r.faults:
+        print(f"  {f.fault}: injected {f.injected}; "
+              + "; ".join(f"{c.expect} {'ok' if c.ok else 'FAILED'} {c.detail}" for c in f.checks))
+    assert [f.fault for f in r.faults] == [f.describe() for f in ff.faults]
+    for f in r.faults:
+        assert f.injected > 0, f"{f.fault} was never injected"
+        assert f.checks and all(c.ok for c in f.checks), f
+    checks = r.criteria()
+    assert all(c.ok for c in checks), [c for c in checks if not c.ok]
     _evidence(ff, r)
     # the JUnit report of the run: one passing case per criterion, the faults named
     junit = tmp_path / "hil.xml"
-    write_junit(junit, r, checks, name=path.stem, wall_s=r["hil"]["wall_time_s"])
+    write_junit(junit, r, checks, name=path.stem, wall_s=r.hil.wall_time_s)
     xml = junit.read_text()
     assert 'failures="0"' in xml and all(f.describe() in xml for f in ff.faults)
     # nothing left behind
-    pids = list(r["hil"]["companion_pids"].values())
-    pids += [p for ps in r["hil"]["killed_companion_pids"].values() for p in ps]
+    pids = list(r.hil.companion_pids.values())
+    pids += [p for ps in r.hil.killed_companion_pids.values() for p in ps]
     assert not [p for p in pids if alive(p)]
     assert not [p for p in children() if alive(p)]
     assert not list(runs.iterdir())

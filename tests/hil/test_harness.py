@@ -15,8 +15,9 @@ import pytest
 pytest.importorskip("fmpy")
 pytest.importorskip("qtm_rt")
 
-from hil.cli import criteria, hil_run, write_junit  # noqa: E402
+from hil.cli import hil_run  # noqa: E402
 from hil.harness import Harness, run_scenario  # noqa: E402
+from safetaxi.files.results import RunResult, SolveStats, write_junit  # noqa: E402
 
 from .cleanliness import alive as _alive, children as _children, hil_tmpdirs as _hil_tmpdirs  # noqa: E402
 
@@ -31,32 +32,32 @@ def paper_run():
     t0 = time.monotonic()
     r = run_scenario(PAPER)
     wall = time.monotonic() - t0
-    print(f"\npaper scenario through HIL: {r['outcome']}, comp_time {r['comp_time_s']} s, "
-          f"wall {wall:.1f} s (loop {r['hil']['wall_time_s']} s), real-time factor {r['hil']['real_time_factor']}")
+    print(f"\npaper scenario through HIL: {r.outcome}, comp_time {r.comp_time_s} s, "
+          f"wall {wall:.1f} s (loop {r.hil.wall_time_s} s), real-time factor {r.hil.real_time_factor}")
     return r, before
 
 
 def test_paper_scenario_completes_through_the_full_stack(paper_run):
     r, _ = paper_run
-    assert r["outcome"] == "completed", json.dumps({k: r[k] for k in ("outcome", "aircraft")})
-    assert r["collisions"] == 0 and r["min_clearance_m"] > 0
+    assert r.outcome == "completed", json.dumps({k: r.to_json()[k] for k in ("outcome", "aircraft")})
+    assert r.collisions == 0 and r.min_clearance_m > 0
     # the planned (Alg. 1) order is the order observed on the FMU plants
-    assert r["passing_order"] == r["hil"]["planned_order"], (r["passing_order"], r["hil"]["planned_order"])
-    assert all(a["arrival_s"] is not None for a in r["aircraft"])
+    assert r.passing_order == r.hil.planned_order, (r.passing_order, r.hil.planned_order)
+    assert all(a.arrival_s is not None for a in r.aircraft)
     # everything went through the real links
-    h = r["hil"]
-    assert h["control_steps"] > 4 * 200  # four companions at 10 Hz for > 20 s
-    assert h["deadline_misses"] >= 0 and h["actuator_latency_ms"]["samples"] > 0
-    assert 0.0 <= h["actuator_latency_ms"]["median"] <= 42.0  # <= 20 ms poll + 22 ms frame
+    h = r.hil
+    assert h.control_steps > 4 * 200  # four companions at 10 Hz for > 20 s
+    assert h.deadline_misses >= 0 and h.actuator_latency_ms.samples > 0
+    assert 0.0 <= h.actuator_latency_ms.median <= 42.0  # <= 20 ms poll + 22 ms frame
     for aid in ("nv1", "nv2", "nv3", "nv4"):
-        link = h["links"][aid]
-        assert link["fc"]["odometry"] > 0 and link["fc"]["heartbeats_sent"] > 0
-        assert link["soc"]["uploads"]["done"] == 1 and link["soc"]["approvals"] >= 1
-        assert link["soc"]["signing_rejected"] == 0 and link["fc"]["signing_rejected"] == 0
-        assert link["ppm"]["bad_checksums"] == 0 and link["ppm"]["watchdog_trips"] == 0
-        assert link["soc_telemetry_hz"]["GLOBAL_POSITION_INT"] >= 5.0
-    assert set(h["companion_exit_codes"].values()) == {0}
-    assert all(c["ok"] for c in criteria(r))
+        link = h.links.aircraft[aid]
+        assert link.fc["odometry"] > 0 and link.fc["heartbeats_sent"] > 0
+        assert link.soc["uploads"]["done"] == 1 and link.soc["approvals"] >= 1
+        assert link.soc["signing_rejected"] == 0 and link.fc["signing_rejected"] == 0
+        assert link.ppm.bad_checksums == 0 and link.ppm.watchdog_trips == 0
+        assert link.soc_telemetry_hz["GLOBAL_POSITION_INT"] >= 5.0
+    assert set(h.companion_exit_codes.values()) == {0}
+    assert all(c.ok for c in r.criteria())
 
 
 def test_same_scenario_twice_gives_the_same_result(paper_run):
@@ -64,7 +65,7 @@ def test_same_scenario_twice_gives_the_same_result(paper_run):
     r2 = run_scenario(PAPER)
 
     def det(r):
-        r = json.loads(json.dumps(r))
+        r = json.loads(json.dumps(r.to_json()))
         r.pop("solve_ms")  # wall-clock measurements
         h = r.pop("hil")
         return r, h["trace_sha256"], h["control_steps"], h["actuator_latency_ms"], h["sim_time_s"]
@@ -74,7 +75,7 @@ def test_same_scenario_twice_gives_the_same_result(paper_run):
 
 def test_no_process_or_temp_dir_left(paper_run):
     r, before = paper_run
-    for pid in r["hil"]["companion_pids"].values():
+    for pid in r.hil.companion_pids.values():
         assert not _alive(pid), f"companion {pid} still running"
     assert not [p for p in _children() if _alive(p)]
     assert _hil_tmpdirs() <= before
@@ -106,11 +107,11 @@ def test_table_one_ordering_through_hil(paper_run):
     r_st, _ = paper_run
     r_wg = run_scenario(PAPER, method="wait-and-go")
     r_nv = run_scenario(PAPER, method="naive")
-    print(f"\nHIL comp-time: safetaxi {r_st['comp_time_s']} s, wait-and-go {r_wg['comp_time_s']} s, "
-          f"naive {r_nv['outcome']}")
-    assert r_nv["outcome"] == "deadlock" and r_nv["collisions"] == 0
-    assert r_wg["outcome"] == "completed" and r_wg["collisions"] == 0
-    assert r_wg["comp_time_s"] > r_st["comp_time_s"]
+    print(f"\nHIL comp-time: safetaxi {r_st.comp_time_s} s, wait-and-go {r_wg.comp_time_s} s, "
+          f"naive {r_nv.outcome}")
+    assert r_nv.outcome == "deadlock" and r_nv.collisions == 0
+    assert r_wg.outcome == "completed" and r_wg.collisions == 0
+    assert r_wg.comp_time_s > r_st.comp_time_s
 
 
 def test_fault_file_through_the_cli(tmp_path, capsys):
@@ -131,9 +132,10 @@ def test_fault_file_through_the_cli(tmp_path, capsys):
 
 
 def test_junit_reports_a_failure(tmp_path):
-    r = {"outcome": "deadlock", "collisions": 0, "min_clearance_m": 0.2, "faults": [],
-         "hil": {"companion_exit_codes": {"nv1": 0}}}
-    checks = criteria(r)
+    r = RunResult(scenario="x", method="safetaxi", outcome="deadlock", comp_time_s=None, avg_acc_var=None,
+                  min_clearance_m=0.2, min_cbf_h=None, collisions=0, passing_order={},
+                  solve_ms=SolveStats(None, None, None), fallbacks={}, aircraft=[], faults=[])
+    checks = r.criteria()
     write_junit(tmp_path / "j.xml", r, checks, name="x", wall_s=1.0)
     xml = (tmp_path / "j.xml").read_text()
     assert 'failures="1"' in xml and "<failure" in xml and "deadlock" in xml
@@ -161,15 +163,15 @@ def test_240_hz_camera(tmp_path):
     from safetaxi.files.flightlog import read_messages
 
     r = run_scenario(PAPER, mocap_hz=240.0, keep_dir=tmp_path)
-    h = r["hil"]
-    assert r["outcome"] == "completed" and r["collisions"] == 0
-    assert h["links"]["qtm"]["frames_published"] == pytest.approx(h["total_sim_s"] * 240, abs=2)
+    h = r.hil
+    assert r.outcome == "completed" and r.collisions == 0
+    assert h.links.qtm.frames_published == pytest.approx(h.total_sim_s * 240, abs=2)
     # to all four companions (but the first frame or so, before each one's stream started)
-    assert 4 * (h["links"]["qtm"]["frames_published"] - 2) <= h["links"]["qtm"]["frames_sent"] \
-        <= 4 * h["links"]["qtm"]["frames_published"]
-    assert h["deadline_misses"] == 0
+    assert 4 * (h.links.qtm.frames_published - 2) <= h.links.qtm.frames_sent \
+        <= 4 * h.links.qtm.frames_published
+    assert h.deadline_misses == 0
     logs = sorted(tmp_path.glob("*/nv2/log/*.mcap"))
     t = np.array([m.log_time for f in logs for _s, ch, m in read_messages(str(f)) if ch.topic == "/mocap"]) / 1e9
     gaps = np.diff(t)
-    assert len(t) == pytest.approx(h["links"]["qtm"]["frames_published"], abs=2)
+    assert len(t) == pytest.approx(h.links.qtm.frames_published, abs=2)
     assert np.median(gaps) == pytest.approx(1 / 240, abs=1e-5) and gaps.max() < 1 / 200

@@ -67,7 +67,7 @@ def _copy_recording(src: Path, dst: Path, *, until_s: float | None = None, messa
 @pytest.mark.skipif(not GOLDEN.is_file(), reason="golden recording missing")
 def test_golden_recording_replays_within_tolerance():
     rec = load_recording(GOLDEN)
-    assert rec.result is not None and rec.result["outcome"] == "completed"
+    assert rec.result is not None and rec.result.outcome == "completed"
     report = replay(rec)
     assert report["ok"], json.dumps(report["aircraft"], indent=1)
     assert report["inputs"]["mavlink_undelivered"] == 0
@@ -165,7 +165,7 @@ def test_record_of_a_short_run_has_every_documented_channel(tmp_path):
     faults.write_text('[[fault]]\nkind = "mocap_dropout"\nbody = "nv1"\nt0 = 0.2\nt1 = 0.5\n')
     out = tmp_path / "short.mcap"
     result = run_scenario(scenario, faults=str(faults), record=out)
-    assert result["outcome"] == "timeout"
+    assert result.outcome == "timeout"
 
     with open(out, "rb") as f:
         r = make_reader(f)
@@ -180,7 +180,7 @@ def test_record_of_a_short_run_has_every_documented_channel(tmp_path):
             schema_of[ch.topic] = schema.name if schema is not None else ""
     ids = [a["id"] for a in run["aircraft"]]
     assert ids == ["nv1", "nv2", "nv3", "nv4"] and run["scenario_text"] == scenario.read_text()
-    assert res["outcome"] == "timeout" and res["hil"]["trace_sha256"] == result["hil"]["trace_sha256"]
+    assert res["outcome"] == "timeout" and res["hil"]["trace_sha256"] == result.hil.trace_sha256
     expected = set()
     for pattern in CHANNELS:
         for aid in ids if "{id}" in pattern else [None]:
