@@ -42,9 +42,10 @@ def simulate(
     """Closed-loop simulation of a scenario with one or all methods."""
     from safetaxi.core.closed_loop import METHODS
     from safetaxi.core.scenario import ScenarioError
+    from safetaxi.files.results import RunResult, table
     from safetaxi.files.scenario_file import load_scenario
 
-    from .simulate import run_methods, table
+    from .simulate import run_methods
 
     methods = list(METHODS) if method == "all" else [method]
     if any(m not in METHODS for m in methods):
@@ -54,11 +55,12 @@ def simulate(
     except ScenarioError as exc:
         _fail(str(exc))
     results = run_methods(sc, methods, progress=sys.stderr.isatty())
+    rows = [RunResult.from_sim(r) for r in results]
     if as_json:
-        for r in results:
-            typer.echo(json.dumps(r.summary()))
+        for row in rows:
+            typer.echo(json.dumps(row.to_json()))
     else:
-        typer.echo(table([r.summary() for r in results]))
+        typer.echo(table(rows))
     if plot is not None:
         from .plots import write_plots
 

@@ -87,34 +87,6 @@ class SimResult:
         vals = [v for v in self.acc_vars.values() if v is not None]
         return float(np.mean(vals)) if vals and self.outcome == "completed" else None
 
-    def summary(self) -> dict:
-        ms = np.array(self.solve_ms) if self.solve_ms else np.array([np.nan])
-        return {
-            "scenario": self.scenario,
-            "method": self.method,
-            "outcome": self.outcome,
-            "comp_time_s": _round(self.comp_time_s),
-            "avg_acc_var": _round(self.avg_acc_var, 4),
-            "min_clearance_m": _round(min(self.min_clearance), 4),
-            "min_cbf_h": _round(min(self.min_h), 5),
-            "collisions": self.collisions,
-            "passing_order": self.passing_order,
-            "solve_ms": {
-                "median": _round(float(np.median(ms)), 3),
-                "p99": _round(float(np.percentile(ms, 99)), 3),
-                "max": _round(float(np.max(ms)), 3),
-            },
-            "fallbacks": dict(sorted(self.events.items())),
-            "aircraft": [
-                {"id": i, "arrival_s": _round(tr.arrival_s), "acc_var": _round(self.acc_vars[i], 4)}
-                for i, tr in self.traces.items()
-            ],
-        }
-
-
-def _round(v, nd=2):
-    return None if v is None else round(float(v), nd)
-
 
 def initial_state(spec) -> np.ndarray:
     wp = np.array(spec.waypoints)
