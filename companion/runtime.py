@@ -573,8 +573,17 @@ class Companion:
         self._log("/status", {"state": self.taxi.state.value, "causes": sorted(self.taxi.active_causes),
                               "latched": sorted(self.taxi.latched), **values,
                               "fc_armed": self.fc_status.armed, "fc_mode": self.fc_status.mode,
-                              "mocap_dropouts": self.estimator.dropouts,
-                              "mocap_ignored": dict(self.estimator.ignored)}, now)
+                              **self._mocap_status(now)}, now)
+
+    def _mocap_status(self, now: float) -> dict[str, Any]:
+        """The mocap input's health for ``/status``: the own body's track (the estimate's age,
+        null before the first sample; its gaps and resets) and the client's sample counters."""
+        est, client = self.estimator, self.mocap
+        return {"mocap_dropouts": est.dropouts, "mocap_ignored": dict(est.ignored),
+                "mocap_frame": client.last_frame_number, "mocap_age_s": est.age(now),
+                "mocap_longest_gap_s": est.longest_gap_s, "mocap_resets": est.own.resets,
+                "mocap_accepted": client.samples_accepted, "mocap_rejected": client.samples_rejected,
+                "mocap_callback_errors": client.callback_errors}
 
     # ============================================================ asyncio
     async def _mocap_task(self) -> None:
