@@ -176,7 +176,7 @@ def hil_replay_lab(
     topic: Optional[list[str]] = typer.Option(None, help="PoseStamped topic (repeatable; default all)"),
     as_json: bool = typer.Option(False, "--json", help="the report as one JSON object"),
 ) -> None:
-    """Stream a lab mocap recording through the QTM emulator into the companion's qtm-rt client and estimator."""
+    """Stream a lab mocap recording through the QTM emulator into the companion process; report what it made of it."""
     from hil.replay_lab import hil_replay_lab as run
 
     raise typer.Exit(run(str(recording), body, topic or None, as_json))

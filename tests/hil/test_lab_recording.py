@@ -2,13 +2,13 @@
 
 A real Qualisys recording (CogniPilot cubs2, /cub1/pose PoseStamped at ~100 Hz,
 first 30 s, see ../shared/recordings/README.txt next to the checkout) is streamed with its
-recorded timing and dropouts through hil.emulators.qtm_server.QtmServer into the
-real companion.mocap.QtmClient (Qualisys' qtm_rt SDK) and StateEstimator.
+recorded timing and dropouts through hil.emulators.qtm_server.QtmServer into the real
+companion process (``python -m companion`` in lockstep: its qtm-rt client and estimator);
+the report comes from its telemetry and flight log.
 """
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -109,7 +109,7 @@ def test_replay_through_emulator_is_finite_and_complete(report):
     assert report.frame_numbers_in_order
     assert report.samples_accepted == 2931 and report.samples_rejected == 0
     assert report.callback_errors == 0
-    # no NaN ever reached state(): checked after every frame and every 10 ms tick
+    # no NaN ever left the estimator: every 10 ms tick's telemetry and /status checked
     assert report.outputs_checked > report.frames_published
     assert report.nonfinite_outputs == 0
     assert np.all(np.isfinite(report.trace))
