@@ -263,84 +263,106 @@ class _Aircraft:
     comp: Any = None
 
 
-async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
-    from hil.emulators.qtm_server import QtmServer
+class _ReplayRun:
+    """The recorded aircraft's companions, open loop, tick by tick (module text)."""
 
-    sc = rec.scenario
-    k = 0
+    def __init__(self, rec: Recording, keep_dir: Optional[Path]) -> None:
+        from hil.emulators.qtm_server import QtmServer
 
-    def now() -> float:
-        return (rec.t0_us + k * rec.tick_us) / 1e6
+        self.rec = rec
+        self.k = 0
+        self.tmp = Path(tempfile.mkdtemp(prefix="safetaxi-replay-", dir=keep_dir))
+        self.keep = keep_dir is not None
+        self.qtm = QtmServer("127.0.0.1", 0, list(rec.run["bodies"]),
+                             frequency_hz=float(rec.run.get("mocap_hz", 100.0)))
+        self.lockstep = LockstepDriver()
+        self.craft: dict[str, _Aircraft] = {}
+        self.shift = 0  # of the recorded signing timestamps, known once every companion started
+        self.ppm_late = 0
+        self.wall0 = time.monotonic()
 
-    tmp = Path(tempfile.mkdtemp(prefix="safetaxi-replay-", dir=keep_dir))
-    qtm = QtmServer("127.0.0.1", 0, list(rec.run["bodies"]), frequency_hz=float(rec.run.get("mocap_hz", 100.0)))
-    lockstep = LockstepDriver()
-    craft: dict[str, _Aircraft] = {}
-    wall0 = time.monotonic()
-    try:
-        await qtm.start()
-        await lockstep.open()
+    def now(self) -> float:
+        return (self.rec.t0_us + self.k * self.rec.tick_us) / 1e6
+
+    async def start(self) -> None:
+        """The QTM emulator and one companion per recorded aircraft, as the harness starts them."""
+        rec, sc = self.rec, self.rec.scenario
+        await self.qtm.start()
+        await self.lockstep.open()
         sysids = {a["id"]: int(a["system_id"]) for a in rec.run["aircraft"]}
         for spec in sc.aircraft:
-            a = craft[spec.id] = _Aircraft(spec, sysids[spec.id], hil_signing_key(sc.seed, spec.id))
-            a.ppm = ActuatorPort(now)
+            a = self.craft[spec.id] = _Aircraft(spec, sysids[spec.id], hil_signing_key(sc.seed, spec.id))
+            a.ppm = ActuatorPort(self.now)
             a.peers = {link: _ReplayPeer(a.key) for link in LINKS}
-            d = tmp / spec.id
+            d = self.tmp / spec.id
             d.mkdir()
-            setup = CompanionSetup(spec, a.system_id, a.peers["fc"].port, a.peers["soc"].port, qtm.port,
+            setup = CompanionSetup(spec, a.system_id, a.peers["fc"].port, a.peers["soc"].port, self.qtm.port,
                                    a.ppm.device, free_udp_port(), d, d / "signing.key")
             a.comp = start_companion(sc, setup, a.key)
-        lockstep.members = [a.comp.addr for a in craft.values()]
+        self.lockstep.members = [a.comp.addr for a in self.craft.values()]
 
-        def alive() -> None:
-            for a in craft.values():
-                if a.comp.proc.poll() is not None:
-                    raise HarnessError(f"companion {a.spec.id} exited with {a.comp.proc.returncode}:\n"
-                                       + a.comp.stderr_tail())
+    def _alive(self) -> None:
+        for a in self.craft.values():
+            if a.comp.proc.poll() is not None:
+                raise HarnessError(f"companion {a.spec.id} exited with {a.comp.proc.returncode}:\n"
+                                   + a.comp.stderr_tail())
 
+    async def _wait_streaming(self) -> None:
+        """As the harness: every companion streams mocap before time moves on."""
+        end = time.monotonic() + STARTUP_TIMEOUT_S
+        while self.qtm.streaming_client_count < len(self.craft):
+            self._alive()
+            if time.monotonic() > end:
+                raise HarnessError(f"only {self.qtm.streaming_client_count} of {len(self.craft)} companions "
+                                   "streamed mocap")
+            await asyncio.sleep(0.02)
+
+    def _inputs(self, pending: dict[tuple[str, str], list[tuple[int, bytes]]]) -> None:
+        """This tick's recorded mocap frames and MAVLink packets, to the companions."""
+        for frame, ts, poses in sorted(self.rec.frames.get(self.k, ()), key=lambda f: f[0]):
+            self.qtm.publish(frame, ts, poses)
+        for aid, a in self.craft.items():
+            for link in LINKS:
+                peer, queue = a.peers[link], pending[(aid, link)]
+                peer.drain()
+                while queue and queue[-1][0] == self.k:
+                    peer.deliver(queue.pop()[1], self.shift)
+
+    async def run(self) -> dict[str, Any]:
+        """Every recorded tick; the companions' outputs and the replay's counts."""
+        rec = self.rec
         pending = {key: list(reversed(pkts)) for key, pkts in rec.inputs.items()}  # pop() = next in order
-        shift = 0
-        ppm_late = 0
-        wall_start = wall0
+        wall_start = self.wall0
         for k in range(rec.last_k + 1):
-            for frame, ts, poses in sorted(rec.frames.get(k, ()), key=lambda f: f[0]):
-                qtm.publish(frame, ts, poses)
-            for aid, a in craft.items():
-                for link in LINKS:
-                    peer, queue = a.peers[link], pending[(aid, link)]
-                    peer.drain()
-                    while queue and queue[-1][0] == k:
-                        peer.deliver(queue.pop()[1], shift)
-            await lockstep.tick(rec.t0_us + k * rec.tick_us, STARTUP_TIMEOUT_S if k == 0 else TICK_TIMEOUT_S,
-                                on_wait=alive)
+            self.k = k  # the clock of the converters' firmware (now())
+            self._inputs(pending)
+            await self.lockstep.tick(rec.t0_us + k * rec.tick_us, STARTUP_TIMEOUT_S if k == 0 else TICK_TIMEOUT_S,
+                                     on_wait=self._alive)
             control_tick = k % 10 == 0  # the companions' 0.1 s control grid from T0, as in the harness
-            for a in craft.values():
+            for a in self.craft.values():
                 if not a.ppm.collect(control_tick and k > 0):
-                    ppm_late += 1
-            if k == 0:  # as the harness: every companion streams mocap before time moves on
-                end = time.monotonic() + STARTUP_TIMEOUT_S
-                while qtm.streaming_client_count < len(craft):
-                    alive()
-                    if time.monotonic() > end:
-                        raise HarnessError(f"only {qtm.streaming_client_count} of {len(craft)} companions "
-                                           "streamed mocap")
-                    await asyncio.sleep(0.02)
-                shift = _signing_shift(rec)  # after every companion took its signing timestamp
+                    self.ppm_late += 1
+            if k == 0:
+                await self._wait_streaming()
+                self.shift = _signing_shift(rec)  # after every companion took its signing timestamp
                 wall_start = time.monotonic()
         wall_end = time.monotonic()
-        codes = await stop_companions([a.comp for a in craft.values()])
+        codes = await stop_companions([a.comp for a in self.craft.values()])
+        peers = [p for a in self.craft.values() for p in a.peers.values()]
         return {
             "replayed": {aid: [(int(round(t * 1e6)), v) for t, v, _u in a.ppm.parser_packets]
-                         for aid, a in craft.items()},
-            "inputs": {"mocap_frames": sum(len(f) for f in rec.frames.values()), "mocap_frames_sent": qtm.frames_sent,
+                         for aid, a in self.craft.items()},
+            "inputs": {"mocap_frames": sum(len(f) for f in rec.frames.values()),
+                       "mocap_frames_sent": self.qtm.frames_sent,
                        "mavlink_packets": sum(len(v) for v in rec.inputs.values()),
-                       "mavlink_sent": sum(p.sent for a in craft.values() for p in a.peers.values()),
-                       "mavlink_undelivered": sum(p.undelivered for a in craft.values() for p in a.peers.values())},
-            "ticks": rec.last_k + 1, "ppm_late_reads": ppm_late, "companion_exit_codes": codes,
-            "wall_s": {"startup": round(wall_start - wall0, 2), "run": round(wall_end - wall_start, 2)},
+                       "mavlink_sent": sum(p.sent for p in peers),
+                       "mavlink_undelivered": sum(p.undelivered for p in peers)},
+            "ticks": rec.last_k + 1, "ppm_late_reads": self.ppm_late, "companion_exit_codes": codes,
+            "wall_s": {"startup": round(wall_start - self.wall0, 2), "run": round(wall_end - wall_start, 2)},
         }
-    finally:
-        for a in craft.values():
+
+    async def close(self) -> None:
+        for a in self.craft.values():
             if a.comp is not None:
                 a.comp.close()
             for obj in (a.ppm, *a.peers.values()):
@@ -349,13 +371,22 @@ async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
                         obj.close()
                     except Exception:
                         pass
-        lockstep.close()
+        self.lockstep.close()
         try:
-            await asyncio.wait_for(qtm.stop(), 5)
+            await asyncio.wait_for(self.qtm.stop(), 5)
         except Exception:
             pass
-        if keep_dir is None:
-            shutil.rmtree(tmp, ignore_errors=True)
+        if not self.keep:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+async def _replay(rec: Recording, keep_dir: Optional[Path]) -> dict[str, Any]:
+    run = _ReplayRun(rec, keep_dir)
+    try:
+        await run.start()
+        return await run.run()
+    finally:
+        await run.close()
 
 
 # ====================================================================== comparison
