@@ -108,7 +108,7 @@ from .outcome import OutcomeMonitor
 from .processes import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError, free_udp_port, spawn_companion,
                         start_companion, stop_companions)
 from .recording import AircraftTap, Recorder, RunInfo, RunTaps
-from .run_result import (DEPLOYMENT_STEP_BUDGET_MS, aircraft_links, control_steps, deadline_misses,
+from .run_result import (DEPLOYMENT_STEP_BUDGET_MS, FlightLogStats, aircraft_links, control_steps, deadline_misses,
                          fallback_counts, fault_reports, latency_stats, obstacle_stats, read_flight_logs,
                          realtime_stats, rounded, solve_stats)
 from .scenario_run import GEO, CompanionSetup, Plan, crossing_clearance, hil_signing_key, make_plan, system_id_of
@@ -260,7 +260,7 @@ class Harness:
                                            self.injector, auto_approve=self.auto_approve, web_port=self.web_port,
                                            accounts=self.soc_accounts)
             if self.on_console is not None:
-                self.on_console(self.soc.soc)
+                self.on_console(self.soc.process)
         for a in self.aircraft.values():
             self._start_peers(a)
         if self.method == "wait-and-go":
@@ -532,7 +532,7 @@ class Harness:
         states = {aid: v.states for aid, v in views.items()}
         return replace(result, faults=fault_reports(self.fault_list, self.injector, result, mon, states))
 
-    def _hil_stats(self, codes: dict[str, Optional[int]], logs: dict[str, Any],
+    def _hil_stats(self, codes: dict[str, Optional[int]], logs: dict[str, FlightLogStats],
                    views: dict[str, SocView]) -> HilStats:
         total_sim_s = self.k * HIL_TICK_US / 1e6
         run_wall = self.wall.get("run_s", math.nan)

@@ -28,9 +28,9 @@ SOC_PLAN_TIMEOUT_S = 30.0  # simulation time: the real SOC must have planned by 
 class SocLoop:
     """The SOC process and its lockstep channel (module text); :meth:`start` makes one."""
 
-    def __init__(self, soc: SocProcess, lockstep: LockstepDriver, injector: FaultInjector,
+    def __init__(self, process: SocProcess, lockstep: LockstepDriver, injector: FaultInjector,
                  actions: list[tuple[float, str, str, int]], auto_approve: bool) -> None:
-        self.soc = soc
+        self.process = process
         self.lockstep = lockstep
         self.injector = injector
         self.auto_approve = auto_approve
@@ -63,11 +63,11 @@ class SocLoop:
 
     @property
     def mavlink_port(self) -> int:
-        return self.soc.mavlink_port
+        return self.process.mavlink_port
 
     def check_alive(self) -> None:
-        if not self.soc.alive():
-            raise HarnessError(f"the SOC exited with {self.soc.proc.returncode}:\n{self.soc.stderr_tail()}")
+        if not self.process.alive():
+            raise HarnessError(f"the SOC exited with {self.process.proc.returncode}:\n{self.process.stderr_tail()}")
 
     async def tick(self, now: float, t_us: int, relays: list[Any], timeout_s: float,
                    on_wait: Callable[[], None]) -> None:
@@ -81,28 +81,28 @@ class SocLoop:
     async def planned_start_tick(self, k: int) -> Optional[int]:
         """The tick of scenario time 0 once the SOC planned, else None (:class:`HarnessError`
         when it has not planned within ``SOC_PLAN_TIMEOUT_S``)."""
-        sched = (await self.soc.state()).get("schedule")
+        sched = (await self.process.state()).get("schedule")
         if sched and sched.get("epoch") is not None:
-            t0 = float(sched["epoch"]) + self.soc.start_delay_s
+            t0 = float(sched["epoch"]) + self.process.start_delay_s
             return int(round((t0 * 1e6 - SIM_START_US) / HIL_TICK_US))
         if k * HIL_TICK_US / 1e6 > SOC_PLAN_TIMEOUT_S:
             raise HarnessError(f"the SOC planned no clearance within {SOC_PLAN_TIMEOUT_S:.0f} s "
-                               f"(simulation time):\n{self.soc.stderr_tail()}")
+                               f"(simulation time):\n{self.process.stderr_tail()}")
         return None
 
     async def operator_commands(self, t: float) -> None:
         """The fault file's operator commands due at scenario time t, through the console's API."""
         while self._actions and self._actions[0][0] <= t + 1e-9:
             t_act, aid, what, fault = self._actions.pop(0)
-            r = await self.soc.command(aid, what)
+            r = await self.process.command(aid, what)
             if r["status"] == 200:
                 self.injector.hit(fault)
             self.commands.append(SocCommand(round(t, 3), t_act, aid, what, r["status"], r["body"]))
 
     async def collect(self) -> None:
         """What the SOC planned and recorded (its console state and audit trail), at the end."""
-        st = await self.soc.state()
-        rows = await self.soc.audit()
+        st = await self.process.state()
+        rows = await self.process.audit()
         sched = st.get("schedule") or {}
         self.planned_order = {i["id"]: i["order"] for i in sched.get("intersections", [])}
         self._final = {
@@ -116,17 +116,17 @@ class SocLoop:
 
     async def stop(self) -> Optional[int]:
         """Stop the SOC (idempotent); its exit status."""
-        self.exit_code = await self.soc.stop()
+        self.exit_code = await self.process.stop()
         return self.exit_code
 
     def result(self) -> SocResult:
-        return SocResult(console=self.soc.web_url, clock="lockstep", auto_approve=self.auto_approve,
+        return SocResult(console=self.process.web_url, clock="lockstep", auto_approve=self.auto_approve,
                          exit_code=self.exit_code, commands=self.commands, **self._final)
 
     async def close(self) -> None:
         self.lockstep.close()
         try:
-            await self.soc.stop()  # idempotent: the normal end already stopped it
+            await self.process.stop()  # idempotent: the normal end already stopped it
         except Exception:
             pass
 
