@@ -28,11 +28,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # argparse already printed its one-line usage error
         return int(exc.code or 0) if exc.code not in (None, 0) else 0
 
-    from .config import ConfigError, load_config
+    from .config import FormatError, load_config
 
     try:
         cfg = load_config(args.config)
-    except ConfigError as exc:
+    except FormatError as exc:
         print(f"companion: config error: {exc}", file=sys.stderr)
         return 2
     if args.check:

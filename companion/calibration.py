@@ -33,6 +33,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from safetaxi.files.companion_config import CalibrationConfig as _CONFIG
+
 __all__ = ["Calibration", "SAFE_COMMAND", "ActuatorCommand"]
 
 
@@ -55,11 +57,12 @@ def _clamp(x: float, lo: float, hi: float) -> float:
 
 @dataclass(frozen=True)
 class Calibration:
-    offset: float = 0.0526
-    gain_v: float = 0.2857
-    gain_a: float = 0.179
-    rudder_travel_rad: float = math.pi / 6
-    rudder_sign: int = 1
+    # the defaults are the config's ([calibration], docs/formats.md)
+    offset: float = _CONFIG.throttle_offset
+    gain_v: float = _CONFIG.gain_v
+    gain_a: float = _CONFIG.gain_a
+    rudder_travel_rad: float = _CONFIG.rudder_travel_rad
+    rudder_sign: int = _CONFIG.rudder_sign
     dt: float = 0.1
     throttle_max: float = 1.0
     stop_speed: float = 0.0

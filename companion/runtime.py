@@ -170,7 +170,7 @@ class Companion:
         self.soc.open()
         from .actuators import open_actuators
 
-        deps = {"connection": self.fc.conn} if cfg.links.actuators.lower().startswith("mavlink-rc") else {}
+        deps = {"connection": self.fc.conn} if cfg.links.actuators.scheme == "mavlink-rc" else {}
         self.actuators = open_actuators(cfg.links.actuators, **deps)
         self.actuators.send_safe()
         if not self.lockstep:

@@ -102,9 +102,8 @@ def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep"
             junit: Optional[str] = None, as_json: bool = False, method: str = "safetaxi", soc: str = "scripted",
             auto_approve: bool = False, web_port: int = 0, soc_accounts: Optional[str] = None,
             mocap_hz: float = 100.0) -> int:
-    from safetaxi.core.scenario import ScenarioError
+    from safetaxi.files.toml_schema import FormatError
 
-    from .faults import FaultError
     from .harness import run_scenario
 
     name = Path(scenario).stem
@@ -114,7 +113,7 @@ def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep"
         result = run_scenario(scenario, method=method, speed=sp, faults=faults, record=record, soc=soc,
                               auto_approve=auto_approve or soc == "scripted", web_port=web_port,
                               soc_accounts=soc_accounts, on_console=_announce, mocap_hz=mocap_hz)
-    except (ScenarioError, FaultError, ValueError, FileNotFoundError) as exc:
+    except (FormatError, ValueError, FileNotFoundError) as exc:
         print(f"safetaxi hil run: {exc}", file=sys.stderr)
         if junit:
             write_junit(junit, None, [], name=name, wall_s=time.monotonic() - t0, error=str(exc))

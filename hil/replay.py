@@ -72,7 +72,8 @@ from typing import Any, Optional
 
 from safetaxi.wire.lockstep import LockstepDriver
 from safetaxi.wire.mavlink.signing import unix_to_signing_timestamp
-from safetaxi.core.scenario import Scenario, parse_scenario
+from safetaxi.core.scenario import Scenario
+from safetaxi.files.scenario_file import parse_scenario
 
 from .recording import FORMAT, LINKS, META_RESULT, META_RUN, PPM_CHANNELS, VERSION, packet_info, read_metadata
 from .scenario_run import CompanionSetup, hil_signing_key

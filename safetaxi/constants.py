@@ -26,3 +26,7 @@ SOC_SYSTEM_ID = 250
 #: The geodetic origin (lat deg, lon deg, ellipsoidal height m) of the ENU frame of the HIL
 #: runs and the examples: Purdue University Airport (KLAF), where the paper's lab is.
 LAB_ORIGIN = (40.4237, -86.9212, 180.0)
+
+#: The largest |east| or |north| (m) of any point in a file (scenario, airport, map box):
+#: an airport's size, so a typo (a missing decimal point) is an error, not a 100 km route.
+COORD_MAX_M = 10_000.0

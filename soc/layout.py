@@ -1,30 +1,78 @@
 """The taxiway map the SOC plans on and draws: a scenario file or an airport layout file.
 
 Both become an :class:`AirfieldMap`: the core's :class:`Scenario` (routes,
-intersections, planner parameters; validated by the core's
-``parse_scenario``), the polylines to draw, and the clearance map box.
+intersections, planner parameters), the polylines to draw, and the clearance
+map box.
 
-An airport layout file (``fixtures/airports/*.toml``, format in the fixture's
-header) adds ``[airport]``, ``[bounds]``, ``[[taxiway]]``, ``[[holding_point]]``
-and names the aircraft routes ``[[route]]``; ``[planner]``, ``[controller]``,
-``[[intersection]]`` and ``[[obstacle]]`` are those of a scenario file. For a
+An airport layout file (format: ``docs/formats.md``, "Airport layout file";
+example ``fixtures/airports/paper_intersection.toml``) adds ``[airport]``,
+``[bounds]``, ``[[taxiway]]``, ``[[holding_point]]`` and names the aircraft
+routes ``[[route]]``; ``[planner]``, ``[controller]``, ``[[intersection]]`` and
+``[[obstacle]]`` are those of a scenario file, checked the same way. For a
 scenario file the taxiways drawn are the aircraft routes.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
+from safetaxi.constants import COORD_MAX_M as COORD_M
+from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
+from safetaxi.files.companion_config import bounds_problems
+from safetaxi.files.scenario_file import (MAX_ITEMS, ROUTE_CHECKS, ControllerTable, load_scenario, scenario_of,
+                                          traffic_problems)
+from safetaxi.files.toml_schema import Format, read_toml
 from safetaxi.wire.mavlink.clearance import MapBounds
-from safetaxi.core.scenario import Scenario, ScenarioError, parse_scenario
-from safetaxi.files.scenario_file import load_scenario, read_toml
+
+_POINT = {"point": True, "ge": -COORD_M, "le": COORD_M, "unit": "m"}
 
 
 @dataclass(frozen=True)
 class Taxiway:
-    id: str
-    points: tuple[tuple[float, float], ...]
+    id: str = field(metadata={"name": True, "doc": "the taxiway's name"})
+    points: tuple[tuple[float, float], ...] = field(metadata={
+        **_POINT, "min_len": 2, "max_len": 10_000, "doc": "its polyline [[east, north], ...] (drawn)"})
+
+
+@dataclass(frozen=True)
+class HoldingPoint:
+    id: str = field(metadata={"name": True, "doc": "the holding point's name"})
+    position: tuple[float, float] = field(metadata={**_POINT, "doc": "where it is (drawn)"})
+
+
+@dataclass(frozen=True)
+class AirportTable:
+    """``[airport]``."""
+
+    name: str = field(metadata={"name": True, "doc": "the airport's (the map's) name"})
+
+
+@dataclass(frozen=True)
+class AirportFile:
+    airport: AirportTable
+    bounds: MapBounds | None = field(default=None, metadata={
+        "doc": "the clearance map box; absent: every point of the layout + 2 m"})
+    taxiway: tuple[Taxiway, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
+    holding_point: tuple[HoldingPoint, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
+    route: tuple[AircraftSpec, ...] = field(default=(), metadata={
+        "min_len": 1, "max_len": MAX_ITEMS, "doc": "the aircraft routes (id = the aircraft id of the SOC config)"})
+    planner: PlannerParams = field(default_factory=PlannerParams)
+    controller: ControllerTable = field(default_factory=ControllerTable)
+    intersection: tuple[Intersection, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
+    obstacle: tuple[ObstacleSpec, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
+
+
+def _airport_problems(f: Any) -> Iterator[tuple[str, str]]:
+    yield from traffic_problems(f.controller.params, f.route, f.obstacle, f.intersection, aircraft_key="route")
+    if f.bounds is not None:
+        tw = f.taxiway or tuple(Taxiway(a.id, a.waypoints) for a in f.route)
+        for p in _points_of(f.route, f.obstacle, f.intersection, tw):
+            if not f.bounds.contains(*p):
+                yield "bounds", f"point {p} of the layout lies outside the bounds"
+
+
+AIRPORT = Format(AirportFile, {**ROUTE_CHECKS, MapBounds: bounds_problems, AirportFile: _airport_problems})
 
 
 @dataclass(frozen=True)
@@ -58,17 +106,22 @@ def _bounds_of(points: list[tuple[float, float]], margin: float = 2.0) -> MapBou
     return MapBounds(min(xs) - margin, max(xs) + margin, min(ys) - margin, max(ys) + margin)
 
 
-def _all_points(sc: Scenario, taxiways: tuple[Taxiway, ...]) -> list[tuple[float, float]]:
-    pts = [w for a in sc.aircraft for w in a.waypoints]
+def _points_of(aircraft: tuple[AircraftSpec, ...], obstacles: tuple[ObstacleSpec, ...],
+               intersections: tuple[Intersection, ...], taxiways: tuple[Taxiway, ...]) -> list[tuple[float, float]]:
+    pts = [w for a in aircraft for w in a.waypoints]
     pts += [p for t in taxiways for p in t.points]
-    pts += [o.position for o in sc.obstacles]
-    for x in sc.intersections:
+    pts += [o.position for o in obstacles]
+    for x in intersections:
         pts += [(x.center[0] - x.radius, x.center[1] - x.radius), (x.center[0] + x.radius, x.center[1] + x.radius)]
     return pts
 
 
+def _all_points(sc: Scenario, taxiways: tuple[Taxiway, ...]) -> list[tuple[float, float]]:
+    return _points_of(sc.aircraft, sc.obstacles, sc.intersections, taxiways)
+
+
 def load_map(kind: str, path: str | Path) -> AirfieldMap:
-    """``kind`` = ``"scenario"`` or ``"airport"``; ``ScenarioError`` on any problem."""
+    """``kind`` = ``"scenario"`` or ``"airport"``; ``FormatError`` on any problem."""
     if kind == "scenario":
         sc = load_scenario(path)
         taxiways = tuple(Taxiway(a.id, a.waypoints) for a in sc.aircraft)
@@ -78,59 +131,13 @@ def load_map(kind: str, path: str | Path) -> AirfieldMap:
     return parse_airport(read_toml(path), str(path))
 
 
-def _points(raw: Any, source: str, key: str) -> tuple[tuple[float, float], ...]:
-    if not isinstance(raw, list) or len(raw) < 2:
-        raise ScenarioError(source, key, "needs at least two [x, y] points")
-    out = []
-    for k, p in enumerate(raw):
-        if not (isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)):
-            raise ScenarioError(source, f"{key}[{k}]", f"must be [x, y], got {p!r}")
-        out.append((float(p[0]), float(p[1])))
-    return tuple(out)
-
-
 def parse_airport(data: dict[str, Any], source: str = "<airport>") -> AirfieldMap:
-    known = {"airport", "bounds", "taxiway", "holding_point", "route", "planner", "controller",
-             "intersection", "obstacle"}
-    for k in data:
-        if k not in known:
-            raise ScenarioError(source, k, "unknown section")
-    ap = data.get("airport")
-    if not isinstance(ap, dict) or not isinstance(ap.get("name"), str) or set(ap) - {"name"}:
-        raise ScenarioError(source, "airport", "needs a table with exactly a 'name' string")
-    taxiways = []
-    for i, t in enumerate(data.get("taxiway", [])):
-        if not isinstance(t, dict) or set(t) != {"id", "points"}:
-            raise ScenarioError(source, f"taxiway[{i}]", "needs exactly 'id' and 'points'")
-        taxiways.append(Taxiway(str(t["id"]), _points(t["points"], source, f"taxiway[{i}].points")))
-    holds = []
-    for i, h in enumerate(data.get("holding_point", [])):
-        if not isinstance(h, dict) or set(h) != {"id", "position"}:
-            raise ScenarioError(source, f"holding_point[{i}]", "needs exactly 'id' and 'position'")
-        pos = h["position"]
-        if not (isinstance(pos, list) and len(pos) == 2):
-            raise ScenarioError(source, f"holding_point[{i}].position", "must be [x, y]")
-        holds.append((str(h["id"]), (float(pos[0]), float(pos[1]))))
-    doc = {"scenario": {"name": ap["name"]}, "aircraft": data.get("route", [])}
-    for k in ("planner", "controller", "intersection", "obstacle"):
-        if k in data:
-            doc[k] = data[k]
-    if not doc["aircraft"]:
-        raise ScenarioError(source, "route", "at least one [[route]] is required")
-    sc = parse_scenario(doc, source)
-    tw = tuple(taxiways) or tuple(Taxiway(a.id, a.waypoints) for a in sc.aircraft)
-    if "bounds" in data:
-        b = data["bounds"]
-        try:
-            bounds = MapBounds(float(b["east_min"]), float(b["east_max"]), float(b["north_min"]), float(b["north_max"]))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ScenarioError(source, "bounds", f"needs east_min, east_max, north_min, north_max: {exc}") from None
-        for p in _all_points(sc, tw):
-            if not bounds.contains(*p):
-                raise ScenarioError(source, "bounds", f"point {p} of the layout lies outside the bounds")
-    else:
-        bounds = _bounds_of(_all_points(sc, tw))
-    return AirfieldMap(sc.name, sc, tw, tuple(holds), bounds, source)
+    f = AIRPORT.parse(data, source)
+    sc = scenario_of(f.airport.name, None, f.controller, f.planner, f.intersection, f.route, f.obstacle)
+    tw = f.taxiway or tuple(Taxiway(a.id, a.waypoints) for a in sc.aircraft)
+    bounds = f.bounds if f.bounds is not None else _bounds_of(_all_points(sc, tw))
+    holds = tuple((h.id, h.position) for h in f.holding_point)
+    return AirfieldMap(sc.name, sc, tw, holds, bounds, source)
 
 
-__all__ = ["Taxiway", "AirfieldMap", "load_map", "parse_airport"]
+__all__ = ["Taxiway", "HoldingPoint", "AirportFile", "AIRPORT", "AirfieldMap", "load_map", "parse_airport"]

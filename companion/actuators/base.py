@@ -24,10 +24,9 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import Any, Optional
-from urllib.parse import parse_qs
+from typing import Optional
 
-__all__ = ["ActuatorBus", "ActuatorError", "parse_query", "clamp_command"]
+__all__ = ["ActuatorBus", "ActuatorError", "clamp_command"]
 
 
 class ActuatorError(RuntimeError):
@@ -90,25 +89,3 @@ class ActuatorBus(ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def parse_query(url: str, query: str, allowed: dict[str, type]) -> dict[str, Any]:
-    """Parse ``a=1&b=x`` with per-key types; ``ValueError`` naming the URL on any problem."""
-    out: dict[str, Any] = {}
-    try:
-        pairs = parse_qs(query, keep_blank_values=True, strict_parsing=bool(query))
-    except ValueError:
-        raise ValueError(f"actuator URL {url!r}: malformed query {query!r}") from None
-    for key, vals in pairs.items():
-        if key not in allowed:
-            raise ValueError(f"actuator URL {url!r}: unknown option {key!r} "
-                             f"(allowed: {', '.join(sorted(allowed)) or 'none'})")
-        if len(vals) != 1:
-            raise ValueError(f"actuator URL {url!r}: option {key!r} given more than once")
-        typ = allowed[key]
-        try:
-            out[key] = typ(vals[0])
-        except (TypeError, ValueError):
-            raise ValueError(f"actuator URL {url!r}: option {key}={vals[0]!r} is not a valid "
-                             f"{typ.__name__}") from None
-    return out

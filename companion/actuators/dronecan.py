@@ -7,7 +7,8 @@ URLs::
                                                namespace with a multicast route on lo)
     dronecan:socketcan:can0?node=N             real CAN (SocketCAN; not on this machine)
 
-i.e. ``dronecan:<python-can interface>:<channel>?options``. Options: ``node``
+i.e. ``dronecan:<python-can interface>:<channel>?options`` (parsed and checked by
+:mod:`safetaxi.wire.actuator_url`). Options: ``node``
 (our node id 1..127, required), ``esc`` (ESC index of the motor, default 0),
 ``actuator`` (actuator id of the rudder servo, default 0), ``priority``
 (CAN transfer priority 0 (highest)..31, default 16), ``bitrate`` (passed to
@@ -36,26 +37,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from companion.actuators.base import ActuatorBus, ActuatorError, parse_query
+from companion.actuators.base import ActuatorBus, ActuatorError
+from safetaxi.wire.actuator_url import DroneCanNode, DroneCanUrl, parse_actuator_url
 
-__all__ = ["DroneCanActuators", "parse_dronecan_url", "ESC_MAX"]
+__all__ = ["DroneCanActuators", "ESC_MAX"]
 
 ESC_MAX = 8191  # int14 full scale of RawCommand.cmd
-
-
-def parse_dronecan_url(url: str) -> dict[str, Any]:
-    if not url.lower().startswith("dronecan:"):
-        raise ValueError(f"actuator URL {url!r}: not a dronecan: URL")
-    rest, _, query = url[len("dronecan:"):].partition("?")
-    interface, sep, channel = rest.partition(":")
-    if not interface or not sep or not channel:
-        raise ValueError(f"actuator URL {url!r}: expected dronecan:INTERFACE:CHANNEL?node=N "
-                         "(e.g. dronecan:virtual:taxi?node=42)")
-    o = parse_query(url, query, {"node": int, "esc": int, "actuator": int, "priority": int,
-                                 "bitrate": int, "fd": int})
-    if "node" not in o:
-        raise ValueError(f"actuator URL {url!r}: missing node=N (our DroneCAN node id 1..127)")
-    return {"interface": interface, "channel": channel, **o}
 
 
 class DroneCanActuators(ActuatorBus):
@@ -77,47 +64,38 @@ class DroneCanActuators(ActuatorBus):
         super().__init__()
         import dronecan  # noqa: F401  (fails early when the package is missing)
 
-        if not 1 <= int(node_id) <= 127:
-            raise ValueError(f"DroneCAN node id {node_id} outside 1..127")
-        if not 0 <= int(esc_index) <= 19:
-            raise ValueError(f"ESC index {esc_index} outside 0..19 (RawCommand holds 20)")
-        if not 0 <= int(actuator_id) <= 255:
-            raise ValueError(f"actuator id {actuator_id} outside 0..255")
-        if not 0 <= int(priority) <= 31:
-            raise ValueError(f"priority {priority} outside 0..31")
+        n = DroneCanNode(node_id, esc_index, actuator_id, priority)
         self.bus = bus
-        self.node_id = int(node_id)
-        self.esc_index = int(esc_index)
-        self.actuator_id = int(actuator_id)
-        self.priority = int(priority)
+        self.node_id = int(n.node_id)
+        self.esc_index = int(n.esc_index)
+        self.actuator_id = int(n.actuator_id)
+        self.priority = int(n.priority)
         self.canfd = bool(canfd)
         self._owns_bus = owns_bus
         self._tid: dict[str, int] = {}
         self.frames_sent = 0
 
     @classmethod
-    def from_url(cls, url: str, *, bus: Any = None) -> "DroneCanActuators":
-        o = parse_dronecan_url(url)
+    def from_url(cls, url: "str | DroneCanUrl", *, bus: Any = None) -> "DroneCanActuators":
+        o = parse_actuator_url(url) if isinstance(url, str) else url
+        if not isinstance(o, DroneCanUrl):
+            raise ValueError(f"actuator URL {str(url)!r}: not a dronecan: URL")
         owns = bus is None
         if bus is None:
             import can
 
             kw: dict[str, Any] = {}
-            if "bitrate" in o:
-                kw["bitrate"] = o["bitrate"]
-            if o.get("fd"):
+            if o.bitrate is not None:
+                kw["bitrate"] = o.bitrate
+            if o.fd:
                 kw["fd"] = True
             try:
-                bus = can.Bus(interface=o["interface"], channel=o["channel"], **kw)
+                bus = can.Bus(interface=o.interface, channel=o.channel, **kw)
             except Exception as e:  # python-can raises CanError / ImportError / OSError
-                raise ValueError(f"actuator URL {url!r}: cannot open python-can bus: {e}") from e
-        try:
-            return cls(bus, o["node"], esc_index=o.get("esc", 0), actuator_id=o.get("actuator", 0),
-                       priority=o.get("priority", 16), canfd=bool(o.get("fd", 0)), owns_bus=owns)
-        except ValueError as e:
-            if owns:
-                bus.shutdown()
-            raise ValueError(f"actuator URL {url!r}: {e}") from None
+                raise ValueError(f"actuator URL {o.url!r}: cannot open python-can bus: {e}") from e
+        n = o.node
+        return cls(bus, n.node_id, esc_index=n.esc_index, actuator_id=n.actuator_id, priority=n.priority,
+                   canfd=o.fd, owns_bus=owns)
 
     # ------------------------------------------------------------ messages
     def messages(self, throttle: float, rudder: float) -> tuple[Any, Any]:

@@ -1,7 +1,8 @@
 """MAVLink RC_CHANNELS_OVERRIDE backend: commands through the flight controller link.
 
 URL: ``mavlink-rc:?sysid=1&compid=1&throttle=3&rudder=4&aileron=1&elevator=2&rudder_sign=-1``
-(every option has a default; ``mavlink-rc:`` alone is valid). The connection
+(every option has a default; ``mavlink-rc:`` alone is valid; parsed and checked by
+:mod:`safetaxi.wire.actuator_url`). The connection
 object is not in the URL: pass the FC link, ``open_actuators(url,
 connection=fc_conn)``; anything with ``.mav.rc_channels_override_send(...)``
 (a pymavlink ``mavfile``) works. Messages leave with the connection's own
@@ -42,7 +43,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from companion.actuators.base import ActuatorBus, ActuatorError, parse_query
+from companion.actuators.base import ActuatorBus, ActuatorError
+from safetaxi.wire.actuator_url import RC_CHANNELS, MavlinkRcUrl, RcMapping, parse_actuator_url
 from safetaxi.wire.ppm import axis_to_us, throttle_to_us
 
 __all__ = ["MavlinkRcActuators", "UINT16_MAX", "IGNORE_1_8", "RELEASE_1_8",
@@ -53,7 +55,7 @@ IGNORE_1_8 = UINT16_MAX
 RELEASE_1_8 = 0
 IGNORE_9_18 = 0
 RELEASE_9_18 = UINT16_MAX - 1
-NUM_CHANNELS = 18
+NUM_CHANNELS = RC_CHANNELS
 NEUTRAL_US = 1500
 
 
@@ -88,51 +90,27 @@ class MavlinkRcActuators(ActuatorBus):
                                              "rc_channels_override_send"):
             raise ValueError("MavlinkRcActuators needs a pymavlink connection "
                              "(an object with .mav.rc_channels_override_send)")
-        if not 1 <= int(target_system) <= 255 or not 0 <= int(target_component) <= 255:
-            raise ValueError(f"bad target system/component {target_system}/{target_component}")
-        chans = {"throttle": throttle_channel, "rudder": rudder_channel,
-                 "aileron": aileron_channel, "elevator": elevator_channel}
-        used = [c for c in chans.values() if c]
-        for name, c in chans.items():
-            if c and not 1 <= int(c) <= NUM_CHANNELS:
-                raise ValueError(f"{name} channel {c} outside 1..{NUM_CHANNELS} (0 = not sent)")
-        if not throttle_channel or not rudder_channel:
-            raise ValueError("throttle and rudder channels are required")
-        if len(set(used)) != len(used):
-            raise ValueError(f"RC channel mapping has duplicates: {chans}")
-        if rudder_sign not in (1, -1):
-            raise ValueError(f"rudder_sign must be +1 or -1, got {rudder_sign!r}")
+        m = RcMapping(target_system, target_component, throttle_channel, rudder_channel, aileron_channel,
+                      elevator_channel, rudder_sign)
         self.conn = connection
-        self.target_system = int(target_system)
-        self.target_component = int(target_component)
-        self.channels_map = {k: int(v) for k, v in chans.items() if v}
-        self.rudder_sign = int(rudder_sign)
+        self.target_system = int(m.target_system)
+        self.target_component = int(m.target_component)
+        self.channels_map = {k: int(v) for k, v in m.channels().items() if v}
+        self.rudder_sign = int(m.rudder_sign)
         self.release_on_close = bool(release_on_close)
         self.last_channels: tuple[int, ...] = ()
 
     @classmethod
-    def from_url(cls, url: str, *, connection: Any = None, **kw: Any) -> "MavlinkRcActuators":
-        if not url.lower().startswith("mavlink-rc:"):
-            raise ValueError(f"actuator URL {url!r}: not a mavlink-rc: URL")
-        rest = url[len("mavlink-rc:"):]
-        if rest.startswith("//"):
-            rest = rest[2:]
-        path, _, query = rest.partition("?")
-        if path.strip("/"):
-            raise ValueError(f"actuator URL {url!r}: mavlink-rc takes options only "
-                             "(the link is the FC connection), e.g. mavlink-rc:?sysid=1")
-        o = parse_query(url, query, {"sysid": int, "compid": int, "throttle": int,
-                                     "rudder": int, "aileron": int, "elevator": int,
-                                     "rudder_sign": int})
+    def from_url(cls, url: "str | MavlinkRcUrl", *, connection: Any = None, **kw: Any) -> "MavlinkRcActuators":
+        o = parse_actuator_url(url) if isinstance(url, str) else url
+        if not isinstance(o, MavlinkRcUrl):
+            raise ValueError(f"actuator URL {str(url)!r}: not a mavlink-rc: URL")
         if connection is None:
-            raise ValueError(f"actuator URL {url!r}: mavlink-rc needs connection=<FC link>")
-        try:
-            return cls(connection, o.get("sysid", 1), o.get("compid", 1),
-                       throttle_channel=o.get("throttle", 3), rudder_channel=o.get("rudder", 4),
-                       aileron_channel=o.get("aileron", 1), elevator_channel=o.get("elevator", 2),
-                       rudder_sign=o.get("rudder_sign", -1), **kw)
-        except ValueError as e:
-            raise ValueError(f"actuator URL {url!r}: {e}") from None
+            raise ValueError(f"actuator URL {o.url!r}: mavlink-rc needs connection=<FC link>")
+        m = o.mapping
+        return cls(connection, m.target_system, m.target_component, throttle_channel=m.throttle,
+                   rudder_channel=m.rudder, aileron_channel=m.aileron, elevator_channel=m.elevator,
+                   rudder_sign=m.rudder_sign, **kw)
 
     def channels(self, throttle: float, rudder: float) -> tuple[int, ...]:
         """The 18 chanN_raw values for a (clamped) command."""

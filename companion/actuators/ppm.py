@@ -1,7 +1,7 @@
 """PPM converter backend: pyserial + the 14-byte packets of :mod:`safetaxi.wire.ppm`.
 
-URL: ``ppm:/dev/ttyACM0?baud=57600&mode=2000`` (``ppm:///dev/ttyACM0`` too).
-Options: ``baud`` (default 57600, the converter's rate), ``mode`` (the mode
+URL (parsed by :mod:`safetaxi.wire.actuator_url`): ``ppm:/dev/ttyACM0?baud=57600&mode=2000``
+(``ppm:///dev/ttyACM0`` too). Options: ``baud`` (default 57600, the converter's rate), ``mode`` (the mode
 channel in us: 2000 = stabilised (default), 1000 = manual; 1900 is what older
 lab code sent), ``write_timeout`` (s, default 0.05).
 
@@ -25,33 +25,11 @@ from __future__ import annotations
 
 from typing import Any, Optional
 
-from companion.actuators.base import ActuatorBus, ActuatorError, parse_query
+from companion.actuators.base import ActuatorBus, ActuatorError
 from safetaxi.wire import ppm
+from safetaxi.wire.actuator_url import PpmUrl, parse_actuator_url
 
-__all__ = ["PpmActuators", "parse_ppm_url"]
-
-
-def parse_ppm_url(url: str) -> dict[str, Any]:
-    """``ppm:DEVICE?opts`` -> ``{"device", "baud", "mode", "write_timeout"}``."""
-    if not url.lower().startswith("ppm:"):
-        raise ValueError(f"actuator URL {url!r}: not a ppm: URL")
-    rest = url[4:]
-    if rest.startswith("//"):
-        rest = rest[2:]
-    device, _, query = rest.partition("?")
-    if not device:
-        raise ValueError(f"actuator URL {url!r}: missing serial device (e.g. ppm:/dev/ttyACM0)")
-    opts = parse_query(url, query, {"baud": int, "mode": int, "write_timeout": float})
-    baud = opts.get("baud", ppm.BAUD_RATE)
-    if not 300 <= baud <= 4_000_000:
-        raise ValueError(f"actuator URL {url!r}: baud {baud} out of range")
-    mode = opts.get("mode", ppm.MODE_STABILIZED_US)
-    if not ppm.PULSE_MIN_US <= mode <= ppm.PULSE_MAX_US:
-        raise ValueError(f"actuator URL {url!r}: mode {mode} us outside 1000..2000")
-    wt = opts.get("write_timeout", 0.05)
-    if not wt > 0:
-        raise ValueError(f"actuator URL {url!r}: write_timeout must be > 0")
-    return {"device": device, "baud": baud, "mode": mode, "write_timeout": wt}
+__all__ = ["PpmActuators"]
 
 
 class PpmActuators(ActuatorBus):
@@ -91,11 +69,13 @@ class PpmActuators(ActuatorBus):
         self.device = device
 
     @classmethod
-    def from_url(cls, url: str, *, serial: Any = None) -> "PpmActuators":
-        o = parse_ppm_url(url)
+    def from_url(cls, url: "str | PpmUrl", *, serial: Any = None) -> "PpmActuators":
+        o = parse_actuator_url(url) if isinstance(url, str) else url
+        if not isinstance(o, PpmUrl):
+            raise ValueError(f"actuator URL {str(url)!r}: not a ppm: URL")
         if serial is not None:
-            return cls(serial=serial, mode_us=o["mode"])
-        return cls(o["device"], o["baud"], mode_us=o["mode"], write_timeout=o["write_timeout"])
+            return cls(serial=serial, mode_us=o.mode)
+        return cls(o.device, o.baud, mode_us=o.mode, write_timeout=o.write_timeout)
 
     def channels(self, throttle: float, rudder: float) -> tuple[int, int, int, int, int]:
         """The TAERM pulse widths (us) for a (clamped) command."""

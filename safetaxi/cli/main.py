@@ -41,8 +41,7 @@ def simulate(
 ) -> None:
     """Closed-loop simulation of a scenario with one or all methods."""
     from safetaxi.core.closed_loop import METHODS
-    from safetaxi.core.scenario import ScenarioError
-    from safetaxi.files.scenario_file import load_scenario
+    from safetaxi.files.scenario_file import FormatError, load_scenario
 
     from .simulate import run_methods, table
 
@@ -51,7 +50,7 @@ def simulate(
         _fail(f"--method must be one of {', '.join(METHODS)} or all, got {method!r}")
     try:
         sc = load_scenario(scenario)
-    except ScenarioError as exc:
+    except FormatError as exc:
         _fail(str(exc))
     results = run_methods(sc, methods, progress=sys.stderr.isatty())
     if as_json:

@@ -63,23 +63,40 @@ _QP_PRIMAL_TOL = 1e-10  # DAQP's default (1e-6) would leave constraints violated
 
 @dataclass(frozen=True)
 class MpcParams:
-    dt: float = 0.1
-    horizon: int = 15
-    gamma: float = 0.1
-    d_safe: float = 0.35  # m, measured from the aircraft's reference point: includes its own radius
-    q: tuple[float, float, float, float] = (10.0, 10.0, 5.0, 5.0)
-    r: tuple[float, float] = (0.01, 0.1)
-    p: tuple[float, float, float, float] | None = None  # terminal weight; None -> Q
-    phi_max: float = math.pi / 6  # rad
-    beta_max: float = 1.0  # m/s^2
-    v_min: float = 0.0  # m/s: taxiing aircraft do not reverse
-    v_max: float = 1.0  # m/s
-    max_iter: int = 60  # the slowest converging solve seen in the benchmarks needed 50
-    tol: float = 1e-6  # QP step infinity norm at convergence (rad, m/s^2)
-    accept_step: float = 1e-4  # a full step this small on a settled active set ends the iteration (rad, m/s^2)
-    kkt_tol: float = 1e-6  # stationarity residual at convergence, relative to 1 + |grad|_inf
-    feas_tol: float = 1e-7  # constraint violation at convergence (m^2 for D-CBF, m/s for v)
-    deadline_s: float | None = None  # wall-clock budget per solve; None: no budget
+    """The controller's parameters and their defaults. The metadata bounds every value for the
+    files that set them (``safetaxi.files``: a scenario's and a companion's ``[controller]``)."""
+
+    dt: float = field(default=0.1, metadata={"gt": 0, "le": 1, "unit": "s", "doc": "control period"})
+    horizon: int = field(default=15, metadata={"ge": 1, "le": 200, "doc": "prediction horizon N (steps)"})
+    gamma: float = field(default=0.1, metadata={"gt": 0, "le": 1, "doc": "D-CBF decay rate"})
+    d_safe: float = field(default=0.35, metadata={
+        "gt": 0, "le": 10, "unit": "m",
+        "doc": "safety distance, measured from the aircraft's reference point: includes its own radius"})
+    q: tuple[float, float, float, float] = field(default=(10.0, 10.0, 5.0, 5.0), metadata={
+        "ge": 0, "le": 1e6, "doc": "state weights Q = diag(px, py, theta, v)"})
+    r: tuple[float, float] = field(default=(0.01, 0.1), metadata={
+        "gt": 0, "le": 1e6, "doc": "input-rate weights R = diag(phi, beta)"})
+    p: tuple[float, float, float, float] | None = field(default=None, metadata={
+        "ge": 0, "le": 1e6, "doc": "terminal weights P; absent: P = Q"})
+    phi_max: float = field(default=math.pi / 6, metadata={"gt": 0, "lt": math.pi / 2, "unit": "rad",
+                                                          "doc": "steering limit |phi|"})
+    beta_max: float = field(default=1.0, metadata={"gt": 0, "le": 10, "unit": "m/s^2",
+                                                   "doc": "acceleration limit |beta|"})
+    v_min: float = field(default=0.0, metadata={"ge": 0, "le": 10, "unit": "m/s",
+                                                "doc": "least speed (taxiing aircraft do not reverse)"})
+    v_max: float = field(default=1.0, metadata={"gt": 0, "le": 10, "unit": "m/s", "doc": "greatest speed"})
+    max_iter: int = field(default=60, metadata={  # the slowest converging solve in the benchmarks needed 50
+        "ge": 1, "le": 200, "doc": "SQP iterations per solve at most"})
+    tol: float = field(default=1e-6, metadata={"gt": 0, "le": 1,
+                                               "doc": "QP step infinity norm at convergence (rad, m/s^2)"})
+    accept_step: float = field(default=1e-4, metadata={
+        "gt": 0, "le": 1, "doc": "a full step this small on a settled active set ends the iteration (rad, m/s^2)"})
+    kkt_tol: float = field(default=1e-6, metadata={
+        "gt": 0, "le": 1, "doc": "stationarity residual at convergence, relative to 1 + |grad|_inf"})
+    feas_tol: float = field(default=1e-7, metadata={
+        "gt": 0, "le": 1, "doc": "constraint violation at convergence (m^2 for D-CBF, m/s for v)"})
+    deadline_s: float | None = field(default=None, metadata={
+        "gt": 0, "le": 10, "unit": "s", "doc": "wall-clock budget per solve; None: no budget"})
 
 
 class Status(str, Enum):

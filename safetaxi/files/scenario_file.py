@@ -1,24 +1,133 @@
-"""Read a scenario TOML file into the core's ``Scenario`` (the only I/O of scenarios)."""
+"""Scenario files -> the core's :class:`~safetaxi.core.scenario.Scenario` (the only I/O of scenarios).
+
+Format: ``docs/formats.md``, "Scenario file". The tables are the core's
+contract dataclasses (their field metadata bounds each value) plus
+:class:`ScenarioTable` and :class:`ControllerTable` here; the controller's and
+planner's defaults are those of ``MpcParams`` and ``PlannerParams``. The
+cross-field checks (:func:`traffic_problems` and the per-type checks) are
+shared with the SOC's airport layout file (``soc.layout``).
+"""
 from __future__ import annotations
 
-import tomllib
+import math
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any, Iterator, Mapping
 
-from safetaxi.core.scenario import Scenario, ScenarioError, parse_scenario
+from safetaxi.core.mpc import MpcParams
+from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
+
+from .toml_schema import Format, FormatError, read_toml
+
+_MPC = {f.name: f for f in fields(MpcParams)}
+#: MpcParams fields a [controller] table of a scenario (or airport) does not set
+CONTROLLER_EXCLUDE = ("dt", "accept_step", "kkt_tol", "feas_tol", "deadline_s")
+MAX_ITEMS = 10_000  # intersections, aircraft, obstacles of one file at most
 
 
-def read_toml(path: str | Path) -> dict:
-    """A TOML file as a dict; an unreadable or invalid file raises ScenarioError naming it."""
-    source = str(path)
-    try:
-        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ScenarioError(source, "(file)", "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(source, "(file)", f"cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(source, "(toml)", f"not valid TOML: {exc}") from None
+@dataclass(frozen=True)
+class ScenarioTable:
+    """``[scenario]``."""
+
+    name: str = field(metadata={"name": True, "doc": "the scenario's name"})
+    dt: float = field(default=MpcParams.dt, metadata={**_MPC["dt"].metadata, "doc": "simulation and control step"})
+    max_time: float = field(default=60.0, metadata={"gt": 0, "le": 86_400, "unit": "s",
+                                                    "doc": "the run ends as timeout after this"})
+    seed: int = field(default=0, metadata={"ge": 0, "le": 2**63 - 1, "doc": "random seed (noise, faults)"})
+    deadlock_time: float = field(default=5.0, metadata={
+        "gt": 0, "le": 3600, "unit": "s", "doc": "this long with no aircraft progressing -> deadlock"})
+    goal_tolerance: float = field(default=0.15, metadata={"gt": 0, "le": 100, "unit": "m",
+                                                          "doc": "arrived within this of the last waypoint"})
+
+
+@dataclass(frozen=True)
+class ControllerTable:
+    """``[controller]``: ``MpcParams`` (but ``CONTROLLER_EXCLUDE``) and the obstacle slots."""
+
+    params: MpcParams = field(default_factory=MpcParams, metadata={"toml": "", "exclude": CONTROLLER_EXCLUDE})
+    max_obstacles: int = field(default=8, metadata={"ge": 0, "le": 64,
+                                                    "doc": "obstacle slots of each aircraft's solver"})
+
+
+@dataclass(frozen=True)
+class ScenarioFile:
+    scenario: ScenarioTable
+    controller: ControllerTable = field(default_factory=ControllerTable)
+    planner: PlannerParams = field(default_factory=PlannerParams)
+    intersection: tuple[Intersection, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
+    aircraft: tuple[AircraftSpec, ...] = field(default=(), metadata={"min_len": 1, "max_len": MAX_ITEMS})
+    obstacle: tuple[ObstacleSpec, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
+
+
+# ---------------------------------------------------------------- cross-field checks
+def controller_problems(p: Any) -> Iterator[tuple[str, str]]:
+    """MpcParams (a scenario's and a companion's [controller])."""
+    if not p.v_min < p.v_max:
+        yield "v_max", f"{p.v_max} must be greater than v_min {p.v_min}"
+
+
+def route_problems(a: Any) -> Iterator[tuple[str, str]]:
+    """One aircraft (a scenario's [[aircraft]], an airport's [[route]])."""
+    for k in range(1, len(a.waypoints)):
+        if math.dist(a.waypoints[k], a.waypoints[k - 1]) < 1e-6:
+            yield f"waypoints[{k}]", "repeats the previous waypoint"
+
+
+def traffic_problems(params: MpcParams, aircraft: tuple[AircraftSpec, ...], obstacles: tuple[ObstacleSpec, ...],
+                     intersections: tuple[Intersection, ...], aircraft_key: str = "aircraft"
+                     ) -> Iterator[tuple[str, str]]:
+    """What the routes, the obstacles and the controller must agree on."""
+    for i, a in enumerate(aircraft):
+        if a.speed > params.v_max:
+            yield f"{aircraft_key}[{i}].speed", f"{a.speed} exceeds controller.v_max {params.v_max}"
+        if params.d_safe <= a.radius:
+            yield "controller.d_safe", (f"{params.d_safe} must exceed aircraft '{a.id}' radius {a.radius} "
+                                        "(d_safe is measured from the aircraft's reference point)")
+    for kind, items in (("intersection", intersections), (aircraft_key, aircraft), ("obstacle", obstacles)):
+        seen: set[str] = set()
+        for i, item in enumerate(items):
+            if item.id in seen:
+                yield f"{kind}[{i}].id", f"duplicate id {item.id!r}"
+            seen.add(item.id)
+    bodies = [(f"aircraft '{a.id}'", a.waypoints[0], a.radius) for a in aircraft]
+    bodies += [(f"obstacle '{o.id}'", o.position, o.radius) for o in obstacles]
+    for i in range(len(aircraft)):
+        for j in range(i + 1, len(bodies)):
+            gap = math.dist(bodies[i][1], bodies[j][1]) - bodies[i][2] - bodies[j][2]
+            if gap < 0:
+                yield (f"{aircraft_key}[{i}].waypoints[0]",
+                       f"{bodies[i][0]} starts in collision with {bodies[j][0]} (overlap {-gap:.3f} m)")
+
+
+def _scenario_problems(f: Any) -> Iterator[tuple[str, str]]:
+    yield from traffic_problems(f.controller.params, f.aircraft, f.obstacle, f.intersection)
+
+
+#: the per-type checks of every file holding routes (scenario and airport files)
+ROUTE_CHECKS = {MpcParams: controller_problems, AircraftSpec: route_problems}
+SCENARIO = Format(ScenarioFile, {**ROUTE_CHECKS, ScenarioFile: _scenario_problems})
+
+
+def scenario_of(name: str, table: ScenarioTable | None, controller: ControllerTable, planner: PlannerParams,
+                intersections: tuple[Intersection, ...], aircraft: tuple[AircraftSpec, ...],
+                obstacles: tuple[ObstacleSpec, ...]) -> Scenario:
+    """The core's Scenario from a file's tables (``table`` None: the [scenario] defaults)."""
+    t = table if table is not None else ScenarioTable(name)
+    return Scenario(name, t.dt, t.max_time, t.seed, t.deadlock_time, t.goal_tolerance,
+                    replace(controller.params, dt=t.dt), controller.max_obstacles, planner,
+                    intersections, aircraft, obstacles)
+
+
+def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
+    """A scenario document (a dict) -> Scenario; :class:`FormatError` naming source, key and problem."""
+    f = SCENARIO.parse(data, source)
+    return scenario_of(f.scenario.name, f.scenario, f.controller, f.planner, f.intersection, f.aircraft, f.obstacle)
 
 
 def load_scenario(path: str | Path) -> Scenario:
     return parse_scenario(read_toml(path), str(path))
+
+
+__all__ = ["ScenarioTable", "ControllerTable", "ScenarioFile", "SCENARIO", "CONTROLLER_EXCLUDE", "ROUTE_CHECKS",
+           "controller_problems", "route_problems", "traffic_problems", "scenario_of", "parse_scenario",
+           "load_scenario", "read_toml", "FormatError"]

@@ -1,4 +1,4 @@
-"""Config parsing and validation: one ConfigError naming file, key and problem."""
+"""Config parsing and validation: one FormatError naming file, key and problem."""
 from __future__ import annotations
 
 import hashlib
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.config import ConfigError, load_config
+from companion.config import FormatError, load_config
 
 KEY = hashlib.sha256(b"config test").digest()
 
@@ -122,7 +122,7 @@ rudder_sign = -1
 def test_errors_name_file_key_problem(tmp_path, old, new, key, problem):
     assert old in BASE
     p = write(tmp_path, BASE.replace(old, new, 1))
-    with pytest.raises(ConfigError) as err:
+    with pytest.raises(FormatError) as err:
         load_config(p)
     msg = str(err.value)
     assert str(p) in msg and key in msg and problem in msg, msg
@@ -138,21 +138,21 @@ def test_bad_clock_and_controller(tmp_path):
                        ('[telemetry]\nrate_hz = 2\n', "telemetry.rate_hz"),
                        ('[obstacles]\nnv1 = 0.3\n', "obstacles.nv1"),
                        ('[calibration]\nrudder_sign = 2\n', "calibration.rudder_sign")]:
-        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        with pytest.raises(FormatError, match=key.replace(".", r"\.")):
             load_config(write(tmp_path, BASE + extra))
 
 
 def test_missing_file_syntax_error_and_key_problems(tmp_path):
-    with pytest.raises(ConfigError, match="does not exist"):
+    with pytest.raises(FormatError, match="does not exist"):
         load_config(tmp_path / "nope.toml")
-    with pytest.raises(ConfigError, match="TOML syntax error"):
+    with pytest.raises(FormatError, match="TOML syntax error"):
         load_config(write(tmp_path, BASE + "\n[oops\n"))
-    with pytest.raises(ConfigError, match=r"signing\.key_file.*does not exist"):
+    with pytest.raises(FormatError, match=r"signing\.key_file.*does not exist"):
         load_config(write(tmp_path, BASE.replace("nv1.key", "missing.key")))
     (tmp_path / "nv1.key").write_text("short")
-    with pytest.raises(ConfigError, match=r"signing\.key_file.*too short"):
+    with pytest.raises(FormatError, match=r"signing\.key_file.*too short"):
         load_config(write(tmp_path, BASE, key=False))
-    with pytest.raises(ConfigError, match=r"links: missing section"):
+    with pytest.raises(FormatError, match=r"links: missing section"):
         load_config(write(tmp_path, BASE.split("[links]")[0]))
 
 
@@ -179,7 +179,7 @@ def test_peers_and_obstacle_rate(tmp_path):
             (BASE.replace("radius = 0.25", 'radius = 0.25\npeers = ["nv2", "nv2"]', 1) + "[obstacles]\nnv2 = 0.2\n",
              "aircraft.peers", "twice"),
             (BASE + "[telemetry]\nobstacle_hz = 0\n", "telemetry.obstacle_hz", "out of range")]:
-        with pytest.raises(ConfigError) as err:
+        with pytest.raises(FormatError) as err:
             load_config(write(tmp_path, text))
         assert key in str(err.value) and problem in str(err.value), str(err.value)
 
@@ -196,7 +196,7 @@ def test_obstacles_with_one_adsb_address_are_refused(tmp_path):
     else:
         raise AssertionError("no collision found")
     text = BASE + f"[obstacles]\n{other} = 0.2\n{name} = 0.2\n"
-    with pytest.raises(ConfigError, match=rf"obstacles\.{name}.*same ADS-B address as '{other}'"):
+    with pytest.raises(FormatError, match=rf"obstacles\.{name}.*same ADS-B address as '{other}'"):
         load_config(write(tmp_path, text))
     # as a peer it is not reported, so it needs no address of its own
     ok = text.replace("radius = 0.25", f'radius = 0.25\npeers = ["{name}"]', 1)

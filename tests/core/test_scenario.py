@@ -6,8 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from safetaxi.core.scenario import ScenarioError, parse_scenario
-from safetaxi.files.scenario_file import load_scenario
+from safetaxi.files.scenario_file import FormatError, load_scenario, parse_scenario
 
 PAPER = Path(__file__).resolve().parents[2] / "fixtures" / "scenarios" / "paper_intersection.toml"
 
@@ -48,7 +47,7 @@ def _break(mutate):
     ],
 )
 def test_broken_scenarios_name_key_and_problem(mutate, key, words):
-    with pytest.raises(ScenarioError) as err:
+    with pytest.raises(FormatError) as err:
         parse_scenario(_break(mutate), "broken.toml")
     assert err.value.key == key
     assert words in err.value.problem
@@ -58,9 +57,9 @@ def test_broken_scenarios_name_key_and_problem(mutate, key, words):
 def test_unreadable_and_invalid_toml(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[scenario\nname = 1")
-    with pytest.raises(ScenarioError, match="not valid TOML"):
+    with pytest.raises(FormatError, match="not valid TOML"):
         load_scenario(bad)
-    with pytest.raises(ScenarioError, match="no such file"):
+    with pytest.raises(FormatError, match="no such file"):
         load_scenario(tmp_path / "missing.toml")
 
 

@@ -77,7 +77,11 @@ from typing import Any, Iterable, Sequence
 
 import pymap3d
 
+from safetaxi.constants import COORD_MAX_M
+
 from .dialect import COMP_ONBOARD_COMPUTER, mavlink
+
+_EXTENT = {"ge": -COORD_MAX_M, "le": COORD_MAX_M, "unit": "m"}
 
 FORMAT_VERSION = 1
 CMD_HEADER = mavlink.MAV_CMD_USER_1
@@ -144,10 +148,15 @@ class TaxiClearance:
 
 @dataclass(frozen=True)
 class GeoReference:
-    lat0: float  # deg
-    lon0: float  # deg
-    h0: float = 0.0  # m, ellipsoidal height of the ENU origin
-    scale: float = 1.0  # geodetic metres per ENU metre
+    """The geodetic origin of the ENU (mocap) frame; the metadata is the ``[geo]`` table of the
+    companion's and the SOC's config files (``safetaxi.files``)."""
+
+    lat0: float = field(metadata={"toml": "lat", "gt": -90, "lt": 90, "unit": "deg", "doc": "latitude of the origin"})
+    lon0: float = field(metadata={"toml": "lon", "ge": -180, "le": 180, "unit": "deg",
+                                  "doc": "longitude of the origin"})
+    h0: float = field(default=0.0, metadata={"toml": "alt", "ge": -500, "le": 10_000, "unit": "m",
+                                             "doc": "ellipsoidal height of the origin"})
+    scale: float = field(default=1.0, metadata={"gt": 0, "le": 1e6, "doc": "geodetic metres per ENU metre"})
 
     def __post_init__(self) -> None:
         vals = (self.lat0, self.lon0, self.h0, self.scale)
@@ -175,10 +184,10 @@ class GeoReference:
 class MapBounds:
     """Axis-aligned map bounding box in the ENU frame (metres)."""
 
-    east_min: float
-    east_max: float
-    north_min: float
-    north_max: float
+    east_min: float = field(metadata=_EXTENT)
+    east_max: float = field(metadata=_EXTENT)
+    north_min: float = field(metadata=_EXTENT)
+    north_max: float = field(metadata=_EXTENT)
 
     def __post_init__(self) -> None:
         if not (self.east_min < self.east_max and self.north_min < self.north_max):
