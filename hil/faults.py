@@ -1,120 +1,21 @@
 """Fault injection from a file (in the spirit of ArduPilot's SIM_ parameters).
 
-A fault file is TOML, one ``[[fault]]`` table per fault; times are scenario
-seconds (0 = the clearances' epoch); ENU metres, radians, m/s, except where a
-key says otherwise (QTM millimetres for mocap noise). Optional top-level keys:
-``description`` (text) and ``max_time`` (scenario seconds: overrides the
-scenario's ``max_time``, for a file whose checks are over before the run
-would complete; the run then ends as ``timeout``, which passes only if no
-fault of the file expects ``completed``).
+A fault file is TOML, one ``[[fault]]`` table per fault; its format (every
+kind with its keys, units, defaults and bounds, and the expectations) is
+``docs/formats.md``, "Fault file", from the schema below
+(:data:`FAULTS`, read by :mod:`safetaxi.files.toml_schema`); examples are
+``fixtures/faults/*.toml``. Times are scenario seconds (0 = the clearances'
+epoch); the optional top-level ``max_time`` overrides the scenario's (a run
+that then ends as ``timeout`` passes only if no fault expects ``completed``).
 
-Every kind, with its keys (``[...]`` = optional, with its default)::
-
-    [[fault]]
-    kind = "mocap_dropout"     # the body (or "*" = all) occluded (QTM NaN) over [t0, t1]
-    body = "nv1"               # [*]
-    t0 = 4.0
-    t1 = 4.6
-
-    [[fault]]
-    kind = "mocap_noise"       # Gaussian noise on the body's 6D pose over [t0, t1]
-    body = "*"                 # [*]
-    sigma_mm = 2.0             # [2.0] per position axis, QTM millimetres
-    sigma_rad = 0.01           # [0.01] per rotation axis (a small rotation applied to R)
-    t0 = 0.0
-    t1 = 30.0
-
-    [[fault]]
-    kind = "mocap_latency"     # every frame captured in [t0, t1] is delivered latency_s
-    latency_s = 0.1            # later; its QTM timestamp stays the capture time. Frames
-    t0 = 2.0                   # are never reordered: after t1 the stream catches up
-    t1 = 12.0                  # (frames queued behind late ones go out with them)
-
-    [[fault]]
-    kind = "mocap_frame_drop"  # every frame captured in [t0, t1] is lost with probability
-    drop = 0.25                # drop (QTM's frame number still counts it)
-    t0 = 2.0
-    t1 = 20.0
-
-    [[fault]]
-    kind = "link_loss"         # MAVLink packets dropped over [t0, t1], both directions
-    aircraft = "nv2"           # [*]
-    link = "soc"               # "fc" or "soc"
-    loss = 1.0                 # [1.0] probability per packet (1.0 = cut)
-    t0 = 4.0
-    t1 = 9.0
-
-    [[fault]]
-    kind = "link_delay"        # every MAVLink packet the harness's end of the link sends or
-    aircraft = "nv2"           # receives in [t0, t1] is held delay_s on the sim clock,
-    link = "soc"               # order preserved (a packet never overtakes an earlier
-    delay_s = 0.2              # one, also after t1)
-    t0 = 2.0
-    t1 = 20.0
-
-    [[fault]]
-    kind = "ppm_unplugged"     # the converter receives nothing over [t0, t1] (its 1 s
-    aircraft = "nv3"           # watchdog then outputs the boot values: throttle idle)
-    t0 = 3.0
-    t1 = 6.0
-
-    [[fault]]
-    kind = "companion_kill"    # SIGKILL of that companion's process group at t; the same
-    aircraft = "nv2"           # program with the same config starts again restart_after_s
-    t = 12.0                   # later and joins the lockstep at that tick (it finds its
-    restart_after_s = 2.0      # restart marker: it comes up holding)
-
-    [[fault]]
-    kind = "gust"              # wind into the FMU (wind_x, wind_y = air velocity over
-    aircraft = "*"             # ground): steady_mps for the whole run plus a 1-cosine
-    steady_mps = 0.5           # [0.0] gust of peak gust_mps over [t0, t1]
-    gust_mps = 1.5             #   w(t) = steady + gust (1 - cos(2 pi (t - t0) / (t1 - t0))) / 2
-    direction_rad = 1.5708     # where the air moves to, CCW from East (pi/2 = towards North)
-    t0 = 5.0
-    t1 = 9.0
-
-    [[fault]]
-    kind = "obstacle"          # an unplanned body: in the QTM body list from the start but
-    id = "walker"              # occluded until t0, then at position + (t - t0) velocity;
-    position = [3.0, -1.0]     # it leaves (occluded again, out of the safety check) at t1
-    velocity = [0.0, 0.3]      # [[0, 0]]; companions track it as an obstacle of radius
-    radius = 0.25              # (their config lists it, as a lab's lists every body)
-    t0 = 3.0
-    t1 = 12.0                  # [never]
-
-    [[fault]]
-    kind = "operator"          # a scripted SOC command at t: hold | resume | abort | deny | approve
-    aircraft = "nv1"           # [*]
-    action = "hold"
-    t = 4.0
-
-Every table may carry ``expect`` (a list, below) and ``note`` (text).
-
-Expectations (``expect``; checked on the plant truth, the SOC's view and the
-flight logs; "the affected aircraft" are those the fault's ``aircraft`` /
-``body`` names, all for ``*`` and for the frame-level mocap kinds, gust and
-obstacle):
-
-* ``no_collision``: the run's outcome is not ``collision``;
-* ``completed``: the run completed;
-* ``min_clearance:M``: the run's smallest clearance (plant truth, every pair
-  and obstacle) stayed at or above M metres;
-* ``stops_within:S``: each affected aircraft's true speed is below 0.05 m/s
-  within S seconds after the fault's start (t0 / t) -- only required if it
-  was moving then;
-* ``no_motion_until_resume``: after stopping it does not move (v > 0.05) until
-  a later ``resume`` action for it (or the end of the run);
-* ``failsafe``: the aircraft reported the ``failsafe`` taxi state after t0;
-* ``no_failsafe``: ... it never reported ``failsafe`` after t0;
-* ``holding``: it reported ``holding`` after t;
-* ``moves_after:resume``: it moved again (v > 0.05) after a later resume;
-* ``moves_after:t1``: it moved again after the fault's end, without a resume;
-* ``tracked`` (obstacle only): some companion's controller had the body in
-  its obstacle set, and none before t0.
-
-Every fault is reported with how often it was injected (packets dropped or
-delayed, frames hidden / perturbed / delayed / lost, plant steps with wind,
-frames with the obstacle visible, kills, operator commands sent) and each
+Each fault is injected where the real thing fails (:class:`FaultInjector`,
+asked by the harness each tick) and its expectations are checked on the plant
+truth, the SOC's view and the flight logs (:func:`check_expectations`); "the
+affected aircraft" are those the fault's ``aircraft`` / ``body`` names, all
+for ``*`` and for the frame-level mocap kinds, gust and obstacle. Every fault
+is reported with how often it was injected (packets dropped or delayed,
+frames hidden / perturbed / delayed / lost, plant steps with wind, frames
+with the obstacle visible, kills, operator commands sent) and each
 expectation's verdict. Random draws come from one stream per fault, seeded by
 the scenario's seed and the fault's index: a run is reproducible, and adding
 a fault does not change another fault's draws.
@@ -123,36 +24,222 @@ from __future__ import annotations
 
 import math
 import random
-import tomllib
-from dataclasses import dataclass, field
+import typing
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Optional, Sequence
+from typing import Any, Iterator, Mapping, Optional, Sequence, Union
 
-KINDS = ("mocap_dropout", "mocap_noise", "mocap_latency", "mocap_frame_drop", "link_loss", "link_delay",
-         "ppm_unplugged", "companion_kill", "gust", "obstacle", "operator")
+from safetaxi.constants import COORD_MAX_M
+from safetaxi.files.toml_schema import Format, FormatError, number_text, read_toml
+
 ACTIONS = ("hold", "resume", "abort", "deny", "approve")
 EXPECTATIONS = ("no_collision", "completed", "min_clearance", "stops_within", "no_motion_until_resume",
                 "failsafe", "no_failsafe", "holding", "moves_after", "tracked")
 STOP_SPEED = 0.05
 INSTANT_KINDS = ("operator", "companion_kill")  # a time ``t`` instead of [t0, t1]
-# kind -> its keys besides kind / expect / note; "body" / "aircraft" = its target
-_KEYS = {
-    "mocap_dropout": {"t0", "t1", "body"},
-    "mocap_noise": {"t0", "t1", "body", "sigma_mm", "sigma_rad"},
-    "mocap_latency": {"t0", "t1", "latency_s"},
-    "mocap_frame_drop": {"t0", "t1", "drop"},
-    "link_loss": {"t0", "t1", "aircraft", "link", "loss"},
-    "link_delay": {"t0", "t1", "aircraft", "link", "delay_s"},
-    "ppm_unplugged": {"t0", "t1", "aircraft"},
-    "companion_kill": {"t", "aircraft", "restart_after_s"},
-    "gust": {"t0", "t1", "aircraft", "steady_mps", "gust_mps", "direction_rad"},
-    "obstacle": {"t0", "t1", "id", "position", "velocity", "radius"},
-    "operator": {"t", "aircraft", "action"},
-}
+_T = {"ge": -3600, "le": 86_400, "unit": "s"}  # scenario seconds
+_BODY = {"name": True, "doc": "the body, or \"*\" = all"}
+_AIRCRAFT = {"name": True, "doc": "the aircraft, or \"*\" = all"}
+_LINK = {"choices": ("fc", "soc"), "doc": "which MAVLink link: fc or soc"}
 
 
-class FaultError(ValueError):
-    pass
+# ---------------------------------------------------------------- the file (schema)
+@dataclass(frozen=True, kw_only=True)
+class _FaultTable:
+    kind: str
+    expect: tuple[str, ...] = field(default=(), metadata={"max_len": 32, "doc": "expectations (below)"})
+    note: str = field(default="", metadata={"text": True, "doc": "free text"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class _Window(_FaultTable):
+    t0: float = field(metadata={**_T, "doc": "start"})
+    t1: float = field(metadata={**_T, "doc": "end"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class MocapDropout(_Window):
+    """The body (or all) occluded (QTM NaN) over [t0, t1]."""
+
+    kind: str = "mocap_dropout"
+    body: str = field(default="*", metadata=_BODY)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MocapNoise(_Window):
+    """Gaussian noise on the body's 6D pose over [t0, t1]."""
+
+    kind: str = "mocap_noise"
+    body: str = field(default="*", metadata=_BODY)
+    sigma_mm: float = field(default=2.0, metadata={"ge": 0, "le": 1000, "unit": "mm",
+                                                   "doc": "per position axis, QTM millimetres"})
+    sigma_rad: float = field(default=0.01, metadata={"ge": 0, "le": 0.5, "unit": "rad",
+                                                     "doc": "per rotation axis (a small rotation applied to R)"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class MocapLatency(_Window):
+    """Every frame captured in [t0, t1] is delivered latency_s later; its QTM timestamp stays the
+    capture time. Frames are never reordered: after t1 the stream catches up."""
+
+    kind: str = "mocap_latency"
+    latency_s: float = field(metadata={"gt": 0, "le": 10, "unit": "s", "doc": "the delay"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class MocapFrameDrop(_Window):
+    """Every frame captured in [t0, t1] is lost with probability drop (QTM's frame number still counts it)."""
+
+    kind: str = "mocap_frame_drop"
+    drop: float = field(metadata={"gt": 0, "le": 1, "doc": "probability per frame"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinkLoss(_Window):
+    """MAVLink packets dropped over [t0, t1], both directions."""
+
+    kind: str = "link_loss"
+    aircraft: str = field(default="*", metadata=_AIRCRAFT)
+    link: str = field(metadata=_LINK)
+    loss: float = field(default=1.0, metadata={"gt": 0, "le": 1, "doc": "probability per packet (1.0 = cut)"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinkDelay(_Window):
+    """Every MAVLink packet the harness's end of the link sends or receives in [t0, t1] is held
+    delay_s on the sim clock, order preserved (a packet never overtakes an earlier one, also after t1)."""
+
+    kind: str = "link_delay"
+    aircraft: str = field(default="*", metadata=_AIRCRAFT)
+    link: str = field(metadata=_LINK)
+    delay_s: float = field(metadata={"gt": 0, "le": 60, "unit": "s", "doc": "the delay"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class PpmUnplugged(_Window):
+    """The converter receives nothing over [t0, t1] (its 1 s watchdog then outputs the boot
+    values: throttle idle)."""
+
+    kind: str = "ppm_unplugged"
+    aircraft: str = field(default="*", metadata=_AIRCRAFT)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Gust(_Window):
+    """Wind into the FMU (wind_x, wind_y = air velocity over ground): steady_mps for the whole run
+    plus a 1-cosine gust of peak gust_mps over [t0, t1],
+    w(t) = steady + gust (1 - cos(2 pi (t - t0) / (t1 - t0))) / 2."""
+
+    kind: str = "gust"
+    aircraft: str = field(default="*", metadata=_AIRCRAFT)
+    steady_mps: float = field(default=0.0, metadata={"ge": 0, "le": 20, "unit": "m/s", "doc": "steady wind"})
+    gust_mps: float = field(metadata={"gt": 0, "le": 20, "unit": "m/s", "doc": "the gust's peak"})
+    direction_rad: float = field(metadata={"ge": -2 * math.pi, "le": 2 * math.pi, "unit": "rad",
+                                           "doc": "where the air moves to, CCW from East (pi/2 = towards North)"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class ObstacleFault(_Window):
+    """An unplanned body: in the QTM body list from the start but occluded until t0, then at
+    position + (t - t0) velocity; it leaves (occluded again, out of the safety check) at t1.
+    Companions track it as an obstacle of radius (their config lists it, as a lab's lists every body)."""
+
+    kind: str = "obstacle"
+    id: str = field(metadata={"name": True, "doc": "the body's name (not one of the scenario's)"})
+    position: tuple[float, float] = field(metadata={"point": True, "ge": -COORD_MAX_M, "le": COORD_MAX_M,
+                                                    "unit": "m", "doc": "where it appears at t0"})
+    velocity: tuple[float, float] = field(default=(0.0, 0.0), metadata={"point": True, "ge": -10, "le": 10,
+                                                                         "unit": "m/s", "doc": "its velocity"})
+    radius: float = field(metadata={"gt": 0, "le": 10, "unit": "m", "doc": "its radius"})
+    t1: float = field(default=math.inf, metadata={**_T, "doc": "when it leaves; absent: never"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class CompanionKill(_FaultTable):
+    """SIGKILL of that companion's process group at t; the same program with the same config
+    starts again restart_after_s later and joins the lockstep at that tick (it finds its restart
+    marker: it comes up holding)."""
+
+    kind: str = "companion_kill"
+    aircraft: str = field(default="*", metadata={"name": True, "doc": "the companion to kill (not \"*\")"})
+    t: float = field(metadata={"ge": 0, "le": 86_400, "unit": "s", "doc": "when (after the prelude's start-up)"})
+    restart_after_s: float = field(metadata={"gt": 0, "le": 3600, "unit": "s", "doc": "down this long"})
+
+
+@dataclass(frozen=True, kw_only=True)
+class OperatorFault(_FaultTable):
+    """A scripted SOC command at t."""
+
+    kind: str = "operator"
+    aircraft: str = field(default="*", metadata=_AIRCRAFT)
+    action: str = field(metadata={"choices": ACTIONS, "doc": "hold, resume, abort, deny or approve"})
+    t: float = field(metadata={**_T, "doc": "when"})
+
+
+FaultTable = Union[MocapDropout, MocapNoise, MocapLatency, MocapFrameDrop, LinkLoss, LinkDelay, PpmUnplugged,
+                   CompanionKill, Gust, ObstacleFault, OperatorFault]
+KINDS = tuple(c.kind for c in typing.get_args(FaultTable))  # type: ignore[attr-defined]
+_COMMON = {f.name for f in fields(_Window)}
+
+
+@dataclass(frozen=True)
+class FaultFileTable:
+    description: str = field(default="", metadata={"text": True, "doc": "what the file tests"})
+    max_time: float | None = field(default=None, metadata={
+        "gt": 0, "le": 86_400, "unit": "s", "doc": "overrides the scenario's max_time (the run ends as timeout)"})
+    fault: tuple[FaultTable, ...] = field(default=(), metadata={"tag": "kind", "max_len": 1000})
+
+
+def _expect_problems(f: Any) -> Iterator[tuple[str, str]]:
+    for e in f.expect:
+        name, colon, arg = e.partition(":")
+        if name not in EXPECTATIONS:
+            yield "expect", f"{e!r} is not one of {', '.join(EXPECTATIONS)}"
+        elif name in ("stops_within", "min_clearance"):
+            try:
+                ok = math.isfinite(float(arg)) and (float(arg) > 0 or name == "min_clearance")
+            except ValueError:
+                ok = False
+            if not ok:
+                yield "expect", f"{e!r} needs a number ({name}:SECONDS or METRES)"
+        elif name == "moves_after":
+            if arg not in ("resume", "t1"):
+                yield "expect", f"{e!r}: moves_after:resume or moves_after:t1"
+            elif arg == "t1" and f.kind in INSTANT_KINDS:
+                yield "expect", f"{e!r}: an instant fault has no t1"
+        elif colon:
+            yield "expect", f"{e!r} takes no argument"
+        if name == "tracked" and f.kind != "obstacle":
+            yield "expect", "'tracked' is for obstacle faults"
+
+
+def _window_problems(f: Any) -> Iterator[tuple[str, str]]:
+    if not f.t1 > f.t0:
+        yield "t1", f"{number_text(f.t1)} must be after t0 {number_text(f.t0)}"
+
+
+def _noise_problems(f: Any) -> Iterator[tuple[str, str]]:
+    if f.sigma_mm == 0 and f.sigma_rad == 0:
+        yield "sigma_mm", "sigma_mm and sigma_rad: at least one must be > 0"
+
+
+def _kill_problems(f: Any) -> Iterator[tuple[str, str]]:
+    if f.aircraft == "*":
+        yield "aircraft", "name the one companion to kill"
+
+
+def _file_problems(f: Any) -> Iterator[tuple[str, str]]:
+    seen: set[str] = set()
+    for i, x in enumerate(f.fault):
+        if isinstance(x, ObstacleFault):
+            if x.id in seen:
+                yield f"fault[{i}].id", f"obstacle id {x.id!r} given more than once"
+            seen.add(x.id)
+
+
+FAULTS = Format(FaultFileTable, {_FaultTable: _expect_problems, _Window: _window_problems,
+                                 MocapNoise: _noise_problems, CompanionKill: _kill_problems,
+                                 FaultFileTable: _file_problems})
 
 
 @dataclass(frozen=True)
@@ -162,8 +249,13 @@ class Fault:
     t1: float  # == t0 for an operator action; restart time for a kill; inf: never ends
     target: str = "*"  # body or aircraft id, "*" = all
     expect: tuple[str, ...] = ()
-    params: Mapping[str, Any] = field(default_factory=dict)  # the kind's own keys (module text)
-    where: str = field(default="", compare=False)  # "<file>: fault[i]", for error messages
+    params: Mapping[str, Any] = field(default_factory=dict)  # the kind's own keys (docs/formats.md)
+    file: str = field(default="<faults>", compare=False)  # for error messages
+    key: str = field(default="", compare=False)  # "fault[i]"
+
+    @property
+    def where(self) -> str:
+        return f"{self.file}: {self.key}"
 
     def active(self, t: float) -> bool:
         return self.t0 <= t < self.t1
@@ -200,189 +292,41 @@ class FaultFile:
     source: str = "<faults>"
 
 
-# ---------------------------------------------------------------- parsing
-def _num(d: dict, k: str, where: str, default: Any = ..., *, lo: float = -math.inf, hi: float = math.inf,
-         lo_open: bool = False) -> float:
-    if k not in d:
-        if default is ...:
-            raise FaultError(f"{where}: {k}: missing")
-        return default
-    v = d[k]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise FaultError(f"{where}: {k}: must be a finite number, got {v!r}")
-    v = float(v)
-    if v < lo or (lo_open and v == lo) or v > hi:
-        rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
-        raise FaultError(f"{where}: {k}: {v:g} must be in {rng}")
-    return v
-
-
-def _vec2(d: dict, k: str, where: str, default: Any = ...) -> tuple[float, float]:
-    if k not in d:
-        if default is ...:
-            raise FaultError(f"{where}: {k}: missing")
-        return default
-    v = d[k]
-    if not (isinstance(v, list) and len(v) == 2 and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
-        raise FaultError(f"{where}: {k}: must be [east, north] (two finite numbers), got {v!r}")
-    return float(v[0]), float(v[1])
-
-
-def _name(d: dict, k: str, where: str, default: Any = ...) -> str:
-    if k not in d:
-        if default is ...:
-            raise FaultError(f"{where}: {k}: missing")
-        return default
-    v = d[k]
-    if not isinstance(v, str) or not v.strip() or v != v.strip():
-        raise FaultError(f"{where}: {k}: must be a non-empty name, got {v!r}")
-    return v
-
-
-def _expectations(f: dict, kind: str, where: str) -> tuple[str, ...]:
-    expect = f.get("expect", [])
-    if not isinstance(expect, list) or not all(isinstance(e, str) for e in expect):
-        raise FaultError(f"{where}: expect: must be a list of strings")
-    for e in expect:
-        name, colon, arg = e.partition(":")
-        if name not in EXPECTATIONS:
-            raise FaultError(f"{where}: expect: {e!r} is not one of {', '.join(EXPECTATIONS)}")
-        if name in ("stops_within", "min_clearance"):
-            try:
-                ok = math.isfinite(float(arg)) and (float(arg) > 0 or name == "min_clearance")
-            except ValueError:
-                ok = False
-            if not ok:
-                raise FaultError(f"{where}: expect: {e!r} needs a number ({name}:SECONDS or METRES)")
-        elif name == "moves_after":
-            if arg not in ("resume", "t1"):
-                raise FaultError(f"{where}: expect: {e!r}: moves_after:resume or moves_after:t1")
-            if arg == "t1" and kind in INSTANT_KINDS:
-                raise FaultError(f"{where}: expect: {e!r}: an instant fault has no t1")
-        elif colon:
-            raise FaultError(f"{where}: expect: {e!r} takes no argument")
-        if name == "tracked" and kind != "obstacle":
-            raise FaultError(f"{where}: expect: 'tracked' is for obstacle faults")
-    return tuple(expect)
-
-
-def _parse_one(f: Any, where: str) -> Fault:
-    if not isinstance(f, dict):
-        raise FaultError(f"{where}: must be a table")
-    kind = f.get("kind")
-    if kind not in KINDS:
-        raise FaultError(f"{where}: kind: {kind!r} is not one of {', '.join(KINDS)}")
-    bad = set(f) - _KEYS[kind] - {"kind", "expect", "note"}
-    if bad:
-        raise FaultError(f"{where}: unknown key(s) {sorted(bad)} for kind {kind!r} "
-                         f"(allowed: {', '.join(sorted(_KEYS[kind]))}, expect, note)")
-    if "note" in f and not isinstance(f["note"], str):
-        raise FaultError(f"{where}: note: must be text")
-    expect = _expectations(f, kind, where)
-    target = "*"
-    if "body" in _KEYS[kind]:
-        target = _name(f, "body", where, "*")
-    elif "aircraft" in _KEYS[kind]:
-        target = _name(f, "aircraft", where, "*")
-    p: dict[str, Any] = {}
-    if kind in INSTANT_KINDS:
-        t0 = _num(f, "t", where)
-        t1 = t0
-        if kind == "operator":
-            action = f.get("action")
-            if action not in ACTIONS:
-                raise FaultError(f"{where}: action: {action!r} is not one of {', '.join(ACTIONS)}")
-            p["action"] = action
-        else:
-            if target == "*":
-                raise FaultError(f"{where}: aircraft: name the one companion to kill")
-            if t0 < 0:
-                raise FaultError(f"{where}: t: {t0:g} must be >= 0 (after the prelude's start-up)")
-            p["restart_after_s"] = _num(f, "restart_after_s", where, lo=0.0, lo_open=True)
-            t1 = t0 + p["restart_after_s"]
-        return Fault(kind, t0, t1, target, expect, p, where)
-    t0 = _num(f, "t0", where)
-    t1 = _num(f, "t1", where, math.inf) if kind == "obstacle" else _num(f, "t1", where)
-    if not t1 > t0:
-        raise FaultError(f"{where}: t1: {t1:g} must be after t0 {t0:g}")
-    if kind == "mocap_noise":
-        p["sigma_mm"] = _num(f, "sigma_mm", where, 2.0, lo=0.0)
-        p["sigma_rad"] = _num(f, "sigma_rad", where, 0.01, lo=0.0, hi=0.5)
-        if p["sigma_mm"] == 0 and p["sigma_rad"] == 0:
-            raise FaultError(f"{where}: sigma_mm and sigma_rad: at least one must be > 0")
-    elif kind == "mocap_latency":
-        p["latency_s"] = _num(f, "latency_s", where, lo=0.0, hi=10.0, lo_open=True)
-    elif kind == "mocap_frame_drop":
-        p["drop"] = _num(f, "drop", where, lo=0.0, hi=1.0, lo_open=True)
-    elif kind in ("link_loss", "link_delay"):
-        link = f.get("link")
-        if link not in ("fc", "soc"):
-            raise FaultError(f"{where}: link: {link!r} (fc or soc)")
-        p["link"] = link
-        if kind == "link_loss":
-            p["loss"] = _num(f, "loss", where, 1.0, lo=0.0, hi=1.0, lo_open=True)
-        else:
-            p["delay_s"] = _num(f, "delay_s", where, lo=0.0, hi=60.0, lo_open=True)
-    elif kind == "gust":
-        p["steady_mps"] = _num(f, "steady_mps", where, 0.0, lo=0.0, hi=20.0)
-        p["gust_mps"] = _num(f, "gust_mps", where, lo=0.0, hi=20.0, lo_open=True)
-        p["direction_rad"] = _num(f, "direction_rad", where, lo=-2 * math.pi, hi=2 * math.pi)
-    elif kind == "obstacle":
-        p["id"] = _name(f, "id", where)
-        p["position"] = _vec2(f, "position", where)
-        p["velocity"] = _vec2(f, "velocity", where, (0.0, 0.0))
-        p["radius"] = _num(f, "radius", where, lo=0.0, hi=10.0, lo_open=True)
-    return Fault(kind, t0, t1, target, expect, p, where)
+# ---------------------------------------------------------------- reading
+def _fault(t: Any, file: str, i: int) -> Fault:
+    target = getattr(t, "body", getattr(t, "aircraft", "*"))
+    own = {f.name: getattr(t, f.name) for f in fields(t) if f.name not in _COMMON | {"body", "aircraft", "t"}}
+    if t.kind in INSTANT_KINDS:
+        t1 = t.t + own["restart_after_s"] if t.kind == "companion_kill" else t.t
+        return Fault(t.kind, t.t, t1, target, t.expect, own, file, f"fault[{i}]")
+    return Fault(t.kind, t.t0, t.t1, target, t.expect, own, file, f"fault[{i}]")
 
 
 def parse_faults(doc: dict, source: str = "<faults>") -> FaultFile:
-    unknown_top = set(doc) - {"fault", "description", "max_time"}
-    if unknown_top:
-        raise FaultError(f"{source}: unknown key(s) {sorted(unknown_top)} (allowed: fault, description, max_time)")
-    if "description" in doc and not isinstance(doc["description"], str):
-        raise FaultError(f"{source}: description: must be text")
-    max_time = _num(doc, "max_time", source, None, lo=0.0, lo_open=True)
-    tables = doc.get("fault", [])
-    if not isinstance(tables, list):
-        raise FaultError(f"{source}: fault: must be an array of tables ([[fault]])")
-    faults = tuple(_parse_one(f, f"{source}: fault[{i}]") for i, f in enumerate(tables))
-    ids = [f.params["id"] for f in faults if f.kind == "obstacle"]
-    dup = sorted({i for i in ids if ids.count(i) > 1})
-    if dup:
-        raise FaultError(f"{source}: obstacle id(s) {dup} given more than once")
-    return FaultFile(faults, doc.get("description", ""), max_time, source)
+    f = FAULTS.parse(doc, source)
+    return FaultFile(tuple(_fault(t, source, i) for i, t in enumerate(f.fault)), f.description, f.max_time, source)
 
 
 def load_faults(path: str | Path) -> FaultFile:
-    p = Path(path)
-    try:
-        doc = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise FaultError(f"{p}: does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FaultError(f"{p}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise FaultError(f"{p}: TOML syntax error: {exc}") from None
-    return parse_faults(doc, str(p))
+    return parse_faults(read_toml(path), str(path))
 
 
 def check_targets(ff: FaultFile, aircraft: Sequence[str], bodies: Sequence[str]) -> None:
-    """Names in the faults against the scenario's (FaultError naming the file, fault and key);
+    """Names in the faults against the scenario's (FormatError naming the file, fault and key);
     an obstacle fault's body counts as a body for the other faults."""
     all_bodies = list(bodies) + [f.params["id"] for f in ff.faults if f.kind == "obstacle"]
     for f in ff.faults:
         if f.target == "*":
             pass
-        elif "body" in _KEYS[f.kind]:
+        elif f.kind in ("mocap_dropout", "mocap_noise"):
             if f.target not in all_bodies:
-                raise FaultError(f"{f.where}: body: {f.target!r} is not a body of the scenario "
-                                 f"({', '.join(all_bodies)})")
+                raise FormatError(f.file, f"{f.key}.body", f"{f.target!r} is not a body of the scenario "
+                                                           f"({', '.join(all_bodies)})")
         elif f.target not in aircraft:
-            raise FaultError(f"{f.where}: aircraft: {f.target!r} is not an aircraft of the scenario "
-                             f"({', '.join(aircraft)})")
+            raise FormatError(f.file, f"{f.key}.aircraft", f"{f.target!r} is not an aircraft of the scenario "
+                                                           f"({', '.join(aircraft)})")
         if f.kind == "obstacle" and f.params["id"] in bodies:
-            raise FaultError(f"{f.where}: id: {f.params['id']!r} is already a body of the scenario")
+            raise FormatError(f.file, f"{f.key}.id", f"{f.params['id']!r} is already a body of the scenario")
 
 
 # ---------------------------------------------------------------- injection
@@ -593,5 +537,5 @@ def check_expectations(fault: Fault, result: dict, speeds: dict[str, list[tuple[
     return out
 
 
-__all__ = ["Fault", "FaultFile", "FaultError", "FaultInjector", "KINDS", "ACTIONS", "EXPECTATIONS",
+__all__ = ["Fault", "FaultFile", "FAULTS", "FormatError", "FaultInjector", "KINDS", "ACTIONS", "EXPECTATIONS",
            "parse_faults", "load_faults", "check_targets", "check_expectations"]

@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 from typing import Any, Optional
 
+from safetaxi.files.soc_config import SOC, ClockConfig, MapSource, PlanningConfig, WebConfig, loopback_config
 from safetaxi.paths import program_env
 
 from .processes import stop_process_group
@@ -81,44 +82,14 @@ class SocProcess:
         self._files: list[Any] = []
 
     def write_config(self) -> Path:
-        ac = "".join(f'\n[[aircraft]]\nid = "{a}"\nsystem_id = {s}\nkey_file = "{k}"\n' for a, s, k in self.aircraft)
-        self.config_path.write_text(f"""# written by the HIL harness (hil/soc_process.py)
-[soc]
-system_id = {SOC_SYSTEM_ID}
-
-[mavlink]
-endpoint = "udpin://127.0.0.1:0"
-
-[clock]
-source = "lockstep://127.0.0.1:{self.lockstep_port}"
-
-[signing]
-state_file = "soc-signing.json"
-{ac}
-[geo]
-lat = {GEO.lat0}
-lon = {GEO.lon0}
-alt = {GEO.h0}
-scale = {GEO.scale}
-
-[map]
-scenario = "{self.scenario_path}"
-
-[database]
-path = "{self.database.name}"
-
-[web]
-host = "{self.web_host}"
-port = {self.web_port}
-
-[accounts]
-file = "{self.accounts_file}"
-
-[planning]
-start_delay_s = {self.start_delay_s}
-batch_window_s = {BATCH_WINDOW_S}
-auto_approve = {"true" if self.auto_approve else "false"}
-""")
+        cfg = loopback_config(
+            [(a, s, k) for a, s, k in self.aircraft], geo=GEO, map=MapSource(scenario=self.scenario_path),
+            system_id=SOC_SYSTEM_ID, database=Path(self.database.name), accounts_file=self.accounts_file,
+            web=WebConfig(host=self.web_host, port=self.web_port),
+            clock=ClockConfig(f"lockstep://127.0.0.1:{self.lockstep_port}"),
+            planning=PlanningConfig(start_delay_s=self.start_delay_s, batch_window_s=BATCH_WINDOW_S,
+                                    auto_approve=self.auto_approve))
+        self.config_path.write_text(SOC.dumps(cfg, header="written by the HIL harness (hil/soc_process.py)"))
         return self.config_path
 
     async def start(self, timeout_s: float = 60.0) -> None:

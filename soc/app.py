@@ -31,7 +31,7 @@ from typing import Any
 from aiohttp import web
 
 from .auth import AccountError, Authenticator
-from .config import ConfigError, SocConfig, load_config
+from .config import FormatError, SocConfig, load_config
 from safetaxi.wire.lockstep import LockstepFollower, SimClock
 
 from .operations import SocCore
@@ -152,7 +152,7 @@ def run_soc(config: SocConfig | str | os.PathLike[str]) -> int:
     try:
         cfg = config if isinstance(config, SocConfig) else load_config(Path(config))
         return asyncio.run(serve(cfg))
-    except (ConfigError, AccountError) as exc:
+    except (FormatError, AccountError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # e.g. the port is taken

@@ -32,9 +32,11 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from safetaxi.constants import LAB_ORIGIN, RIG_TICK_US, SIM_START_US, SOC_SYSTEM_ID
+from safetaxi.files.companion_config import COMPANION, AircraftConfig, FailsafeConfig, lab_config
+from safetaxi.files.toml_schema import merged
 from safetaxi.paths import program_env
 from safetaxi.wire.lockstep import LockstepDriver
-from safetaxi.wire.mavlink.clearance import ClearanceCodec, GeoReference, TaxiClearance
+from safetaxi.wire.mavlink.clearance import ClearanceCodec, GeoReference, MapBounds, TaxiClearance
 from safetaxi.wire.mavlink.dialect import (COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER, clearance_ack,
                                        mavlink)
 from safetaxi.wire.mavlink.mission_transfer import MissionDownloader, MissionUploader
@@ -249,53 +251,26 @@ class Peer:
 
 
 # ---------------------------------------------------------------- config
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} as TOML")
-
-
 def write_config(tmp: Path, *, name: str = "nv3", system_id: int = 3, fc_port: int | None,
                  soc_port: int, qtm_port: int, ppm_dev: str, clock: str,
                  obstacles: Mapping[str, float] | None = None, key: bytes = KEY,
                  overrides: Mapping[str, Mapping[str, Any]] | None = None) -> Path:
     """Write ``<tmp>/<name>.toml`` (+ key file) for a companion talking to these peers.
 
-    ``overrides``: ``{section: {key: value}}`` merged over the defaults below.
+    ``overrides``: ``{section: {key: value}}`` (TOML values) put over the choices below; the
+    result is checked here (a bad override fails the test at once, naming the key).
     """
     (tmp / "nv.key").write_text(key.hex() + "\n")
     os.chmod(tmp / "nv.key", 0o600)
-    doc: dict[str, dict[str, Any]] = {
-        "aircraft": {"id": name, "system_id": system_id, "length": 0.5, "radius": 0.2, "speed": 0.4},
-        "links": {"fc": f"udpout:127.0.0.1:{fc_port}" if fc_port else "",
-                  "soc": f"udpout:127.0.0.1:{soc_port}",
-                  "mocap": f"qtm://127.0.0.1:{qtm_port}?body={name}",
-                  "actuators": f"ppm:{ppm_dev}?baud=57600",
-                  "fc_system_id": FC_SYS, "soc_system_id": SOC_SYSTEM_ID},
-        "signing": {"key_file": "nv.key", "state_file": "state/signing.json"},
-        "geo": {"lat": GEO.lat0, "lon": GEO.lon0, "alt": GEO.h0},
-        "map": {"east_min": -20.0, "east_max": 20.0, "north_min": -20.0, "north_max": 20.0},
-        "clock": {"source": clock},
-        "failsafe": {"step_deadline_s": 0.5},
-        "obstacles": dict(obstacles if obstacles is not None else {"box": 0.2}),
-        "log": {"dir": "log"},
-    }
-    for sect, values in (overrides or {}).items():
-        doc.setdefault(sect, {}).update(values)
-    lines = []
-    for sect, values in doc.items():
-        lines.append(f"[{sect}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
-        lines.append("")
-    cfg = tmp / f"{name}.toml"
-    cfg.write_text("\n".join(lines))
-    return cfg
+    cfg = lab_config(aircraft=AircraftConfig(id=name, system_id=system_id, length=0.5, radius=0.2, speed=0.4),
+                     fc_port=fc_port, soc_port=soc_port, qtm_port=qtm_port, ppm_device=ppm_dev, clock=clock,
+                     key_file="nv.key", obstacles=obstacles if obstacles is not None else {"box": 0.2}, geo=GEO,
+                     map=MapBounds(-20.0, 20.0, -20.0, 20.0), fc_system_id=FC_SYS,
+                     failsafe=FailsafeConfig(step_deadline_s=0.5))
+    path = tmp / f"{name}.toml"
+    checked = COMPANION.parse(merged(COMPANION.to_toml(cfg), overrides), path)
+    path.write_text(COMPANION.dumps(checked))
+    return path
 
 
 # ---------------------------------------------------------------- process

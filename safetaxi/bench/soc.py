@@ -136,7 +136,13 @@ def pose_at(i: int, t: float) -> tuple[float, float, float, float, float, float]
 
 
 def write_setup(tmp: Path) -> tuple[Path, dict[int, str]]:
+    from safetaxi.core.mpc import MpcParams
+    from safetaxi.core.scenario import AircraftSpec, Intersection, PlannerParams
     from safetaxi.files.accounts import add_account
+    from safetaxi.files.scenario_file import ControllerTable
+    from safetaxi.files.soc_config import SOC, MapSource, loopback_config
+    from safetaxi.wire.mavlink.clearance import GeoReference
+    from soc.layout import AIRPORT, AirportFile, AirportTable, Taxiway
 
     keys: dict[int, str] = {}
     aircraft = []
@@ -147,58 +153,22 @@ def write_setup(tmp: Path) -> tuple[Path, dict[int, str]]:
         kf = tmp / f"nv{sysid}.key"
         kf.write_text(key + "\n")
         os.chmod(kf, 0o600)
-        aircraft.append(f'\n[[aircraft]]\nid = "nv{sysid}"\nsystem_id = {sysid}\nkey_file = "{kf.name}"\n')
+        aircraft.append((f"nv{sysid}", sysid, kf.name))
     add_account(tmp / "accounts.json", VIEWER[0], "viewer", VIEWER[1])
-    lines = ['[airport]\nname = "bench_grid_50"\n',
-             "[planner]\ndelta_t_safe = 4.0\naccel = 0.5\n",
-             "[controller]\nphi_max = 0.5235987755982988\nd_safe = 0.35\nv_max = 1.0\n"]
-    for i in range(N_AIRCRAFT):
-        a, b = route_of(i)
-        lines.append(f'[[taxiway]]\nid = "T{i + 1}"\npoints = [[{a[0]}, {a[1]}], [{b[0]}, {b[1]}]]\n')
-    for r in range(25):
-        for c in range(25):
-            lines.append(f'[[intersection]]\nid = "X{r}_{c}"\ncenter = [{LANE * c + 2.0}, {LANE * r}]\nradius = 1.5\n')
-    for i in range(N_AIRCRAFT):
-        a, b = route_of(i)
-        lines.append(f'[[route]]\nid = "nv{i + 1}"\npriority = {1 + i % 3}\nspeed = 0.5\nlength = 0.5\n'
-                     f'radius = 0.25\nwaypoints = [[{a[0]}, {a[1]}], [{b[0]}, {b[1]}]]\n')
-    (tmp / "airport.toml").write_text("\n".join(lines))
+    airport = AirportFile(
+        airport=AirportTable("bench_grid_50"), planner=PlannerParams(delta_t_safe=4.0, accel=0.5),
+        controller=ControllerTable(MpcParams(phi_max=math.pi / 6, d_safe=0.35, v_max=1.0)),
+        taxiway=tuple(Taxiway(f"T{i + 1}", route_of(i)) for i in range(N_AIRCRAFT)),
+        intersection=tuple(Intersection(f"X{r}_{c}", (LANE * c + 2.0, LANE * r), 1.5)
+                           for r in range(25) for c in range(25)),
+        route=tuple(AircraftSpec(f"nv{i + 1}", 1 + i % 3, 0.5, 0.5, 0.25, route_of(i)) for i in range(N_AIRCRAFT)))
+    (tmp / "airport.toml").write_text(AIRPORT.dumps(airport))
     cfg = tmp / "soc.toml"
-    cfg.write_text(f"""
-[soc]
-system_id = 250
-
-[mavlink]
-endpoint = "udpin://127.0.0.1:0"
-link_timeout_s = 3.0
-
-[signing]
-state_file = "soc-signing.json"
-{''.join(aircraft)}
-[geo]
-lat = {GEO[0]}
-lon = {GEO[1]}
-alt = {GEO[2]}
-scale = {GEO[3]}
-
-[map]
-airport = "airport.toml"
-
-[database]
-path = "audit.sqlite"
-
-[web]
-host = "127.0.0.1"
-port = 0
-update_hz = 10.0
-
-[accounts]
-file = "accounts.json"
-""")
+    cfg.write_text(SOC.dumps(loopback_config(aircraft, geo=GeoReference(*GEO), map=MapSource(airport=Path("airport.toml")),
+                                             database=Path("audit.sqlite"))))
     return cfg, keys
 
 
-# ------------------------------------------------------------------ the load generator (child process)
 def generate(port: int, keys_file: str, duration: float, out_file: str) -> int:
     from safetaxi.wire.mavlink.telemetry import (attitude, global_position_int, heartbeat, local_position_ned,
                                                  named_value_float)

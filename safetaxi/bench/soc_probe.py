@@ -38,7 +38,7 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 from soc.app import serve  # noqa: E402
-from soc.config import ConfigError, load_config  # noqa: E402
+from soc.config import FormatError, load_config  # noqa: E402
 
 LAG_PERIOD_S = 0.02
 
@@ -138,7 +138,7 @@ def main(argv: list[str]) -> int:
         return 2
     try:
         cfg = load_config(Path(argv[0]))
-    except ConfigError as exc:
+    except FormatError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     probe = Probe()

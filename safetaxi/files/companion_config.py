@@ -244,6 +244,27 @@ def load_config(path: str | os.PathLike[str], *, load_keys: bool = True) -> Comp
     return parse_config(read_toml(path), path, load_keys=load_keys)
 
 
+# ------------------------------------------------------------------ writing
+def lab_config(*, aircraft: AircraftConfig, fc_port: int | None, soc_port: int, qtm_port: int, ppm_device: str,
+               clock: str, key_file: str | os.PathLike[str], obstacles: Mapping[str, float], geo: GeoReference,
+               map: MapBounds | None, fc_system_id: int = 1, **changes: Any) -> CompanionConfig:
+    """The one builder of the companions the harness and the process tests start: every peer on
+    127.0.0.1 (FC and SOC links ``udpout``, the QTM server, the PPM converter's pty at 57600 baud),
+    the signing state and the flight log beside the config; ``fc_port`` None: no FC link.
+    ``changes``: any other :class:`CompanionConfig` field (controller, failsafe, log...)."""
+    links = LinksConfig(
+        fc=parse_link_url(f"udpout:127.0.0.1:{fc_port}") if fc_port else None,
+        soc=parse_link_url(f"udpout:127.0.0.1:{soc_port}"),
+        mocap=parse_mocap_url(f"qtm://127.0.0.1:{qtm_port}?body={aircraft.id}"),
+        actuators=parse_actuator_url(f"ppm:{ppm_device}?baud=57600"),
+        fc_system_id=fc_system_id, soc_system_id=SOC_SYSTEM_ID)
+    base: dict[str, Any] = dict(
+        aircraft=aircraft, links=links, geo=geo, map=map, clock=ClockConfig(clock), obstacles=dict(obstacles),
+        signing=SigningConfig(key_file=Path(key_file), state_file=Path("state/signing.json")),
+        log=LogConfig(dir=Path("log")))
+    return CompanionConfig(**{**base, **changes})
+
+
 __all__ = ["FormatError", "CompanionConfig", "AircraftConfig", "LinksConfig", "SigningConfig", "ClockConfig",
            "ControllerConfig", "FailsafeConfig", "TaxiConfig", "TelemetryConfig", "CalibrationConfig", "LogConfig",
-           "COMPANION", "bounds_problems", "load_config", "parse_config"]
+           "COMPANION", "bounds_problems", "load_config", "parse_config", "lab_config"]

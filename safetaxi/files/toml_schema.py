@@ -17,7 +17,8 @@ states its bounds without importing this module:
 ``parse``          the value is written as text: ``parse(str) -> value`` (its
                    ``ValueError`` is the problem); ``format(value) -> str`` writes
                    it back (default ``str``); an empty string is ``None`` when the
-                   field is optional
+                   field is optional; ``what``: what the text is, for the message
+                   when the value is no string
 ``toml``           where the value lives, dotted, relative to the enclosing
                    table (``"soc.system_id"``, a rename ``"lat"``); ``""``: a
                    nested dataclass whose keys sit in the enclosing table itself;
@@ -46,8 +47,9 @@ their own words (which our tests and users rely on); pydantic also costs
 ~0.2 s of import and megabytes on the companion computer; cattrs converts but
 does not bound. This walker is standard library only (``dataclasses``,
 ``typing``, ``tomllib``), imports in about a millisecond and says file, key,
-value and problem in one line. Writing uses tomli-w (pure Python, imported
-only by :meth:`Format.dumps`).
+value and problem in one line. The writer is a few lines too (tomli-w would
+do, but it puts short ``[[arrays of tables]]`` inline and every list on
+lines of its own, unlike every TOML file of the project).
 """
 from __future__ import annotations
 
@@ -342,8 +344,11 @@ _ELEMENT_META = ("min_len", "max_len", "unique", "toml", "exclude", "doc")
 
 def _value(ctx: _Ctx, tp: Any, meta: Mapping[str, Any], v: Any, key: str) -> Any:
     tp, optional = _optional(tp)
+    origin = typing.get_origin(tp)
+    if origin is tuple:  # (a ``parse`` applies to each entry)
+        return _sequence(ctx, tp, meta, v, key)
     if "parse" in meta:
-        text = _text(ctx, v, key, meta).strip()
+        text = _text(ctx, v, key, meta, meta.get("what", "a string")).strip()
         if optional and not text:
             return None
         try:
@@ -364,9 +369,6 @@ def _value(ctx: _Ctx, tp: Any, meta: Mapping[str, Any], v: Any, key: str) -> Any
             raise ctx.fail(key, "empty path")
         p = Path(os.path.expanduser(text))
         return p if p.is_absolute() else ctx.base / p
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        return _sequence(ctx, tp, meta, v, key)
     if "tag" in meta or (is_dataclass(tp) and isinstance(tp, type)):
         return _table(ctx, tp, meta, v, key)
     if origin is dict:
@@ -436,6 +438,12 @@ def _plain(tp: Any, meta: Mapping[str, Any], v: Any, omit_defaults: bool) -> Any
     """A value as TOML data (None: leave the key out)."""
     if v is None:
         return None
+    sub = {m: x for m, x in meta.items() if m not in _ELEMENT_META}
+    tp, _ = _optional(tp)
+    if isinstance(v, tuple):
+        args = typing.get_args(tp)
+        variable = len(args) == 2 and args[1] is Ellipsis
+        return [_plain(args[0] if variable else args[i], sub, x, omit_defaults) for i, x in enumerate(v)]
     if "parse" in meta:
         return meta.get("format", str)(v)
     if isinstance(v, Path):
@@ -446,12 +454,6 @@ def _plain(tp: Any, meta: Mapping[str, Any], v: Any, omit_defaults: bool) -> Any
         if tag is not None:
             out = {tag: getattr(v, tag), **{k: x for k, x in out.items() if k != tag}}
         return out
-    sub = {m: x for m, x in meta.items() if m not in _ELEMENT_META}
-    tp, _ = _optional(tp)
-    if isinstance(v, tuple):
-        args = typing.get_args(tp)
-        variable = len(args) == 2 and args[1] is Ellipsis
-        return [_plain(args[0] if variable else args[i], sub, x, omit_defaults) for i, x in enumerate(v)]
     if isinstance(v, dict):
         vt = typing.get_args(tp)[1] if typing.get_args(tp) else Any
         return {k: _plain(vt, sub, x, omit_defaults) for k, x in v.items()}
@@ -537,10 +539,59 @@ def read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def dumps_toml(doc: Mapping[str, Any], *, header: str = "") -> str:
-    import tomli_w
+    """TOML text of a document of dicts, lists and scalars, in the project's style: ``[table]``,
+    ``[[array of tables]]``, inline arrays; ``header``: comment lines put first."""
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+    if lines:
+        lines.append("")
+    _toml_table(lines, "", doc, False)
+    return "\n".join(lines).strip("\n") + "\n"
 
-    lead = "".join(f"# {line}\n".replace("# \n", "#\n") for line in header.splitlines())
-    return lead + ("\n" if lead else "") + tomli_w.dumps(doc)
+
+def _is_tables(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
+
+
+def _toml_table(lines: list[str], name: str, table: Mapping[str, Any], array: bool) -> None:
+    scalars = [(k, v) for k, v in table.items() if not isinstance(v, Mapping) and not _is_tables(v)]
+    tables = [(k, v) for k, v in table.items() if isinstance(v, Mapping) or _is_tables(v)]
+    if name and (array or scalars or not tables):
+        if lines and lines[-1]:
+            lines.append("")
+        lines.append(f"[[{name}]]" if array else f"[{name}]")
+    lines += [f"{_toml_key(k)} = {_toml_literal(v)}" for k, v in scalars]
+    for k, v in tables:
+        full = f"{name}.{_toml_key(k)}" if name else _toml_key(k)
+        for t in (v if isinstance(v, list) else [v]):
+            _toml_table(lines, full, t, isinstance(v, list))
+
+
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\t": "\\t", "\r": "\\r", "\b": "\\b", "\f": "\\f"}
+
+
+def _toml_key(k: str) -> str:
+    return k if _BARE_KEY.match(k) else _toml_string(k)
+
+
+def _toml_string(s: str) -> str:
+    return '"' + "".join(_ESCAPES.get(c, f"\\u{ord(c):04x}" if _CONTROL.match(c) else c) for c in s) + '"'
+
+
+def _toml_literal(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, str):
+        return _toml_string(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_literal(x) for x in v) + "]"
+    if isinstance(v, Mapping):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_literal(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {v!r} as TOML")
 
 
 def merged(doc: Mapping[str, Any], overrides: Mapping[str, Mapping[str, Any]] | None) -> dict[str, Any]:

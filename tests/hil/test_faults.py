@@ -9,16 +9,16 @@ import statistics
 import pytest
 
 from hil.emulators.delay_line import DelayLine
-from hil.faults import FaultError, FaultInjector, check_targets, load_faults, parse_faults
+from hil.faults import FaultInjector, FormatError, check_targets, load_faults, parse_faults
 
 AIRCRAFT = ["nv1", "nv2"]
 BODIES = AIRCRAFT + ["cart1"]
 
 
-def _one(table: str, tmp_path, top: str = "") -> FaultError:
+def _one(table: str, tmp_path, top: str = "") -> FormatError:
     p = tmp_path / "bad.toml"
     p.write_text(top + "[[fault]]\n" + table)
-    with pytest.raises(FaultError) as exc:
+    with pytest.raises(FormatError) as exc:
         check_targets(load_faults(p), AIRCRAFT, BODIES)
     msg = str(exc.value)
     assert len(msg.splitlines()) == 1 and msg.startswith(str(p)), msg
@@ -55,7 +55,7 @@ def test_malformed_top_level(tmp_path):
     assert "max_time: -5 must be in (0" in str(e)
     p = tmp_path / "syntax.toml"
     p.write_text("[[fault]\n")
-    with pytest.raises(FaultError, match="TOML syntax error"):
+    with pytest.raises(FormatError, match="TOML syntax error"):
         load_faults(p)
 
 

@@ -7,6 +7,7 @@ import math
 import os
 import socket
 import time
+import tomllib
 from pathlib import Path
 from typing import Any, Callable
 
@@ -20,6 +21,8 @@ from safetaxi.wire.mavlink.mission_transfer import MissionReceiver
 from safetaxi.wire.mavlink.signing import SigningPolicy
 from safetaxi.wire.mavlink.url import parse_link_url
 from safetaxi.files.accounts import add_account
+from safetaxi.files.soc_config import SOC, MapSource, PlanningConfig, loopback_config
+from safetaxi.files.toml_schema import dumps_toml
 from soc.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -40,7 +43,8 @@ def free_udp_port() -> int:
 
 
 def write_config(tmp: Path, *, map_line: str | None = None, extra: str = "", mavlink_extra: str = "") -> Path:
-    """``extra``: appended at the end (new sections); ``mavlink_extra``: keys of [mavlink]."""
+    """The tests' SOC config (the one builder, ``loopback_config``) in ``tmp``. TOML text put over it:
+    ``map_line`` the [map] table, ``extra`` new sections, ``mavlink_extra`` keys of [mavlink]."""
     for a, s in AIRCRAFT.items():
         (tmp / f"{a}.key").write_text(key_of(s).hex() + "\n")
         os.chmod(tmp / f"{a}.key", 0o600)
@@ -49,48 +53,18 @@ def write_config(tmp: Path, *, map_line: str | None = None, extra: str = "", mav
         add_account(accounts, "alice", "operator", PASSWORDS["alice"])
         add_account(accounts, "bob", "viewer", PASSWORDS["bob"])
     scen = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"
-    aircraft = "".join(f'\n[[aircraft]]\nid = "{a}"\nsystem_id = {s}\nkey_file = "{a}.key"\n'
-                       for a, s in AIRCRAFT.items())
-    cfg = tmp / "soc.toml"
-    cfg.write_text(f"""
-[soc]
-system_id = {SOC_SYS}
-
-[mavlink]
-endpoint = "udpin://127.0.0.1:0"
-link_timeout_s = 2.0
-{mavlink_extra}
-
-[signing]
-state_file = "state/soc-signing.json"
-{aircraft}
-[geo]
-lat = {GEO.lat0}
-lon = {GEO.lon0}
-alt = {GEO.h0}
-scale = 1.0
-
-[map]
-{map_line or f'scenario = "{scen}"'}
-
-[database]
-path = "audit.sqlite"
-
-[web]
-host = "127.0.0.1"
-port = 0
-update_hz = 10.0
-
-[accounts]
-file = "accounts.json"
-
-[planning]
-start_delay_s = 5.0
-batch_window_s = 0.2
-validity_s = 60
-{extra}
-""")
-    return cfg
+    cfg = loopback_config([(a, s, f"{a}.key") for a, s in AIRCRAFT.items()], geo=GEO, map=MapSource(scenario=scen),
+                          system_id=SOC_SYS, link_timeout_s=2.0, signing_state_file=Path("state/soc-signing.json"),
+                          database=Path("audit.sqlite"),
+                          planning=PlanningConfig(start_delay_s=5.0, batch_window_s=0.2, validity_s=60))
+    doc = SOC.to_toml(cfg, omit_defaults=False)
+    if map_line is not None:
+        doc["map"] = tomllib.loads(map_line)
+    doc["mavlink"].update(tomllib.loads(mavlink_extra))
+    doc.update(tomllib.loads(extra))
+    path = tmp / "soc.toml"
+    path.write_text(dumps_toml(doc))
+    return path
 
 
 def load(tmp: Path, **kw: Any):

@@ -13,7 +13,7 @@ import statistics
 import pytest
 
 from safetaxi.wire.mavlink.dialect import mavlink, mavutil
-from soc.config import ConfigError
+from soc.config import FormatError
 from soc.operations import SocCore
 
 from .helpers import AIRCRAFT, SOC_SYS, FakeCompanion, free_udp_port, key_of, load, wait_for
@@ -98,7 +98,7 @@ async def _gcs(tmp_path):
     ('[14550]', "udpout"),
 ])
 def test_gcs_config_errors(tmp_path, value, problem):
-    with pytest.raises(ConfigError) as err:
+    with pytest.raises(FormatError) as err:
         load(tmp_path, mavlink_extra=f"gcs = {value}")
     assert "mavlink.gcs" in str(err.value) and problem in str(err.value), str(err.value)
 

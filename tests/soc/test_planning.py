@@ -10,7 +10,7 @@ import pytest
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, MapBounds
 from safetaxi.core.planner import plan_intersections, safetaxi_references
 from companion.taxi import clearance_reference
-from soc.config import ConfigError, load_config
+from soc.config import FormatError, load_config
 from soc.layout import load_map
 from soc.planning import ClearancePlanner, Monitor
 
@@ -135,7 +135,7 @@ def test_config_errors(tmp_path):
                         (text + "\n[bogus]\nx = 1\n", "bogus"),
                         (text.replace("system_id = 3\n", "system_id = 2\n"), "aircraft[2].system_id")]:
         bad.write_text(broken)
-        with pytest.raises(ConfigError) as exc:
+        with pytest.raises(FormatError) as exc:
             load_config(bad)
         assert exc.value.key == key and str(bad) in str(exc.value)
 
