@@ -24,7 +24,7 @@ from safetaxi.core.mpc import MpcParams
 from safetaxi.wire.actuator_url import ActuatorUrl, parse_actuator_url
 from safetaxi.wire.lockstep import parse_lockstep_url
 from safetaxi.wire.mavlink.clearance import GeoReference, MapBounds
-from safetaxi.wire.mavlink.signing import KeyFileError, load_key
+from safetaxi.wire.mavlink.signing import KeyFileError, SigningStateError, SigningStateStore, load_key
 from safetaxi.wire.mavlink.telemetry import adsb_icao
 from safetaxi.wire.mavlink.url import LinkUrl, parse_link_url
 from safetaxi.wire.mocap_url import MocapUrl, parse_mocap_url
@@ -223,7 +223,8 @@ COMPANION = Format(CompanionConfig, {MpcParams: controller_problems, MapBounds: 
 def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config>", *,
                  load_keys: bool = True) -> CompanionConfig:
     """A config document (a dict) -> :class:`CompanionConfig`: the schema, the cross-field checks,
-    and what the files named must be (the key loads; no directory where a file goes)."""
+    and what the files named must be (the key loads, a signing state file is readable, no
+    directory where a file goes)."""
     p = Path(path)
     cfg = replace(COMPANION.parse(doc, p), path=p)
     if load_keys:
@@ -234,6 +235,10 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
         cfg = replace(cfg, signing=replace(cfg.signing, key=key))
     if cfg.signing.state_file.is_dir():
         raise FormatError(p, "signing.state_file", f"{cfg.signing.state_file} is a directory")
+    try:
+        SigningStateStore(cfg.signing.state_file).check()
+    except SigningStateError as exc:
+        raise FormatError(p, "signing.state_file", str(exc)) from None
     if cfg.log.dir.exists() and not cfg.log.dir.is_dir():
         raise FormatError(p, "log.dir", f"{cfg.log.dir} exists and is not a directory")
     return cfg

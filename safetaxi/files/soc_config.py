@@ -18,7 +18,7 @@ from typing import Any, Iterable, Iterator, Mapping
 from safetaxi.constants import SOC_SYSTEM_ID
 from safetaxi.wire.lockstep import parse_lockstep_url
 from safetaxi.wire.mavlink.clearance import GeoReference
-from safetaxi.wire.mavlink.signing import KeyFileError, load_key
+from safetaxi.wire.mavlink.signing import KeyFileError, SigningStateError, SigningStateStore, load_key
 from safetaxi.wire.mavlink.url import LinkUrl, parse_link_url
 
 from .toml_schema import Format, FormatError, read_toml
@@ -198,6 +198,10 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
             except KeyFileError as exc:
                 raise FormatError(p, f"aircraft[{i}].key_file", str(exc)) from None
         cfg = replace(cfg, aircraft=tuple(aircraft))
+    try:
+        SigningStateStore(cfg.signing_state_file).check()
+    except SigningStateError as exc:
+        raise FormatError(p, "signing.state_file", str(exc)) from None
     return cfg
 
 

@@ -220,6 +220,16 @@ class SigningStateStore:
     def load(self, link: str) -> LinkState:
         with self._lock:
             entry = self._read_all()["links"].get(link)
+        return self._state(link, entry)
+
+    def check(self) -> None:
+        """:class:`SigningStateError` if the file exists but cannot be used (what start-up would refuse)."""
+        with self._lock:
+            links = self._read_all()["links"]
+        for link, entry in links.items():
+            self._state(link, entry)
+
+    def _state(self, link: str, entry: Any) -> LinkState:
         if entry is None:
             return LinkState()
         try:
