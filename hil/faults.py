@@ -46,7 +46,7 @@ _LINK = {"choices": ("fc", "soc"), "doc": "which MAVLink link: fc or soc"}
 # ---------------------------------------------------------------- the file (schema)
 @dataclass(frozen=True, kw_only=True)
 class _FaultTable:
-    kind: str
+    kind: str = field(metadata={"doc": "what fails: one of the kinds below"})
     expect: tuple[str, ...] = field(default=(), metadata={"max_len": 32, "doc": "expectations (below)"})
     note: str = field(default="", metadata={"text": True, "doc": "free text"})
 

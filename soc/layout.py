@@ -50,17 +50,21 @@ class AirportTable:
 
 @dataclass(frozen=True)
 class AirportFile:
-    airport: AirportTable
+    airport: AirportTable = field(metadata={"doc": "the layout"})
     bounds: MapBounds | None = field(default=None, metadata={
         "doc": "the clearance map box; absent: every point of the layout + 2 m"})
-    taxiway: tuple[Taxiway, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
-    holding_point: tuple[HoldingPoint, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
+    taxiway: tuple[Taxiway, ...] = field(default=(), metadata={
+        "max_len": MAX_ITEMS, "doc": "polylines drawn on the console; absent: the routes"})
+    holding_point: tuple[HoldingPoint, ...] = field(default=(), metadata={"max_len": MAX_ITEMS,
+                                                                          "doc": "points drawn on the console"})
     route: tuple[AircraftSpec, ...] = field(default=(), metadata={
         "min_len": 1, "max_len": MAX_ITEMS, "doc": "the aircraft routes (id = the aircraft id of the SOC config)"})
-    planner: PlannerParams = field(default_factory=PlannerParams)
-    controller: ControllerTable = field(default_factory=ControllerTable)
-    intersection: tuple[Intersection, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
-    obstacle: tuple[ObstacleSpec, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
+    planner: PlannerParams = field(default_factory=PlannerParams, metadata={"doc": "as in a scenario file"})
+    controller: ControllerTable = field(default_factory=ControllerTable, metadata={"doc": "as in a scenario file"})
+    intersection: tuple[Intersection, ...] = field(default=(), metadata={"max_len": MAX_ITEMS,
+                                                                         "doc": "as in a scenario file"})
+    obstacle: tuple[ObstacleSpec, ...] = field(default=(), metadata={"max_len": MAX_ITEMS,
+                                                                     "doc": "as in a scenario file"})
 
 
 def _airport_problems(f: Any) -> Iterator[tuple[str, str]]:

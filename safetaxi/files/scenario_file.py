@@ -51,12 +51,16 @@ class ControllerTable:
 
 @dataclass(frozen=True)
 class ScenarioFile:
-    scenario: ScenarioTable
-    controller: ControllerTable = field(default_factory=ControllerTable)
-    planner: PlannerParams = field(default_factory=PlannerParams)
-    intersection: tuple[Intersection, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
-    aircraft: tuple[AircraftSpec, ...] = field(default=(), metadata={"min_len": 1, "max_len": MAX_ITEMS})
-    obstacle: tuple[ObstacleSpec, ...] = field(default=(), metadata={"max_len": MAX_ITEMS})
+    scenario: ScenarioTable = field(metadata={"doc": "the run"})
+    controller: ControllerTable = field(default_factory=ControllerTable, metadata={
+        "doc": "every aircraft's D-CBF MPC (safetaxi.core.mpc.MpcParams; dt is [scenario] dt)"})
+    planner: PlannerParams = field(default_factory=PlannerParams, metadata={"doc": "the SOC's planner"})
+    intersection: tuple[Intersection, ...] = field(default=(), metadata={
+        "max_len": MAX_ITEMS, "doc": "the conflict zones"})
+    aircraft: tuple[AircraftSpec, ...] = field(default=(), metadata={
+        "min_len": 1, "max_len": MAX_ITEMS, "doc": "the aircraft and their routes"})
+    obstacle: tuple[ObstacleSpec, ...] = field(default=(), metadata={
+        "max_len": MAX_ITEMS, "doc": "unplanned obstacles, each at a constant velocity"})
 
 
 # ---------------------------------------------------------------- cross-field checks

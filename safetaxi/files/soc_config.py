@@ -146,9 +146,10 @@ class SocConfig:
                "an aircraft, unchanged, and the SOC's HEARTBEAT; nothing from a GCS is read"})
     signing_state_file: Path = field(metadata={"toml": "signing.state_file",
                                                "doc": "persisted signing timestamps (per aircraft)"})
-    aircraft: tuple[AircraftEntry, ...] = field(default=(), metadata={"min_len": 1, "max_len": 1000})
+    aircraft: tuple[AircraftEntry, ...] = field(default=(), metadata={"min_len": 1, "max_len": 1000,
+                                                                       "doc": "one per aircraft"})
     geo: GeoReference = field(metadata={"doc": "geodetic origin of the ENU (mocap) frame, like the companions'"})
-    map: MapSource
+    map: MapSource = field(metadata={"doc": "the map the SOC plans on and draws: exactly one of its two keys"})
     database: Path = field(metadata={"toml": "database.path", "doc": "the audit trail (SQLite, WAL)"})
     web: WebConfig = field(default_factory=WebConfig)
     accounts_file: Path = field(metadata={"toml": "accounts.file", "doc": "operators and viewers (soc.auth)"})

@@ -184,10 +184,10 @@ class GeoReference:
 class MapBounds:
     """Axis-aligned map bounding box in the ENU frame (metres)."""
 
-    east_min: float = field(metadata=_EXTENT)
-    east_max: float = field(metadata=_EXTENT)
-    north_min: float = field(metadata=_EXTENT)
-    north_max: float = field(metadata=_EXTENT)
+    east_min: float = field(metadata={**_EXTENT, "doc": "west edge"})
+    east_max: float = field(metadata={**_EXTENT, "doc": "east edge (> east_min)"})
+    north_min: float = field(metadata={**_EXTENT, "doc": "south edge"})
+    north_max: float = field(metadata={**_EXTENT, "doc": "north edge (> north_min)"})
 
     def __post_init__(self) -> None:
         if not (self.east_min < self.east_max and self.north_min < self.north_max):
