@@ -32,7 +32,8 @@ import time
 from pathlib import Path
 from typing import Any, Optional
 
-from safetaxi.files.soc_config import SOC, ClockConfig, MapSource, PlanningConfig, WebConfig, loopback_config
+from safetaxi.files.soc_config import ClockConfig, MapSource, PlanningConfig, WebConfig, loopback_config
+from safetaxi.files.toml_write import dumps
 from safetaxi.paths import program_env
 
 from .processes import stop_process_group
@@ -89,7 +90,7 @@ class SocProcess:
             clock=ClockConfig(f"lockstep://127.0.0.1:{self.lockstep_port}"),
             planning=PlanningConfig(start_delay_s=self.start_delay_s, batch_window_s=BATCH_WINDOW_S,
                                     auto_approve=self.auto_approve))
-        self.config_path.write_text(SOC.dumps(cfg, header="written by the HIL harness (hil/soc_process.py)"))
+        self.config_path.write_text(dumps(cfg, header="written by the HIL harness (hil/soc_process.py)"))
         return self.config_path
 
     async def start(self, timeout_s: float = 60.0) -> None:

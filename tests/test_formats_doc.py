@@ -12,7 +12,8 @@ from hil.faults import FaultFileTable, FaultTable, _FaultTable
 from safetaxi.files.companion_config import CompanionConfig
 from safetaxi.files.scenario_file import ScenarioFile
 from safetaxi.files.soc_config import SOC, SocConfig
-from safetaxi.files.toml_schema import key_table, walk
+from safetaxi.files.toml_doc import key_table
+from safetaxi.files.toml_schema import walk
 from soc.layout import AirportFile
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "formats.md"

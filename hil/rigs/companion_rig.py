@@ -33,7 +33,7 @@ from typing import Any, Callable, Mapping
 
 from safetaxi.constants import LAB_ORIGIN, RIG_TICK_US, SIM_START_US, SOC_SYSTEM_ID
 from safetaxi.files.companion_config import COMPANION, AircraftConfig, FailsafeConfig, lab_config
-from safetaxi.files.toml_schema import merged
+from safetaxi.files.toml_write import dumps, merged, to_toml
 from safetaxi.paths import program_env
 from safetaxi.wire.lockstep import LockstepDriver
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, GeoReference, MapBounds, TaxiClearance
@@ -268,8 +268,8 @@ def write_config(tmp: Path, *, name: str = "nv3", system_id: int = 3, fc_port: i
                      map=MapBounds(-20.0, 20.0, -20.0, 20.0), fc_system_id=FC_SYS,
                      failsafe=FailsafeConfig(step_deadline_s=0.5))
     path = tmp / f"{name}.toml"
-    checked = COMPANION.parse(merged(COMPANION.to_toml(cfg), overrides), path)
-    path.write_text(COMPANION.dumps(checked))
+    checked = COMPANION.parse(merged(to_toml(cfg), overrides), path)
+    path.write_text(dumps(checked))
     return path
 
 

@@ -140,9 +140,10 @@ def write_setup(tmp: Path) -> tuple[Path, dict[int, str]]:
     from safetaxi.core.scenario import AircraftSpec, Intersection, PlannerParams
     from safetaxi.files.accounts import add_account
     from safetaxi.files.scenario_file import ControllerTable
-    from safetaxi.files.soc_config import SOC, MapSource, loopback_config
+    from safetaxi.files.soc_config import MapSource, loopback_config
+    from safetaxi.files.toml_write import dumps
     from safetaxi.wire.mavlink.clearance import GeoReference
-    from soc.layout import AIRPORT, AirportFile, AirportTable, Taxiway
+    from soc.layout import AirportFile, AirportTable, Taxiway
 
     keys: dict[int, str] = {}
     aircraft = []
@@ -162,9 +163,9 @@ def write_setup(tmp: Path) -> tuple[Path, dict[int, str]]:
         intersection=tuple(Intersection(f"X{r}_{c}", (LANE * c + 2.0, LANE * r), 1.5)
                            for r in range(25) for c in range(25)),
         route=tuple(AircraftSpec(f"nv{i + 1}", 1 + i % 3, 0.5, 0.5, 0.25, route_of(i)) for i in range(N_AIRCRAFT)))
-    (tmp / "airport.toml").write_text(AIRPORT.dumps(airport))
+    (tmp / "airport.toml").write_text(dumps(airport))
     cfg = tmp / "soc.toml"
-    cfg.write_text(SOC.dumps(loopback_config(aircraft, geo=GeoReference(*GEO), map=MapSource(airport=Path("airport.toml")),
+    cfg.write_text(dumps(loopback_config(aircraft, geo=GeoReference(*GEO), map=MapSource(airport=Path("airport.toml")),
                                              database=Path("audit.sqlite"))))
     return cfg, keys
 

@@ -8,8 +8,8 @@ checks a file completely -- it is what ``companion --check`` runs and what
 the companion starts from, so a config start-up would refuse is refused
 here (exit 2), start-up itself only opens devices and ports. Relative paths
 are relative to the config file's directory. The harness writes configs
-with :data:`COMPANION` ``.dumps`` (:func:`lab_config` builds the loopback
-ones).
+with ``safetaxi.files.toml_write.dumps`` (:func:`lab_config` builds the
+loopback ones).
 """
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ metadata where they live in the file (``[mavlink] endpoint`` is
 ``SocConfig.endpoint``). Relative paths are relative to the config file's
 directory. :func:`loopback_config` is the one builder of the SOCs the
 harness, the benchmarks and the tests start (on 127.0.0.1, files beside the
-config); :data:`SOC` ``.dumps`` writes them.
+config); ``safetaxi.files.toml_write.dumps`` writes them.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""One reader and one writer for every TOML file of the project, driven by typed dataclasses.
+"""One reader for every TOML file of the project, driven by typed dataclasses (the schemas).
 
 A format is a frozen dataclass whose fields are the file's keys: a nested
 dataclass is a table, a tuple of dataclasses an array of tables. Each field's
@@ -47,9 +47,9 @@ their own words (which our tests and users rely on); pydantic also costs
 ~0.2 s of import and megabytes on the companion computer; cattrs converts but
 does not bound. This walker is standard library only (``dataclasses``,
 ``typing``, ``tomllib``), imports in about a millisecond and says file, key,
-value and problem in one line. The writer is a few lines too (tomli-w would
-do, but it puts short ``[[arrays of tables]]`` inline and every list on
-lines of its own, unlike every TOML file of the project).
+value and problem in one line. The same schema objects are written by
+:mod:`safetaxi.files.toml_write` (``dumps(config)``) and described by
+:mod:`safetaxi.files.toml_doc` (the key tables of ``docs/formats.md``).
 """
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ Check = Callable[[Any], Iterable[tuple[str, str]]]
 NAME_MAX = 64  # characters of an identifier
 TEXT_MAX = 10_000  # characters of any other string
 _BIDI = re.compile("[\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]")
-_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")
+CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")
 _TEXT_CONTROL = re.compile("[\x00-\x08\x0b-\x1f\x7f-\x9f]")
 _UNSAFE = re.compile("[\x00-\x1f\x7f-\x9f\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]")
 _NUMBER_TEXT = re.compile(r"^\s*[+-]?(\d[\d_]*(\.\d*)?|\.\d+)([eE][+-]?\d+)?\s*$")
@@ -161,7 +161,7 @@ def slots(cls: type, exclude: tuple[str, ...] = ()) -> tuple[Slot, ...]:
     return tuple(out)
 
 
-def _optional(tp: Any) -> tuple[Any, bool]:
+def unwrap_optional(tp: Any) -> tuple[Any, bool]:
     """``X | None`` -> (X, True); anything else -> (tp, False)."""
     if typing.get_origin(tp) in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -170,13 +170,13 @@ def _optional(tp: Any) -> tuple[Any, bool]:
     return tp, False
 
 
-def _variants(tp: Any) -> tuple[type, ...]:
+def variants(tp: Any) -> tuple[type, ...]:
     if typing.get_origin(tp) in (typing.Union, types.UnionType):
         return tuple(typing.get_args(tp))
     return (tp,)
 
 
-def _exclude(slot: Slot) -> tuple[str, ...]:
+def excluded(slot: Slot) -> tuple[str, ...]:
     return tuple(slot.meta.get("exclude", ()))
 
 
@@ -184,7 +184,7 @@ def level_names(items: Iterable[tuple[Slot, tuple[str, ...]]]) -> list[str]:
     """The keys one table holds, given its slots with their paths below it."""
     names: list[str] = []
     for s, p in items:
-        sub = [p[0]] if p else level_names((c, c.path) for c in slots(_optional(s.type)[0], _exclude(s)))
+        sub = [p[0]] if p else level_names((c, c.path) for c in slots(unwrap_optional(s.type)[0], excluded(s)))
         names += [n for n in sub if n not in names]
     return names
 
@@ -225,7 +225,7 @@ def _read_level(ctx: _Ctx, items: list[tuple[Slot, tuple[str, ...]]], table: Map
     groups: dict[str, list[tuple[Slot, tuple[str, ...]]]] = {}
     for s, p in items:
         if not p:  # a nested dataclass spread over this table
-            out[s.name] = _read_dataclass(ctx, s.type, table, key, _exclude(s), strict=False)
+            out[s.name] = _read_dataclass(ctx, s.type, table, key, excluded(s), strict=False)
         else:
             groups.setdefault(p[0], []).append((s, p[1:]))
     for name, sub in groups.items():
@@ -246,7 +246,7 @@ def _read_level(ctx: _Ctx, items: list[tuple[Slot, tuple[str, ...]]], table: Map
                 raise ctx.fail(k, f"must be a table [{k}], got {_type_name(sub_table)} {sub_table!r}")
         inner = [p[0] for _s, p in deeper]
         for s in whole:  # a dataclass sharing its table with further keys
-            out[s.name] = _read_dataclass(ctx, s.type, sub_table, k, _exclude(s), extra=inner)
+            out[s.name] = _read_dataclass(ctx, s.type, sub_table, k, excluded(s), extra=inner)
         out.update(_read_level(ctx, deeper, sub_table, k, strict=not whole))
     return out
 
@@ -267,7 +267,7 @@ def _read_dataclass(ctx: _Ctx, cls: type, table: Mapping[str, Any], key: str, ex
 
 
 def _read_slot(ctx: _Ctx, s: Slot, table: Mapping[str, Any], name: str, key: str) -> Any:
-    tp, _ = _optional(s.type)
+    tp, _ = unwrap_optional(s.type)
     if name not in table:
         if s.meta.get("min_len") and _is_sequence(tp):
             raise ctx.fail(key, _too_few(tp, s.meta["min_len"], key, 0))
@@ -286,7 +286,7 @@ def _is_sequence(tp: Any) -> bool:
 def _too_few(tp: Any, n: int, key: str, got: int) -> str:
     words = {1: "one", 2: "two", 3: "three"}.get(n, str(n))
     args = typing.get_args(tp)
-    if args and all(is_dataclass(a) for a in _variants(args[0])):
+    if args and all(is_dataclass(a) for a in variants(args[0])):
         return f"at least {words} [[{key.rsplit('.', 1)[-1]}]] is required"
     return f"needs at least {words} entries, got {got}"
 
@@ -296,7 +296,7 @@ def _text(ctx: _Ctx, v: Any, key: str, meta: Mapping[str, Any], what: str = "a s
         raise ctx.fail(key, f"must be {what}, got {_type_name(v)} {v!r}")
     if _BIDI.search(v):
         raise ctx.fail(key, f"holds a bidirectional control character: {v!r}")
-    if (_TEXT_CONTROL if meta.get("text") else _CONTROL).search(v):
+    if (_TEXT_CONTROL if meta.get("text") else CONTROL).search(v):
         raise ctx.fail(key, f"holds a control character: {v!r}")
     if meta.get("name"):
         if not v.strip():
@@ -339,11 +339,11 @@ def _choice(ctx: _Ctx, meta: Mapping[str, Any], v: Any, key: str) -> Any:
     return v
 
 
-_ELEMENT_META = ("min_len", "max_len", "unique", "toml", "exclude", "doc")
+ELEMENT_META = ("min_len", "max_len", "unique", "toml", "exclude", "doc")
 
 
 def _value(ctx: _Ctx, tp: Any, meta: Mapping[str, Any], v: Any, key: str) -> Any:
-    tp, optional = _optional(tp)
+    tp, optional = unwrap_optional(tp)
     origin = typing.get_origin(tp)
     if origin is tuple:  # (a ``parse`` applies to each entry)
         return _sequence(ctx, tp, meta, v, key)
@@ -376,7 +376,7 @@ def _value(ctx: _Ctx, tp: Any, meta: Mapping[str, Any], v: Any, key: str) -> Any
             raise ctx.fail(key, f"must be a table, got {_type_name(v)} {v!r}")
         _len_ok(ctx, meta, v, key)
         _, vt = typing.get_args(tp)
-        sub = {m: x for m, x in meta.items() if m not in _ELEMENT_META}
+        sub = {m: x for m, x in meta.items() if m not in ELEMENT_META}
         return {_text(ctx, k, join(key, k), {"name": True}): _value(ctx, vt, sub, x, join(key, k))
                 for k, x in v.items()}
     raise TypeError(f"{key}: no reader for type {tp!r}")
@@ -388,7 +388,7 @@ def _table(ctx: _Ctx, tp: Any, meta: Mapping[str, Any], v: Any, key: str) -> Any
     tag = meta.get("tag")
     if tag is None:
         return _read_dataclass(ctx, tp, v, key, tuple(meta.get("exclude", ())))
-    by_tag = {_tag_of(c, tag): c for c in _variants(tp)}
+    by_tag = {_tag_of(c, tag): c for c in variants(tp)}
     if tag not in v:
         raise ctx.fail(join(key, tag), "missing (required)")
     if v[tag] not in by_tag:
@@ -410,7 +410,7 @@ def _len_ok(ctx: _Ctx, meta: Mapping[str, Any], v: Any, key: str, tp: Any = None
 def _sequence(ctx: _Ctx, tp: Any, meta: Mapping[str, Any], v: Any, key: str) -> tuple[Any, ...]:
     args = typing.get_args(tp)
     fixed = not (len(args) == 2 and args[1] is Ellipsis)
-    sub = {m: x for m, x in meta.items() if m not in _ELEMENT_META}
+    sub = {m: x for m, x in meta.items() if m not in ELEMENT_META}
     if fixed:
         numbers = all(a in (int, float) for a in args)
         ok = isinstance(v, list) and len(v) == len(args)
@@ -433,63 +433,6 @@ def _sequence(ctx: _Ctx, tp: Any, meta: Mapping[str, Any], v: Any, key: str) -> 
     return out
 
 
-# ---------------------------------------------------------------- writing
-def _plain(tp: Any, meta: Mapping[str, Any], v: Any, omit_defaults: bool) -> Any:
-    """A value as TOML data (None: leave the key out)."""
-    if v is None:
-        return None
-    sub = {m: x for m, x in meta.items() if m not in _ELEMENT_META}
-    tp, _ = _optional(tp)
-    if isinstance(v, tuple):
-        args = typing.get_args(tp)
-        variable = len(args) == 2 and args[1] is Ellipsis
-        return [_plain(args[0] if variable else args[i], sub, x, omit_defaults) for i, x in enumerate(v)]
-    if "parse" in meta:
-        return meta.get("format", str)(v)
-    if isinstance(v, Path):
-        return str(v)
-    if is_dataclass(v) and not isinstance(v, type):
-        tag = meta.get("tag")
-        out = _dump_dataclass(type(v), v, tuple(meta.get("exclude", ())), omit_defaults)
-        if tag is not None:
-            out = {tag: getattr(v, tag), **{k: x for k, x in out.items() if k != tag}}
-        return out
-    if isinstance(v, dict):
-        vt = typing.get_args(tp)[1] if typing.get_args(tp) else Any
-        return {k: _plain(vt, sub, x, omit_defaults) for k, x in v.items()}
-    return v
-
-
-def _dump_dataclass(cls: type, obj: Any, exclude: tuple[str, ...], omit_defaults: bool) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for s in slots(cls, exclude):
-        value = getattr(obj, s.name)
-        if omit_defaults and not s.required and value == s.default():
-            continue
-        if not s.path:
-            _merge(out, _plain(s.type, s.meta, value, omit_defaults) or {})
-            continue
-        plain = _plain(s.type, s.meta, value, omit_defaults)
-        if plain is None or (plain == {} and not s.required):
-            continue
-        where = out
-        for part in s.path[:-1]:
-            where = where.setdefault(part, {})
-        if isinstance(where.get(s.path[-1]), dict) and isinstance(plain, dict):
-            _merge(where[s.path[-1]], plain)
-        else:
-            where[s.path[-1]] = plain
-    return out
-
-
-def _merge(into: dict[str, Any], more: Mapping[str, Any]) -> None:
-    for k, v in more.items():
-        if isinstance(v, dict) and isinstance(into.get(k), dict):
-            _merge(into[k], v)
-        else:
-            into[k] = v
-
-
 # ---------------------------------------------------------------- formats
 @dataclass(frozen=True)
 class Format(Generic[T]):
@@ -509,14 +452,6 @@ class Format(Generic[T]):
 
     def load(self, path: str | os.PathLike[str]) -> T:
         return self.parse(read_toml(path), path)
-
-    def to_toml(self, obj: T, *, omit_defaults: bool = True) -> dict[str, Any]:
-        """The object as TOML data (dicts, lists, scalars); keys at their default are left out."""
-        return _dump_dataclass(self.schema, obj, (), omit_defaults)
-
-    def dumps(self, obj: T, *, header: str = "", omit_defaults: bool = True) -> str:
-        """The object as TOML text (``header``: comment lines put first)."""
-        return dumps_toml(self.to_toml(obj, omit_defaults=omit_defaults), header=header)
 
 
 def read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -538,173 +473,30 @@ def read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise FormatError(p, None, f"TOML syntax error (not valid TOML): {exc}") from None
 
 
-def dumps_toml(doc: Mapping[str, Any], *, header: str = "") -> str:
-    """TOML text of a document of dicts, lists and scalars, in the project's style: ``[table]``,
-    ``[[array of tables]]``, inline arrays; ``header``: comment lines put first."""
-    lines = [f"# {line}".rstrip() for line in header.splitlines()]
-    if lines:
-        lines.append("")
-    _toml_table(lines, "", doc, False)
-    return "\n".join(lines).strip("\n") + "\n"
-
-
-def _is_tables(v: Any) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
-
-
-def _toml_table(lines: list[str], name: str, table: Mapping[str, Any], array: bool) -> None:
-    scalars = [(k, v) for k, v in table.items() if not isinstance(v, Mapping) and not _is_tables(v)]
-    tables = [(k, v) for k, v in table.items() if isinstance(v, Mapping) or _is_tables(v)]
-    if name and (array or scalars or not tables):
-        if lines and lines[-1]:
-            lines.append("")
-        lines.append(f"[[{name}]]" if array else f"[{name}]")
-    lines += [f"{_toml_key(k)} = {_toml_literal(v)}" for k, v in scalars]
-    for k, v in tables:
-        full = f"{name}.{_toml_key(k)}" if name else _toml_key(k)
-        for t in (v if isinstance(v, list) else [v]):
-            _toml_table(lines, full, t, isinstance(v, list))
-
-
-_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
-_ESCAPES = {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\t": "\\t", "\r": "\\r", "\b": "\\b", "\f": "\\f"}
-
-
-def _toml_key(k: str) -> str:
-    return k if _BARE_KEY.match(k) else _toml_string(k)
-
-
-def _toml_string(s: str) -> str:
-    return '"' + "".join(_ESCAPES.get(c, f"\\u{ord(c):04x}" if _CONTROL.match(c) else c) for c in s) + '"'
-
-
-def _toml_literal(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
-    if isinstance(v, str):
-        return _toml_string(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_literal(x) for x in v) + "]"
-    if isinstance(v, Mapping):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_literal(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"cannot write {v!r} as TOML")
-
-
-def merged(doc: Mapping[str, Any], overrides: Mapping[str, Mapping[str, Any]] | None) -> dict[str, Any]:
-    """``doc`` with ``{section: {key: value}}`` put over it (a copy)."""
-    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in doc.items()}
-    for sect, values in (overrides or {}).items():
-        out.setdefault(sect, {}).update(values)
-    return out
-
-
 def walk(cls: type, exclude: tuple[str, ...] = (), prefix: str = "", *,
          tables: bool = False) -> Iterator[tuple[str, Slot]]:
     """Every leaf key of a schema (dotted, ``[]`` for arrays of tables) with its slot:
     what ``docs/formats.md`` lists; ``tables``: the tables' own keys too, before theirs."""
     for s in slots(cls, exclude):
         key = join(prefix, ".".join(s.path)) if s.path else prefix
-        tp, _ = _optional(s.type)
+        tp, _ = unwrap_optional(s.type)
         args = typing.get_args(tp)
         if not s.path:
-            yield from walk(tp, _exclude(s), prefix, tables=tables)
+            yield from walk(tp, excluded(s), prefix, tables=tables)
         elif "parse" in s.meta:
             yield key, s
         elif is_dataclass(tp):
             if tables:
                 yield key, s
-            yield from walk(tp, _exclude(s), key, tables=tables)
-        elif typing.get_origin(tp) is tuple and args and all(is_dataclass(a) for a in _variants(args[0])):
+            yield from walk(tp, excluded(s), key, tables=tables)
+        elif typing.get_origin(tp) is tuple and args and all(is_dataclass(a) for a in variants(args[0])):
             if tables:
                 yield key, s
-            for variant in _variants(args[0]):
+            for variant in variants(args[0]):
                 yield from walk(variant, (), key + "[]", tables=tables)
         else:
             yield key, s
 
 
-def _type_text(s: Slot) -> str:
-    tp, _ = _optional(s.type)
-    meta = s.meta
-    if "parse" in meta:
-        return "[strings]" if typing.get_origin(tp) is tuple else "string"
-    if is_dataclass(tp):
-        return "table"
-    if typing.get_origin(tp) is tuple and all(is_dataclass(a) for a in _variants(typing.get_args(tp)[0])):
-        return "array of tables"
-    if tp is bool:
-        return "boolean"
-    if tp is int:
-        return "integer"
-    if tp is float:
-        return "number"
-    if tp is str:
-        return "name" if meta.get("name") else "string"
-    if tp is Path:
-        return "path"
-    if typing.get_origin(tp) is dict:
-        return "table: name = number"
-    args = typing.get_args(tp)
-    if typing.get_origin(tp) is tuple:
-        if len(args) == 2 and args[1] is Ellipsis:
-            inner = Slot(s.field, s.path, args[0])
-            elem = _type_text(inner)
-            return f"[{elem}, ...]" if elem.startswith("[") else f"[{elem}s]"
-        if meta.get("point"):
-            return "[east, north]"
-        return f"[{len(args)} numbers]"
-    return tp.__name__ if isinstance(tp, type) else str(tp)
-
-
-def _bounds_text(s: Slot) -> str:
-    meta = s.meta
-    out = [interval(meta)] if interval(meta) else []
-    if "choices" in meta:
-        out.append("one of " + ", ".join(str(c) for c in meta["choices"]))
-    if "min_len" in meta or "max_len" in meta:
-        out.append(f"{meta.get('min_len', 0)}..{meta['max_len'] if 'max_len' in meta else 'any'} entries")
-    if meta.get("unique"):
-        out.append("no repeats")
-    if meta.get("name"):
-        out.append(f"1..{NAME_MAX} characters")
-    return "; ".join(out)
-
-
-def _default_text(s: Slot) -> str:
-    if s.required or s.meta.get("min_len", 0) > 0:
-        return "required"
-    tp, _ = _optional(s.type)
-    if "parse" not in s.meta and is_dataclass(tp) and s.default() is not None:
-        return "(defaults)"
-    d = s.default()
-    if d is None or d == {} or d == ():
-        return "none"
-    plain = _plain(s.type, s.meta, d, True)
-    return "`" + _toml_literal(plain) + "`"
-
-
-def key_table(cls: type, exclude: tuple[str, ...] = (), prefix: str = "") -> str:
-    """A markdown table of every key of a schema: key, type, default, bounds, unit, meaning
-    (what ``docs/formats.md`` shows, generated from the schema)."""
-    rows = ["| key | type | default | bounds | unit | meaning |", "|---|---|---|---|---|---|"]
-    for key, s in walk(cls, exclude, prefix, tables=True):
-        tp, _ = _optional(s.type)
-        if "parse" not in s.meta and (is_dataclass(tp) or typing.get_origin(tp) is tuple
-                                      and all(is_dataclass(a) for a in _variants(typing.get_args(tp)[0]))):
-            if not s.meta.get("doc") and s.required is False and _default_text(s) == "(defaults)":
-                continue  # a table of defaults says nothing of its own
-            key = f"[[{key}]]" if typing.get_origin(tp) is tuple else f"[{key}]"
-        else:
-            key = f"`{key}`"
-        cells = [key, _type_text(s), _default_text(s), _bounds_text(s), s.meta.get("unit", ""),
-                 s.meta.get("doc", "")]
-        rows.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
-    return "\n".join(rows)
-
-
-__all__ = ["FormatError", "Format", "Slot", "slots", "walk", "key_table", "join", "interval", "number_text", "read_toml",
-           "dumps_toml", "merged", "NAME_MAX", "TEXT_MAX"]
+__all__ = ["FormatError", "Format", "Slot", "slots", "walk", "join", "interval", "number_text", "read_toml",
+           "unwrap_optional", "variants", "excluded", "ELEMENT_META", "CONTROL", "NAME_MAX", "TEXT_MAX"]

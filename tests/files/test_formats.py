@@ -13,9 +13,10 @@ from hil.rigs.companion_rig import write_config
 from hil.scenario_run import CompanionSetup, companion_config
 from safetaxi.files.companion_config import COMPANION, load_config
 from safetaxi.files.scenario_file import SCENARIO, load_scenario, parse_scenario
-from safetaxi.files.soc_config import SOC, MapSource, PlanningConfig, loopback_config
+from safetaxi.files.soc_config import MapSource, PlanningConfig, loopback_config
 from safetaxi.files.soc_config import load_config as load_soc_config
 from safetaxi.files.toml_schema import FormatError, read_toml
+from safetaxi.files.toml_write import dumps
 from safetaxi.wire.mavlink.clearance import GeoReference
 from soc.layout import AIRPORT
 
@@ -25,14 +26,14 @@ GEO = GeoReference(40.4237, -86.9212, 180.0, 1.0)
 
 
 def _again(fmt, obj, file):
-    return fmt.parse(tomllib.loads(fmt.dumps(obj)), file)
+    return fmt.parse(tomllib.loads(dumps(obj)), file)
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "deploy").glob("nv*.toml")))
 def test_companion_round_trip(path):
     cfg = load_config(path, load_keys=False)
     assert replace(_again(COMPANION, cfg, path), path=path) == cfg
-    full = COMPANION.parse(tomllib.loads(COMPANION.dumps(cfg, omit_defaults=False)), path)
+    full = COMPANION.parse(tomllib.loads(dumps(cfg, omit_defaults=False)), path)
     assert replace(full, path=path) == cfg
 
 
@@ -53,7 +54,7 @@ def test_soc_builder_round_trip(tmp_path):
     cfg = loopback_config([("nv1", 1, "nv1.key"), ("nv2", 2, tmp_path / "nv2.key")], geo=GEO,
                           map=MapSource(scenario=Path("map.toml")), planning=PlanningConfig(auto_approve=True))
     path = tmp_path / "soc.toml"
-    path.write_text(SOC.dumps(cfg))
+    path.write_text(dumps(cfg))
     got = load_soc_config(path, load_keys=False)
     resolved = replace(cfg, source=path, signing_state_file=tmp_path / "soc-signing.json",
                        database=tmp_path / "soc-audit.sqlite", accounts_file=tmp_path / "accounts.json",

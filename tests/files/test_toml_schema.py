@@ -10,6 +10,7 @@ from typing import Any, Iterator, Union
 import pytest
 
 from safetaxi.files.toml_schema import Format, FormatError, read_toml, walk
+from safetaxi.files.toml_write import dumps, to_toml
 
 
 @dataclass(frozen=True)
@@ -143,14 +144,14 @@ def test_missing_required_and_sections():
 def test_writer_round_trip():
     d = parse(ok=True, names=["a", "b"], path="/p", table={"n": 2, "extra": 4}, sizes={"box": 0.3},
               net={"port": 99}, weights=[0.0, 3.5], colour=[{"kind": "red", "depth": 0.5}, {"kind": "blue"}])
-    text = DOC.dumps(d, header="made by a test\n\nsecond line")
+    text = dumps(d, header="made by a test\n\nsecond line")
     assert text.startswith("# made by a test\n#\n# second line\n\n")
     again = DOC.parse(tomllib.loads(text), "f.toml")
     assert again == d
-    full = DOC.to_toml(d, omit_defaults=False)
+    full = to_toml(d, omit_defaults=False)
     assert full["net"] == {"port": 99, "host": "h"} and "hidden" not in full and full["table"]["level"] == "info"
-    assert DOC.to_toml(parse()) == {"name": "a", "points": [{"id": "p", "at": [1.0, 2.0]}]}
-    assert DOC.to_toml(d)["colour"][1] == {"kind": "blue"}  # the tag is always written
+    assert to_toml(parse()) == {"name": "a", "points": [{"id": "p", "at": [1.0, 2.0]}]}
+    assert to_toml(d)["colour"][1] == {"kind": "blue"}  # the tag is always written
 
 
 def test_file_problems(tmp_path):

@@ -21,8 +21,8 @@ from safetaxi.wire.mavlink.mission_transfer import MissionReceiver
 from safetaxi.wire.mavlink.signing import SigningPolicy
 from safetaxi.wire.mavlink.url import parse_link_url
 from safetaxi.files.accounts import add_account
-from safetaxi.files.soc_config import SOC, MapSource, PlanningConfig, loopback_config
-from safetaxi.files.toml_schema import dumps_toml
+from safetaxi.files.soc_config import MapSource, PlanningConfig, loopback_config
+from safetaxi.files.toml_write import dumps_toml, to_toml
 from soc.config import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -57,7 +57,7 @@ def write_config(tmp: Path, *, map_line: str | None = None, extra: str = "", mav
                           system_id=SOC_SYS, link_timeout_s=2.0, signing_state_file=Path("state/soc-signing.json"),
                           database=Path("audit.sqlite"),
                           planning=PlanningConfig(start_delay_s=5.0, batch_window_s=0.2, validity_s=60))
-    doc = SOC.to_toml(cfg, omit_defaults=False)
+    doc = to_toml(cfg, omit_defaults=False)
     if map_line is not None:
         doc["map"] = tomllib.loads(map_line)
     doc["mavlink"].update(tomllib.loads(mavlink_extra))
