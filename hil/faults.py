@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import random
+import re
 import typing
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -302,8 +303,21 @@ def _fault(t: Any, file: str, i: int) -> Fault:
     return Fault(t.kind, t.t0, t.t1, target, t.expect, own, file, f"fault[{i}]")
 
 
+_IN_FAULT = re.compile(r"^(fault\[\d+\])\.(.+)$")
+
+
+def _per_fault(exc: FormatError) -> FormatError:
+    """A fault file's messages name the fault, then its key (``f.toml: fault[2]: t1: ...``), as
+    they always have: the fault is what a reader looks for."""
+    m = _IN_FAULT.match(exc.key or "")
+    return FormatError(exc.file, m.group(1), f"{m.group(2)}: {exc.problem}") if m else exc
+
+
 def parse_faults(doc: dict, source: str = "<faults>") -> FaultFile:
-    f = FAULTS.parse(doc, source)
+    try:
+        f = FAULTS.parse(doc, source)
+    except FormatError as exc:
+        raise _per_fault(exc) from None
     return FaultFile(tuple(_fault(t, source, i) for i, t in enumerate(f.fault)), f.description, f.max_time, source)
 
 
@@ -320,13 +334,13 @@ def check_targets(ff: FaultFile, aircraft: Sequence[str], bodies: Sequence[str])
             pass
         elif f.kind in ("mocap_dropout", "mocap_noise"):
             if f.target not in all_bodies:
-                raise FormatError(f.file, f"{f.key}.body", f"{f.target!r} is not a body of the scenario "
-                                                           f"({', '.join(all_bodies)})")
+                raise FormatError(f.file, f.key, f"body: {f.target!r} is not a body of the scenario "
+                                                 f"({', '.join(all_bodies)})")
         elif f.target not in aircraft:
-            raise FormatError(f.file, f"{f.key}.aircraft", f"{f.target!r} is not an aircraft of the scenario "
-                                                           f"({', '.join(aircraft)})")
+            raise FormatError(f.file, f.key, f"aircraft: {f.target!r} is not an aircraft of the scenario "
+                                             f"({', '.join(aircraft)})")
         if f.kind == "obstacle" and f.params["id"] in bodies:
-            raise FormatError(f.file, f"{f.key}.id", f"{f.params['id']!r} is already a body of the scenario")
+            raise FormatError(f.file, f.key, f"id: {f.params['id']!r} is already a body of the scenario")
 
 
 # ---------------------------------------------------------------- injection

@@ -129,8 +129,8 @@ def test_fault_file_keys(tmp_path):
     p = tmp_path / "f.toml"
     p.write_text('description = "x"\n[[fault]]\nkind = "obstacle"\nid = "w"\nposition = [1, 2]\nradius = 0.2\n'
                  't0 = 1\n[[fault]]\nkind = "obstacle"\nid = "w"\nposition = [1, 2]\nradius = 0.2\nt0 = 1\n')
-    with pytest.raises(FormatError, match=r"fault\[1\]\.id: obstacle id 'w' given more than once"):
+    with pytest.raises(FormatError, match=r"fault\[1\]: id: obstacle id 'w' given more than once"):
         load_faults(p)
     p.write_text('[[fault]]\nkind = "teleport"\n')
-    with pytest.raises(FormatError, match=r"fault\[0\]\.kind: 'teleport' is not one of mocap_dropout"):
+    with pytest.raises(FormatError, match=r"fault\[0\]: kind: 'teleport' is not one of mocap_dropout"):
         load_faults(p)
