@@ -52,6 +52,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from safetaxi.core.model import predict_constant_velocity, step
+from safetaxi.files.companion_config import FailsafeConfig as _CONFIG  # the defaults ([failsafe])
 
 MOCAP_STALE = "mocap_stale"
 FC_LOST = "fc_lost"
@@ -84,7 +85,7 @@ class Verdict:
 
 class RuntimeAssurance:
     def __init__(self, *, length: float, radius: float, dt: float, beta_max: float,
-                 horizon_s: float = 1.0, margin: float = 0.05) -> None:
+                 horizon_s: float = _CONFIG.ra_horizon_s, margin: float = _CONFIG.ra_margin_m) -> None:
         if length <= 0 or radius < 0 or dt <= 0 or beta_max <= 0 or horizon_s <= 0 or margin < 0:
             raise ValueError("runtime assurance: length, dt, beta_max, horizon > 0; radius, margin >= 0")
         self.length, self.radius, self.dt = float(length), float(radius), float(dt)
@@ -162,9 +163,10 @@ class LinkWatch:
 
 
 class FailsafeMonitor:
-    def __init__(self, *, start: float, mocap_timeout_s: float = 0.3, fc_timeout_s: float = 1.5,
-                 soc_timeout_s: float = 3.0, solver_fail_limit: int = 3,
-                 step_deadline_s: float = 0.1, fc_enabled: bool = True) -> None:
+    def __init__(self, *, start: float, mocap_timeout_s: float = _CONFIG.mocap_timeout_s,
+                 fc_timeout_s: float = _CONFIG.fc_timeout_s, soc_timeout_s: float = _CONFIG.soc_timeout_s,
+                 solver_fail_limit: int = _CONFIG.solver_fail_limit,
+                 step_deadline_s: float = _CONFIG.step_deadline_s, fc_enabled: bool = True) -> None:
         self.mocap_timeout_s = float(mocap_timeout_s)
         self.fc = LinkWatch(fc_timeout_s, start) if fc_enabled else None
         self.soc = LinkWatch(soc_timeout_s, start)

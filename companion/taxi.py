@@ -71,6 +71,7 @@ from .failsafe import CAUSES, DEADLINE, SOLVER
 from safetaxi.core.planner import route_through
 from safetaxi.core.reference import Reference, route_reference, timing_knots
 from safetaxi.core.route import Route, eta
+from safetaxi.files.companion_config import TaxiConfig as _CONFIG  # the defaults ([taxi])
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -150,8 +151,9 @@ def clearance_reference(clearance: TaxiClearance, *, length: float, phi_max: flo
 
 # ---------------------------------------------------------------- machine
 class TaxiStateMachine:
-    def __init__(self, *, system_id: int, request_interval_s: float = 5.0,
-                 approval_validity_s: float = 60.0, restarted: bool = False, now: float = 0.0) -> None:
+    def __init__(self, *, system_id: int, request_interval_s: float = _CONFIG.request_interval_s,
+                 approval_validity_s: float = _CONFIG.approval_validity_s, restarted: bool = False,
+                 now: float = 0.0) -> None:
         self.system_id = int(system_id)
         self.request_interval_s = float(request_interval_s)
         self.approval_validity_s = float(approval_validity_s)

@@ -57,6 +57,8 @@ def parse_mocap_url(url: str) -> MocapUrl:
     body = q.get("body", [""])[0].strip()
     if not body:
         raise ValueError(f"mocap URL {url!r}: missing body=NAME (the aircraft's rigid body)")
+    if not body.isprintable() or len(body) > 64:
+        raise ValueError(f"mocap URL {url!r}: body {body!r} must be 1..64 printable characters")
     frames = q.get("frames", ["allframes"])[0].strip().lower()
     if frames != "allframes":
         kind, _, n = frames.partition(":")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from safetaxi.core.closed_loop import simulate
-from safetaxi.core.scenario import parse_scenario
+from safetaxi.files.scenario_file import parse_scenario
 from safetaxi.files.scenario_file import load_scenario
 
 from .test_scenario import PAPER
