@@ -46,8 +46,9 @@ annotations, which ``safetaxi.core`` may not import, and report
 their own words (which our tests and users rely on); pydantic also costs
 ~0.2 s of import and megabytes on the companion computer; cattrs converts but
 does not bound. This walker is standard library only (``dataclasses``,
-``typing``, ``tomllib``), imports in about a millisecond and says file, key,
-value and problem in one line. The same schema objects are written by
+``typing``, ``tomllib``; ~40 ms of import with them, and the companion's
+whole config reader is no slower than the hand-made one it replaces) and
+says file, key, value and problem in one line. The same schema objects are written by
 :mod:`safetaxi.files.toml_write` (``dumps(config)``) and described by
 :mod:`safetaxi.files.toml_doc` (the key tables of ``docs/formats.md``).
 """

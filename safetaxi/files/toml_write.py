@@ -18,6 +18,7 @@ from typing import Any, Mapping
 
 from .toml_schema import CONTROL, ELEMENT_META, slots, unwrap_optional
 
+
 def plain_value(tp: Any, meta: Mapping[str, Any], v: Any, omit_defaults: bool) -> Any:
     """A value as TOML data (None: leave the key out)."""
     if v is None:
