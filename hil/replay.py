@@ -70,8 +70,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-from safetaxi.core.scenario import Scenario, parse_scenario
+from safetaxi.core.scenario import Scenario
 from safetaxi.files.results import RunResult
+from safetaxi.files.scenario_file import parse_scenario
 from safetaxi.wire.lockstep import LockstepDriver
 from safetaxi.wire.mavlink.signing import unix_to_signing_timestamp
 
