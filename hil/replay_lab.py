@@ -158,7 +158,7 @@ def _start(workdir: Path, own: str, rec: RosbagPoses, qtm: QtmServer, soc: Peer,
     cfg = write_config(workdir, name=own, system_id=SYSTEM_ID, fc_port=None, soc_port=soc.port, qtm_port=qtm.port,
                        ppm_dev="", clock=f"lockstep://127.0.0.1:{lockstep_port}",
                        obstacles={b: obstacle_radius_m for b in rec.bodies if b != own},
-                       overrides={"links": {"actuators": "null:"}, "telemetry": {"rate_hz": TELEMETRY_HZ}})
+                       overrides={"telemetry": {"rate_hz": TELEMETRY_HZ}})
     return CompanionProcess(cfg, workdir, workdir / "stderr.txt")
 
 

@@ -255,13 +255,14 @@ def lab_config(*, aircraft: AircraftConfig, fc_port: int | None, soc_port: int, 
                map: MapBounds | None, fc_system_id: int = 1, **changes: Any) -> CompanionConfig:
     """The one builder of the companions the harness and the process tests start: every peer on
     127.0.0.1 (FC and SOC links ``udpout``, the QTM server, the PPM converter's pty at 57600 baud),
-    the signing state and the flight log beside the config; ``fc_port`` None: no FC link.
+    the signing state and the flight log beside the config; ``fc_port`` None: no FC link;
+    ``ppm_device`` empty: the ``null:`` actuators (a run that only watches the companion).
     ``changes``: any other :class:`CompanionConfig` field (controller, failsafe, log...)."""
     links = LinksConfig(
         fc=parse_link_url(f"udpout:127.0.0.1:{fc_port}") if fc_port else None,
         soc=parse_link_url(f"udpout:127.0.0.1:{soc_port}"),
         mocap=parse_mocap_url(f"qtm://127.0.0.1:{qtm_port}?body={aircraft.id}"),
-        actuators=parse_actuator_url(f"ppm:{ppm_device}?baud=57600"),
+        actuators=parse_actuator_url(f"ppm:{ppm_device}?baud=57600" if ppm_device else "null:"),
         fc_system_id=fc_system_id, soc_system_id=SOC_SYSTEM_ID)
     base: dict[str, Any] = dict(
         aircraft=aircraft, links=links, geo=geo, map=map, clock=ClockConfig(clock), obstacles=dict(obstacles),
