@@ -11,6 +11,7 @@ import json
 import os
 import re
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -109,8 +110,14 @@ def test_operator_approves_a_hil_run_in_chromium(tmp_path):
         out, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=30)
+            # Ctrl-C: the harness stops every process it started (each in a session of its own,
+            # so a kill of this one would leave them running)
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.communicate(timeout=30)
     assert proc.returncode == 0, err.decode(errors="replace")[-3000:]
     result = json.loads(out)
     assert result["outcome"] == "completed" and result["collisions"] == 0
