@@ -38,7 +38,7 @@ class Case:
 
 def scenario_of(family: str, seed: int):
     """The scenario of a case (the family's document through the scenario reader)."""
-    from safetaxi.core.scenario import parse_scenario
+    from safetaxi.files.scenario_file import parse_scenario
 
     return parse_scenario(FAMILIES[family](seed), f"{family}-{seed}")
 
@@ -46,9 +46,10 @@ def scenario_of(family: str, seed: int):
 def run_case(case: Case) -> dict[str, Any]:
     """One case, in a worker process: the run's summary, the family, seed and wall time."""
     from safetaxi.core.closed_loop import simulate
+    from safetaxi.files.results import RunResult
 
     t0 = time.perf_counter()
-    summary = simulate(scenario_of(case.family, case.seed), case.method).summary()
+    summary = RunResult.from_sim(simulate(scenario_of(case.family, case.seed), case.method)).to_json()
     return {"family": case.family, "seed": case.seed, **summary, "wall_s": round(time.perf_counter() - t0, 3)}
 
 

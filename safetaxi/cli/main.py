@@ -41,24 +41,25 @@ def simulate(
 ) -> None:
     """Closed-loop simulation of a scenario with one or all methods."""
     from safetaxi.core.closed_loop import METHODS
-    from safetaxi.core.scenario import ScenarioError
-    from safetaxi.files.scenario_file import load_scenario
+    from safetaxi.files.results import RunResult, table
+    from safetaxi.files.scenario_file import FormatError, load_scenario
 
-    from .simulate import run_methods, table
+    from .simulate import run_methods
 
     methods = list(METHODS) if method == "all" else [method]
     if any(m not in METHODS for m in methods):
         _fail(f"--method must be one of {', '.join(METHODS)} or all, got {method!r}")
     try:
         sc = load_scenario(scenario)
-    except ScenarioError as exc:
+    except FormatError as exc:
         _fail(str(exc))
     results = run_methods(sc, methods, progress=sys.stderr.isatty())
+    rows = [RunResult.from_sim(r) for r in results]
     if as_json:
-        for r in results:
-            typer.echo(json.dumps(r.summary()))
+        for row in rows:
+            typer.echo(json.dumps(row.to_json()))
     else:
-        typer.echo(table([r.summary() for r in results]))
+        typer.echo(table(rows))
     if plot is not None:
         from .plots import write_plots
 
@@ -174,7 +175,7 @@ def hil_replay_lab(
     topic: Optional[list[str]] = typer.Option(None, help="PoseStamped topic (repeatable; default all)"),
     as_json: bool = typer.Option(False, "--json", help="the report as one JSON object"),
 ) -> None:
-    """Stream a lab mocap recording through the QTM emulator into the companion's qtm-rt client and estimator."""
+    """Stream a lab mocap recording through the QTM emulator into the companion process; report what it made of it."""
     from hil.replay_lab import hil_replay_lab as run
 
     raise typer.Exit(run(str(recording), body, topic or None, as_json))

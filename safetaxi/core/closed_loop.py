@@ -22,7 +22,6 @@ How the run ended, and why, is decided by :class:`safetaxi.core.outcome.OutcomeM
 """
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable
@@ -72,7 +71,7 @@ class SimResult:
     events: Counter
     dt: float
     start_times: dict[str, float]
-    refusal: dict | None = None  # why a scenario was refused (outcome "refused")
+    refusal: Unresolvable | None = None  # why a scenario was refused (outcome "refused")
     replans: int = 0
     hold_stops: int = 0  # re-timings to stop at a hold
 
@@ -104,42 +103,6 @@ class SimResult:
     def avg_acc_var(self) -> float | None:
         vals = [v for v in self.acc_vars.values() if v is not None]
         return float(np.mean(vals)) if vals and self.outcome == "completed" else None
-
-    def summary(self) -> dict:
-        ms = np.array(self.solve_ms) if self.solve_ms else np.array([np.nan])
-        m = self.monitor
-        return {
-            "scenario": self.scenario,
-            "method": self.method,
-            "outcome": self.outcome,
-            "comp_time_s": _round(self.comp_time_s),
-            "avg_acc_var": _round(self.avg_acc_var, 4),
-            "min_clearance_m": _round(min(m.min_clearance), 4) if m.min_clearance else None,
-            "min_cbf_h": _round(min(m.min_h), 5) if m.min_h else None,
-            "collisions": self.collisions,
-            "passing_order": self.passing_order,
-            "planned_order": self.planned_order,
-            "solve_ms": {
-                "median": _round(float(np.median(ms)), 3),
-                "p99": _round(float(np.percentile(ms, 99)), 3),
-                "max": _round(float(np.max(ms)), 3),
-            },
-            "fallbacks": dict(sorted(self.events.items())),
-            "incidents": [i.to_json() for i in m.violations],
-            "struck_while_stopped": [i.to_json() for i in m.struck_while_stopped],
-            "stuck": [s.to_json() for s in m.stuck],
-            "refusal": self.refusal,
-            "replans": self.replans,
-            "hold_stops": self.hold_stops,
-            "aircraft": [
-                {"id": i, "arrival_s": _round(m.arrivals.get(i)), "acc_var": _round(self.acc_vars[i], 4)}
-                for i in self.traces
-            ],
-        }
-
-
-def _round(v, nd=2):
-    return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else round(float(v), nd)
 
 
 def initial_state(spec) -> np.ndarray:
@@ -235,9 +198,7 @@ def simulate(scenario: Scenario, method: str, progress: Callable[[float], None] 
         except Unresolvable as exc:
             monitor.outcome = "refused"
             return SimResult(scenario.name, method, "refused", 0.0, traces, {}, monitor, planned, plans, [],
-                             Counter(), dt, {i: specs[i].start_time for i in ids},
-                             refusal={"reason": exc.reason, "aircraft": list(exc.aircraft),
-                                      "where": [list(w) for w in exc.where]})
+                             Counter(), dt, {i: specs[i].start_time for i in ids}, refusal=exc)
         driver = _SafeTaxi(scenario, traffic, routes)
         planned = traffic.passing_order()
     elif method == "naive":

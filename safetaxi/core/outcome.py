@@ -49,13 +49,6 @@ class Incident:
     min_clearance: float  # m, worst centre distance minus both radii
     t_end: float | None = None
 
-    def to_json(self) -> dict:
-        return {"kind": self.kind, "bodies": list(self.bodies), "t": round(self.t, 2),
-                "position": [round(self.position[0], 3), round(self.position[1], 3)],
-                "speeds": [round(self.speeds[0], 3), round(self.speeds[1], 3)],
-                "min_h": round(self.min_h, 5), "min_clearance_m": round(self.min_clearance, 4),
-                "t_end": None if self.t_end is None else round(self.t_end, 2)}
-
 
 @dataclass
 class Stuck:
@@ -63,10 +56,6 @@ class Stuck:
     position: tuple[float, float]
     since: float
     reason: str
-
-    def to_json(self) -> dict:
-        return {"aircraft": self.aircraft, "position": [round(self.position[0], 3), round(self.position[1], 3)],
-                "since": round(self.since, 2), "reason": self.reason}
 
 
 @dataclass(frozen=True)

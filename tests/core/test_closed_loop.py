@@ -9,8 +9,8 @@ import pytest
 
 from safetaxi.core.closed_loop import simulate
 from safetaxi.core.outcome import AT_REST
-from safetaxi.core.scenario import parse_scenario
-from safetaxi.files.scenario_file import load_scenario
+from safetaxi.files.results import RunResult
+from safetaxi.files.scenario_file import load_scenario, parse_scenario
 
 from .test_scenario import PAPER
 
@@ -83,7 +83,7 @@ def test_a_cart_driving_into_a_stopped_aircraft_is_reported_as_struck_while_stop
     assert hit.bodies == ("nv1", "rogue") and hit.min_clearance < 0  # the bodies did touch
     assert hit.speeds[0] < AT_REST and hit.speeds[1] == pytest.approx(0.6)  # the aircraft had stopped
     assert hit.position == pytest.approx((-4.0, 0.0), abs=0.05) and 0.0 < hit.t < 3.0
-    assert r.summary()["struck_while_stopped"][0]["bodies"] == ["nv1", "rogue"]
+    assert RunResult.from_sim(r).to_json()["struck_while_stopped"][0]["bodies"] == ["nv1", "rogue"]
     assert r.outcome != "collision" and not r.monitor.violations  # not the aircraft's doing
 
 
