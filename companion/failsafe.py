@@ -1,22 +1,8 @@
-"""Failsafes and runtime assurance, independent of the MPC (Simplex style). Pure.
+"""The failsafe monitor: the conditions that stop the aircraft, independent of the MPC. Pure.
+(The check of each command before it goes out is the core's safety net,
+:mod:`safetaxi.core.safety_net`.)
 
-Two parts:
-
-* :class:`RuntimeAssurance` -- checks the command about to be sent. From the
-  current state x it applies the command u for one control period with the
-  kinematic model (``safetaxi.core.model.step``), then the backup
-  controller (full braking, rudder centred, speed never below 0) until the
-  look-ahead ``horizon_s`` ends, and predicts every tracked body at constant
-  velocity over the same steps. If at any step the centre distance to a body
-  is below ``own radius + body radius + margin`` the command is unsafe and is
-  replaced by the braking command ``[0, -min(beta_max, v / dt)]``: if the
-  aircraft cannot stop clear after u, it must brake now. The check does not
-  use the MPC's solution, its constraint set or its code: only the model.
-  (Its threshold, radii + margin, is below the MPC's D-CBF radius
-  ``r_j + d_safe`` on purpose, so it fires only when the MPC's own safety
-  argument failed: bad prediction, solver fallback, estimator jump.)
-
-* :class:`FailsafeMonitor` -- the conditions that stop the aircraft, all
+* :class:`FailsafeMonitor` -- the conditions, all
   measured on the configured clock (``now`` in seconds; lockstep time in HIL):
 
   =================  ==========================================================
@@ -47,11 +33,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
 
-import numpy as np
 
-from safetaxi.core.model import predict_constant_velocity, step
 from safetaxi.files.companion_config import FailsafeConfig as _CONFIG  # the defaults ([failsafe])
 
 MOCAP_STALE = "mocap_stale"
@@ -63,80 +46,6 @@ ACTUATOR = "actuator"
 CAUSES = (MOCAP_STALE, FC_LOST, SOC_LOST, SOLVER, DEADLINE, ACTUATOR)
 
 
-# --------------------------------------------------------- runtime assurance
-@dataclass(frozen=True)
-class Body:
-    """A tracked body for the check: position (2,), velocity (2,), radius (m)."""
-
-    name: str
-    position: np.ndarray
-    velocity: np.ndarray
-    radius: float
-
-
-@dataclass(frozen=True)
-class Verdict:
-    safe: bool
-    u: np.ndarray  # the command to send (u itself, or the brake command)
-    min_clearance: float  # m, minimum predicted clearance over the horizon (inf: no bodies)
-    body: str | None = None  # the body of the predicted collision
-    t_hit: float | None = None  # s ahead of the first predicted violation
-
-
-class RuntimeAssurance:
-    def __init__(self, *, length: float, radius: float, dt: float, beta_max: float,
-                 horizon_s: float = _CONFIG.ra_horizon_s, margin: float = _CONFIG.ra_margin_m) -> None:
-        if length <= 0 or radius < 0 or dt <= 0 or beta_max <= 0 or horizon_s <= 0 or margin < 0:
-            raise ValueError("runtime assurance: length, dt, beta_max, horizon > 0; radius, margin >= 0")
-        self.length, self.radius, self.dt = float(length), float(radius), float(dt)
-        self.beta_max, self.margin = float(beta_max), float(margin)
-        self.steps = max(1, int(math.ceil(horizon_s / dt - 1e-9)))
-        self.interventions = 0
-
-    def brake(self, x: np.ndarray) -> np.ndarray:
-        v = max(float(x[3]), 0.0)
-        return np.array([0.0, -min(self.beta_max, v / self.dt)])
-
-    def trajectory(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """States x_0..x_K: u for one step, then the braking backup."""
-        xs = np.empty((self.steps + 1, 4))
-        xs[0] = x
-        xs[1] = step(np.asarray(x, float), np.asarray(u, float), self.dt, self.length)
-        xs[1, 3] = max(xs[1, 3], 0.0)
-        for k in range(1, self.steps):
-            xs[k + 1] = step(xs[k], self.brake(xs[k]), self.dt, self.length)
-            xs[k + 1, 3] = max(xs[k + 1, 3], 0.0)
-        return xs
-
-    def check(self, x: Sequence[float], u: Sequence[float], bodies: Iterable[Body]) -> Verdict:
-        x = np.asarray(x, float)
-        u = np.asarray(u, float)
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
-            self.interventions += 1
-            xb = np.where(np.isfinite(x), x, 0.0)
-            return Verdict(False, self.brake(xb), -math.inf, None, 0.0)
-        xs = self.trajectory(x, u)
-        best, who, t_hit = math.inf, None, None
-        for b in bodies:
-            o = predict_constant_velocity(np.asarray(b.position, float), np.asarray(b.velocity, float),
-                                          self.steps, self.dt)
-            d = np.linalg.norm(xs[:, :2] - o, axis=1) - (self.radius + float(b.radius) + self.margin)
-            # k = 0 is where we are now: no command changes it, but a violation
-            # there still means "do not drive on"
-            k = int(np.argmin(d))
-            if d[k] < best:
-                best, who = float(d[k]), b.name
-            bad = np.nonzero(d < 0)[0]
-            if len(bad) and (t_hit is None or bad[0] * self.dt < t_hit):
-                t_hit = float(bad[0] * self.dt)
-                who_hit = b.name
-        if t_hit is not None:
-            self.interventions += 1
-            return Verdict(False, self.brake(x), best, who_hit, t_hit)
-        return Verdict(True, u, best, who, None)
-
-
-# ----------------------------------------------------------------- monitor
 @dataclass
 class LinkWatch:
     """Last time a link was heard, on the configured clock."""
@@ -231,5 +140,5 @@ class FailsafeMonitor:
         return frozenset(out)
 
 
-__all__ = ["CAUSES", "MOCAP_STALE", "FC_LOST", "SOC_LOST", "SOLVER", "DEADLINE", "ACTUATOR", "Body",
-           "Verdict", "RuntimeAssurance", "LinkWatch", "FailsafeMonitor"]
+__all__ = ["CAUSES", "MOCAP_STALE", "FC_LOST", "SOC_LOST", "SOLVER", "DEADLINE", "ACTUATOR", "LinkWatch",
+           "FailsafeMonitor"]

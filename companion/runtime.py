@@ -1,5 +1,5 @@
-"""The companion's event loop: mocap -> estimator -> taxi logic -> MPC -> runtime
-assurance -> calibration -> actuators, with the FC and SOC MAVLink links.
+"""The companion's event loop: mocap -> estimator -> taxi logic (order guard) -> MPC ->
+safety net -> calibration -> actuators, with the FC and SOC MAVLink links.
 
 One :class:`Companion` per process. All decisions happen in :meth:`Companion.step`
 (``now`` on the configured clock), in a fixed order:
@@ -8,8 +8,9 @@ One :class:`Companion` per process. All decisions happen in :meth:`Companion.ste
    (mocap samples have already reached the estimator through the ``qtm_rt``
    client's callbacks);
 2. the control step, when due (every ``controller.dt`` = 0.1 s): failsafe
-   causes, taxi state, clearance request, then either the MPC command
-   (checked by runtime assurance, mapped by the calibration) or the safe
+   causes, taxi state, clearance request, then either the MPC command on the
+   order guard's reference (checked by the core's safety net,
+   :mod:`safetaxi.core.safety_net`, mapped by the calibration) or the safe
    command; every step sends one actuator command;
 3. ODOMETRY to the FC, telemetry to the SOC, ADSB_VEHICLE for each tracked
    obstacle (``[telemetry] obstacle_hz``), heartbeats (1 Hz), STATUSTEXT for
@@ -49,7 +50,7 @@ from .calibration import Calibration
 from safetaxi.clock import MonotonicClock
 from .config import CompanionConfig
 from .estimator import StateEstimator
-from .failsafe import Body, FailsafeMonitor, RuntimeAssurance
+from .failsafe import FailsafeMonitor
 from safetaxi.wire.lockstep import LockstepFollower, SimClock
 from .links import FcStatus, MavLink
 from safetaxi.wire.mavlink.telemetry import (StatusText, adsb_vehicle, attitude, command_ack, global_position_int,
@@ -61,7 +62,9 @@ from safetaxi.wire.mavlink.mission_transfer import MissionReceiver
 from safetaxi.wire.mavlink.signing import SigningStateStore, fc_link_whitelist
 from safetaxi.core.controller import MpcController
 from safetaxi.core.model import predict_constant_velocity
-from .taxi import PlannedRoute, TaxiState, TaxiStateMachine, clearance_reference
+from safetaxi.core.order_guard import project_near
+from safetaxi.core.safety_net import Body, SafetyNet
+from .taxi import PlannedRoute, TaxiState, TaxiStateMachine, amended_route, clearance_reference
 
 log = logging.getLogger("companion")
 
@@ -108,9 +111,10 @@ class Companion:
                                        rudder_sign=cfg.calibration.rudder_sign, dt=self.dt)
         self.controller = MpcController(self.params, a.length, cfg.controller.capacity)
         fs = cfg.failsafe
-        self.ra = RuntimeAssurance(length=a.length, radius=a.radius, dt=self.dt,
-                                   beta_max=self.params.beta_max, horizon_s=fs.ra_horizon_s,
-                                   margin=fs.ra_margin_m)
+        self.net = SafetyNet(length=a.length, d_safe=self.params.d_safe, dt=self.dt, beta_max=self.params.beta_max,
+                             horizon_s=fs.ra_horizon_s, margin=fs.ra_margin_m)
+        self.peers = frozenset(a.peers)  # tracked bodies that are aircraft: they brake too
+        self.progress = 0.0  # m along the route held: the projection of the own position, only growing
         self.codec = ClearanceCodec(cfg.geo, cfg.map)
         self.status = StatusText()
         self.events: Counter[str] = Counter()
@@ -256,6 +260,14 @@ class Companion:
         now = self.clock.now()
         unix = self.unix_now(now)
         c = self.codec.decode(items, now=unix, expected_aircraft_id=self.cfg.aircraft.system_id)
+        if c.amends is not None:
+            held = self.taxi.plan if self.taxi is not None else None
+            if held is None:
+                raise ClearanceError(None, f"it amends clearance {c.amends}, no clearance is held")
+            try:
+                return amended_route(held, c, clock_offset=self.unix_offset, progress=self.progress)
+            except ValueError as exc:
+                raise ClearanceError(None, f"amendment refused: {exc}") from None
         if c.epoch + c.waypoints[-1].t <= unix:
             raise ClearanceError(None, f"route ended {unix - c.epoch - c.waypoints[-1].t:.1f} s ago (in the past)")
         try:
@@ -267,11 +279,17 @@ class Companion:
         assert self.taxi is not None
         now = self.clock.now()
         c = plan.clearance
-        self._log("/clearance", {"clearance_id": c.clearance_id, "epoch": c.epoch,
+        self._log("/clearance", {"clearance_id": c.clearance_id, "epoch": c.epoch, "amends": c.amends,
                                  "waypoints": [[w.east, w.north, w.t] for w in c.waypoints],
                                  "slots": [[s.intersection_id, s.t_in, s.t_out] for s in c.slots],
+                                 "holds": [[h.index, h.east, h.north, h.t, h.leader] for h in c.holds],
                                  "t_start": plan.t_start, "t_end": plan.t_end}, now)
-        self.taxi.on_clearance(plan, now)
+        if c.amends is not None:
+            v = float(self.estimator.state()[3]) if self.estimator.has_state else 0.0
+            self.taxi.on_amendment(plan, now, self.progress, v)
+        else:
+            self.progress = 0.0
+            self.taxi.on_clearance(plan, now)
 
     # ============================================================== inputs
     def _on_frame(self, t: float, frame_number: int, samples: list) -> None:
@@ -340,6 +358,13 @@ class Companion:
                 result = mavlink.MAV_RESULT_DENIED  # ours, but invalid parameters
             self._send(self.soc, command_ack(cmd, result, *src), now)
             return
+        if kind.kind is TaxiCommand.RELEASE:
+            result, text = self.taxi.on_release(int(kind.clearance_id), int(kind.hold), now)
+            self._send(self.soc, command_ack(cmd, result, *src, result_param2=int(kind.hold)), now)
+            self.events["cmd_release"] += 1
+            self._log("/commands", {"command": "release", "clearance_id": kind.clearance_id, "hold": kind.hold,
+                                    "result": result, "text": text, "from": list(src)}, now)
+            return
         result, text = self.taxi.on_command(kind.kind, now)
         self._send(self.soc, command_ack(cmd, result, *src), now)
         self.events[f"cmd_{kind.kind.value}"] += 1
@@ -404,10 +429,12 @@ class Companion:
         causes = self.monitor.causes(now, age)
         at_goal = False
         plan = self.taxi.plan
-        if plan is not None and self.taxi.moving and ok:
+        if plan is not None and ok:
             x = self.estimator.state()
+            self.progress = project_near(plan.route, np.asarray(x[:2], float), self.progress)
+        if plan is not None and self.taxi.moving and ok and self.taxi.guard is not None:
             at_goal = (float(np.hypot(*(x[:2] - plan.goal))) <= self.cfg.aircraft.goal_tolerance
-                       and self.taxi.reference_time(now) >= plan.t_end - self.dt
+                       and now >= self.taxi.guard.reference.t_end - self.dt
                        and abs(float(x[3])) < ARRIVED_SPEED)
         self.taxi.update(now, mocap_ok=ok, causes=causes, at_goal=at_goal)
         if self.taxi.request_due(now):
@@ -426,7 +453,11 @@ class Companion:
         n = self.params.horizon
         x = np.asarray(self.estimator.state(), float)
         obstacles = self.estimator.obstacles(now, max_age=self.obstacle_max_age)
-        xref = self.taxi.plan.reference.window(self.taxi.reference_time(now), n)
+        holding_before = self.taxi.holding_for()
+        xref = self.taxi.reference(now, self.progress, float(x[3])).window(now, n)
+        holding = self.taxi.holding_for()
+        if holding is not None and holding != holding_before:
+            self.statustext(mavlink.MAV_SEVERITY_INFO, f"holding for aircraft {holding}", now)
         if obstacles:
             obs = np.array([predict_constant_velocity(o.position, o.velocity, n, self.dt) for o in obstacles])
             radii = np.array([o.radius for o in obstacles], float)
@@ -439,13 +470,14 @@ class Companion:
         except Exception:
             log.exception("controller raised")
             u, source, solve_ms, plan_x = self.controller.brake(x), "brake", math.nan, None
-        bodies = [Body(o.name, o.position, o.velocity, o.radius) for o in obstacles]
-        verdict = self.ra.check(x, u, bodies)
+        bodies = [Body(o.name, o.position, o.velocity, o.radius, self.params.beta_max if o.name in self.peers else 0.0)
+                  for o in obstacles]
+        verdict = self.net.check(x, u, bodies)
         if not verdict.safe:
             self.events["ra_brake"] += 1
             if self.events["ra_brake"] == 1 or self.events["ra_brake"] % 20 == 0:
-                self.statustext(mavlink.MAV_SEVERITY_WARNING,
-                                f"RA brake: {verdict.body} in {verdict.t_hit:.1f}s", now)
+                self.statustext(mavlink.MAV_SEVERITY_WARNING, f"giving way to {verdict.body}" if verdict.giving_way
+                                else f"safety net: {verdict.body} in {verdict.t_hit:.1f}s", now)
         u = verdict.u
         try:
             throttle, rudder = self.calibration.to_actuators(float(u[0]), float(u[1]), float(x[3]))
@@ -470,8 +502,8 @@ class Companion:
         raised = self.monitor.control_step(source, step_s)
         self._log("/controller", {"x": x, "xref0": xref[0], "u": u, "source": source,
                                   "solve_ms": solve_ms, "step_ms": step_s * 1000,
-                                  "min_h": self.last_min_h, "ra_safe": verdict.safe,
-                                  "ra_min_clearance": verdict.min_clearance,
+                                  "min_h": self.last_min_h, "net_safe": verdict.safe,
+                                  "net_min_h": verdict.min_h, "progress": self.progress,
                                   "plan": plan_x, "obstacles": [o.name for o in obstacles]}, now)
         self._log("/actuators", {"throttle": throttle, "rudder": rudder, "safe": False}, now)
         if raised:

@@ -52,11 +52,22 @@ finds one (the previous run did not stop cleanly), the machine comes up
 ``holding`` (reason ``restart``). Nothing of a previous clearance or approval
 is kept, so it never moves again without a fresh clearance and approval.
 
-Timing: the reference's time runs on the clock while taxiing and stands still
-while stopped after the start (hold, failsafe, a replaced clearance), so the
-aircraft continues where it stopped instead of racing to catch up; an
-approval arriving after the route's start time shifts the timing the same
-way. Both are reported (the slot times then no longer hold: the SOC sees it).
+* RELEASE ``MAV_CMD_USER_3`` (clearance id, hold index): the aircraft ahead
+  of it at that hold is past its gate: ``ACCEPTED`` (``result_param2`` = the
+  index) for a hold of the clearance held, ``DENIED`` otherwise.
+* amendment: an upload that amends the clearance held (a re-plan: the same
+  route, new timing and holds) replaces it without a new approval, if its
+  route lies on the one held; otherwise it is refused.
+
+Holds and timing: the aircraft follows its reference through an order guard
+(:class:`safetaxi.core.order_guard.OrderGuard`): it never passes a hold of
+its clearance before the SOC released it; when the release has not come in
+time the reference is re-timed to stop at the hold, and re-timed again to go
+on once it comes. After a stop (hold, failsafe, a replaced clearance) and
+after an approval that came after the route's start time, the reference is
+re-timed from where the aircraft is, no earlier than planned at each hold,
+so it goes on from where it stopped instead of racing to catch up. A late
+start is reported (the SOC then re-plans).
 """
 from __future__ import annotations
 
@@ -65,13 +76,16 @@ from typing import Iterable
 
 import numpy as np
 
-from safetaxi.wire.mavlink.clearance import TaxiClearance
-from safetaxi.wire.mavlink.dialect import TaxiCommand, TaxiState, mavlink
-from .failsafe import CAUSES, DEADLINE, SOLVER
+from safetaxi.core.order_guard import GuardHold, OrderGuard
 from safetaxi.core.planner import route_through
 from safetaxi.core.reference import Reference, route_reference, timing_knots
 from safetaxi.core.route import Route, eta
 from safetaxi.files.companion_config import TaxiConfig as _CONFIG  # the defaults ([taxi])
+from safetaxi.wire.mavlink.clearance import TaxiClearance
+from safetaxi.wire.mavlink.dialect import TaxiCommand, TaxiState, mavlink
+from safetaxi.wire.mavlink.flight_plan import guard_holds
+
+from .failsafe import CAUSES, DEADLINE, SOLVER
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -92,6 +106,12 @@ class Event:
     text: str
 
 
+#: a start later than this after the route's start time is reported
+LATE_START_S = 0.5
+#: an amendment's waypoints must lie this close to the route held (m)
+AMEND_TOLERANCE_M = 0.05
+
+
 @dataclass(frozen=True)
 class PlannedRoute:
     """A clearance turned into what the controller follows (clock seconds)."""
@@ -102,6 +122,9 @@ class PlannedRoute:
     t_start: float  # clock time of the first waypoint's planned time
     t_end: float  # clock time the reference comes to rest at the goal
     goal: np.ndarray  # (2,)
+    holds: tuple[GuardHold, ...] = ()  # the clearance's holds on the route (arc length, clock time)
+    speed: float = 0.5  # m/s: the timing law a re-timed reference follows
+    accel: float = 0.5  # m/s^2
 
 
 # ----------------------------------------------------- clearance -> reference
@@ -145,8 +168,33 @@ def clearance_reference(clearance: TaxiClearance, *, length: float, phi_max: flo
     ok = np.concatenate([[True], np.diff(t_k) > 1e-6])
     s_k, t_k = s_k[ok], t_k[ok]
     ref = route_reference(route, s_k, t_k, dt)
-    return PlannedRoute(clearance, ref, route, float(t_k[0]), float(ref.t_end),
-                        route.points[-1].copy())
+    return PlannedRoute(clearance, ref, route, float(t_k[0]), float(ref.t_end), route.points[-1].copy(),
+                        tuple(guard_holds(clearance, route, clock_offset)), speed, accel)
+
+
+def amended_route(current: PlannedRoute, clearance: TaxiClearance, *, clock_offset: float,
+                  progress: float) -> PlannedRoute:
+    """An amendment of the clearance held, on the route held: its holds found on that route from
+    the aircraft's ``progress`` on. ``ValueError`` when it does not amend the one held or its
+    route leaves the one held (a waypoint more than ``AMEND_TOLERANCE_M`` from it and from the
+    corners it rounds, or another goal)."""
+    held = current.clearance
+    if clearance.amends is None or clearance.amends != held.clearance_id:
+        raise ValueError(f"it amends clearance {clearance.amends}, the clearance held is {held.clearance_id}")
+    route = current.route
+    corners = np.array([[w.east, w.north] for w in held.waypoints])
+    for k, w in enumerate(clearance.waypoints):
+        p = np.array([w.east, w.north])
+        d = float(np.linalg.norm(route.point_at(route.project(p)) - p))
+        corner = float(np.min(np.linalg.norm(corners - p, axis=1)))  # a corner the route rounds
+        if min(d, corner) > AMEND_TOLERANCE_M:
+            raise ValueError(f"its waypoint {k} is {d:.2f} m off the route held")
+    last = clearance.waypoints[-1]
+    if float(np.hypot(last.east - current.goal[0], last.north - current.goal[1])) > AMEND_TOLERANCE_M:
+        raise ValueError("it ends elsewhere than the route held")
+    holds = tuple(guard_holds(clearance, route, clock_offset, s_from=max(progress - 0.5, 0.0)))
+    return PlannedRoute(clearance, current.reference, route, current.t_start, current.t_end, current.goal,
+                        holds, current.speed, current.accel)
 
 
 # ---------------------------------------------------------------- machine
@@ -171,8 +219,8 @@ class TaxiStateMachine:
         self._last_request: float | None = None
         self._pending_approval_until: float | None = None
         self._started = False  # taxiing began on the current plan
-        self._ref_offset = 0.0
-        self._paused_since: float | None = None
+        self.guard: OrderGuard | None = None  # the current plan's order guard
+        self._retime = False  # re-time the reference from where the aircraft is, at the next step
         self._state = self._derive()
         self._last_now = now
         if restarted:
@@ -213,9 +261,22 @@ class TaxiStateMachine:
     def moving(self) -> bool:
         return self._state is TaxiState.TAXIING
 
-    def reference_time(self, now: float) -> float:
-        """Time to look the reference up at (the clock minus time spent stopped)."""
-        return now - self._ref_offset
+    def reference(self, now: float, s: float, v: float) -> Reference:
+        """The reference to track from ``now`` (taxiing), the aircraft at arc length ``s`` of
+        the route and speed ``v``: the guard's, re-timed first from (s, v) after a stop or a
+        late start."""
+        assert self.guard is not None
+        if self._retime:
+            self._retime = False
+            return self.guard.retime(now, s, v)
+        return self.guard.update(now)
+
+    def holding_for(self) -> int | None:
+        """The system id of the aircraft the guard is stopping for, or None."""
+        g = self.guard
+        if g is None or g.stopping_for is None or self.plan is None:
+            return None
+        return next((h.leader for h in self.plan.clearance.holds if h.index == g.stopping_for), None)
 
     def _refresh(self, now: float, why: str = "") -> None:
         self._last_now = now
@@ -227,14 +288,11 @@ class TaxiStateMachine:
             if not self._started:
                 self._started = True
                 late = now - self.plan.t_start if self.plan is not None else 0.0
-                self._ref_offset = max(0.0, late)
-                if late > 0.5:
+                if late > LATE_START_S:
+                    self._retime = True
                     self._event(mavlink.MAV_SEVERITY_WARNING, f"started {late:.1f} s late: timing shifted")
-            elif self._paused_since is not None:
-                self._ref_offset += now - self._paused_since
-            self._paused_since = None
-        elif old is TaxiState.TAXIING:
-            self._paused_since = now
+            else:
+                self._retime = True  # on again after a stop
         self._state = new
         sev = mavlink.MAV_SEVERITY_CRITICAL if new is TaxiState.FAILSAFE else mavlink.MAV_SEVERITY_NOTICE
         self._event(sev, f"{new.value}" + (f": {why}" if why else ""))
@@ -299,10 +357,10 @@ class TaxiStateMachine:
         """A clearance passed decoding and validation (the MISSION_ACK is ACCEPTED)."""
         was_moving = self._state is TaxiState.TAXIING
         self.plan = plan
+        self.guard = OrderGuard(plan.route, plan.reference, plan.holds, plan.speed, plan.accel, plan.reference.dt)
         self.arrived = False
         self._started = False
-        self._ref_offset = 0.0
-        self._paused_since = None
+        self._retime = False
         cid = plan.clearance.clearance_id
         if self._pending_approval_until is not None and now <= self._pending_approval_until:
             self.approved = True
@@ -315,6 +373,30 @@ class TaxiStateMachine:
                         f"clearance {cid} received{': stopping, ' if was_moving else ', '}awaiting approval")
         self._refresh(now)
 
+    def on_amendment(self, plan: PlannedRoute, now: float, s: float, v: float) -> None:
+        """An amendment of the clearance held (:func:`amended_route`): its holds replace the
+        held ones and the reference is re-timed from (s, v); the approval stands."""
+        assert self.guard is not None
+        old = self.plan.clearance.clearance_id if self.plan is not None else None
+        self.plan = plan
+        if self._state is TaxiState.TAXIING:
+            self.guard.retime(now, s, v, plan.holds)
+        else:  # re-timed when it goes on
+            self.guard.holds, self.guard.released, self.guard.stopping_for = list(plan.holds), set(), None
+            self._retime = self._started
+        self._event(mavlink.MAV_SEVERITY_INFO, f"clearance {plan.clearance.clearance_id} amends {old}: re-timed")
+        self._refresh(now)
+
+    def on_release(self, clearance_id: int, hold: int, now: float) -> tuple[int, str]:
+        """RELEASE of a hold; returns (MAV_RESULT, reason text)."""
+        if self.plan is None or self.guard is None or self.plan.clearance.clearance_id != clearance_id:
+            held = self.plan.clearance.clearance_id if self.plan is not None else None
+            return DENIED, f"release for clearance {clearance_id}, the clearance held is {held}"
+        if hold not in {h.index for h in self.plan.holds}:
+            return DENIED, f"clearance {clearance_id} has no hold {hold}"
+        self.guard.release(hold)
+        return ACCEPTED, f"hold {hold} released"
+
     def on_command(self, kind: TaxiCommand, now: float) -> tuple[int, str]:
         """HOLD / RESUME / ABORT; returns (MAV_RESULT, reason text)."""
         if kind is TaxiCommand.HOLD:
@@ -323,7 +405,7 @@ class TaxiStateMachine:
             return ACCEPTED, "holding"
         if kind is TaxiCommand.ABORT:
             self.held, self.hold_reason = True, "abort"
-            self.plan, self.approved, self.arrived = None, False, False
+            self.plan, self.guard, self.approved, self.arrived = None, None, False, False
             self._pending_approval_until = None
             self._request_outstanding = False
             self._started = False
@@ -350,5 +432,5 @@ class TaxiStateMachine:
         return DENIED, f"{kind.value} is not a command for the aircraft"
 
 
-__all__ = ["TaxiState", "Event", "PlannedRoute", "clearance_route", "clearance_reference",
-           "TaxiStateMachine", "ACCEPTED", "TEMPORARILY_REJECTED", "DENIED"]
+__all__ = ["TaxiState", "Event", "PlannedRoute", "clearance_route", "clearance_reference", "amended_route",
+           "TaxiStateMachine", "ACCEPTED", "TEMPORARILY_REJECTED", "DENIED", "LATE_START_S", "AMEND_TOLERANCE_M"]

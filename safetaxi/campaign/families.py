@@ -10,19 +10,25 @@ an aircraft *enters* on an arm from 4-5.5 m out and *leaves* on another to 3-3.5
 stay off the entry points), with starts staggered by up to 3 s and priorities 1-3.
 
 * ``single``: one intersection, 2-6 aircraft, each on its own entry and its own exit arm (12
-  arms, 30 degrees apart), 0-2 carts crossing entry arms at 0.1 m/s as in the paper;
+  arms, 30 degrees apart), 0-2 carts crossing entry arms at 0.1 m/s as in the paper (1-1.6 m
+  in front of the aircraft's start);
 * ``dense8``: six aircraft at an 8-way intersection, some leaving by an arm another arrives on
-  or leaves by, two carts;
+  or leaves by, two carts (fewer if no placement keeps their sweeps off the starts and goals);
 * ``bidirectional``: 2-4 aircraft at a 4-way intersection where one aircraft arrives on the arm
   another leaves by (the leaver's goal beyond the arriver's start, or both goals on the shared
   arm: then no order is possible and the case must be refused);
 * ``chain``: a taxiway through 2-3 intersections 6 m apart, 3-6 aircraft along it and across it;
+  on each exit arm the aircraft planned to get there first parks farthest out;
 * ``intrail``: 2-5 aircraft queued on one taxiway through an intersection, following each
   other to goals ahead (the farthest for the one in front), with 0-2 aircraft crossing there;
 * ``late_priority``: 3-4 aircraft crossing one intersection and a priority-1 aircraft that
   starts late, arriving while they cross;
 * ``walkers``: one intersection, 2-4 aircraft, 2-4 carts and walkers of random speed (0.05-0.4
-  m/s) and heading crossing the area at random times.
+  m/s) and heading crossing the area from random places.
+
+Every unplanned body (cart, walker) moves at constant velocity for ever; one whose sweep would
+pass over an aircraft's start or goal -- where it stands, and no command of it could keep
+clear -- is not generated (``_sweep_clear``).
 """
 from __future__ import annotations
 
@@ -35,6 +41,7 @@ SPEED, LENGTH, RADIUS, D_SAFE = 0.5, 0.5, 0.25, 0.35
 ZONE_RADIUS = 1.5
 GOAL_TOLERANCE = 0.3  # m: the companion's default; an aircraft that had to swerve near its goal stops about this close
 CART_RADIUS, WALKER_RADIUS = 0.2, 0.15
+CART_TRIES = 20  # placements tried for a family's carts
 
 
 def _base(name: str, seed: int, max_time: float = 90.0) -> dict[str, Any]:
@@ -60,17 +67,37 @@ def _arm(center: tuple[float, float], angle: float, r: float) -> tuple[float, fl
 
 
 def _crossing_cart(doc: dict, ident: str, center: tuple[float, float], angle: float, r: float,
-                   rng: np.random.Generator, speed: float = 0.1) -> None:
+                   rng: np.random.Generator, speed: float = 0.1) -> bool:
     """A cart crossing the arm at ``angle`` at distance r from the centre, perpendicular to it,
-    starting 0.6-1.0 m to one side (the paper's carts: in the way, then clear)."""
+    starting 0.6-1.0 m to one side (the paper's carts: in the way, then clear). A cart keeps
+    going for ever: one whose sweep would pass over an aircraft's start or goal (where it stands
+    and nothing it does can keep clear) is not added. Whether it was."""
     side = rng.choice([-1.0, 1.0])
     normal = (-math.sin(angle), math.cos(angle))
     px, py = _arm(center, angle, r)
     off = float(rng.uniform(0.6, 1.0))
+    p0 = np.array([px - side * off * normal[0], py - side * off * normal[1]])
+    v = np.array([side * speed * normal[0], side * speed * normal[1]])
+    if not _sweep_clear(doc, p0, v, CART_RADIUS):
+        return False
     doc["obstacle"].append({
-        "id": ident, "position": [round(px - side * off * normal[0], 3), round(py - side * off * normal[1], 3)],
-        "velocity": [round(side * speed * normal[0], 4), round(side * speed * normal[1], 4)],
-        "radius": CART_RADIUS})
+        "id": ident, "position": [round(float(p0[0]), 3), round(float(p0[1]), 3)],
+        "velocity": [round(float(v[0]), 4), round(float(v[1]), 4)], "radius": CART_RADIUS})
+    return True
+
+
+def _sweep_clear(doc: dict, p0: np.ndarray, v: np.ndarray, radius: float) -> bool:
+    """Whether a body from ``p0`` at constant velocity ``v`` for ever keeps clear of every
+    aircraft's start and goal (where it stands: nothing it does could keep clear)."""
+    speed = float(np.hypot(*v))
+    clear = RADIUS + radius + D_SAFE + 0.2
+    for a in doc["aircraft"]:
+        for q in (a["waypoints"][0], a["waypoints"][-1]):
+            d = np.asarray(q, float) - p0
+            along = max(float(d @ v) / speed, 0.0) if speed > 0 else 0.0  # the sweep only goes forward
+            if float(np.linalg.norm(d - along * v / max(speed, 1e-12))) < clear:
+                return False
+    return True
 
 
 def _pairs(rng: np.random.Generator, n_arms: int, n: int, min_apart: int) -> list[tuple[int, int]] | None:
@@ -132,12 +159,24 @@ def single(seed: int) -> dict[str, Any]:
     n = int(rng.integers(2, 7))
     step = 2 * math.pi / 12
     pairs = _pairs(rng, 12, n, 2) or _pairs(rng, 12, 2, 2)
+    starts = []
     for k, (e, x) in enumerate(pairs):
-        _aircraft(doc, f"a{k + 1}", [_arm(c, e * step, rng.uniform(4.0, 5.5)), c, _arm(c, x * step, rng.uniform(3.0, 3.5))], rng)
-    for j in range(int(rng.integers(0, 3))):
-        e, _x = pairs[int(rng.integers(0, len(pairs)))]
-        _crossing_cart(doc, f"cart{j + 1}", c, e * step, float(rng.uniform(2.6, 3.4)), rng)
+        starts.append(float(rng.uniform(4.0, 5.5)))
+        _aircraft(doc, f"a{k + 1}", [_arm(c, e * step, starts[-1]), c, _arm(c, x * step, rng.uniform(3.0, 3.5))], rng)
+    carts = int(rng.integers(0, 3))
+    for _ in range(CART_TRIES):
+        if len(doc["obstacle"]) >= carts:
+            break
+        k = int(rng.integers(0, len(pairs)))
+        _crossing_cart(doc, f"cart{len(doc['obstacle']) + 1}", c, pairs[k][0] * step, _cart_radius(starts[k], rng), rng)
     return doc
+
+
+def _cart_radius(start_r: float, rng: np.random.Generator) -> float:
+    """Where a cart crosses an entry arm: in front of the aircraft's start, far enough ahead
+    that a cart sweeping across the arm does not run into an aircraft still parked at its
+    start (no command of it could avoid that), and outside the conflict zone."""
+    return float(np.clip(start_r - rng.uniform(1.0, 1.6), 2.4, 3.4))
 
 
 def dense8(seed: int) -> dict[str, Any]:
@@ -152,9 +191,11 @@ def dense8(seed: int) -> dict[str, Any]:
     exits = _exits(rng, [e for e, _r in entries], 8, 2)
     for k, ((e, r_in), x, r_out) in enumerate(zip(entries, exits, _goal_radii(entries, exits))):
         _aircraft(doc, f"a{k + 1}", [_arm(c, e * step, r_in), c, _arm(c, x * step, r_out)], rng)
-    for j in range(2):
-        e = entries[j][0]
-        _crossing_cart(doc, f"cart{j + 1}", c, e * step, float(rng.uniform(3.4, 3.9)), rng)
+    for _ in range(CART_TRIES):
+        if len(doc["obstacle"]) >= 2:
+            break
+        e, r_in = entries[int(rng.integers(0, len(entries)))]
+        _crossing_cart(doc, f"cart{len(doc['obstacle']) + 1}", c, e * step, _cart_radius(r_in, rng), rng)
     return doc
 
 
@@ -189,7 +230,6 @@ def chain(seed: int) -> dict[str, Any]:
     entry_arms = [arms[k] for k in order[: len(arms) // 2]]
     exit_arms = [arms[k] for k in order[len(arms) // 2:]]
     starts: dict[Any, int] = {}
-    goals: dict[Any, int] = {}
 
     def start_on(arm) -> tuple[float, float]:
         k = starts.get(arm, 0)
@@ -201,23 +241,29 @@ def chain(seed: int) -> dict[str, Any]:
             return (xs[-1] + r, 0.0)
         return (xs[arm[0]], arm[1] * r)
 
-    def goal_on(arm) -> tuple[float, float]:
-        k = goals.get(arm, 0)
-        goals[arm] = k + 1
-        r = 2.8 + 1.4 * k
-        return (xs[arm[0]], arm[1] * r)
-
     n = int(rng.integers(3, 7))
+    legs = []  # (waypoints up to the exit junction, exit arm, start time)
     for k in range(n):
         kind = rng.choice(["cross", "forward", "backward"])
         x = exit_arms[int(rng.integers(0, len(exit_arms)))]
         if kind == "cross":
             e = entry_arms[int(rng.integers(0, len(entry_arms)))]
-            wps = [start_on(e), (xs[e[0]], 0.0)] + ([(xs[x[0]], 0.0)] if x[0] != e[0] else []) + [goal_on(x)]
+            wps = [start_on(e), (xs[e[0]], 0.0)] + ([(xs[x[0]], 0.0)] if x[0] != e[0] else [])
         else:
-            e = "W" if kind == "forward" else "E"
-            wps = [start_on(e), (xs[x[0]], 0.0), goal_on(x)]
-        _aircraft(doc, f"a{k + 1}", wps, rng)
+            wps = [start_on("W" if kind == "forward" else "E"), (xs[x[0]], 0.0)]
+        legs.append((wps, x, round(float(rng.uniform(0.0, 3.0)), 2)))
+    # on each exit arm the first to get there parks farthest out: nobody has to pass a parked one
+    def junction_eta(leg) -> float:
+        wps, _x, t0 = leg
+        return t0 + sum(math.dist(a, b) for a, b in zip(wps, wps[1:])) / SPEED
+
+    radius: dict[int, float] = {}
+    for arm in set(x for _w, x, _t in legs):
+        users = sorted((k for k, leg in enumerate(legs) if leg[1] == arm), key=lambda k: junction_eta(legs[k]))
+        for rank, k in enumerate(users):
+            radius[k] = 2.8 + 1.4 * (len(users) - 1 - rank)
+    for k, (wps, x, t0) in enumerate(legs):
+        _aircraft(doc, f"a{k + 1}", wps + [(xs[x[0]], x[1] * radius[k])], rng, start_time=t0)
     return doc
 
 
@@ -274,20 +320,19 @@ def walkers(seed: int) -> dict[str, Any]:
     step = 2 * math.pi / 12
     for k, (e, x) in enumerate(_pairs(rng, 12, n, 2) or _pairs(rng, 12, 2, 2)):
         _aircraft(doc, f"a{k + 1}", [_arm(c, e * step, rng.uniform(4.0, 5.5)), c, _arm(c, x * step, rng.uniform(3.0, 3.5))], rng)
-    starts = [np.array(a["waypoints"][0]) for a in doc["aircraft"]]
-    for j in range(int(rng.integers(2, 5))):
-        for _ in range(50):  # a body that does not start on an aircraft
-            heading = float(rng.uniform(0.0, 2 * math.pi))
-            speed = float(rng.uniform(0.05, 0.4))
-            r = float(rng.uniform(3.5, 6.0))
-            bearing = float(rng.uniform(0.0, 2 * math.pi))
-            p = np.array(_arm(c, bearing, r))
-            radius = CART_RADIUS if rng.random() < 0.5 else WALKER_RADIUS
-            if all(np.linalg.norm(p - s) > RADIUS + radius + 0.3 for s in starts):
-                break
-        v = (speed * math.cos(heading), speed * math.sin(heading))
-        doc["obstacle"].append({"id": f"walker{j + 1}", "position": [round(float(p[0]), 3), round(float(p[1]), 3)],
-                                "velocity": [round(v[0], 4), round(v[1], 4)], "radius": radius})
+    wanted = int(rng.integers(2, 5))
+    for _ in range(50 * wanted):  # bodies whose sweep keeps off the starts and goals
+        if len(doc["obstacle"]) >= wanted:
+            break
+        heading = float(rng.uniform(0.0, 2 * math.pi))
+        speed = float(rng.uniform(0.05, 0.4))
+        p = np.array(_arm(c, float(rng.uniform(0.0, 2 * math.pi)), float(rng.uniform(3.5, 6.0))))
+        radius = CART_RADIUS if rng.random() < 0.5 else WALKER_RADIUS
+        v = np.array([speed * math.cos(heading), speed * math.sin(heading)])
+        if _sweep_clear(doc, p, v, radius):
+            doc["obstacle"].append({"id": f"walker{len(doc['obstacle']) + 1}",
+                                    "position": [round(float(p[0]), 3), round(float(p[1]), 3)],
+                                    "velocity": [round(float(v[0]), 4), round(float(v[1]), 4)], "radius": radius})
     return doc
 
 

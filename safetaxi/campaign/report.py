@@ -26,7 +26,9 @@ def _median(xs: list[float]) -> float | None:
     return float(np.median(xs)) if xs else None
 
 
-def summarize(rows: Iterable[dict[str, Any]], wall_s: float | None = None) -> dict[str, Any]:
+def summarize(rows: Iterable[dict[str, Any]], wall_s: float | None = None, ran: int | None = None) -> dict[str, Any]:
+    """The report's figures; ``wall_s`` and ``ran``: how long this run took and how many cases
+    it ran (all of them unless it resumed an earlier one), for the throughput."""
     rows = list(rows)
     by = defaultdict(list)
     for r in rows:
@@ -81,7 +83,7 @@ def summarize(rows: Iterable[dict[str, Any]], wall_s: float | None = None) -> di
         out["families"][fam] = fam_out
     out["targets"] = _targets(out["families"])
     if wall_s:
-        out["throughput_cases_per_min"] = round(len(rows) / wall_s * 60.0, 1)
+        out["throughput_cases_per_min"] = round((len(rows) if ran is None else ran) / wall_s * 60.0, 1)
         out["wall_s"] = round(wall_s, 1)
     return out
 
@@ -186,8 +188,9 @@ def plots(summary: dict[str, Any], out_dir: Path) -> list[Path]:
     return written
 
 
-def write_report(rows: list[dict[str, Any]], out_dir: Path, wall_s: float | None = None) -> dict[str, Any]:
-    summary = summarize(rows, wall_s)
+def write_report(rows: list[dict[str, Any]], out_dir: Path, wall_s: float | None = None,
+                 ran: int | None = None) -> dict[str, Any]:
+    summary = summarize(rows, wall_s, ran)
     (out_dir / "report.json").write_text(json.dumps(summary, indent=1))
     (out_dir / "report.md").write_text(markdown(summary))
     summary["plots"] = [str(p) for p in plots(summary, out_dir)]

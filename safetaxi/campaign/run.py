@@ -121,15 +121,16 @@ class Progress:
 
     WIDTH = 30
 
-    def __init__(self, total: int, stream: Any = sys.stderr) -> None:
+    def __init__(self, total: int, stream: Any = sys.stderr, *, already: int = 0) -> None:
         self.total, self.stream = max(total, 1), stream
+        self.already = already  # done by an earlier run (resume): not in the rate
         self.t0 = time.monotonic()
         self.failing = 0
 
     def __call__(self, row: dict[str, Any], done: int, total: int) -> None:
         self.failing += failing(row) or row["outcome"] == "error"
         elapsed = time.monotonic() - self.t0
-        eta = elapsed / max(done, 1) * max(self.total - done, 0)
+        eta = elapsed / max(done - self.already, 1) * max(self.total - done, 0)
         filled = int(self.WIDTH * done / self.total)
         self.stream.write(f"\r[{'#' * filled}{'.' * (self.WIDTH - filled)}] {done}/{self.total} "
                           f"failing {self.failing}  {elapsed:5.0f} s, ETA {eta:5.0f} s")

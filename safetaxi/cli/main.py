@@ -1,6 +1,6 @@
 """The ``safetaxi`` command line (typer).
 
-Subcommands: ``simulate`` (the paper's comparison), ``companion`` (the flight
+Subcommands: ``simulate`` (the paper's comparison), ``campaign`` (randomized families), ``companion`` (the flight
 program), ``hil run`` (the harness), ``hil replay`` / ``hil replay-lab`` (recordings), ``soc`` (the operation center), ``bench``
 (committed benchmarks). Each imports its package lazily so
 the flight install needs none of the others.
@@ -125,6 +125,29 @@ def soc_add_user(
     except ValueError as exc:
         _fail(str(exc))
     typer.echo(f"account {username!r} ({role}) saved in {accounts}")
+
+
+@app.command()
+def campaign(
+    out: Path = typer.Option(Path("out/campaign"), help="directory for results.jsonl, the report and failing/"),
+    families: str = typer.Option("all", help="comma-separated families (single, dense8, bidirectional, chain, "
+                                             "intrail, late_priority, walkers) or all"),
+    n: int = typer.Option(20, "--n", help="scenarios per family (seeds first_seed .. first_seed + n - 1)"),
+    methods: str = typer.Option("safetaxi,wait-and-go", help="comma-separated methods or all"),
+    first_seed: int = typer.Option(0, min=0, help="the first seed"),
+    workers: int = typer.Option(0, min=0, help="worker processes (0 = one per core)"),
+    resume: bool = typer.Option(False, help="keep the cases already in OUT/results.jsonl, run the rest"),
+) -> None:
+    """Randomized scenarios from named families, each method on each, on all cores; writes a report
+    (Markdown, JSON, figures) and the failing scenarios as scenario files. Exit 1 when a target fails."""
+    from .campaign import run as run_campaign
+
+    try:
+        code = run_campaign(families, n, methods, out, first_seed=first_seed, workers=workers or None,
+                            resume=resume, progress=sys.stderr.isatty())
+    except ValueError as exc:
+        _fail(str(exc))
+    raise typer.Exit(code)
 
 
 @hil_app.command("run")

@@ -140,7 +140,6 @@ class _SafeTaxi:
         self.scenario, self.traffic, self.routes = scenario, traffic, routes
         self.specs = {s.id: s for s in scenario.aircraft}
         self.guards: dict[str, OrderGuard] = {}
-        self._stops_before = 0
         self._take_plans()
 
     @property
@@ -149,18 +148,18 @@ class _SafeTaxi:
 
     @property
     def hold_stops(self) -> int:
-        return self._stops_before + sum(g.stops for g in self.guards.values())
+        return sum(g.stops for g in self.guards.values())
 
     def _take_plans(self) -> None:
-        self._stops_before = self.hold_stops if self.guards else 0
-        for a, fp in self.traffic.flight_plans.items():  # one left out of a re-plan keeps its guard
+        for a, fp in self.traffic.flight_plans.items():
             self.guards[a] = OrderGuard(self.routes[a], fp.reference, [h.guard_hold for h in fp.holds],
                                         self.specs[a].speed, self.scenario.planner.accel, self.scenario.dt)
 
     def step(self, t: float, x: dict[str, np.ndarray], arrived: set[str]) -> tuple[dict[str, Reference], dict[str, str]]:
         up = self.traffic.observe(t, {a: x[a][:2] for a in x}, {a: float(x[a][3]) for a in x}, arrived)
-        if up.replanned:
-            self._take_plans()
+        if up.replanned:  # each aircraft takes the re-plan's holds and re-times (one left out keeps its own)
+            for a, fp in self.traffic.flight_plans.items():
+                self.guards[a].retime(t, self.traffic.progress[a], float(x[a][3]), [h.guard_hold for h in fp.holds])
         for a, ks in up.releases.items():
             for k in ks:
                 self.guards[a].release(k)
@@ -263,7 +262,8 @@ def simulate(scenario: Scenario, method: str, progress: Callable[[float], None] 
                 reasons.setdefault(i, f"solver: {cmd.result.status.value} -> {cmd.source}")
             if not verdict.safe:
                 events["safety_net"] += 1
-                reasons[i] = f"safety net: {verdict.body} in {verdict.t_hit:.1f} s"
+                reasons[i] = (f"giving way to {verdict.body}" if verdict.giving_way
+                              else f"safety net: {verdict.body} in {verdict.t_hit:.1f} s")
             u[i] = verdict.u
             tr.source.append(source)
             tr.xref.append(xref[0])

@@ -64,6 +64,16 @@ class OrderGuard:
     def release(self, index: int) -> None:
         self.released.add(int(index))
 
+    def retime(self, t: float, s: float, v: float, holds: Sequence[GuardHold] | None = None) -> Reference:
+        """Re-time the reference from the aircraft's own arc length ``s`` and speed ``v`` at t (after
+        a stop, a late start, a re-plan), no earlier than planned at each hold ahead; a re-plan's
+        ``holds`` replace the plan's (none of them released yet)."""
+        if holds is not None:
+            self.holds, self.released = list(holds), set()
+        self.stopping_for = None
+        self._go(t, float(s), max(float(v), 0.0), 0.0)
+        return self.update(t)
+
     def pending(self, s: float) -> GuardHold | None:
         """The first unreleased hold not passed at arc length ``s``."""
         return next((h for h in self.holds if h.index not in self.released and h.s > s - 1e-6), None)

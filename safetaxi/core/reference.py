@@ -122,9 +122,13 @@ def timing_knots(
 
 def _law(s: np.ndarray, length: float, speed: float, accel: float, t_start: float,
          zones: list[ZoneTiming], v0: float) -> np.ndarray:
-    """The timing law at arc lengths ``s``: the ETA, to rest at the goal, plus the zones' delays."""
+    """The timing law at arc lengths ``s``: the ETA, braking at ``accel`` to rest at the goal,
+    plus the zones' delays."""
     times = eta(s, speed, accel, t_start, v0)
-    times[s >= length - 1e-12] += speed / (2 * accel)  # decelerate to rest at the goal
+    t_goal = float(eta(length, speed, accel, t_start, v0)) + speed / (2 * accel)
+    stop = speed * speed / (2 * accel)
+    braking = s > length - stop
+    times[braking] = t_goal - np.sqrt(2.0 * np.maximum(length - s[braking], 0.0) / accel)
     shift = np.zeros_like(s)
     anchor_s, anchor_d = 0.0, 0.0
     for z in zones:

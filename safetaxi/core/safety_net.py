@@ -17,9 +17,17 @@ out only if h >= 0 along the whole of that trajectory for every body and predict
 only if the aircraft could still stop in time after it; otherwise the backup's command
 (brake) goes out now. If the state is such that braking was safe one step
 ago, braking is safe now (for bodies that move as predicted), so h >= 0 is kept by
-induction even when the MPC is infeasible. What no command of the aircraft can prevent --
-a body moving into an aircraft that is already at rest -- is reported by the caller as
-``struck_while_stopped``, not hidden.
+induction even when the MPC is infeasible.
+
+Giving way. A slow unplanned body (a cart crossing a taxiway at 0.1 m/s) sweeps across the
+aircraft's path long after the look-ahead ends; an aircraft that stops on that sweep is
+struck where it stands. So the rest point is checked too, against every unplanned body
+(``decel`` = 0) over the longer ``rest_horizon_s``: while braking now still comes to rest
+outside the body's sweep and the command would not, the aircraft gives way (brakes now, and
+waits until the sweep is clear); once braking would end in the sweep anyway, it is committed
+and the command goes on (crossing ahead of the body, if the short check allows). What no
+command of the aircraft can prevent -- a body moving into an aircraft already at rest -- is
+reported by the caller as ``struck_while_stopped``, not hidden.
 """
 from __future__ import annotations
 
@@ -31,6 +39,8 @@ import numpy as np
 
 #: below this speed (m/s) an aircraft is at rest for the "struck while stopped" rule
 AT_REST = 0.02
+#: s an unplanned body's sweep is looked ahead for the rest point (giving way)
+REST_HORIZON_S = 8.0
 
 
 @dataclass(frozen=True)
@@ -52,16 +62,18 @@ class Verdict:
     min_h: float  # smallest predicted h over the look-ahead, any body (inf: none)
     body: str | None = None  # the body it was smallest for
     t_hit: float | None = None  # s ahead of the first predicted h < 0 (None: none)
+    giving_way: bool = False  # braked to stay out of an unplanned body's sweep
 
 
 class SafetyNet:
     def __init__(self, *, length: float, d_safe: float, dt: float, beta_max: float,
-                 horizon_s: float = 1.0, margin: float = 0.0) -> None:
+                 horizon_s: float = 1.0, rest_horizon_s: float = REST_HORIZON_S, margin: float = 0.0) -> None:
         if length <= 0 or dt <= 0 or beta_max <= 0 or horizon_s <= 0 or d_safe < 0 or margin < 0:
             raise ValueError("safety net: length, dt, beta_max, horizon > 0; d_safe, margin >= 0")
         self.length, self.d_safe, self.dt = float(length), float(d_safe), float(dt)
         self.beta_max, self.margin = float(beta_max), float(margin)
-        self.steps = max(1, int(math.ceil(horizon_s / dt - 1e-9)))
+        self.short = max(1, int(math.ceil(horizon_s / dt - 1e-9)))
+        self.steps = max(self.short, int(math.ceil(rest_horizon_s / dt - 1e-9)))
         self.interventions = 0
 
     def brake(self, x: Sequence[float]) -> np.ndarray:
@@ -108,19 +120,30 @@ class SafetyNet:
             self.interventions += 1
             return Verdict(False, self.brake(np.where(np.isfinite(x), x, 0.0)), -math.inf, None, 0.0)
         path = self.trajectory(x, u)
+        brake_path: np.ndarray | None = None
         best, who, t_hit, hit = math.inf, None, None, None
+        sweep_hit, sweep_body = False, None
         for b in bodies:
-            h = np.min([self._h(path, o, b.radius) for o in self._predictions(b)], axis=0)
+            preds = self._predictions(b)
+            h = np.min([self._h(path[: self.short + 1], o[: self.short + 1], b.radius) for o in preds], axis=0)
             j = int(np.argmin(h))
             if h[j] < best:
                 best, who = float(h[j]), b.name
             bad = np.nonzero(h[1:] < 0.0)[0]
             if len(bad) and (t_hit is None or (bad[0] + 1) * self.dt < t_hit):
                 t_hit, hit = float((bad[0] + 1) * self.dt), b.name
+            if b.decel == 0.0 and not sweep_hit and np.min(self._h(path, preds[0], b.radius)) < 0.0:
+                if brake_path is None:
+                    brake_path = self.trajectory(x, self.brake(x))
+                if np.min(self._h(brake_path, preds[0], b.radius)) >= 0.0:
+                    sweep_hit, sweep_body = True, b.name
         if t_hit is not None:
             self.interventions += 1
             return Verdict(False, self.brake(x), best, hit, t_hit)
+        if sweep_hit:
+            self.interventions += 1
+            return Verdict(False, self.brake(x), best, sweep_body, None, giving_way=True)
         return Verdict(True, u, best, who, None)
 
 
-__all__ = ["Body", "Verdict", "SafetyNet", "AT_REST"]
+__all__ = ["Body", "Verdict", "SafetyNet", "AT_REST", "REST_HORIZON_S"]

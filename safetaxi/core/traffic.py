@@ -10,10 +10,11 @@ after a re-plan that starts from where it stands; hold indices count within one 
 Re-plans (:meth:`Traffic.observe`): when some started aircraft is more than
 ``replan_tolerance_s`` behind or ahead of its plan (a cart made it give way, a hold, a late
 approval, a slow plant), at most once every ``replan_interval_s``, every aircraft not arrived
-is planned again from its progress and speed. The order of a conflict either aircraft is
-already acting on (within its stopping distance plus ``ENGAGED_M`` of it) is kept; the others
-are chosen afresh, so a badly delayed leader can be passed. A re-plan that finds no safe
-order leaves the plan in force (its holds keep the order).
+is planned again from its progress and speed. A re-plan re-times; it keeps who goes first at
+every conflict: the aircraft take a new plan one by one (a new clearance each, over a radio
+link), and while some still act on the old one, only a plan with the same orders keeps the
+two consistent (one that swapped an order would let both of a pair go, or neither). A re-plan
+that finds no safe timing leaves the plan in force (its holds keep the order).
 """
 from __future__ import annotations
 
@@ -25,10 +26,6 @@ from .coordination import Agent, CoordinationParams, CoordinationPlan, Intersect
 from .order_guard import Coordinator, GuardHold
 from .reference import Reference, route_reference
 from .route import Route
-
-#: a re-plan keeps the order of a conflict either aircraft is within its stopping distance
-#: plus this (m) of: it is already acting on it
-ENGAGED_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -154,15 +151,16 @@ class Traffic:
                                 max(t, m.start_time), max(float(speeds.get(a, 0.0)), 0.0)))
             offsets[a] = s
         try:
-            plan = coordinate(agents, self.intersections, self.params, keep=self._engaged(speeds, offsets))
+            plan = coordinate(agents, self.intersections, self.params, keep=self._in_force(offsets))
         except Unresolvable:
             return False  # the plan in force keeps the order with its holds
         self.replans += 1
         self._install(plan, offsets)
         return True
 
-    def _engaged(self, speeds: Mapping[str, float], offsets: Mapping[str, float]):
-        """The leader of each conflict either aircraft is already acting on: those orders stay."""
+    def _in_force(self, offsets: Mapping[str, float]):
+        """The leader of each conflict of the plan in force, found again in the re-plan's
+        conflicts by the pair and overlapping arc-length ranges: those orders stay."""
         old = []
         for c, lead in zip(self.plan.conflicts, self.plan.leaders):
             ranges = {w: (self.offsets[w] + c.range_of(w)[0], self.offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
@@ -173,14 +171,11 @@ class Traffic:
                 if pair != frozenset((c.a, c.b)):
                     continue
                 new = {w: (offsets[w] + c.range_of(w)[0], offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
-                if not all(new[w][0] <= ranges[w][1] + 1e-6 and ranges[w][0] <= new[w][1] + 1e-6 for w in pair):
-                    continue
-                if any(self.progress[w] >= ranges[w][0] - self.params.stop_m(float(speeds.get(w, 0.0))) - ENGAGED_M
-                       for w in pair):
+                if all(new[w][0] <= ranges[w][1] + 1e-6 and ranges[w][0] <= new[w][1] + 1e-6 for w in pair):
                     return lead
             return None
 
         return keep
 
 
-__all__ = ["Member", "PlannedHold", "FlightPlan", "Update", "Traffic", "ENGAGED_M"]
+__all__ = ["Member", "PlannedHold", "FlightPlan", "Update", "Traffic"]

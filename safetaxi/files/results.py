@@ -343,7 +343,7 @@ class RunResult(_Json):
         """A closed-loop simulation's result (:func:`safetaxi.core.closed_loop.simulate`)."""
         import numpy as np
 
-        ms = np.array(sim.solve_ms) if sim.solve_ms else np.array([np.nan])
+        ms = np.array(sim.solve_ms, float)
         acc = sim.acc_vars
         return cls(
             scenario=sim.scenario, method=sim.method, outcome=sim.outcome,
@@ -352,7 +352,7 @@ class RunResult(_Json):
             min_cbf_h=_round(min(sim.min_h, default=None), 5),
             collisions=sim.collisions, passing_order=sim.passing_order,
             solve_ms=SolveStats(_round(float(np.median(ms)), 3), _round(float(np.percentile(ms, 99)), 3),
-                                _round(float(np.max(ms)), 3)),
+                                _round(float(np.max(ms)), 3)) if len(ms) else SolveStats(None, None, None),
             fallbacks=dict(sorted(sim.events.items())),
             aircraft=[AircraftResult(i, _round(tr.arrival_s), _round(acc[i], 4)) for i, tr in sim.traces.items()],
             **explanation(sim.monitor, sim.planned_order, sim.refusal),

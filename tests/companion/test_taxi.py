@@ -4,17 +4,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from safetaxi.wire.mavlink.clearance import TaxiClearance, Waypoint
+from safetaxi.wire.mavlink.clearance import ClearanceHold, TaxiClearance, Waypoint
 from safetaxi.wire.mavlink.dialect import TaxiCommand, mavlink
-from companion.taxi import (ACCEPTED, DENIED, TEMPORARILY_REJECTED, TaxiState, TaxiStateMachine,
+from companion.taxi import (ACCEPTED, DENIED, TEMPORARILY_REJECTED, TaxiState, TaxiStateMachine, amended_route,
                             clearance_reference)
 
 EPOCH = 1_700_000_000.0
 WPS = (Waypoint(0, 0, 1.0), Waypoint(4.0, 0, 12.0), Waypoint(4.0, 3.0, 21.0))
 
 
-def plan(cid: int = 5, wps=WPS):
-    return clearance_reference(TaxiClearance(1, cid, EPOCH, wps), length=0.5, phi_max=np.pi / 6,
+def plan(cid: int = 5, wps=WPS, holds=(), amends=None):
+    return clearance_reference(TaxiClearance(1, cid, EPOCH, wps, (), holds, amends), length=0.5, phi_max=np.pi / 6,
                                speed=0.4, accel=0.5, dt=0.1)
 
 
@@ -53,8 +53,15 @@ def test_waiting_ready_request_cleared_approval_taxiing():
     assert m.request_due(EPOCH + 3.0)  # asks for approval at once after a new clearance
     m.on_clearance_ack(ACCEPTED, 60, EPOCH + 3.1)
     assert m.state is TaxiState.TAXIING and m.moving
-    # approval came 2.1 s after the start time: the reference timing shifts, no racing
-    assert m.reference_time(EPOCH + 3.1) == pytest.approx(EPOCH + 1.0)
+    assert any("2.1 s late" in e.text for e in m.drain_events())
+    # approval came 2.1 s after the start time: the reference starts from rest where the aircraft
+    # is and goes on at the timing law (never faster than the operating speed, no racing to catch
+    # up; the SOC re-plans a late aircraft)
+    ref = m.reference(EPOCH + 3.1, 0.0, 0.0)
+    assert ref.progress(EPOCH + 3.1)[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
+    s8 = ref.progress(EPOCH + 8.1)[0]
+    assert m.plan.reference.progress(EPOCH + 6.0)[0] - 0.05 <= s8 <= 0.4 * 5.0
+    assert s8 < m.plan.reference.progress(EPOCH + 8.1)[0] - 0.5  # not where the plan would have been by now
 
 
 def test_approval_before_upload_and_slot_wait():
@@ -69,7 +76,7 @@ def test_approval_before_upload_and_slot_wait():
     assert m.state is TaxiState.CLEARED
     m.update(EPOCH + 1.0, mocap_ok=True)
     assert m.state is TaxiState.TAXIING
-    assert m.reference_time(EPOCH + 1.0) == pytest.approx(EPOCH + 1.0)
+    assert m.reference(EPOCH + 1.0, 0.0, 0.0) is m.plan.reference  # on time: the plan's own timing
 
 
 def test_ack_without_request_and_expired_approval_and_rejections():
@@ -106,7 +113,11 @@ def test_hold_resume_keeps_timing():
     assert m.state is TaxiState.HOLDING
     assert m.on_command(TaxiCommand.RESUME, EPOCH + 5.0)[0] == ACCEPTED
     assert m.state is TaxiState.TAXIING
-    assert m.reference_time(EPOCH + 5.0) == pytest.approx(EPOCH + 3.0)  # 2 s held: reference paused
+    # held for 2 s where the plan had it at EPOCH + 3: it goes on from there, from rest
+    s3 = m.plan.reference.progress(EPOCH + 3.0)[0]
+    ref = m.reference(EPOCH + 5.0, s3, 0.0)
+    assert ref.progress(EPOCH + 5.0)[:2] == pytest.approx((s3, 0.0), abs=1e-6)
+    assert ref.progress(EPOCH + 9.0)[0] == pytest.approx(m.plan.reference.progress(EPOCH + 7.0)[0], abs=0.2)
     assert m.on_command(TaxiCommand.RESUME, EPOCH + 5.1)[0] == ACCEPTED  # already taxiing
 
 
@@ -181,3 +192,49 @@ def test_restart_comes_up_holding():
 def test_state_codes_are_stable():
     assert [s.code for s in TaxiState] == list(range(7))
     assert TaxiState.TAXIING.code == 3 and TaxiState.FAILSAFE.code == 6
+
+
+HOLD = ClearanceHold(0, 2.0, 0.0, 6.5, 3)  # stop short of (2, 0) until aircraft 3 is past
+
+
+def taxiing_with_a_hold() -> TaxiStateMachine:
+    m = machine()
+    ready(m, EPOCH)
+    m.request_due(EPOCH)
+    m.on_clearance(plan(holds=(HOLD,)), EPOCH)
+    m.on_clearance_ack(ACCEPTED, 60, EPOCH + 0.5)
+    m.update(EPOCH + 1.0, mocap_ok=True)
+    return m
+
+
+def test_it_stops_at_a_hold_until_released_and_then_goes_on():
+    m = taxiing_with_a_hold()
+    (h,) = m.plan.holds
+    assert h.s == pytest.approx(2.0, abs=0.02) and h.t_plan == pytest.approx(EPOCH + 6.5)
+    t, ref = EPOCH + 1.0, None
+    while t < EPOCH + 20.0:  # no release: the reference comes to rest short of the hold
+        ref = m.reference(t, 0.0, 0.0)
+        t += 0.1
+    s_end, v_end, _a = ref.progress(t)
+    assert v_end == 0.0 and h.s - 0.1 < s_end <= h.s + 1e-6 and m.holding_for() == 3
+    assert m.on_release(4, 0, t) == (DENIED, "release for clearance 4, the clearance held is 5")
+    assert m.on_release(5, 7, t)[0] == DENIED
+    assert m.on_release(5, 0, t) == (ACCEPTED, "hold 0 released")
+    ref = m.reference(t + 0.1, s_end, 0.0)
+    assert ref.progress(t + 6.0)[0] > h.s + 1.0 and m.holding_for() is None
+
+
+def test_an_amendment_on_the_route_keeps_the_approval_and_takes_its_holds():
+    m = taxiing_with_a_hold()
+    new = TaxiClearance(1, 6, EPOCH, (Waypoint(1.0, 0, 4.0), Waypoint(4.0, 0, 12.0), Waypoint(4.0, 3.0, 21.0)), (),
+                        (ClearanceHold(2, 3.0, 0.0, 9.0, 4),), amends=5)
+    pr = amended_route(m.plan, new, clock_offset=0.0, progress=1.0)
+    assert [(h.index, round(h.s, 1)) for h in pr.holds] == [(2, 3.0)]
+    m.on_amendment(pr, EPOCH + 3.0, 1.0, 0.4)
+    assert m.approved and m.state is TaxiState.TAXIING and m.plan.clearance.clearance_id == 6
+    assert m.on_release(5, 0, EPOCH + 3.1)[0] == DENIED and m.on_release(6, 2, EPOCH + 3.1)[0] == ACCEPTED
+    with pytest.raises(ValueError, match="amends clearance 5, the clearance held is 6"):
+        amended_route(m.plan, new, clock_offset=0.0, progress=1.0)
+    off = TaxiClearance(1, 7, EPOCH, (Waypoint(1.0, 0.5, 4.0), Waypoint(4.0, 3.0, 21.0)), amends=6)
+    with pytest.raises(ValueError, match="waypoint 0 is 0.50 m off the route held"):
+        amended_route(m.plan, off, clock_offset=0.0, progress=1.0)

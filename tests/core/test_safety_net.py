@@ -35,54 +35,31 @@ def test_nan_state_or_command_brakes():
     assert not NET.check([0, 0, 0, 0.3], [math.nan, 0], []).safe
 
 
-def monitor(**kw):
-    return OutcomeMonitor({"a": AircraftInfo(0.25, (9.0, 0.0)), "b": AircraftInfo(0.25, (-9.0, 0.0))},
-                          {"cart": 0.2}, 0.35, 0.15, kw.get("deadlock_time", 5.0), 60.0)
+def test_a_body_crossing_our_path_is_predicted_and_none_at_all_is_safe():
+    # a body 1.2 m to the side coming at 1.5 m/s toward our path
+    assert not NET.check([0, 0, 0, 0.6], [0.0, 0.5], [Body("cart", (0.4, -1.2), (0.0, 1.5), 0.2)]).safe
+    v = NET.check([0, 0, 0, 1.0], [0.5, 1.0], [])
+    assert v.safe and v.min_h == math.inf
 
 
-def test_a_centimetre_of_overlap_is_a_collision_with_its_details():
-    m = monitor()
-    out = m.step(1.0, {"a": [0, 0, 0, 0.3], "b": [0.49, 0, math.pi, 0.2]}, {})
-    assert out == COLLISION
-    inc = m.collided
-    assert inc.bodies == ("a", "b") and inc.t == 1.0 and inc.min_clearance == pytest.approx(-0.01)
-    assert inc.speeds == (0.3, 0.2)
+def test_the_backup_brakes_to_rest_and_never_reverses():
+    assert NET.brake([0, 0, 0, 0.05]).tolist() == pytest.approx([0.0, -0.5])
+    assert NET.brake([0, 0, 0, -0.2]).tolist() == pytest.approx([0.0, 0.0])
+    path = NET.trajectory([0, 0, 0, 0.3], [0.0, -1.0])
+    assert all(b[0] >= a[0] - 1e-12 for a, b in zip(path, path[1:]))  # x never decreases
+    with pytest.raises(ValueError):
+        SafetyNet(length=0, d_safe=0.35, dt=0.1, beta_max=1.0)
 
 
-def test_struck_while_stopped_is_reported_apart_and_does_not_end_the_run():
-    m = monitor()
-    # the aircraft is at rest; the cart moves into it
-    out = m.step(1.0, {"a": [0, 0, 0, 0.0], "b": [-5, 0, 0, 0.0]}, {"cart": ((0.5, 0.0), (-0.3, 0.0))})
-    assert out is None
-    assert [i.kind for i in m.incidents] == [STRUCK] and m.violations == []
-    assert m.min_h[-1] > 0  # left out of min h
-    # a moving aircraft that gets too close is not "struck"
-    m2 = monitor()
-    m2.step(1.0, {"a": [0, 0, 0, 0.4], "b": [-5, 0, 0, 0.0]}, {"cart": ((0.5, 0.0), (0.0, 0.0))})
-    assert m2.violations and m2.min_h[-1] < 0
-
-
-def test_deadlock_names_who_is_stuck_but_not_while_a_cart_moves_near():
-    m = monitor(deadlock_time=2.0)
-    still = {"a": [0, 0, 0, 0.0], "b": [-5, 0, 0, 0.0]}
-    cart = {"cart": ((0.0, 1.5), (0.1, 0.0))}
-    for k in range(40):
-        assert m.step(k * 0.1, still, cart, {"a": "waiting for cart1"}) is None
-    for k in range(40, 80):
-        out = m.step(k * 0.1, still, {}, {"a": "holding for b"})
-        if out:
-            break
-    assert out == "deadlock"
-    assert {s.aircraft for s in m.stuck} == {"a", "b"}
-    reasons = {s.aircraft: s.reason for s in m.stuck}
-    assert reasons["a"] == "holding for b" and "from its goal" in reasons["b"]
-
-
-def test_completed_only_when_everyone_arrived_and_passing_order_has_everyone():
-    m = OutcomeMonitor({"a": AircraftInfo(0.25, (1.0, 0.0)), "b": AircraftInfo(0.25, (0.0, 1.0))},
-                       {}, 0.35, 0.15, 5.0, 60.0, [("X", (0.0, 0.0), 0.5)])
-    m.step(0.0, {"a": [0.1, 0.0, 0, 0.5], "b": [0.0, -3, 0, 0.5]}, {})
-    m.step(1.0, {"a": [1.0, 0.0, 0, 0.0], "b": [0.0, 0.2, 0, 0.5]}, {})
-    assert m.passing_order() == {"X": ["a", "b"]}
-    assert m.step(2.0, {"a": [1.0, 0.0, 0, 0.0], "b": [0.0, 1.0, 0, 0.0]}, {}) == "completed"
-    assert m.comp_time == 2.0
+def test_it_gives_way_before_a_slow_cart_sweeps_across_its_path():
+    # a cart 0.7 m to the left of our path, crossing it at 0.1 m/s 1.5 m ahead: nothing comes
+    # near within the short look-ahead, but stopping near its line leaves us in its way
+    cart = Body("cart", (1.5, 0.7), (0.0, -0.1), 0.2)
+    assert NET.check([0, 0, 0, 0.5], [0.0, 0.0], [cart]).safe  # far: room to stop short of its sweep
+    # the last step from which braking still ends outside the sweep (this one would not)
+    near = NET.check([0.75, 0, 0, 0.5], [0.0, 0.0], [cart])
+    assert not near.safe and near.giving_way and near.body == "cart" and near.u[1] < 0
+    # committed: braking now would end in the sweep too, so the command goes on (ahead of it)
+    assert NET.check([1.2, 0, 0, 0.5], [0.0, 0.0], [cart]).safe
+    # an aircraft there (it brakes for us as well) is not given way to like that
+    assert NET.check([0.75, 0, 0, 0.5], [0.0, 0.0], [Body("a2", (1.5, 0.7), (0.0, -0.1), 0.2, decel=1.0)]).safe

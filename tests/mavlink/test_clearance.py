@@ -6,8 +6,8 @@ import math
 import pytest
 
 from safetaxi.wire.mavlink.clearance import (
-    ClearanceCodec, ClearanceError, GeoReference, IntersectionSlot, MapBounds, TaxiClearance,
-    Waypoint, slot_seq, time_seq, waypoint_seq,
+    ClearanceCodec, ClearanceError, ClearanceHold, GeoReference, IntersectionSlot, MapBounds, TaxiClearance,
+    Waypoint, hold_seq, slot_seq, time_seq, waypoint_seq,
 )
 from safetaxi.wire.mavlink.dialect import mavlink
 
@@ -32,6 +32,8 @@ def clearance(**kw):
             Waypoint(33.333, 39.999, 7200.5),
         ),
         slots=(IntersectionSlot(3, 30.5, 60.25), IntersectionSlot(8, 3500.0, 3650.0)),
+        holds=(ClearanceHold(0, -2.5, 0.0, 50.37, 3), ClearanceHold(4, 6.0, 18.0, 3590.0, 1)),
+        amends=4700,
     )
     base.update(kw)
     return TaxiClearance(**base)
@@ -50,8 +52,8 @@ def codec():
 def test_layout_is_standard_mission_items(codec):
     c = clearance()
     items = through_wire(codec.encode(c, now=NOW))
-    n, m = len(c.waypoints), len(c.slots)
-    assert len(items) == 1 + 2 * n + m
+    n, m, h = len(c.waypoints), len(c.slots), len(c.holds)
+    assert len(items) == 1 + 2 * n + m + h + 1
     assert all(it.get_type() == "MISSION_ITEM_INT" for it in items)
     assert all(it.mission_type == mavlink.MAV_MISSION_TYPE_MISSION for it in items)
     assert [it.seq for it in items] == list(range(len(items)))
@@ -64,6 +66,12 @@ def test_layout_is_standard_mission_items(codec):
         assert wp.z == 0.0 and wp.param1 == 0.0 and math.isnan(wp.param4)
         assert d.command == mavlink.MAV_CMD_NAV_DELAY and d.param1 == -1.0
     assert items[slot_seq(n, 0)].command == mavlink.MAV_CMD_USER_2
+    hold = items[hold_seq(n, m, 1)]
+    assert (hold.command, hold.frame) == (mavlink.MAV_CMD_USER_3, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+    assert (hold.param1, hold.param2, hold.z) == (4.0, 1.0, 0.0)
+    plan = items[-1]
+    assert (plan.command, plan.frame, plan.param1, plan.param2) == (mavlink.MAV_CMD_USER_4, mavlink.MAV_FRAME_MISSION,
+                                                                    2.0, 4700.0)
     # the first planned time is the epoch itself: 1765700000.123 = 2025-12-14 08:13:20.123 UTC
     d0 = items[time_seq(0)]
     assert (d0.param2, d0.param3, round(d0.param4 * 1000)) == (8.0, 13.0, 20123)
@@ -82,10 +90,44 @@ def test_round_trip_exact_to_1ms_and_1cm(codec):
         assert abs(b.t - a.t) <= 0.0005
         assert math.hypot(b.east - a.east, b.north - a.north) < 0.01  # 1 cm
     assert d.slots == c.slots
+    assert d.amends == 4700 and [(h.index, h.leader) for h in d.holds] == [(0, 3), (4, 1)]
+    for a, b in zip(c.holds, d.holds):
+        assert abs(b.t - a.t) < 0.006 and round(b.t / 0.01) == round(a.t / 0.01)  # kept to 10 ms
+        assert math.hypot(b.east - a.east, b.north - a.north) < 0.01
     # decode(encode(x)) is a fixed point: nothing drifts on a second pass
     d2 = codec.decode(through_wire(codec.encode(d, now=NOW)), now=NOW)
     assert [round(w.t * 1000) for w in d2.waypoints] == [round(w.t * 1000) for w in d.waypoints]
-    assert d2.slots == d.slots and d2.epoch == d.epoch
+    assert d2.slots == d.slots and d2.epoch == d.epoch and d2.holds == d.holds
+
+
+def test_a_version_1_clearance_still_decodes_without_holds(codec):
+    c = clearance(holds=(), amends=None)
+    items = decoded_items(codec, c)[:-1]  # version 1 had no plan item
+    items[0].param1 = 1.0
+    d = codec.decode(items, now=NOW)
+    assert d.holds == () and d.amends is None and len(d.waypoints) == 5 and d.slots == c.slots
+
+
+def test_hold_checks(codec):
+    n, m = 5, 2
+    with pytest.raises(ClearanceError, match="hold 1: index 0 is used twice"):
+        codec.encode(clearance(holds=(ClearanceHold(0, 0, 0, 1, 3), ClearanceHold(0, 1, 0, 2, 3))))
+    with pytest.raises(ClearanceError, match="hold 0 waits for the aircraft itself"):
+        codec.encode(clearance(holds=(ClearanceHold(0, 0, 0, 1, 2),)))
+    with pytest.raises(ClearanceError, match="clearance 4711 amends itself"):
+        codec.encode(clearance(amends=4711))
+    items = decoded_items(codec)
+    items[hold_seq(n, m, 0)].x = 404_300_000  # about 700 m north
+    expect_error(codec, items, hold_seq(n, m, 0), "hold 0 at E")
+    items = decoded_items(codec)
+    items[hold_seq(n, m, 1)].param2 = 0.0
+    expect_error(codec, items, hold_seq(n, m, 1), "hold 1 leader (param2) 0 out of range 1..255")
+    items = decoded_items(codec)
+    items[-1].param1 = 3.0  # announces a hold more than there are
+    expect_error(codec, items, None, "and 3 holds = 17 items, mission has 16")
+    items = decoded_items(codec)
+    items[hold_seq(n, m, 0)].param3 = float("nan")
+    expect_error(codec, items, hold_seq(n, m, 0), "hold 0 param3 is NaN")
 
 
 def test_round_trip_with_scale_and_across_midnight():
@@ -196,7 +238,10 @@ def test_route_off_the_map(codec):
 
 def test_structure_errors(codec):
     items = decoded_items(codec)
-    expect_error(codec, items[:-1], None, "= 13 items, mission has 12")
+    items[-1].seq -= 1  # the last hold left out
+    expect_error(codec, items[:-2] + items[-1:], None, "= 16 items, mission has 15")
+    items = decoded_items(codec)
+    expect_error(codec, items[:-1], 14, "plan: command 31012 is not MAV_CMD_USER_4")
     items = decoded_items(codec)
     items[time_seq(1)].command = mavlink.MAV_CMD_CONDITION_DELAY
     err = expect_error(codec, items, time_seq(1), "is not MAV_CMD_NAV_DELAY (93)")
@@ -212,8 +257,8 @@ def test_structure_errors(codec):
     items[4].seq = 9
     expect_error(codec, items, 4, "has seq 9, expected 4")
     items = decoded_items(codec)
-    items[0].param1 = 2.0
-    expect_error(codec, items, 0, "format version 2 is not supported")
+    items[0].param1 = 3.0
+    expect_error(codec, items, 0, "format version 3 is not supported")
     expect_error(codec, decoded_items(codec), 0, "clearance is for aircraft 2, this is aircraft 3",
                  expected_aircraft_id=3)
     expect_error(codec, [], None, "empty mission")

@@ -2,13 +2,18 @@
 
 A clearance is: the aircraft (its MAVLink system id), a clearance id, a
 clearance *epoch* (Unix time, ms resolution), the route as waypoints in the
-local ENU frame (metres) each with a planned time (s after the epoch), and
-for each intersection on the route its slot ``[T_in, T_out]`` (s after the
-epoch).
+local ENU frame (metres) each with a planned time (s after the epoch), for
+each intersection on the route its slot ``[T_in, T_out]`` (s after the
+epoch), its *holds* -- the points where it must stop unless released, each
+with the aircraft it waits for and the time it is planned to get there --
+and, for an amendment, the clearance it amends (a re-plan: the same route
+from where the aircraft is, new timing and holds; the companion takes it
+without a new approval, ``companion.taxi``).
 
-Wire format: a standard mission (``mission_type`` = MAV_MISSION_TYPE_MISSION)
-of ``MISSION_ITEM_INT`` items, ``1 + 2 * n_waypoints + n_slots`` of them, all
-``autocontinue`` = 1, ``current`` = 0, in this order:
+Wire format (version 2): a standard mission (``mission_type`` =
+MAV_MISSION_TYPE_MISSION) of ``MISSION_ITEM_INT`` items,
+``1 + 2 * n_waypoints + n_slots + n_holds + 1`` of them, all ``autocontinue``
+= 1, ``current`` = 0, in this order:
 
 ========  =======================  ============================================
 seq       command (frame)          fields
@@ -36,7 +41,23 @@ seq       command (frame)          fields
           (31011, MAV_FRAME_       (0..16777215); x = T_in, y = T_out, in
           MISSION)                 integer milliseconds after the epoch;
                                    param2..4 = 0, z = 0.
+1+2n+m+j  ``MAV_CMD_USER_3``       hold j. x = latitude, y = longitude (degE7)
+          (31012, MAV_FRAME_       of the hold point; z = 0 m; param1 = hold
+          GLOBAL_RELATIVE_ALT_     index (0..16777215, unique); param2 = the
+          INT)                     system id of the aircraft it waits for
+                                   (1..255); param3 = its planned time there,
+                                   s after the epoch (float32, kept to 10 ms);
+                                   param4 = 0. Released by ``COMMAND_LONG``
+                                   ``MAV_CMD_USER_3`` (clearance id, index):
+                                   :mod:`.dialect`.
+last      ``MAV_CMD_USER_4``       plan. param1 = the number of holds h;
+          (31013, MAV_FRAME_       param2 = the clearance id this one amends,
+          MISSION)                 -1 for none; param3, param4 = 0; x = y = 0,
+                                   z = 0.
 ========  =======================  ============================================
+
+Version 1 (the same without the holds and the plan item) is still decoded:
+a clearance without holds that amends nothing.
 
 Why this layout: a stock GCS (MAVProxy ``wp list``, QGroundControl) downloads
 and displays it as an ordinary route -- the waypoints on the map, each
@@ -45,7 +66,9 @@ means operationally (not before), and a stock autopilot flying it would hold
 at each waypoint until its planned time rather than run early. The USER_1/2
 items are MAVLink's reserved user commands, which GCSs list and keep but never
 show as flown. Waypoint hold times stay 0 and param4 stays the yaw, so no
-field is given a meaning other than its standard one.
+field is given a meaning other than its standard one. A hold is an item with a
+position (a GCS shows it on the map) but not a waypoint: a stock autopilot
+would not stop there; the companion does, until released.
 
 Exactness: times are quantised to 1 ms on encode and round-trip exactly
 (hour/minute are exact small integers in float32, and the seconds field has
@@ -67,7 +90,8 @@ naming the mission item (seq) and the problem: NaN / infinite values,
 out-of-range values, wrong command / frame / mission type / sequence, fewer
 than 2 waypoints, planned times not strictly increasing, a slot with
 ``T_out <= T_in``, a slot already over at ``now`` (``epoch + T_out <= now``),
-a waypoint outside the map bounding box.
+a waypoint or hold outside the map bounding box, two holds with one index, a
+hold waiting for the aircraft itself, a clearance amending itself.
 """
 from __future__ import annotations
 
@@ -83,11 +107,15 @@ from .dialect import COMP_ONBOARD_COMPUTER, mavlink
 
 _EXTENT = {"ge": -COORD_MAX_M, "le": COORD_MAX_M, "unit": "m"}
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+FORMAT_VERSIONS = (1, 2)  # decoded
 CMD_HEADER = mavlink.MAV_CMD_USER_1
 CMD_WAYPOINT = mavlink.MAV_CMD_NAV_WAYPOINT
 CMD_TIME = mavlink.MAV_CMD_NAV_DELAY
 CMD_SLOT = mavlink.MAV_CMD_USER_2
+CMD_HOLD = mavlink.MAV_CMD_USER_3
+CMD_PLAN = mavlink.MAV_CMD_USER_4
+HOLD_TIME_S = 0.01  # the resolution of a hold's planned time on the wire
 FRAME_POSITION = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
 #: QGC and others may send the non-INT frame id in MISSION_ITEM_INT; same meaning here.
 FRAME_POSITION_ALIASES = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT)
@@ -130,16 +158,30 @@ class IntersectionSlot:
 
 
 @dataclass(frozen=True)
+class ClearanceHold:
+    """Stop short of (east, north) until released: ``leader`` (a system id) passes its gate."""
+
+    index: int
+    east: float  # m, local ENU
+    north: float  # m
+    t: float  # s after the epoch: planned arrival here
+    leader: int  # system id of the aircraft it waits for
+
+
+@dataclass(frozen=True)
 class TaxiClearance:
     aircraft_id: int
     clearance_id: int
     epoch: float  # Unix seconds (ms resolution on the wire)
     waypoints: tuple[Waypoint, ...]
     slots: tuple[IntersectionSlot, ...] = field(default_factory=tuple)
+    holds: tuple[ClearanceHold, ...] = field(default_factory=tuple)
+    amends: int | None = None  # the clearance id this one amends (a re-plan), or None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "waypoints", tuple(self.waypoints))
         object.__setattr__(self, "slots", tuple(self.slots))
+        object.__setattr__(self, "holds", tuple(self.holds))
 
     def absolute(self, t: float) -> float:
         """Unix time of a time given relative to the epoch."""
@@ -208,6 +250,10 @@ def time_seq(i: int) -> int:
 
 def slot_seq(n_waypoints: int, k: int) -> int:
     return 1 + 2 * n_waypoints + k
+
+
+def hold_seq(n_waypoints: int, n_slots: int, j: int) -> int:
+    return 1 + 2 * n_waypoints + n_slots + j
 
 
 def _ms(seconds: float) -> int:
@@ -299,6 +345,27 @@ class ClearanceCodec:
                 raise ClearanceError(
                     s, f"slot {k} (intersection {iid}) ended at {epoch + out_ms / 1000.0:.3f}, "
                        f"in the past (now {now:.3f})")
+        indices: set[int] = set()
+        for j, h in enumerate(c.holds):
+            s = hold_seq(n, len(c.slots), j)
+            index = _integral(s, f"hold {j} index", h.index, 0, MAX_ID)
+            if index in indices:
+                raise ClearanceError(s, f"hold {j}: index {index} is used twice")
+            indices.add(index)
+            leader = _integral(s, f"hold {j} leader", h.leader, 1, 255)
+            if leader == c.aircraft_id:
+                raise ClearanceError(s, f"hold {j} waits for the aircraft itself ({leader})")
+            e = _finite(s, f"hold {j} east", h.east)
+            nn = _finite(s, f"hold {j} north", h.north)
+            if self.bounds is not None and not self.bounds.contains(e, nn):
+                raise ClearanceError(s, f"hold {j} at E {e:.2f} m, N {nn:.2f} m is off the map")
+            t = _finite(s, f"hold {j} planned time", h.t)
+            if not 0.0 <= t < HORIZON_MS / 1000.0:
+                raise ClearanceError(s, f"hold {j} planned time {t} s out of range [0, {HORIZON_MS // 1000}) s")
+        if c.amends is not None:
+            amends = _integral(None, "amended clearance id", c.amends, 0, MAX_ID)
+            if amends == c.clearance_id:
+                raise ClearanceError(None, f"clearance {amends} amends itself")
 
     # ------------------------------------------------------------ encode
     def encode(self, c: TaxiClearance, *, now: float | None = None,
@@ -313,10 +380,7 @@ class ClearanceCodec:
                        float(c.clearance_id), float(n), epoch_ms // MS_PER_DAY,
                        epoch_ms % MS_PER_DAY, float(m), ts, tc)]
         for i, wp in enumerate(c.waypoints):
-            lat, lon = self.georef.to_geodetic(wp.east, wp.north)
-            x, y = int(round(lat * 1e7)), int(round(lon * 1e7))
-            if not (-900_000_000 <= x <= 900_000_000 and -1_800_000_000 <= y <= 1_800_000_000):
-                raise ClearanceError(waypoint_seq(i), f"waypoint {i} maps to lat {lat}, lon {lon}: out of range")
+            x, y = self._degE7(waypoint_seq(i), f"waypoint {i}", wp.east, wp.north)
             items.append(_item(waypoint_seq(i), FRAME_POSITION, CMD_WAYPOINT, 0.0, 0.0, 0.0,
                                math.nan, x, y, 0.0, ts, tc))
             tod = (epoch_ms + _ms(wp.t)) % MS_PER_DAY
@@ -325,7 +389,21 @@ class ClearanceCodec:
         for k, slot in enumerate(c.slots):
             items.append(_item(slot_seq(n, k), FRAME_NONE, CMD_SLOT, float(slot.intersection_id),
                                0.0, 0.0, 0.0, _ms(slot.t_in), _ms(slot.t_out), 0.0, ts, tc))
+        for j, h in enumerate(c.holds):
+            seq = hold_seq(n, m, j)
+            x, y = self._degE7(seq, f"hold {j}", h.east, h.north)
+            items.append(_item(seq, FRAME_POSITION, CMD_HOLD, float(h.index), float(h.leader),
+                               round(h.t / HOLD_TIME_S) * HOLD_TIME_S, 0.0, x, y, 0.0, ts, tc))
+        items.append(_item(hold_seq(n, m, len(c.holds)), FRAME_NONE, CMD_PLAN, float(len(c.holds)),
+                           -1.0 if c.amends is None else float(c.amends), 0.0, 0.0, 0, 0, 0.0, ts, tc))
         return items
+
+    def _degE7(self, seq: int, what: str, east: float, north: float) -> tuple[int, int]:
+        lat, lon = self.georef.to_geodetic(east, north)
+        x, y = int(round(lat * 1e7)), int(round(lon * 1e7))
+        if not (-900_000_000 <= x <= 900_000_000 and -1_800_000_000 <= y <= 1_800_000_000):
+            raise ClearanceError(seq, f"{what} maps to lat {lat}, lon {lon}: out of range")
+        return x, y
 
     # ------------------------------------------------------------ decode
     def decode(self, items: Sequence[Any], *, now: float | None = None,
@@ -347,8 +425,9 @@ class ClearanceCodec:
         for p in ("param1", "param2", "param3", "param4", "z"):
             _finite(0, f"header {p}", getattr(h, p))
         version = _integral(0, "header format version (param1)", h.param1, 0, MAX_ID)
-        if version != FORMAT_VERSION:
-            raise ClearanceError(0, f"format version {version} is not supported (expected {FORMAT_VERSION})")
+        if version not in FORMAT_VERSIONS:
+            raise ClearanceError(0, f"format version {version} is not supported "
+                                    f"(expected {' or '.join(map(str, FORMAT_VERSIONS))})")
         aircraft = _integral(0, "aircraft id (param2)", h.param2, 1, 255)
         if expected_aircraft_id is not None and aircraft != expected_aircraft_id:
             raise ClearanceError(0, f"clearance is for aircraft {aircraft}, this is aircraft {expected_aircraft_id}")
@@ -362,10 +441,16 @@ class ClearanceCodec:
         if not 0 <= int(h.y) < MS_PER_DAY:
             raise ClearanceError(0, f"epoch millisecond of day (y) {h.y} out of range 0..{MS_PER_DAY - 1}")
         epoch_ms = int(h.x) * MS_PER_DAY + int(h.y)
-        expected = 1 + 2 * n + m
+        n_holds, amends = 0, None
+        if version >= 2:
+            if len(items) < 2 + 2 * n + m:
+                raise ClearanceError(None, f"header announces {n} waypoints and {m} slots: at least "
+                                           f"{2 + 2 * n + m} items, mission has {len(items)}")
+            n_holds, amends = self._plan_item(items[-1], len(items) - 1)
+        expected = 1 + 2 * n + m + (n_holds + 1 if version >= 2 else 0)
         if len(items) != expected:
-            raise ClearanceError(None, f"header announces {n} waypoints and {m} slots = {expected} items, "
-                                       f"mission has {len(items)}")
+            raise ClearanceError(None, f"header announces {n} waypoints, {m} slots and {n_holds} holds = "
+                                       f"{expected} items, mission has {len(items)}")
         waypoints = []
         for i in range(n):
             s = waypoint_seq(i)
@@ -381,12 +466,7 @@ class ClearanceCodec:
             z = _finite(s, f"waypoint {i} altitude (z)", w.z)
             if abs(z) > ALTITUDE_TOLERANCE_M:
                 raise ClearanceError(s, f"waypoint {i} altitude {z} m out of range (a taxi route is at 0 m)")
-            lat, lon = int(w.x) / 1e7, int(w.y) / 1e7
-            if not -90.0 <= lat <= 90.0:
-                raise ClearanceError(s, f"waypoint {i} latitude {lat:.7f} deg out of range [-90, 90]")
-            if not -180.0 <= lon <= 180.0:
-                raise ClearanceError(s, f"waypoint {i} longitude {lon:.7f} deg out of range [-180, 180]")
-            east, north = self.georef.to_enu(lat, lon)
+            east, north = self._enu(w, s, f"waypoint {i}")
 
             s2 = time_seq(i)
             d = items[s2]
@@ -418,9 +498,41 @@ class ClearanceCodec:
             if int(it.x) < 0 or int(it.y) < 0:
                 raise ClearanceError(s, f"slot {k} times x={it.x}, y={it.y} ms must be >= 0")
             slots.append(IntersectionSlot(iid, int(it.x) / 1000.0, int(it.y) / 1000.0))
-        c = TaxiClearance(aircraft, clearance_id, epoch_ms / 1000.0, tuple(waypoints), tuple(slots))
+        holds = []
+        for j in range(n_holds):
+            s = hold_seq(n, m, j)
+            it = items[s]
+            self._expect(it, s, f"hold {j}", CMD_HOLD, FRAME_POSITION_ALIASES)
+            for p in ("param1", "param2", "param3", "param4", "z"):
+                _finite(s, f"hold {j} {p}", getattr(it, p))
+            if abs(float(it.z)) > ALTITUDE_TOLERANCE_M:
+                raise ClearanceError(s, f"hold {j} altitude {it.z} m out of range (a taxi route is at 0 m)")
+            east, north = self._enu(it, s, f"hold {j}")
+            index = _integral(s, f"hold {j} index (param1)", it.param1, 0, MAX_ID)
+            leader = _integral(s, f"hold {j} leader (param2)", it.param2, 1, 255)
+            holds.append(ClearanceHold(index, east, north, round(float(it.param3) / HOLD_TIME_S) * HOLD_TIME_S,
+                                       leader))
+        c = TaxiClearance(aircraft, clearance_id, epoch_ms / 1000.0, tuple(waypoints), tuple(slots),
+                          tuple(holds), amends)
         self.validate(c, now=now)
         return c
+
+    def _enu(self, item: Any, seq: int, what: str) -> tuple[float, float]:
+        lat, lon = int(item.x) / 1e7, int(item.y) / 1e7
+        if not -90.0 <= lat <= 90.0:
+            raise ClearanceError(seq, f"{what} latitude {lat:.7f} deg out of range [-90, 90]")
+        if not -180.0 <= lon <= 180.0:
+            raise ClearanceError(seq, f"{what} longitude {lon:.7f} deg out of range [-180, 180]")
+        return self.georef.to_enu(lat, lon)
+
+    def _plan_item(self, item: Any, seq: int) -> tuple[int, int | None]:
+        """The plan item (the last one): the number of holds and the amended clearance id."""
+        self._expect(item, seq, "plan", CMD_PLAN, (FRAME_NONE,))
+        for p in ("param1", "param2", "param3", "param4", "z"):
+            _finite(seq, f"plan {p}", getattr(item, p))
+        n_holds = _integral(seq, "hold count (param1)", item.param1, 0, MAX_ID)
+        amends = _integral(seq, "amended clearance id (param2)", item.param2, -1, MAX_ID)
+        return n_holds, None if amends < 0 else amends
 
     @staticmethod
     def _expect(item: Any, seq: int, role: str, command: int, frames: Iterable[int]) -> None:
@@ -439,6 +551,7 @@ def _cmd_name(command: int) -> str:
 
 
 __all__ = [
-    "FORMAT_VERSION", "ClearanceError", "Waypoint", "IntersectionSlot", "TaxiClearance",
-    "GeoReference", "MapBounds", "ClearanceCodec", "waypoint_seq", "time_seq", "slot_seq",
+    "FORMAT_VERSION", "FORMAT_VERSIONS", "ClearanceError", "Waypoint", "IntersectionSlot", "ClearanceHold",
+    "TaxiClearance", "GeoReference", "MapBounds", "ClearanceCodec", "waypoint_seq", "time_seq", "slot_seq",
+    "hold_seq",
 ]

@@ -56,6 +56,15 @@ ABORT (SOC or GCS -> companion)
     emergency stop). ``MAV_CMD_DO_FLIGHTTERMINATION`` (185) with
     ``param1`` = 1 is accepted as ABORT too.
 
+RELEASE (SOC -> companion)
+    ``MAV_CMD_USER_3`` (31012): ``param1`` = a clearance id, ``param2`` = the
+    index of one of its holds (the clearance's ``MAV_CMD_USER_3`` mission
+    items, :mod:`safetaxi.wire.mavlink.clearance`): the aircraft ahead of it
+    there has passed its gate, the aircraft may go on past the hold. The
+    companion answers ``ACCEPTED`` for a hold of the clearance it holds and
+    ``DENIED`` otherwise; a release never moves an aircraft that is not
+    cleared, approved and taxiing.
+
 :func:`classify_command` maps a received ``COMMAND_LONG`` / ``COMMAND_INT``
 onto these meanings; the ``*_command`` builders make the messages.
 
@@ -106,6 +115,9 @@ CMD_CLEARANCE_REQUEST = mavlink.MAV_CMD_ARM_AUTHORIZATION_REQUEST  # 3001
 CMD_PAUSE_CONTINUE = mavlink.MAV_CMD_DO_PAUSE_CONTINUE  # 193
 CMD_ARM_DISARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM  # 400
 CMD_FLIGHT_TERMINATION = mavlink.MAV_CMD_DO_FLIGHTTERMINATION  # 185
+#: the release of a clearance's hold (param1 clearance id, param2 hold index): the number of
+#: the mission item that carries the hold in the clearance (:mod:`.clearance`)
+CMD_RELEASE = mavlink.MAV_CMD_USER_3  # 31012
 FORCE_DISARM_MAGIC = 21196.0
 
 assert CMD_CLEARANCE_REQUEST == 3001 and CMD_PAUSE_CONTINUE == 193
@@ -174,6 +186,7 @@ class TaxiCommand(enum.Enum):
     HOLD = "hold"
     RESUME = "resume"
     ABORT = "abort"
+    RELEASE = "release"
 
 
 @dataclass(frozen=True)
@@ -181,6 +194,9 @@ class ClassifiedCommand:
     kind: TaxiCommand
     #: for CLEARANCE_REQUEST: the requesting aircraft's system id
     aircraft_id: int | None = None
+    #: for RELEASE: the clearance and the index of its hold
+    clearance_id: int | None = None
+    hold: int | None = None
 
 
 def _params(msg: Any) -> tuple[float, float]:
@@ -215,6 +231,10 @@ def classify_command(msg: Any) -> ClassifiedCommand | None:
         if p1 != int(p1) or not 1 <= p1 <= 255:
             return None
         return ClassifiedCommand(TaxiCommand.CLEARANCE_REQUEST, aircraft_id=int(p1))
+    if cmd == CMD_RELEASE:
+        if p1 != int(p1) or p2 != int(p2) or not (0 <= p1 <= 2**24 - 1 and 0 <= p2 <= 2**24 - 1):
+            return None
+        return ClassifiedCommand(TaxiCommand.RELEASE, clearance_id=int(p1), hold=int(p2))
     return None
 
 
@@ -231,6 +251,13 @@ def clearance_request_command(aircraft_id: int, soc_system: int,
     if not 1 <= int(aircraft_id) <= 255:
         raise ValueError(f"aircraft id {aircraft_id} is not a MAVLink system id (1..255)")
     return _command_long(soc_system, soc_component, CMD_CLEARANCE_REQUEST, float(aircraft_id))
+
+
+def release_command(target_system: int, clearance_id: int, hold: int,
+                    target_component: int = COMP_ONBOARD_COMPUTER) -> Any:
+    """COMMAND_LONG USER_3: hold ``hold`` of clearance ``clearance_id`` is released (its leader
+    is past the gate)."""
+    return _command_long(target_system, target_component, CMD_RELEASE, float(clearance_id), float(hold))
 
 
 def hold_command(target_system: int, target_component: int = COMP_ONBOARD_COMPUTER) -> Any:
@@ -267,8 +294,8 @@ __all__ = [
     "mavlink", "mavutil", "MAVError", "COMP_AUTOPILOT", "COMP_ONBOARD_COMPUTER",
     "COMP_MISSIONPLANNER", "COMP_PATHPLANNER", "COMP_TELEMETRY_RADIO", "COMP_ALL",
     "SIK_RADIO_SYSTEM_ID", "CMD_CLEARANCE_REQUEST", "CMD_PAUSE_CONTINUE", "CMD_ARM_DISARM",
-    "CMD_FLIGHT_TERMINATION", "FORCE_DISARM_MAGIC", "COMMAND_MESSAGES", "message_name",
+    "CMD_FLIGHT_TERMINATION", "CMD_RELEASE", "FORCE_DISARM_MAGIC", "COMMAND_MESSAGES", "message_name",
     "message_id", "TaxiCommand", "ClassifiedCommand", "classify_command",
-    "clearance_request_command", "hold_command", "resume_command", "abort_command",
+    "clearance_request_command", "release_command", "hold_command", "resume_command", "abort_command",
     "clearance_ack",
 ]
