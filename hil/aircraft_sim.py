@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
 from safetaxi.core.scenario import AircraftSpec
-from safetaxi.wire.mavlink.dialect import TaxiState
+from safetaxi.wire.mavlink.dialect import TaxiState, state_name
 
 from .actuator_port import ActuatorPort
 from .faults import FaultInjector
@@ -64,6 +64,11 @@ class AircraftSim:
         aid = self.id
         return (lambda d, t: injector.link_drop(aid, "soc", scenario_time()),
                 lambda d, t: injector.link_delay(aid, "soc", scenario_time()))
+
+    def last_word(self) -> str:
+        """What its companion last told the SOC: its taxi state and last STATUSTEXT."""
+        state = state_name(self.op.states[-1][1]) if self.op.states else "no state yet"
+        return f"{state}: {self.op.texts[-1][1]}" if self.op.texts else state
 
     def has_taxied(self) -> bool:
         """Whether the SOC side has seen it taxiing."""

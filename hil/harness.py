@@ -94,7 +94,9 @@ import numpy as np
 from safetaxi.constants import HIL_TICK_US, SIM_START_US
 from safetaxi.core.planner import route_of
 from safetaxi.core.scenario import Scenario
-from safetaxi.files.results import AircraftResult, HilStats, LinkStats, LockstepStats, QtmLinkStats, RunResult
+from safetaxi.core.coordination import Unresolvable
+from safetaxi.files.results import (AircraftResult, HilStats, LinkStats, LockstepStats, QtmLinkStats, Refusal,
+                                    RunResult, SolveStats, explanation)
 from safetaxi.files.scenario_file import load_scenario
 from safetaxi.wire.lockstep import LockstepDriver
 
@@ -113,6 +115,7 @@ from .run_result import (DEPLOYMENT_STEP_BUDGET_MS, FlightLogStats, aircraft_lin
                          realtime_stats, rounded, solve_stats)
 from .scenario_run import GEO, CompanionSetup, Plan, crossing_clearance, hil_signing_key, make_plan, system_id_of
 from .soc_loop import SocLoop
+from .traffic_soc import TrafficSoc
 from .wait_and_go_soc import WaitAndGoSoc
 
 PRELUDE_S = 3.0
@@ -198,6 +201,7 @@ class Harness:
         self.monitor: Optional[OutcomeMonitor] = None
         self.recorder: Optional[Recorder] = None
         self._wag: Optional[WaitAndGoSoc] = None
+        self._traffic: Optional[TrafficSoc] = None
         self._realtime: Optional[_RealTime] = None
         self.wall: dict[str, float] = {}
         self.ppm_late = 0
@@ -248,7 +252,7 @@ class Harness:
         if self.soc_mode == "real":
             self.epoch_k = EPOCH_UNKNOWN_K
         else:
-            self.plan = make_plan(sc, self.method, self.epoch_unix)
+            self.plan = make_plan(sc, self.method, self.epoch_unix)  # Unresolvable: refused, before anything starts
         self.qtm = QtmServer("127.0.0.1", 0, [a.id for a in sc.aircraft] + list(self.obstacles),
                              frequency_hz=self.mocap_hz)
         await self.qtm.start()
@@ -263,11 +267,14 @@ class Harness:
                 self.on_console(self.soc.process)
         for a in self.aircraft.values():
             self._start_peers(a)
-        if self.method == "wait-and-go":
-            self._wag = WaitAndGoSoc(sc, self.plan, self.aircraft)
         # with a person approving through the real SOC, an aircraft starts when they say so
         started = None if self.soc is None or self.auto_approve else (lambda aid: self.aircraft[aid].has_taxied())
-        self.monitor = OutcomeMonitor(sc, self.aircraft, self.obstacles, operator_started=started)
+        self.monitor = OutcomeMonitor(sc, self.aircraft, self.obstacles, operator_started=started,
+                                      reason=lambda aid: self.aircraft[aid].last_word())
+        if self.method == "wait-and-go":
+            self._wag = WaitAndGoSoc(sc, self.plan, self.aircraft)
+        elif self.plan is not None and self.plan.traffic is not None:
+            self._traffic = TrafficSoc(self.plan, self.aircraft, lambda: set(self.monitor.core.arrivals))
         await self._start_companions()
         if self.record is not None:
             self.recorder = Recorder(self.record, self._recorder_taps())
@@ -360,9 +367,12 @@ class Harness:
         return joining
 
     def _replan(self, aid: str) -> Any:
-        """The SOC's re-clearance of an aircraft that lost its clearance: the rest of its
-        route from where it stands (as mocap sees it), starting REPLAN_LEAD_S from now,
-        without a slot (the aircraft's D-CBF separates it from the others)."""
+        """The SOC's re-clearance of an aircraft that lost its clearance: SAFE-TAXI's traffic
+        re-plans everyone (:meth:`TrafficSoc.reclear`); otherwise the rest of its route from
+        where it stands (as mocap sees it), starting REPLAN_LEAD_S from now, without a slot
+        (the aircraft's D-CBF separates it from the others)."""
+        if self._traffic is not None:
+            return self._traffic.reclear(aid, self.t_scn)
         a = self.aircraft[aid]
         route = route_of(a.spec, self.scenario.controller.phi_max)
         s = float(route.project(np.array(a.state[:2])))
@@ -390,8 +400,11 @@ class Harness:
         else:
             for a in self.aircraft.values():
                 a.op.step(now)
-        if self._wag is not None and self.k >= self.epoch_k and self.k % CONTROL_TICKS == 0:
-            self._wag.update(self.t_scn)
+        if self.k >= self.epoch_k and self.k % CONTROL_TICKS == 0:
+            if self._wag is not None:
+                self._wag.update(self.t_scn)
+            if self._traffic is not None:
+                self._traffic.update(self.t_scn)
         await self.lockstep.tick(self.t_us, STARTUP_TIMEOUT_S if joining else timeout_s, on_wait=self._alive,
                                  while_waiting=while_waiting)
         if joining:
@@ -426,7 +439,10 @@ class Harness:
     async def run(self) -> RunResult:
         wall0 = time.monotonic()
         try:
-            await self._setup()
+            try:
+                await self._setup()
+            except Unresolvable as exc:
+                return self._refused(exc)
             wall_setup = time.monotonic()
             # first TICK: sets every companion's clock; start-up (imports, solver) before its DONE
             await self._tick(STARTUP_TIMEOUT_S)
@@ -514,6 +530,7 @@ class Harness:
         acc = {aid: mon.acc_var(aid) for aid in self.aircraft}
         vals = [v for v in acc.values() if v is not None]
         done = outcome == "completed"
+        hold_stops = sum(1 for v in views.values() for _t, text in v.statustexts if text.startswith("holding for"))
         result = RunResult(
             scenario=self.scenario.name, method=self.method, outcome=outcome,
             comp_time_s=rounded(max(tr.arrival_s for tr in mon.tracks.values())) if done else None,
@@ -524,6 +541,8 @@ class Harness:
             solve_ms=solve_stats(logs), fallbacks=fallback_counts(logs),
             aircraft=[AircraftResult(aid, rounded(mon.tracks[aid].arrival_s), rounded(acc[aid], 4),
                                      views[aid].states, views[aid].statustexts) for aid in self.aircraft],
+            **explanation(mon.core, self._planned_order()),
+            replans=self._traffic.traffic.replans if self._traffic is not None else 0, hold_stops=hold_stops,
             hil=self._hil_stats(codes, logs, views), soc=self.soc.result() if self.soc is not None else None)
         if self.soc is None:  # the scripted SOC's operator actions act when it sends them
             for a in self.aircraft.values():
@@ -531,6 +550,15 @@ class Harness:
                     self.injector.hit(act.tag)
         states = {aid: v.states for aid, v in views.items()}
         return replace(result, faults=fault_reports(self.fault_list, self.injector, result, mon, states))
+
+    def _refused(self, exc: Unresolvable) -> RunResult:
+        """The result of a scenario the planner refused before anyone moved (as ``simulate``'s)."""
+        return RunResult(scenario=self.scenario.name, method=self.method, outcome="refused", comp_time_s=None,
+                         avg_acc_var=None, min_clearance_m=None, min_cbf_h=None, collisions=0, passing_order={},
+                         solve_ms=SolveStats(None, None, None), fallbacks={},
+                         aircraft=[AircraftResult(a.id, None, None) for a in self.scenario.aircraft],
+                         refusal=Refusal(exc.reason, list(exc.aircraft), [(round(w[0], 3), round(w[1], 3))
+                                                                          for w in exc.where]))
 
     def _hil_stats(self, codes: dict[str, Optional[int]], logs: dict[str, FlightLogStats],
                    views: dict[str, SocView]) -> HilStats:
@@ -552,8 +580,7 @@ class Harness:
                             LockstepStats(self.lockstep.seq, self.lockstep.resends, self.lockstep.rejected),
                             {aid: aircraft_links(a.fc.summary(), views[aid].counters, a.op.telemetry, a.ppm,
                                                  total_sim_s) for aid, a in self.aircraft.items()}),
-            companion_exit_codes=codes, planned_order=self._planned_order(),
-            trace_sha256=self.monitor.trace_sha256(),
+            companion_exit_codes=codes, trace_sha256=self.monitor.trace_sha256(),
             companion_pids={aid: a.comp.proc.pid for aid, a in self.aircraft.items() if a.comp},
             killed_companion_pids={aid: [c.proc.pid for c in a.killed] for aid, a in self.aircraft.items() if a.killed},
             obstacles=obstacle_stats(self.monitor, logs))

@@ -15,7 +15,9 @@ harness's time (:meth:`ScriptedOperator.step`), never by a wall clock:
   ``abort``, ``deny`` (until a later ``approve``), each logged with the
   aircraft's COMMAND_ACK;
 * a new clearance (:meth:`set_clearance`, e.g. wait-and-go's crossing) is
-  uploaded at once and approved on the request that follows;
+  uploaded at once and approved on the request that follows; an amendment
+  (:meth:`amend`, a re-plan of the clearance on board) is uploaded at once and
+  needs no approval; a release (:meth:`release`) of a hold goes out at once;
 * when the aircraft reports ``ready`` or ``waiting_for_mocap`` after it had
   accepted our clearance, that clearance is no longer on board (a restarted
   companion keeps nothing; an abort voids it): the operator asks ``replan``
@@ -37,8 +39,8 @@ from typing import Any, Callable, Optional
 from safetaxi.constants import SOC_SYSTEM_ID
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, GeoReference, TaxiClearance
 from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER,
-                                       abort_command, clearance_ack, hold_command, mavlink, resume_command,
-                                       state_name)
+                                       abort_command, clearance_ack, hold_command, mavlink, release_command,
+                                       resume_command, state_name)
 from safetaxi.wire.mavlink.mission_transfer import MissionUploader
 from safetaxi.wire.mavlink.signing import SigningPolicy
 from safetaxi.wire.mavlink.url import parse_link_url
@@ -101,6 +103,8 @@ class ScriptedOperator:
         self.log: list[tuple[float, str]] = []
         self.performed: list[Action] = []  # scripted actions carried out (their command sent)
         self.replans = 0
+        self.amendments = 0
+        self.releases = 0
         self.heartbeats_seen = 0
         self.telemetry: Counter = Counter()
         self.last_values: dict[str, float] = {}
@@ -148,6 +152,22 @@ class ScriptedOperator:
         self.on_board = self.approved = False
         self.uploader = None
         self._start_upload()
+
+    def amend(self, c: TaxiClearance) -> None:
+        """Upload the amendment ``c`` of the clearance on board (now, if reachable); the
+        aircraft takes it without a new approval."""
+        self.clearance = c
+        self.on_board = False
+        self.uploader = None
+        self.amendments += 1
+        self._start_upload()
+
+    def release(self, hold: int) -> bool:
+        """Release hold ``hold`` of the current clearance."""
+        if self.clearance is None:
+            return False
+        self.releases += 1
+        return self.send(release_command(self.system_id, self.clearance.clearance_id, hold))
 
     def _start_upload(self) -> None:
         if self.clearance is None or not self._peer_known:
@@ -295,6 +315,7 @@ class ScriptedOperator:
                 "dropped_out": s.dropped_out, "uploads": {"started": s.uploads_started, "done": s.uploads_done,
                                                           "failed": s.uploads_failed},
                 "approvals": s.approvals, "rejections": s.rejections, "replans": self.replans,
+                "amendments": self.amendments, "releases": self.releases,
                 "delayed_in": self._in.delayed, "delayed_out": self._out.delayed,
                 "signing_rejected": self.policy.stats.total_rejected,
                 "states": [[t, state_name(c)] for t, c in self.states]}

@@ -126,7 +126,7 @@ def fault_reports(faults: Sequence[Fault], injector: FaultInjector, result: RunR
                   states: Mapping[str, list[tuple[float, str]]]) -> list[FaultReport]:
     """Each fault's expectations checked against the run (``states``: aircraft -> the taxi
     states the SOC side saw, in scenario time)."""
-    speeds = {aid: tr.v_trace for aid, tr in monitor.tracks.items()}
+    speeds = {aid: monitor.v_trace(aid) for aid in monitor.tracks}
     resumes = {aid: [t for t, k, _i in injector.operator_actions(aid) if k == "resume"] for aid in monitor.tracks}
     out = []
     for i, f in enumerate(faults):

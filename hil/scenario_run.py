@@ -1,22 +1,22 @@
 """What the harness derives from a scenario file: clearances (the SOC's plan,
 made with the core) and one companion configuration per aircraft.
 
-Clearances (``method``):
+Clearances (``method``), each made by the shared translation of a plan into a
+clearance (:func:`safetaxi.wire.mavlink.flight_plan.clearance_of`):
 
-* ``safetaxi``: ``plan_intersections`` (Alg. 1 slots) -> each aircraft's
-  timing knots with the resolved delays (``reference.timing_knots``, exactly
-  what ``safetaxi_references`` fits its reference through) -> a
-  :class:`TaxiClearance` whose waypoints are the scenario's waypoints plus the
-  conflict-zone entry and exit points (collinear points: the companion's
-  rounded route is unchanged, checked), each with the knots' time at its arc
-  length; one slot per intersection ``[T_in, T_out]``.
-* ``naive``: the same at each aircraft's own ETA (no conflict resolution).
+* ``safetaxi``: the core's traffic (:class:`safetaxi.core.traffic.Traffic`,
+  what ``simulate`` runs): each aircraft's flight plan -- its reference and its
+  holds -- as its clearance; in the run, :class:`hil.traffic_soc.TrafficSoc`
+  releases the holds and re-plans. A scenario no order of passing makes safe is
+  refused before anyone moves (:class:`safetaxi.core.coordination.Unresolvable`).
+* ``naive``: each aircraft at its own ETA (no conflict resolution, no holds).
 * ``wait-and-go``: the approach clearance (to rest at the first zone's entry);
   the crossing clearance is made when the zone is granted
   (:func:`crossing_clearance`).
 
 :func:`crossing_clearance` also re-clears an aircraft that lost its clearance
-(a restarted companion): the rest of its route from where it stands.
+(a restarted companion) under ``naive`` and ``wait-and-go``: the rest of its
+route from where it stands.
 
 Times in a clearance are seconds after its epoch; scenario time 0 is the
 epoch of the first clearances.
@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,11 +33,14 @@ import numpy as np
 from safetaxi.constants import LAB_ORIGIN, SOC_SYSTEM_ID
 from safetaxi.files.companion_config import AircraftConfig, ControllerConfig, FailsafeConfig, LogConfig, lab_config
 from safetaxi.files.toml_write import dumps
-from safetaxi.wire.mavlink.clearance import GeoReference, IntersectionSlot, MapBounds, TaxiClearance, Waypoint
-from safetaxi.core.planner import IntersectionPlan, plan_intersections, route_of, route_through, zone_timings
-from safetaxi.core.reference import timing_knots
+from safetaxi.core.planner import (IntersectionPlan, coordination_params, intersections_of, members_of,
+                                   plan_intersections, route_of)
+from safetaxi.core.reference import route_reference, timing_knots
 from safetaxi.core.route import Route
 from safetaxi.core.scenario import AircraftSpec, Scenario
+from safetaxi.core.traffic import FlightPlan, Traffic
+from safetaxi.wire.mavlink.clearance import GeoReference, MapBounds, TaxiClearance
+from safetaxi.wire.mavlink.flight_plan import clearance_of
 
 METHODS = ("safetaxi", "naive", "wait-and-go")
 GEO = GeoReference(*LAB_ORIGIN, 1.0)
@@ -78,52 +81,6 @@ def map_bounds(scenario: Scenario) -> MapBounds:
     return MapBounds(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
 
 
-def _same_route(a: Route, b: Route, tol: float = 0.01) -> bool:
-    if abs(a.length - b.length) > tol:
-        return False
-    s = np.linspace(0.0, a.length, 200)
-    return float(np.max(np.linalg.norm(a.points_at(s) - b.points_at(s), axis=1))) <= tol
-
-
-def _clearance_from_knots(spec: AircraftSpec, scenario: Scenario, route: Route, s_k: np.ndarray,
-                          t_k: np.ndarray, extra_s: list[float], *, aircraft_id: int, clearance_id: int,
-                          epoch: float, slots: tuple[IntersectionSlot, ...],
-                          first_point: tuple[float, float] | None = None) -> TaxiClearance:
-    """Waypoints = the route's own corners' waypoints + points at ``extra_s``, timed by the knots."""
-    phi_max = scenario.controller.phi_max
-    base = [np.array(first_point if first_point is not None else spec.waypoints[0], float)]
-    base += [np.array(p, float) for p in spec.waypoints[1:]]
-    pts: list[tuple[float, np.ndarray]] = []
-    for p in base:
-        pts.append((route.project(p), p))
-    pts[0] = (0.0, pts[0][1])
-    pts[-1] = (route.length, pts[-1][1])
-    for s in extra_s:
-        if 0.05 < s < route.length - 0.05:
-            pts.append((float(s), route.point_at(s)))
-    pts.sort(key=lambda x: x[0])
-
-    def build(points: list[tuple[float, np.ndarray]]) -> tuple[Waypoint, ...]:
-        out: list[Waypoint] = []
-        for s, p in points:
-            t = float(np.interp(s, s_k, t_k))
-            if s >= route.length - 1e-9:
-                t = float(t_k[-1])
-            if out and (t <= out[-1].t + 1e-3 or math.dist((out[-1].east, out[-1].north), p) < 1e-3):
-                continue
-            out.append(Waypoint(round(float(p[0]), 4), round(float(p[1]), 4), round(t, 3)))
-        return tuple(out)
-
-    wps = build(pts)
-    c = TaxiClearance(aircraft_id, clearance_id, epoch, wps, slots)
-    got = route_through([(w.east, w.north) for w in c.waypoints], spec.length, phi_max)
-    if not _same_route(got, route):
-        # the extra points changed the corner rounding: the corners' waypoints only
-        keep = [x for x in pts if any(np.allclose(x[1], b) for b in base)]
-        c = TaxiClearance(aircraft_id, clearance_id, epoch, build(keep), slots)
-    return c
-
-
 @dataclass
 class Plan:
     """The SOC's plan for one run."""
@@ -135,37 +92,68 @@ class Plan:
     clearances: dict[str, TaxiClearance]  # aircraft id -> first clearance
     system_ids: dict[str, int]
     planned_order: dict[str, list[str]] = field(default_factory=dict)
+    traffic: Traffic | None = None  # safetaxi: the traffic in the loop
+
+
+def _zones(scenario: Scenario, route: Route) -> list[tuple[int, float, float]]:
+    """(intersection number, entry, exit arc length) of each conflict zone the route crosses."""
+    out = []
+    for i in scenario.intersections:
+        crossing = route.zone_crossing(np.array(i.center), i.radius)
+        if crossing is not None:
+            out.append((intersection_number(scenario, i.id), float(crossing[0]), float(crossing[1])))
+    return out
+
+
+def _clearance(scenario: Scenario, spec: AircraftSpec, fp: FlightPlan, route: Route, *, epoch: float,
+               aircraft_id: int, clearance_id: int, system_ids: dict[str, int], amends: int | None = None,
+               slots: bool = True) -> TaxiClearance:
+    return clearance_of(fp, spec.waypoints, route, length=spec.length, phi_max=scenario.controller.phi_max,
+                        aircraft_id=aircraft_id, clearance_id=clearance_id, epoch=epoch, t_epoch=0.0,
+                        system_ids=system_ids, zones=_zones(scenario, route) if slots else (), amends=amends)
+
+
+def _eta_plan(aircraft: str, route: Route, speed: float, accel: float, t_start: float, dt: float,
+              s0: float = 0.0) -> FlightPlan:
+    """A flight plan without holds at the ETA law along ``route`` (a part from ``s0`` on)."""
+    s_k, t_k = timing_knots(route, speed, accel, t_start, [])
+    return FlightPlan(aircraft, 0, s0, route_reference(route, s_k, t_k, dt, s0=s0), ())
+
+
+def flight_plan_clearance(plan: Plan, aircraft: str, clearance_id: int, amends: int | None = None) -> TaxiClearance:
+    """The clearance of an aircraft's flight plan in the traffic (safetaxi)."""
+    assert plan.traffic is not None
+    sc = plan.scenario
+    spec = next(a for a in sc.aircraft if a.id == aircraft)
+    return _clearance(sc, spec, plan.traffic.flight_plans[aircraft], plan.traffic.members[aircraft].route,
+                      epoch=plan.epoch, aircraft_id=plan.system_ids[aircraft], clearance_id=clearance_id,
+                      system_ids=plan.system_ids, amends=amends)
 
 
 def make_plan(scenario: Scenario, method: str, epoch: float) -> Plan:
+    """The first clearances; :class:`Unresolvable` when SAFE-TAXI refuses the scenario."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
     plans = plan_intersections(scenario)
     sysids = {s.id: system_id_of(i) for i, s in enumerate(scenario.aircraft)}
     out: dict[str, TaxiClearance] = {}
+    if method == "safetaxi":
+        traffic = Traffic(members_of(scenario), intersections_of(scenario), coordination_params(scenario),
+                          dt=scenario.dt, replan_tolerance_s=scenario.planner.replan_tolerance_s,
+                          replan_interval_s=scenario.planner.replan_interval_s)
+        plan = Plan(scenario, method, epoch, plans, out, sysids, traffic.passing_order(), traffic)
+        for spec in scenario.aircraft:
+            out[spec.id] = flight_plan_clearance(plan, spec.id, 1)
+        return plan
     for spec in scenario.aircraft:
-        route = route_of(spec, scenario.controller.phi_max)
         if method == "wait-and-go":
             out[spec.id] = approach_clearance(scenario, spec, plans, epoch, sysids[spec.id])
             continue
-        zones = zone_timings(spec, plans, resolved=(method == "safetaxi"))
-        s_k, t_k = timing_knots(route, spec.speed, scenario.planner.accel, spec.start_time, zones)
-        slots = []
-        for p in plans:
-            if spec.id in p.aircraft:
-                i = p.aircraft.index(spec.id)
-                if method == "safetaxi":
-                    t_in, t_out = float(p.resolution.t_in[i]), float(p.resolution.t_out[i])
-                else:
-                    t_in, t_out = float(p.resolution.eta_in[i]), float(p.resolution.eta_out[i])
-                slots.append(IntersectionSlot(intersection_number(scenario, p.intersection.id),
-                                              round(t_in, 3), round(max(t_out, t_in + 0.01), 3)))
-        extra = [z.s_in for z in zones] + [z.s_out for z in zones]
-        out[spec.id] = _clearance_from_knots(spec, scenario, route, s_k, t_k, extra,
-                                             aircraft_id=sysids[spec.id], clearance_id=1,
-                                             epoch=epoch, slots=tuple(slots))
-    order = {p.intersection.id: p.passing_order for p in plans} if method == "safetaxi" else {}
-    return Plan(scenario, method, epoch, plans, out, sysids, order)
+        route = route_of(spec, scenario.controller.phi_max)
+        fp = _eta_plan(spec.id, route, spec.speed, scenario.planner.accel, spec.start_time, scenario.dt)
+        out[spec.id] = _clearance(scenario, spec, fp, route, epoch=epoch, aircraft_id=sysids[spec.id],
+                                  clearance_id=1, system_ids=sysids)
+    return Plan(scenario, method, epoch, plans, out, sysids)
 
 
 def approach_clearance(scenario: Scenario, spec: AircraftSpec, plans: list[IntersectionPlan],
@@ -173,17 +161,17 @@ def approach_clearance(scenario: Scenario, spec: AircraftSpec, plans: list[Inter
     """Wait-and-go: to rest at the entry of the first zone on the route (or the whole route)."""
     route = route_of(spec, scenario.controller.phi_max)
     plan = plans[0] if plans else None
+    accel, dt = scenario.planner.accel, scenario.dt
     if plan is None or spec.id not in plan.aircraft:
-        s_k, t_k = timing_knots(route, spec.speed, scenario.planner.accel, spec.start_time, [])
-        return _clearance_from_knots(spec, scenario, route, s_k, t_k, [], aircraft_id=aircraft_id,
-                                     clearance_id=1, epoch=epoch, slots=())
-    s_in = float(plan.s_in[plan.aircraft.index(spec.id)])
-    part = route.between(0.0, s_in)
-    s_k, t_k = timing_knots(part, spec.speed, scenario.planner.accel, spec.start_time, [])
+        fp = _eta_plan(spec.id, route, spec.speed, accel, spec.start_time, dt)
+        return _clearance(scenario, spec, fp, route, epoch=epoch, aircraft_id=aircraft_id, clearance_id=1,
+                          system_ids={}, slots=False)
+    part = route.between(0.0, float(plan.s_in[plan.aircraft.index(spec.id)]))
     entry = part.points[-1]
-    wps = (Waypoint(float(spec.waypoints[0][0]), float(spec.waypoints[0][1]), round(float(t_k[0]), 3)),
-           Waypoint(round(float(entry[0]), 4), round(float(entry[1]), 4), round(float(t_k[-1]), 3)))
-    return TaxiClearance(aircraft_id, 1, epoch, wps, ())
+    approach = replace(spec, waypoints=(tuple(spec.waypoints[0]), (float(entry[0]), float(entry[1]))))
+    fp = _eta_plan(spec.id, part, spec.speed, accel, spec.start_time, dt)
+    return _clearance(scenario, approach, fp, part, epoch=epoch, aircraft_id=aircraft_id, clearance_id=1,
+                      system_ids={}, slots=False)
 
 
 def crossing_clearance(scenario: Scenario, spec: AircraftSpec, s_in: float, t_grant: float,
@@ -192,16 +180,10 @@ def crossing_clearance(scenario: Scenario, spec: AircraftSpec, s_in: float, t_gr
     goal, without a slot: wait-and-go's crossing from the zone entry, and the re-clearance of an
     aircraft whose clearance was lost, from where it stands."""
     route = route_of(spec, scenario.controller.phi_max)
-    part = route.between(s_in, route.length)
-    s_k, t_k = timing_knots(part, spec.speed, scenario.planner.accel, t_grant, [])
-    entry = part.points[0]
-    # waypoints: entry, then the scenario waypoints beyond the entry
-    beyond = [p for p in spec.waypoints[1:] if route.project(np.array(p, float)) > s_in + 0.05]
-    fake = AircraftSpec(spec.id, spec.priority, spec.speed, spec.length, spec.radius,
-                        (tuple(entry), *beyond))
-    return _clearance_from_knots(fake, scenario, part, s_k, t_k, [], aircraft_id=aircraft_id,
-                                 clearance_id=clearance_id, epoch=epoch, slots=(),
-                                 first_point=(float(entry[0]), float(entry[1])))
+    fp = _eta_plan(spec.id, route.between(s_in, route.length), spec.speed, scenario.planner.accel, t_grant,
+                   scenario.dt, s0=s_in)
+    return _clearance(scenario, spec, fp, route, epoch=epoch, aircraft_id=aircraft_id, clearance_id=clearance_id,
+                      system_ids={}, slots=False)
 
 
 # ------------------------------------------------------------------ config
@@ -249,5 +231,6 @@ def companion_config(scenario: Scenario, s: CompanionSetup) -> str:
                                        f"aircraft {spec.id!r}")
 
 
-__all__ = ["METHODS", "SOC_SYSTEM_ID", "GEO", "hil_signing_key", "Plan", "make_plan", "approach_clearance", "crossing_clearance",
+__all__ = ["METHODS", "SOC_SYSTEM_ID", "GEO", "hil_signing_key", "Plan", "make_plan", "flight_plan_clearance",
+           "approach_clearance", "crossing_clearance",
            "CompanionSetup", "companion_config", "initial_state", "system_id_of", "map_bounds"]

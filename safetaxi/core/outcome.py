@@ -97,9 +97,12 @@ class OutcomeMonitor:
     # ------------------------------------------------------------------ the check
     def step(self, t: float, states: Mapping[str, Sequence[float]],
              obstacles: Mapping[str, tuple[Sequence[float], Sequence[float]]],
-             reasons: Mapping[str, str] | None = None, sample: bool = True) -> str | None:
+             reasons: Mapping[str, str] | None = None, sample: bool = True, pending: bool = False) -> str | None:
         """One instant: ``states`` per aircraft [x, y, theta, v]; ``obstacles`` per body
-        (position, velocity) (absent: not on the floor). Returns the outcome once decided."""
+        (position, velocity) (absent: not on the floor). ``sample``: an instant of the metrics'
+        grid (the deadlock clock, min h, speeds); ``pending``: someone is yet to start an
+        aircraft (an operator's approval): no deadlock meanwhile. Returns the outcome once
+        decided."""
         self.reasons = dict(reasons or {})
         clear, hmin = self._pairs(t, states, obstacles)
         if sample:
@@ -122,7 +125,7 @@ class OutcomeMonitor:
                     self.entries[ident][a] = round(t, 3)
         if len(self.arrivals) == len(self.aircraft):
             self.outcome = "completed"
-        elif sample and self._deadlocked(t, states, obstacles):
+        elif sample and self._deadlocked(t, states, obstacles, pending):
             self.outcome = "deadlock"
         elif t >= self.max_time - 1e-9:
             self.outcome = "timeout"
@@ -182,8 +185,8 @@ class OutcomeMonitor:
             del self._open[key]
 
     def _deadlocked(self, t: float, states: Mapping[str, Sequence[float]],
-                    obstacles: Mapping[str, tuple[Sequence[float], Sequence[float]]]) -> bool:
-        waiting = any(t < self.aircraft[a].start_time for a in states)
+                    obstacles: Mapping[str, tuple[Sequence[float], Sequence[float]]], pending: bool) -> bool:
+        waiting = pending or any(t < self.aircraft[a].start_time for a in states)
         active = [a for a in states if a not in self.arrivals and t >= self.aircraft[a].start_time]
         moving = [a for a in active if float(states[a][3]) > PROGRESS_SPEED]
         for a in active:

@@ -135,12 +135,26 @@ class Traffic:
             out[a] = t - self.plan.time_at(a, s)
         return out
 
+    def released_ahead(self, aircraft: str) -> list[int]:
+        """The holds of ``aircraft`` released and not yet passed (what a lost release command
+        would leave it waiting at: sent again until it is past)."""
+        fp = self.flight_plans.get(aircraft)
+        if fp is None:
+            return []
+        done = self.coordinator.released.get(aircraft, set())
+        return [h.index for h in fp.holds if h.index in done and h.s > self.progress[aircraft] - 1e-6]
+
     def _replan(self, t: float, speeds: Mapping[str, float], arrived: set[str]) -> bool:
         late = self.lateness(t, arrived)
         if not late or max(abs(v) for v in late.values()) <= self.replan_tolerance_s:
             return False
         if t - self.last_replan < self.replan_interval_s:
             return False
+        return self.replan(t, speeds, arrived)
+
+    def replan(self, t: float, speeds: Mapping[str, float], arrived: set[str]) -> bool:
+        """Plan every aircraft not arrived again now, from its progress and speed, keeping every
+        order (module text); False (the plan in force stays) if no timing is safe."""
         self.last_replan = t
         agents, offsets = [], {}
         for a in self.plan.agents:

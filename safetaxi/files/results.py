@@ -268,7 +268,6 @@ class HilStats(_Json):
     realtime: Optional[RealtimeStats]
     links: LinkStats
     companion_exit_codes: dict[str, Optional[int]]
-    planned_order: dict[str, list[str]]
     trace_sha256: str  # of every plant's trace: equal for equal lockstep runs
     companion_pids: dict[str, int]
     killed_companion_pids: dict[str, list[int]]
