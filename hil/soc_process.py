@@ -72,6 +72,7 @@ class SocProcess:
         self.password = secrets.token_urlsafe(12)
         add_account(self.accounts_file, HIL_OPERATOR, self.hil_role, self.password)
         self._logged_in = False
+        self._csrf = ""
         self.config_path = self.dir / "soc.toml"
         self.database = self.dir / "soc-audit.sqlite"
         self.proc: Optional[subprocess.Popen] = None
@@ -125,6 +126,7 @@ class SocProcess:
         async with self._http.post("/api/login", json={"username": HIL_OPERATOR, "password": self.password}) as r:
             if r.status != 200:
                 raise SocProcessError(f"cannot log in to the SOC as {HIL_OPERATOR}: HTTP {r.status}")
+            self._csrf = (await r.json())["csrf"]  # sent with every command (the console's CSRF check)
         self._logged_in = True
 
     def stderr_tail(self, n: int = 2000) -> str:
@@ -140,7 +142,8 @@ class SocProcess:
         """An operator command over the console's API; returns {"status", "body"} (no raise:
         a refused command is part of what a fault run reports)."""
         await self._login()
-        async with self._http.post(f"/api/aircraft/{aircraft}/{what}") as r:
+        async with self._http.post(f"/api/aircraft/{aircraft}/{what}", json={},
+                                   headers={"X-CSRF-Token": self._csrf}) as r:
             return {"status": r.status, "body": await r.text()}
 
     async def state(self) -> dict[str, Any]:

@@ -30,3 +30,7 @@ LAB_ORIGIN = (40.4237, -86.9212, 180.0)
 #: The largest |east| or |north| (m) of any point in a file (scenario, airport, map box):
 #: an airport's size, so a typo (a missing decimal point) is an error, not a 100 km route.
 COORD_MAX_M = 10_000.0
+
+#: The greatest taxi speed (m/s) any file may give (an aircraft's speed, the controller's
+#: v_max): a reported speed above it is physically impossible for these aircraft and refused.
+TAXI_SPEED_MAX_M_S = 10.0

@@ -24,6 +24,7 @@ import asyncio
 import logging
 import os
 import signal
+import ssl
 import sys
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from .config import FormatError, SocConfig, load_config
 from safetaxi.wire.lockstep import LockstepFollower, SimClock
 
 from .operations import SocCore
+from .tls import ensure_self_signed, fingerprint, server_context
 from .web import make_app
 
 log = logging.getLogger("soc")
@@ -50,18 +52,20 @@ class Soc:
             self.core = SocCore(cfg, mono=self.clock.now, wall=self.clock.now)
         else:
             self.core = SocCore(cfg)
-        self.app = make_app(self.core, self.auth, update_hz=cfg.web.update_hz)
+        self.app = make_app(self.core, self.auth, update_hz=cfg.web.update_hz, tls=cfg.web.tls)
         self.runner: web.AppRunner | None = None
         self._tick_task: asyncio.Task | None = None
         self._lockstep: LockstepFollower | None = None
         self.web_port = 0
         self._started: dict[str, object] = {}
+        self.warnings: list[str] = []  # printed and audited at start-up
 
     async def start(self) -> None:
         await self.core.endpoint.open()
+        ssl_ctx = self._tls()
         self.runner = web.AppRunner(self.app, access_log=None)
         await self.runner.setup()
-        site = web.TCPSite(self.runner, self.cfg.web.host, self.cfg.web.port)
+        site = web.TCPSite(self.runner, self.cfg.web.host, self.cfg.web.port, ssl_context=ssl_ctx)
         await site.start()
         server = site._server  # the bound port (port 0 = any)
         self.web_port = int(server.sockets[0].getsockname()[1]) if server and server.sockets else self.cfg.web.port
@@ -69,6 +73,9 @@ class Soc:
                          "pid": os.getpid(), "map": self.core.map.source, "clock": self.cfg.clock.source,
                          "aircraft": {a.id: a.system_id for a in self.cfg.aircraft},
                          "gcs": [str(u) for u in self.cfg.gcs]}
+        for text in self.warnings:
+            log.warning("%s", text)
+        self._started["warnings"] = list(self.warnings)
         if self.clock is None:
             self.core.audit.append("system", details=self._started)
             self._tick_task = asyncio.ensure_future(self._ticker())
@@ -77,6 +84,24 @@ class Soc:
             self._lockstep = LockstepFollower(self.cfg.clock.lockstep_host, self.cfg.clock.lockstep_port,
                                               self.clock, self._on_tick)
             self._tick_task = asyncio.ensure_future(self._lockstep.run())
+
+    def _tls(self) -> ssl.SSLContext | None:
+        """The console's SSL context (``None``: plain HTTP, with a warning unless on loopback)."""
+        w = self.cfg.web
+        if w.tls_cert is None or w.tls_key is None:
+            if not w.loopback:
+                self.warnings.append(f"the console on {w.host} is reachable from other machines WITHOUT TLS: "
+                                     "passwords and session cookies cross the network in clear text; "
+                                     "set [web] tls_cert / tls_key (or tls_self_signed = true)")
+            return None
+        if w.tls_self_signed and ensure_self_signed(w.tls_cert, w.tls_key, w.host):
+            self.warnings.append(f"made a self-signed certificate {w.tls_cert} (SHA-256 {fingerprint(w.tls_cert)}): "
+                                 "check this fingerprint when the browser asks to trust it")
+        try:
+            return server_context(w.tls_cert, w.tls_key)
+        except (ssl.SSLError, OSError) as exc:
+            raise FormatError(self.cfg.source, "web.tls_cert", f"cannot use {str(w.tls_cert)!r} with "
+                              f"{str(w.tls_key)!r}: {exc}") from None
 
     @property
     def mavlink_port(self) -> int:
@@ -87,7 +112,9 @@ class Soc:
         host = self.cfg.web.host
         if host in ("0.0.0.0", ""):
             host = "127.0.0.1"
-        return f"http://{host}:{self.web_port}/"
+        if ":" in host:
+            host = f"[{host}]"
+        return f"{'https' if self.cfg.web.tls else 'http'}://{host}:{self.web_port}/"
 
     async def _ticker(self) -> None:
         while True:
@@ -125,6 +152,7 @@ class Soc:
         except Exception:
             pass
         self.core.close()
+        self.auth.close()
 
 
 async def serve(cfg: SocConfig, *, ready: Any = None) -> int:

@@ -17,15 +17,24 @@ Append-only: triggers refuse every UPDATE and DELETE of ``audit``; the Python
 API has no way to change a row. Each :meth:`AuditLog.append` is its own
 transaction, committed before it returns.
 
+Disk full (or any write error): :meth:`AuditLog.append` does not raise. The
+row is kept in memory (at most :data:`PENDING_MAX`, oldest first; beyond that
+they are counted in ``lost``), ``failure`` says why (the console shows it as an
+``audit_write_failed`` alert, the log says it once), and every later append
+and :meth:`AuditLog.retry` tries again, writing the kept rows first, in order.
+A failed transaction is rolled back by SQLite, so no committed row is lost.
+
 Table ``audit``: ``id`` (increasing), ``time`` (Unix s, float), ``operator``
 (account name, ``""`` for the system), ``kind`` (one of :data:`KINDS`),
 ``aircraft`` (its id, ``""`` if none), ``details`` (JSON object text).
 """
 from __future__ import annotations
 
+import collections
 import csv
 import io
 import json
+import logging
 import math
 import os
 import sqlite3
@@ -35,6 +44,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Iterable
+
+PENDING_MAX = 10_000  # rows kept in memory while the database cannot be written
+log = logging.getLogger("soc.audit")
 
 KINDS = ("request", "plan", "decision", "command", "ack", "alert", "login", "logout",
          "refused", "upload", "system")
@@ -116,6 +128,9 @@ class AuditLog:
         self._conn = connect(self.path)
         self._lock = threading.Lock()
         self.listeners: list[Any] = []  # callables(AuditRow), e.g. the console
+        self.pending: collections.deque = collections.deque()  # rows not yet written (disk full)
+        self.failure: str | None = None  # why the last write failed; None when writing works
+        self.lost = 0  # rows dropped beyond PENDING_MAX
 
     def append(self, kind: str, *, operator: str = "", aircraft: str = "",
                details: dict[str, Any] | None = None, t: float | None = None) -> AuditRow:
@@ -125,16 +140,51 @@ class AuditLog:
         det = _json_safe(details or {})
         text = json.dumps(det, sort_keys=True, separators=(",", ":"))
         with self._lock:
-            cur = self._conn.execute(
-                "INSERT INTO audit(time, operator, kind, aircraft, details) VALUES (?, ?, ?, ?, ?)",
-                (when, operator or "", kind, aircraft or "", text))
-            row = AuditRow(int(cur.lastrowid), when, operator or "", kind, aircraft or "", det)
+            self.pending.append((when, operator or "", kind, aircraft or "", text, det))
+            row = self._write_pending() or AuditRow(0, when, operator or "", kind, aircraft or "", det)
         for fn in list(self.listeners):
             try:
                 fn(row)
             except Exception:
                 pass
         return row
+
+    def _write_pending(self) -> AuditRow | None:
+        """Write the kept rows in one transaction (lock held); the last one written, or None."""
+        if not self.pending:
+            return None
+        if len(self.pending) > PENDING_MAX:
+            self.lost += len(self.pending) - PENDING_MAX
+            for _ in range(len(self.pending) - PENDING_MAX):
+                self.pending.popleft()
+        rows = list(self.pending)
+        try:
+            self._conn.execute("BEGIN IMMEDIATE")
+            ids = [int(self._conn.execute(
+                "INSERT INTO audit(time, operator, kind, aircraft, details) VALUES (?, ?, ?, ?, ?)",
+                r[:5]).lastrowid) for r in rows]
+            self._conn.execute("COMMIT")
+        except sqlite3.Error as exc:
+            try:
+                self._conn.execute("ROLLBACK")
+            except sqlite3.Error:
+                pass
+            if self.failure is None:
+                log.error("audit trail %s cannot be written (%s): keeping rows in memory", self.path, exc)
+            self.failure = f"{type(exc).__name__}: {exc}"
+            return None
+        self.pending.clear()
+        if self.failure is not None:
+            log.warning("audit trail %s writable again: %d kept row(s) written", self.path, len(rows))
+            self.failure = None
+        w, op, kind, ac, _text, det = rows[-1]
+        return AuditRow(ids[-1], w, op, kind, ac, det)
+
+    def retry(self) -> bool:
+        """Try to write the kept rows now; True when none are left."""
+        with self._lock:
+            self._write_pending()
+            return not self.pending
 
     def rows(self, *, since_id: int = 0, limit: int | None = None, kind: str | None = None,
              newest_first: bool = False) -> list[AuditRow]:
@@ -175,15 +225,22 @@ def _row(r: Iterable[Any]) -> AuditRow:
     return AuditRow(int(i), float(t), op, kind, ac, details)
 
 
+class AuditFileError(ValueError):
+    """An audit database that cannot be read, or an export that cannot be written."""
+
+
 def read_rows(db_path: str | os.PathLike[str]) -> list[AuditRow]:
     p = Path(db_path)
     if not p.is_file():
-        raise FileNotFoundError(f"no audit database at {str(p)!r}")
-    conn = sqlite3.connect(str(p), timeout=10.0)
+        raise AuditFileError(f"no audit database at {str(p)!r}" + (" (a directory)" if p.is_dir() else ""))
     try:
-        out = conn.execute("SELECT id, time, operator, kind, aircraft, details FROM audit ORDER BY id").fetchall()
-    finally:
-        conn.close()
+        conn = sqlite3.connect(f"{p.resolve().as_uri()}?mode=ro", uri=True, timeout=10.0)
+        try:
+            out = conn.execute("SELECT id, time, operator, kind, aircraft, details FROM audit ORDER BY id").fetchall()
+        finally:
+            conn.close()
+    except sqlite3.Error as exc:
+        raise AuditFileError(f"{str(p)!r} is not a SOC audit database ({exc})") from None
     return [_row(r) for r in out]
 
 
@@ -192,7 +249,9 @@ def export_audit(db_path: str | os.PathLike[str], fmt: str, out: str | os.PathLi
     file object, or ``None``/``"-"`` for stdout). Returns the number of rows.
 
     CSV: a header row ``id,time,time_utc,operator,kind,aircraft,details``
-    (details as JSON text). JSON: one array of objects with the same keys
+    (details as JSON text); a cell that a spreadsheet would run as a formula
+    (first character ``= + - @``, tab or carriage return) is written with a
+    leading ``'`` (:func:`csv_cell`, OWASP's advice on CSV injection). JSON: one array of objects with the same keys
     (details as an object).
     """
     if fmt not in ("csv", "json"):
@@ -204,8 +263,19 @@ def export_audit(db_path: str | os.PathLike[str], fmt: str, out: str | os.PathLi
     elif hasattr(out, "write"):
         out.write(text)  # type: ignore[union-attr]
     else:
-        Path(out).write_text(text, encoding="utf-8")
+        try:
+            Path(out).write_text(text, encoding="utf-8")
+        except OSError as exc:
+            raise AuditFileError(f"cannot write {str(out)!r}: {exc.strerror or exc}") from None
     return len(rows)
+
+
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_cell(text: str) -> str:
+    """A text cell that a spreadsheet shows as text, never runs as a formula."""
+    return "'" + text if text.startswith(_FORMULA_START) else text
 
 
 def format_rows(rows: list[AuditRow], fmt: str) -> str:
@@ -216,9 +286,9 @@ def format_rows(rows: list[AuditRow], fmt: str) -> str:
     w.writerow(COLUMNS)
     for r in rows:
         d = r.as_dict()
-        w.writerow([d["id"], repr(d["time"]), d["time_utc"], d["operator"], d["kind"], d["aircraft"],
-                    json.dumps(d["details"], sort_keys=True, separators=(",", ":"))])
+        w.writerow([d["id"], repr(d["time"]), d["time_utc"], csv_cell(d["operator"]), d["kind"],
+                    csv_cell(d["aircraft"]), csv_cell(json.dumps(d["details"], sort_keys=True, separators=(",", ":")))])
     return buf.getvalue()
 
 
-__all__ = ["KINDS", "AuditRow", "AuditLog", "connect", "read_rows", "export_audit", "format_rows", "iso_utc"]
+__all__ = ["KINDS", "PENDING_MAX", "AuditFileError", "csv_cell", "AuditRow", "AuditLog", "connect", "read_rows", "export_audit", "format_rows", "iso_utc"]

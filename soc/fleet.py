@@ -23,6 +23,19 @@ is dropped. A report without ADSB_FLAGS_VALID_COORDS or with lat / lon out of
 range is ignored (counted in ``adsb_ignored``), as is a new body beyond
 :data:`MAX_TRACKED`.
 
+Range checks (before any value is used): every value of a signed aircraft's
+telemetry is checked against physics and the map (:class:`Limits`): finite,
+a position (geodetic or local) inside the map box plus :data:`MAP_MARGIN_M`,
+a speed at most ``Limits.max_speed`` (the largest speed any file may give,
+:data:`safetaxi.constants.TAXI_SPEED_MAX_M_S`), a heading a finite angle, a
+state one of the taxi state codes, a clearance request's param1 finite. A
+value that fails is refused -- the message changes nothing -- and counted
+(``implausible``, per aircraft and field), and ``on_implausible(track,
+field, why)`` is called (the SOC audits it aggregated, logs it once per
+interval and raises an alert). ``AircraftTrack.implausible_at`` is when its
+last refusal happened: the SOC plans for no aircraft whose position it
+cannot trust.
+
 Commands (all signed with the aircraft's own key, from the SOC's system id,
 component 190): HOLD / RESUME (``DO_PAUSE_CONTINUE`` 0 / 1), ABORT
 (``COMPONENT_ARM_DISARM`` 0, force), approval / denial / in-progress answers
@@ -37,8 +50,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from safetaxi.wire.mavlink.clearance import GeoReference
-from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, abort_command,
+from safetaxi.constants import TAXI_SPEED_MAX_M_S
+from safetaxi.wire.mavlink.clearance import GeoReference, MapBounds
+from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, TaxiState, abort_command,
                                        clearance_ack, hold_command, mavlink, resume_command)
 from safetaxi.wire.mavlink.mission_transfer import MissionUploader
 from safetaxi.wire.mavlink.telemetry import VALUE_NAMES, StatusTextAssembler, heading_enu, soc_heartbeat, text_of
@@ -49,6 +63,34 @@ CRITICAL_HOLD_S = 5.0  # a CRITICAL STATUSTEXT keeps the failsafe alert this lon
 #: tracked obstacles kept at most: bounds the memory a (signed, but faulty) aircraft
 #: inventing bodies could take; real airfields have tens
 MAX_TRACKED = 512
+#: a reported position this far outside the map box is refused (m)
+MAP_MARGIN_M = 5.0
+#: the largest |value| of a NAMED_VALUE_FLOAT accepted (NaN means "none" and is accepted)
+VALUE_MAX = 1e9
+STATE_CODES = frozenset(s.code for s in TaxiState)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What a value from an aircraft may be (see module text)."""
+
+    bounds: MapBounds | None = None
+    max_speed: float = TAXI_SPEED_MAX_M_S  # m/s
+    margin: float = MAP_MARGIN_M  # m
+
+    def position(self, east: float, north: float) -> str | None:
+        if not (math.isfinite(east) and math.isfinite(north)):
+            return f"position ({east}, {north}) is not finite"
+        b = self.bounds
+        if b is not None and not (b.east_min - self.margin <= east <= b.east_max + self.margin
+                                  and b.north_min - self.margin <= north <= b.north_max + self.margin):
+            return f"position ({east:.6g}, {north:.6g}) m is outside the map"
+        return None
+
+    def speed(self, v: float) -> str | None:
+        if not math.isfinite(v) or v > self.max_speed:
+            return f"speed {v:.6g} m/s is impossible (> {self.max_speed:g} m/s)"
+        return None
 
 
 @dataclass
@@ -93,6 +135,7 @@ class AircraftTrack:
     critical_until: float = 0.0
     _texts: StatusTextAssembler = field(default_factory=StatusTextAssembler)
     messages: int = 0
+    implausible_at: float | None = None  # monotonic s of its last refused value
 
     def health(self, now: float, link_timeout: float) -> dict[str, Any]:
         link_age = None if self.last_seen is None else now - self.last_seen
@@ -122,8 +165,13 @@ class Fleet:
                  on_request: Callable[[AircraftTrack, Any, float], None],
                  on_command_ack: Callable[[AircraftTrack, Any, float], None],
                  on_text: Callable[[AircraftTrack, int, str, float], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic, obstacle_timeout_s: float = 2.0) -> None:
+                 clock: Callable[[], float] = time.monotonic, obstacle_timeout_s: float = 2.0,
+                 limits: Limits = Limits(),
+                 on_implausible: Callable[[AircraftTrack, str, str], None] | None = None) -> None:
         self.endpoint = endpoint
+        self.limits = limits
+        self.on_implausible = on_implausible
+        self.implausible: collections.Counter[tuple[str, str]] = collections.Counter()
         self.geo = geo
         self.on_request = on_request
         self.on_command_ack = on_command_ack
@@ -151,6 +199,10 @@ class Fleet:
         tr.last_seen = now
         tr.messages += 1
         t = msg.get_type()
+        why = self._check(t, msg)
+        if why is not None:
+            self._refuse(tr, t, why, now)
+            return
         if t == "GLOBAL_POSITION_INT":
             e, n = self.geo.to_enu(msg.lat / 1e7, msg.lon / 1e7)
             self._position(tr, (e, n), now)
@@ -192,6 +244,47 @@ class Fleet:
                 for m in up[0].handle(msg, now):
                     link.send(m)
                 self._check_upload(tr.id)
+
+    def _check(self, t: str, msg: Any) -> str | None:
+        """Why a message's values cannot be true (``None``: they can)."""
+        lim = self.limits
+        if t == "GLOBAL_POSITION_INT":
+            lat, lon = msg.lat / 1e7, msg.lon / 1e7
+            if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+                return f"lat/lon ({lat}, {lon}) out of range"
+            why = lim.position(*self.geo.to_enu(lat, lon))
+            if why is None:
+                why = lim.speed(math.hypot(msg.vx, msg.vy) / 100.0 / self.geo.scale)
+            if why is None and msg.hdg != 65535 and not 0 <= msg.hdg < 36000:
+                why = f"hdg {msg.hdg} cdeg out of range"
+            return why
+        if t == "LOCAL_POSITION_NED":
+            return lim.position(float(msg.y), float(msg.x)) or lim.speed(math.hypot(msg.vx, msg.vy))
+        if t == "ATTITUDE":
+            if not (math.isfinite(msg.yaw) and abs(msg.yaw) <= 2 * math.pi + 1e-3):
+                return f"yaw {msg.yaw} rad is no angle"
+            return None
+        if t == "HEARTBEAT":
+            if msg.get_srcComponent() == COMP_ONBOARD_COMPUTER and int(msg.custom_mode) not in STATE_CODES:
+                return f"custom_mode {msg.custom_mode} is no taxi state"
+            return None
+        if t == "NAMED_VALUE_FLOAT" and text_of(msg.name) in VALUE_NAMES:
+            v = float(msg.value)
+            if text_of(msg.name) == "state":
+                return None if v in STATE_CODES else f"state {v} is no taxi state"
+            if not math.isnan(v) and not abs(v) <= VALUE_MAX:
+                return f"{text_of(msg.name)} = {v} out of range"
+            return None
+        if t in ("COMMAND_LONG", "COMMAND_INT") and int(msg.command) == CMD_CLEARANCE_REQUEST:
+            if not math.isfinite(float(msg.param1)):
+                return f"param1 {msg.param1} is not finite"
+        return None
+
+    def _refuse(self, tr: AircraftTrack, what: str, why: str, now: float) -> None:
+        tr.implausible_at = now
+        self.implausible[(tr.id, what)] += 1
+        if self.on_implausible is not None:
+            self.on_implausible(tr, what, why)
 
     def _gpi_stale(self, tr: AircraftTrack, now: float) -> bool:
         return tr.last_position_at is None or now - tr.last_position_at > 0.5
@@ -307,4 +400,4 @@ class Fleet:
                 tr.link.send(hb)
 
 
-__all__ = ["AircraftTrack", "Fleet", "TrackedObstacle", "MAX_TRACKED"]
+__all__ = ["AircraftTrack", "Fleet", "Limits", "TrackedObstacle", "MAX_TRACKED", "MAP_MARGIN_M"]

@@ -137,6 +137,7 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         self.transport: asyncio.DatagramTransport | None = None
         self.unknown_system = collections.Counter()
         self.garbage = 0
+        self.handler_errors: collections.Counter[str] = collections.Counter()
         self.datagrams = 0
         self.processing_ms: collections.deque[float] = collections.deque(maxlen=20000)
         #: in lockstep, datagrams wait here for the next TICK (``drain``): then every
@@ -224,8 +225,14 @@ class MavlinkEndpoint(asyncio.DatagramProtocol):
         for m in msgs:
             try:
                 self.handler(link, m, now)
-            except Exception:
-                log.exception("error handling %s from aircraft %s", m.get_type(), link.aircraft_id)
+            except Exception as exc:  # a value no range check caught: counted, its traceback logged once
+                self.handler_errors[m.get_type()] += 1
+                n = self.handler_errors[m.get_type()]
+                if n == 1:
+                    log.exception("error handling %s from aircraft %s", m.get_type(), link.aircraft_id)
+                elif n % 1000 == 0:
+                    log.error("error handling %s from aircraft %s (%d so far): %r", m.get_type(),
+                              link.aircraft_id, n, exc)
         self.processing_ms.append((time.perf_counter() - t0) * 1000.0)
 
     def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable

@@ -35,13 +35,14 @@ from safetaxi.wire.mavlink.dialect import CMD_ARM_DISARM, CMD_PAUSE_CONTINUE, ma
 from safetaxi.wire.mavlink.mission_transfer import MissionUploader, result_name
 from safetaxi.wire.mavlink.signing import SigningStateStore
 
-from .config import SocConfig
+from .config import FormatError, SocConfig
 from .db import AuditLog
-from .fleet import AircraftTrack, Fleet, soc_heartbeat
+from .fleet import AircraftTrack, Fleet, Limits, soc_heartbeat
 from .gcs import GcsOutput
 from .layout import AirfieldMap, load_map
 from .mavlink_endpoint import MavlinkEndpoint
 from .planning import Alert, ClearancePlanner, Monitor, PlannedClearance, PlanResult
+from .refusals import CounterWatch, RefusalLog
 
 log = logging.getLogger("soc")
 
@@ -52,6 +53,10 @@ STATE_READY, STATE_CLEARED, STATE_ARRIVED = 1, 2, 5
 TELEMETRY_LAG_S = 1.0
 COMMANDS = ("approve", "deny", "hold", "resume", "abort")
 AUTO_OPERATOR = "auto"  # the operator name of ``[planning] auto_approve`` decisions in the audit trail
+#: an aircraft with a value refused this recently has its position distrusted: no planning,
+#: and the ``implausible`` alert stays raised
+IMPLAUSIBLE_HOLD_S = 5.0
+LOG_INTERVAL_S = 10.0  # a refused value of one aircraft and field is logged once per interval
 
 
 class CommandError(Exception):
@@ -93,14 +98,23 @@ class SocCore:
         self.cfg = cfg
         self.mono, self.wall = mono, wall
         self.map = airfield or load_map(cfg.map.kind, cfg.map.path)
+        routes = {a.id for a in self.map.scenario.aircraft}
+        for i, a in enumerate(cfg.aircraft):
+            if a.id not in routes:
+                raise FormatError(cfg.source, f"aircraft[{i}].id", f"{a.id!r} has no route in the map "
+                                  f"{str(cfg.map.path)!r} (routes: {', '.join(sorted(routes))})")
         self.gcs = GcsOutput(cfg.gcs, cfg.system_id) if cfg.gcs else None  # first: it may not resolve
         self.audit = AuditLog(cfg.database, clock=wall)
         self.store = SigningStateStore(cfg.signing_state_file)
         self.endpoint = MavlinkEndpoint(cfg.endpoint, soc_system=cfg.system_id, store=self.store,
                                         handler=self._on_message, clock=mono,
                                         forward=self.gcs.forward if self.gcs is not None else None)
+        self.refusals = RefusalLog(self.audit, clock=wall)
+        self._counters = CounterWatch()
+        self._logged: dict[tuple[str, str], float] = {}
         self.fleet = Fleet(self.endpoint, cfg.geo, on_request=self._on_request, on_command_ack=self._on_ack,
-                           on_text=self._on_text, clock=mono, obstacle_timeout_s=cfg.obstacle_timeout_s)
+                           on_text=self._on_text, clock=mono, obstacle_timeout_s=cfg.obstacle_timeout_s,
+                           limits=Limits(self.map.bounds), on_implausible=self._on_implausible)
         for a in cfg.aircraft:
             self.fleet.add(a.id, a.system_id, a.key)
         self.planner = ClearancePlanner(self.map.scenario, {a.id: a.system_id for a in cfg.aircraft},
@@ -129,8 +143,33 @@ class SocCore:
         if severity <= mavlink.MAV_SEVERITY_WARNING:
             self.version += 1
 
+    def _on_implausible(self, tr: AircraftTrack, what: str, why: str) -> None:
+        now, wall = self.mono(), self.wall()
+        self.refusals.refuse("refused", f"aircraft {tr.id}", f"implausible {what}", aircraft=tr.id,
+                             details={"what": what, "why": why})
+        if now - self._logged.get((tr.id, what), -math.inf) >= LOG_INTERVAL_S:
+            self._logged[(tr.id, what)] = now
+            log.warning("aircraft %s: %s refused: %s (%d so far; logged once per %.0f s)", tr.id, what, why,
+                        self.fleet.implausible[(tr.id, what)], LOG_INTERVAL_S)
+        key = ("implausible", tr.id)
+        if key not in self.monitor.active:
+            al = Alert("implausible", tr.id, f"{what} refused: {why}", wall, {"what": what})
+            self.monitor.active[key] = al
+            self.audit.append("alert", aircraft=tr.id, details={"kind": "implausible", "text": al.text})
+            self.version += 1
+
+    def _position_distrusted(self, tr: AircraftTrack, now: float) -> bool:
+        return tr.implausible_at is not None and now - tr.implausible_at < IMPLAUSIBLE_HOLD_S
+
     def _on_request(self, tr: AircraftTrack, msg: Any, now: float) -> None:
         wall = self.wall()
+        if self._position_distrusted(tr, now):  # never plan for an aircraft we cannot place on the map
+            self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+            self.refusals.refuse("request", f"aircraft {tr.id}", "implausible telemetry", aircraft=tr.id,
+                                 details={"answer": "temporarily rejected",
+                                          "why": "its telemetry was refused in the last "
+                                                 f"{IMPLAUSIBLE_HOLD_S:.0f} s (implausible values)"})
+            return
         if int(round(float(msg.param1))) != tr.system_id:
             self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_DENIED,
                                       reason=mavlink.MAV_ARM_AUTH_DENIED_REASON_INVALID_WAYPOINT)
@@ -339,6 +378,8 @@ class SocCore:
     # ================================================================ ticking
     def tick(self) -> None:
         now, wall = self.mono(), self.wall()
+        if self.audit.pending:
+            self.audit.retry()
         self.fleet.poll(now)
         if self._batch_due is not None and now >= self._batch_due:
             self.plan_now()
@@ -353,6 +394,25 @@ class SocCore:
         if now >= self._next_monitor:
             self._next_monitor = now + 0.2
             self._monitor(now, wall)
+            self._link_refusals()
+        self.refusals.flush(wall)
+
+    def _link_refusals(self) -> None:
+        """Refused MAVLink packets into the audit trail (aggregated): signing rejections per
+        aircraft and reason, datagrams from unknown systems, garbage."""
+        ep = self.endpoint
+        for link in ep.links.values():
+            source = f"aircraft {link.aircraft_id} (system {link.system_id})"
+            for reason, total in link.policy.stats.rejected.items():
+                n = self._counters.delta(source, reason.value, total)
+                self.refusals.refuse("refused", source, f"mavlink {reason.value}", aircraft=link.aircraft_id, n=n,
+                                     details={"what": "mavlink", "why": reason.value})
+        for sysid, total in list(ep.unknown_system.items()):
+            n = self._counters.delta(f"system {sysid}", "unknown", total)
+            self.refusals.refuse("refused", f"system {sysid}", "mavlink from an unknown system", n=n,
+                                 details={"what": "mavlink", "why": "unknown system id"})
+        n = self._counters.delta("udp", "garbage", ep.garbage)
+        self.refusals.refuse("refused", "udp", "not MAVLink", n=n, details={"what": "mavlink", "why": "garbage"})
 
     def _monitor(self, now: float, wall: float) -> None:
         self.fleet.tracked_obstacles(now)  # expiry, also while no console asks for snapshots
@@ -365,6 +425,11 @@ class SocCore:
                 self.audit.append("system", aircraft=tr.id, details={"event": "arrived",
                                                                      "clearance_id": e.planned.clearance.clearance_id
                                                                      if e.planned else None})
+        for tr in self.fleet.tracks.values():
+            if ("implausible", tr.id) in self.monitor.active and not self._position_distrusted(tr, now):
+                del self.monitor.active[("implausible", tr.id)]
+                self.audit.append("alert", aircraft=tr.id, details={"kind": "implausible", "cleared": True})
+                self.version += 1
         active = {a: e.planned for a, e in self.entries.items() if e.status == "approved" and e.planned}
         raised, cleared = self.monitor.evaluate(self.fleet.tracks.values(), active, wall, now)
         for al in raised:
@@ -399,7 +464,7 @@ class SocCore:
             "aircraft": aircraft,
             "tracked": [o.to_json(now) for o in self.fleet.tracked_obstacles(now)],
             "queue": [e.to_json() for e in self.entries.values()],
-            "alerts": [a.to_json() for a in self.monitor.active.values()],
+            "alerts": [a.to_json() for a in self.monitor.active.values()] + self._audit_alerts(wall),
             "schedule": None if plan is None else {"epoch": plan.epoch,
                                                    "intersections": [s.to_json() for s in plan.schedules],
                                                    "conflicts": plan.conflicts},
@@ -409,7 +474,19 @@ class SocCore:
                          "gcs": self.gcs.stats() if self.gcs is not None else None},
         }
 
+    def _audit_alerts(self, wall: float) -> list[dict[str, Any]]:
+        a = self.audit
+        if a.failure is None and not a.lost:
+            return []
+        return [{"kind": "audit_write_failed", "aircraft": "", "since": wall, "details": {"lost": a.lost},
+                 "text": f"the audit trail cannot be written ({a.failure or 'rows lost'}): "
+                         f"{len(a.pending)} row(s) kept in memory, {a.lost} lost; free disk space"}]
+
     def close(self) -> None:
+        try:
+            self.refusals.flush(force=True)
+        except Exception:
+            log.exception("cannot write the last refusal counts")
         self.endpoint.close()
         if self.gcs is not None:
             self.gcs.close()

@@ -100,13 +100,14 @@ def soc_export_audit(
     out: Optional[Path] = typer.Option(None, "--out", help="output file (default: stdout)"),
 ) -> None:
     """Write the audit trail as CSV or JSON."""
-    from soc.db import export_audit
+    from soc.db import AuditFileError, export_audit
 
     if fmt not in ("csv", "json"):
         _fail(f"--format must be csv or json, got {fmt!r}")
-    if not db.exists():
-        _fail(f"{db}: no such database")
-    n = export_audit(db, fmt, None if out is None else out)
+    try:
+        n = export_audit(db, fmt, None if out is None else out)
+    except AuditFileError as exc:
+        _fail(str(exc))
     typer.echo(f"{n} audit rows", err=True)
 
 

@@ -81,6 +81,20 @@ class WebConfig:
                                                      "doc": "console WebSocket updates"})
     session_ttl_s: float = field(default=12 * 3600.0, metadata={"gt": 0, "le": 30 * 86_400, "unit": "s",
                                                                 "doc": "a login lasts this long"})
+    tls_cert: Path | None = field(default=None, metadata={
+        "doc": "PEM certificate (chain): the console speaks HTTPS only, with Secure cookies and HSTS"})
+    tls_key: Path | None = field(default=None, metadata={"doc": "its PEM private key (keep it mode 0600)"})
+    tls_self_signed: bool = field(default=False, metadata={
+        "doc": "make a self-signed certificate and key at tls_cert / tls_key on the first start if absent"})
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert is not None
+
+    @property
+    def loopback(self) -> bool:
+        """Bound to the loopback interface only (no other machine can reach the console)."""
+        return self.host in ("localhost", "::1") or self.host.startswith("127.")
 
 
 @dataclass(frozen=True)
@@ -171,6 +185,17 @@ def _map_problems(m: Any) -> Iterator[tuple[str, str]]:
         yield given[0], f"no such file {str(getattr(m, given[0]))!r}"
 
 
+def _web_problems(w: Any) -> Iterator[tuple[str, str]]:
+    if (w.tls_cert is None) != (w.tls_key is None):
+        yield "tls_key" if w.tls_key is None else "tls_cert", "give both tls_cert and tls_key, or neither"
+    elif w.tls_cert is not None and not w.tls_self_signed:
+        for k in ("tls_cert", "tls_key"):
+            if not getattr(w, k).is_file():
+                yield k, f"no such file {str(getattr(w, k))!r} (tls_self_signed = true makes one)"
+    if w.tls_self_signed and w.tls_cert is None:
+        yield "tls_self_signed", "needs tls_cert and tls_key: where to write them"
+
+
 def _problems(c: Any) -> Iterator[tuple[str, str]]:
     for i, a in enumerate(c.aircraft):
         if a.system_id == c.system_id:
@@ -184,7 +209,7 @@ def _problems(c: Any) -> Iterator[tuple[str, str]]:
             yield f"mavlink.gcs[{i}]", f"{str(url)!r} is the SOC's own endpoint: the aircraft's packets would come back"
 
 
-SOC = Format(SocConfig, {MapSource: _map_problems, SocConfig: _problems})
+SOC = Format(SocConfig, {MapSource: _map_problems, WebConfig: _web_problems, SocConfig: _problems})
 
 
 def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config>", *,

@@ -22,8 +22,13 @@ function fmt(v, d) { return (v === null || v === undefined) ? "–" : Number(v).
 function utc(t) { return t ? new Date(t * 1000).toISOString().substring(11, 23) : "–"; }
 
 // ------------------------------------------------------------------ login
+// Every POST: a JSON body and the session's CSRF token (from the login answer or /api/me).
+let CSRF = "";
 async function api(path, opts) {
-  const r = await fetch(path, Object.assign({credentials: "same-origin", headers: {"Content-Type": "application/json"}}, opts || {}));
+  const o = Object.assign({credentials: "same-origin"}, opts || {});
+  o.headers = {"Content-Type": "application/json", "X-CSRF-Token": CSRF};
+  if (o.method === "POST" && o.body === undefined) o.body = "{}";
+  const r = await fetch(path, o);
   let body = null;
   try { body = await r.json(); } catch (e) { body = null; }
   return {status: r.status, body};
@@ -40,6 +45,7 @@ async function start() {
 }
 function setUser(u) {
   USER = u;
+  CSRF = u.csrf || "";
   $("user").textContent = `${u.username} (${u.role})`;
   document.body.classList.toggle("viewer", u.role !== "operator");
   $("login").classList.add("hidden");

@@ -18,7 +18,10 @@ from .helpers import AIRCRAFT, PASSWORDS, SOC_SYS, FakeCompanion, key_of, load, 
 
 
 async def _login(session: aiohttp.ClientSession, base: str, user: str) -> int:
+    """Log in; the session then sends the CSRF token with every request, as the console does."""
     async with session.post(base + "api/login", json={"username": user, "password": PASSWORDS[user]}) as r:
+        if r.status == 200:
+            session.headers["X-CSRF-Token"] = (await r.json())["csrf"]
         return r.status
 
 
@@ -90,7 +93,7 @@ async def _end_to_end(tmp_path):
 
             # 5. the operator approves nv2 -> signed COMMAND_ACK(3001, ACCEPTED) from the SOC
             assert await _login(op, base, "alice") == 200
-            async with op.post(base + "api/aircraft/nv2/approve") as r:
+            async with op.post(base + "api/aircraft/nv2/approve", json={}) as r:
                 assert r.status == 200, await r.text()
             n2 = peers["nv2"]
 
@@ -103,15 +106,15 @@ async def _end_to_end(tmp_path):
             assert ack.result_param2 == 60
             assert soc.core.entries["nv2"].status == "approved"
             # approving again is a conflict (409), deny nv4
-            async with op.post(base + "api/aircraft/nv2/approve") as r:
+            async with op.post(base + "api/aircraft/nv2/approve", json={}) as r:
                 assert r.status == 409
-            async with op.post(base + "api/aircraft/nv4/deny") as r:
+            async with op.post(base + "api/aircraft/nv4/deny", json={}) as r:
                 assert r.status == 200
             assert await wait_for(lambda: any(m.command == CMD_CLEARANCE_REQUEST and m.result == mavlink.MAV_RESULT_DENIED
                                               for m in peers["nv4"].of("COMMAND_ACK")), 5, pump_all)
 
             # 6. HOLD goes out signed; the aircraft's ACK is audited
-            async with op.post(base + "api/aircraft/nv2/hold") as r:
+            async with op.post(base + "api/aircraft/nv2/hold", json={}) as r:
                 assert r.status == 200
             assert await wait_for(lambda: any(m.command == CMD_PAUSE_CONTINUE and m.param1 == 0
                                               for m in n2.of("COMMAND_LONG")), 5, pump_all)
@@ -120,7 +123,7 @@ async def _end_to_end(tmp_path):
             n2.send(mavlink.MAVLink_command_ack_message(CMD_PAUSE_CONTINUE, mavlink.MAV_RESULT_ACCEPTED, 0, 0,
                                                         SOC_SYS, 190))
             assert await wait_for(lambda: bool(soc.core.audit.rows(kind="ack")), 5)
-            async with op.post(base + "api/hold-all") as r:
+            async with op.post(base + "api/hold-all", json={}) as r:
                 assert r.status == 200 and all((await r.json())["sent"].values())
 
             # 7. the WebSocket pushes map + state at >= 5 Hz
@@ -146,8 +149,11 @@ async def _end_to_end(tmp_path):
             kinds = [x["kind"] for x in rows]
             for k in ("request", "plan", "upload", "decision", "command", "ack", "login", "refused"):
                 assert k in kinds, (k, kinds)
-            refused = [x for x in rows if x["kind"] == "refused"]
+            refused = [x for x in rows if x["kind"] == "refused" and x["details"].get("what") != "mavlink"]
             assert {x["details"]["status"] for x in refused} == {401, 403}
+            # the intruder's packet (wrong key) is audited too, as a refusal of aircraft nv1's link
+            assert any(x["details"].get("what") == "mavlink" and x["details"]["why"] == "bad_signature"
+                       and x["aircraft"] == "nv1" for x in rows if x["kind"] == "refused")
             assert any(x["operator"] == "bob" for x in refused)
             dec = [x for x in rows if x["kind"] == "decision" and x["aircraft"] == "nv2"][0]
             assert dec["operator"] == "alice" and dec["details"]["command"] == "approve"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from soc.db import AuditLog, connect, export_audit, read_rows
+from soc.db import AuditFileError, AuditLog, connect, export_audit, read_rows
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -96,5 +96,5 @@ def test_export_csv_json(tmp_path):
     assert doc[1]["details"]["decision"] == "approve" and doc[0]["aircraft"] == "nv1"
     with pytest.raises(ValueError):
         export_audit(db, "xml", buf)
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(AuditFileError, match="no audit database"):
         export_audit(tmp_path / "none.sqlite", "csv", buf)
