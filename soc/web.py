@@ -99,7 +99,7 @@ def _error(cls: type, text: str, **headers: str) -> web.HTTPException:
 
 def _refuse(request: web.Request, status: int, why: str, *, what: str, operator: str = "") -> None:
     """Audit a refused request (aggregated per address and reason)."""
-    request.app[CORE].refusals.refuse("refused", _remote(request), f"{status} {why}", operator=operator,
+    request.app[CORE].refusals.refuse("refused", _remote(request), f"{status} {why}: {clip(what)}", operator=operator,
                                       aircraft=request.match_info.get("aircraft", ""),
                                       details={"what": clip(what), "status": status, "why": why,
                                                "remote": _remote(request)})

@@ -166,3 +166,92 @@ def test_console_in_chromium(tmp_path):
         assert {r.details["status"] for r in refused} == {401, 403}
     finally:
         rig.close()
+
+
+ATTACK_PAGE = """<!doctype html><html><body>
+<form id="hold" method="POST" action="{soc}api/hold-all" enctype="text/plain" target="sink">
+  <input name='{{"x":"' value='"}}'></form>
+<form id="login" method="POST" action="{soc}api/login" enctype="text/plain" target="sink2">
+  <input name='{{"username":"mallory","password":"' value='mallory-password"}}'></form>
+<iframe name="sink"></iframe><iframe name="sink2"></iframe>
+<script>
+const out = {{}};
+document.getElementById("hold").submit();
+document.getElementById("login").submit();
+fetch("{soc}api/aircraft/nv1/hold", {{method: "POST", mode: "no-cors", credentials: "include",
+  headers: {{"Content-Type": "text/plain"}}, body: "{{}}"}}).then(() => out.fetch = "sent", () => out.fetch = "error");
+const ws = new WebSocket("{ws}ws");
+ws.onopen = () => {{ out.ws = "open"; }};
+ws.onmessage = (m) => {{ out.ws = "message"; }};
+ws.onclose = () => {{ if (!out.ws) out.ws = "refused"; }};
+setInterval(() => {{ document.title = JSON.stringify(out); }}, 50);
+</script></body></html>"""
+
+
+def test_hostile_page_on_another_port_cannot_command_or_watch(tmp_path):
+    """Issue 13, break 1 and 2: a page on another port of the same host (same site, so the
+    SameSite=Strict cookie goes along) auto-submits forms to hold-all and to the login, sends
+    a no-cors fetch and opens the WebSocket, while the operator is logged in: all refused, and
+    the refusals audited; nothing is held, no session is made."""
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+    import http.server
+    import json
+
+    rig = SocThread(load(tmp_path))
+    soc_url = rig.soc.web_url
+    page_html = ATTACK_PAGE.format(soc=soc_url, ws=soc_url.replace("http", "ws")).encode()
+
+    class Attacker(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.end_headers()
+            self.wfile.write(page_html)
+
+        def log_message(self, *args) -> None:
+            pass
+
+    evil = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Attacker)
+    threading.Thread(target=evil.serve_forever, daemon=True).start()
+    try:
+        with sync_api.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
+                "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync"])
+            try:
+                ctx = browser.new_context()
+                page = ctx.new_page()
+                page.goto(soc_url)
+                page.fill("#username", "alice")
+                page.fill("#password", PASSWORDS["alice"])
+                page.click("#login-button")
+                page.locator("[data-testid=marker-nv1]").wait_for(timeout=15000)
+                evil_page = ctx.new_page()
+                evil_page.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
+                evil_page.wait_for_function(
+                    "() => { try { const o = JSON.parse(document.title); return o.ws && o.fetch; }"
+                    " catch (e) { return false; } }", timeout=10000)
+                seen = json.loads(evil_page.title())
+                assert seen["ws"] == "refused", seen  # no live state for the hostile page
+                evil_page.wait_for_timeout(300)  # the forms' posts land in the iframes (bounded)
+                # the operator's own console still commands (token and JSON from the page itself)
+                page.click("[data-testid=hold-all]")
+                page.wait_for_selector("#audit tr[data-kind=command]", timeout=10000)
+            finally:
+                browser.close()
+        core = rig.soc.core
+        holds = [r for r in core.audit.rows(kind="command")]
+        assert [r.details["command"] for r in holds] == ["hold_all"] and holds[0].operator == "alice"
+        assert not [r for r in core.audit.rows(kind="login") if r.operator == "mallory"]
+        core.refusals.flush(force=True)
+        refused = core.audit.rows(kind="refused")
+        whats = {(r.details["what"], r.details["why"]) for r in refused}
+        assert ("hold_all", "cross-origin request") in whats, whats
+        assert ("login", "cross-origin request") in whats, whats
+        assert ("ws", "cross-origin WebSocket") in whats, whats
+        assert ("hold", "cross-origin request") in whats, whats
+    finally:
+        evil.shutdown()
+        rig.close()
