@@ -11,8 +11,7 @@ import sqlite3
 
 import pytest
 
-from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_MISSIONPLANNER, clearance_request_command,
-                                           mavlink)
+from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_MISSIONPLANNER, mavlink)
 from soc.app import run_soc
 from soc.config import FormatError, load_config
 from soc.db import AuditLog, read_rows
