@@ -29,6 +29,20 @@ the minimum transport latency). A QTM timestamp going backwards (a new
 measurement in QTM) resets the offset (``timestamp_resets``). Without
 ``clock``, raw QTM seconds are handed over.
 
+Malformed input. ``qtm_rt``'s own receiver raises out of ``data_received``
+on a packet type it does not know (and the connection dies), and trusts the
+size field of each header (a size of 0x7FFFFFF0 makes it wait for 2 GiB while
+the socket still looks connected; a size below the header's makes it loop).
+After connecting, the client swaps in :class:`GuardedReceiver`, which frames
+the same bytes with bounds: a packet of unknown type, or one whose handler
+fails, is dropped and counted (``malformed_packets``) and the stream goes on;
+a size outside ``[8, MAX_PACKET_BYTES]`` means the framing is lost (a TCP
+stream cannot be re-synchronised): counted (``framing_errors``), the
+connection is closed and the companion reconnects. Independently of the
+socket, the runtime watches the stream's *frame clock*: connected but no
+frame for :data:`STALL_S` -> the stream is wedged, it reconnects
+(``stalls``).
+
 The module imports nothing from ``hil``; tests use
 ``hil.emulators.qtm_server.QtmServer``.
 """
@@ -46,10 +60,67 @@ from safetaxi.wire.mocap_url import MocapUrl, parse_mocap_url
 
 LOG = logging.getLogger(__name__)
 
-__all__ = ["MocapUrl", "MocapError", "QtmClient", "parse_mocap_url", "body_names_from_xml"]
+__all__ = ["MocapUrl", "MocapError", "QtmClient", "GuardedReceiver", "parse_mocap_url", "body_names_from_xml",
+           "MAX_PACKET_BYTES", "STALL_S"]
+
+#: the largest QTM RT packet accepted: a 6D frame of 1,000 bodies is ~80 kB, a parameters
+#: XML of a large system a few MB
+MAX_PACKET_BYTES = 16 * 2**20
+#: a connected stream with no frame for this long (the companion's clock) is wedged
+STALL_S = 2.0
+
 
 class MocapError(RuntimeError):
     """Cannot connect / QTM refused / own body not defined."""
+
+
+class GuardedReceiver:
+    """``qtm_rt``'s packet framing with bounds (see module text); same handlers, same parsing."""
+
+    def __init__(self, protocol: Any, on_malformed: Callable[[str], None],
+                 on_framing_lost: Callable[[str], None]) -> None:
+        self._protocol = protocol  # qtm_rt.protocol.QTMProtocol: its pending requests
+        self._inner = protocol._receiver  # qtm_rt.receiver.Receiver: its handlers and _parse_received
+        self._buf = bytearray(self._inner._received_data)
+        self.on_malformed = on_malformed
+        self.on_framing_lost = on_framing_lost
+        self.lost = False
+
+    def data_received(self, data: bytes) -> None:
+        from qtm_rt.packet import QRTPacketType, RTheader
+
+        answers = (QRTPacketType.PacketError, QRTPacketType.PacketCommand, QRTPacketType.PacketXML)
+        if self.lost:
+            return
+        self._buf += data
+        h = RTheader.size
+        pos = 0
+        while len(self._buf) - pos >= h:
+            size, ptype = RTheader.unpack_from(self._buf, pos)
+            if not h <= size <= MAX_PACKET_BYTES:
+                self.lost = True
+                self._buf.clear()
+                self.on_framing_lost(f"packet size {size} outside [{h}, {MAX_PACKET_BYTES}]")
+                return
+            if len(self._buf) - pos < size:
+                break
+            payload = bytes(self._buf[pos + h:pos + size])
+            pos += size
+            try:
+                kind = QRTPacketType(ptype)
+            except ValueError:
+                kind = None
+            if kind not in self._inner._handlers:
+                self.on_malformed(f"unknown packet type {ptype}")
+                continue
+            if kind in answers and not self._protocol.request_queue:
+                self.on_malformed(f"{kind.name} answering no request")  # qtm_rt would log each one
+                continue
+            try:
+                self._inner._parse_received(payload, ptype)
+            except Exception as exc:  # one bad packet must not end the stream
+                self.on_malformed(f"type {ptype}: {exc!r}")
+        del self._buf[:pos]
 
 
 def body_names_from_xml(xml: Any) -> list[str]:
@@ -102,6 +173,12 @@ class QtmClient:
         self.samples_rejected = 0
         self.callback_errors = 0
         self.timestamp_resets = 0
+        self.malformed_packets = 0
+        self.framing_errors = 0
+        self.stalls = 0
+        self.own_streak = 0  # consecutive frames with a valid own pose (reset by a bad one or a stall)
+        self.last_frame_at: Optional[float] = None  # the companion's clock at the last frame
+        self._warned = 0
         self.last_frame_number: Optional[int] = None
         self.last_qtm_time: Optional[float] = None
         self.offset: Optional[float] = None
@@ -118,6 +195,8 @@ class QtmClient:
             raise MocapError(f"cannot connect to QTM at {u.host}:{u.port} (protocol {u.version})")
         self.conn = conn
         self.connected = True
+        protocol = conn._protocol  # qtm-rt 3.1.0 (pinned): the receiver it frames packets with
+        protocol._receiver = GuardedReceiver(protocol, self._malformed, self._framing_lost)
         try:
             xml = await asyncio.wait_for(conn.get_parameters(parameters=["6d"]), u.timeout)
             names = body_names_from_xml(xml)
@@ -170,6 +249,36 @@ class QtmClient:
     async def __aexit__(self, *exc: object) -> None:
         await self.close()
 
+    def _malformed(self, why: str) -> None:
+        self.malformed_packets += 1
+        self._warn(f"QTM packet dropped: {why} ({self.malformed_packets} so far)")
+
+    def _framing_lost(self, why: str) -> None:
+        self.framing_errors += 1
+        self._warn(f"QTM stream framing lost: {why}: reconnecting")
+        if self.conn is not None and self.conn.has_transport():
+            self.conn.disconnect()
+
+    def _warn(self, text: str) -> None:
+        self._warned += 1
+        if self._warned <= 10 or self._warned % 100 == 0:  # a flood of bad packets is no flood of lines
+            LOG.warning("%s", text)
+
+    def stalled(self, now: float) -> bool:
+        """Connected and streaming, but no frame for :data:`STALL_S` (the first one included)."""
+        if not (self.connected and self.streaming):
+            return False
+        if self.last_frame_at is None:
+            self.last_frame_at = now  # the stream started: its clock starts now
+        return now - self.last_frame_at > STALL_S
+
+    async def restart(self) -> None:
+        """Drop a wedged stream (the caller reconnects)."""
+        self.stalls += 1
+        self.own_streak = 0
+        self.last_frame_at = None
+        await self.close()
+
     def _disconnected(self, exc: Optional[BaseException]) -> None:
         self.connected = False
         self.streaming = False
@@ -204,6 +313,8 @@ class QtmClient:
             return
         _info, bodies = got
         t = self._time(packet.timestamp / 1e6)
+        if self.clock is not None:
+            self.last_frame_at = float(self.clock.now())
         self.frames += 1
         self.last_frame_number = packet.framenumber
         est = self.estimator
@@ -214,9 +325,12 @@ class QtmClient:
             if r is None or not all(math.isfinite(v) for v in position):
                 r = None
             samples.append((name, position, r))
-            if est.update(name, t, position, r):
+            ok = est.update(name, t, position, r)
+            if ok:
                 self.samples_accepted += 1
             elif name in est.known_bodies:
                 self.samples_rejected += 1
+            if name == est.own_body:
+                self.own_streak = self.own_streak + 1 if ok else 0
         if self.on_frame is not None:
             self.on_frame(t, packet.framenumber, samples)

@@ -409,7 +409,12 @@ class Companion:
             at_goal = (float(np.hypot(*(x[:2] - plan.goal))) <= self.cfg.aircraft.goal_tolerance
                        and self.taxi.reference_time(now) >= plan.t_end - self.dt
                        and abs(float(x[3])) < ARRIVED_SPEED)
-        self.taxi.update(now, mocap_ok=ok, causes=causes, at_goal=at_goal)
+        if not ok:
+            self.mocap.own_streak = 0  # good frames count from the end of the gap
+        need = self.cfg.failsafe.mocap_recover_frames
+        recovered = (need > 0 and ok and self.mocap.own_streak >= need
+                     and abs(float(self.estimator.state()[3])) < ARRIVED_SPEED)
+        self.taxi.update(now, mocap_ok=ok, causes=causes, at_goal=at_goal, mocap_recovered=recovered)
         if self.taxi.request_due(now):
             self._send(self.soc, clearance_request_command(self.cfg.aircraft.system_id,
                                                            self.cfg.links.soc_system_id), now)
@@ -583,11 +588,12 @@ class Companion:
                 "mocap_frame": client.last_frame_number, "mocap_age_s": est.age(now),
                 "mocap_longest_gap_s": est.longest_gap_s, "mocap_resets": est.own.resets,
                 "mocap_accepted": client.samples_accepted, "mocap_rejected": client.samples_rejected,
-                "mocap_callback_errors": client.callback_errors}
+                "mocap_callback_errors": client.callback_errors, "mocap_malformed": client.malformed_packets,
+                "mocap_framing_errors": client.framing_errors, "mocap_stalls": client.stalls}
 
     # ============================================================ asyncio
     async def _mocap_task(self) -> None:
-        from .mocap import MocapError
+        from .mocap import STALL_S, MocapError
 
         if self.lockstep:
             # the client maps QTM time onto the clock by the smallest observed
@@ -596,6 +602,10 @@ class Companion:
                 await asyncio.sleep(0.01)
         warned = False
         while True:
+            if self.mocap.stalled(self.clock.now()):  # the frame clock, not the socket, says it is alive
+                self._log_text(f"mocap stream wedged: connected but no frame for {STALL_S:.0f} s: reconnecting",
+                               "warning")
+                await self.mocap.restart()
             if not self.mocap.connected:
                 try:
                     await self.mocap.connect()

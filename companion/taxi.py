@@ -39,6 +39,14 @@ Which standard MAVLink message means what (see :mod:`safetaxi.wire.mavlink.diale
   STATUSTEXT and changes nothing here.
 * HOLD ``DO_PAUSE_CONTINUE(0)``: always ``ACCEPTED``; stop now, keep the
   clearance and its approval.
+* Leaving a failsafe after a mocap glitch (``mocap_stale``), one rule of two
+  (``[failsafe] mocap_recover_frames``): 0 (the default) -- only an
+  operator's RESUME ends it; N > 0 -- it also ends by itself once the own
+  body has been seen in N consecutive good frames while the aircraft is at
+  rest (the runtime tells :meth:`TaxiStateMachine.update` with
+  ``mocap_recovered``), provided ``mocap_stale`` is the only latched cause and
+  no cause is active; the aircraft then goes on with its approved clearance,
+  its timing shifted as after a hold, and says so (STATUSTEXT).
 * RESUME ``DO_PAUSE_CONTINUE(1)``: clears a hold or a latched failsafe:
   ``ACCEPTED``; ``TEMPORARILY_REJECTED`` while a failsafe cause is still
   active; ``ACCEPTED`` (no-op) while taxiing; ``DENIED`` otherwise (nothing to
@@ -67,7 +75,7 @@ import numpy as np
 
 from safetaxi.wire.mavlink.clearance import TaxiClearance
 from safetaxi.wire.mavlink.dialect import TaxiCommand, TaxiState, mavlink
-from .failsafe import CAUSES, DEADLINE, SOLVER
+from .failsafe import CAUSES, DEADLINE, MOCAP_STALE, SOLVER
 from safetaxi.core.planner import route_through
 from safetaxi.core.reference import Reference, route_reference, timing_knots
 from safetaxi.core.route import Route, eta
@@ -241,8 +249,9 @@ class TaxiStateMachine:
 
     # ------------------------------------------------------------- inputs
     def update(self, now: float, *, mocap_ok: bool, causes: Iterable[str] = (),
-               at_goal: bool = False) -> TaxiState:
-        """Periodic update (every control step)."""
+               at_goal: bool = False, mocap_recovered: bool = False) -> TaxiState:
+        """Periodic update (every control step). ``mocap_recovered``: the rule for leaving a
+        mocap failsafe by itself holds now (module text)."""
         self.mocap_ok = bool(mocap_ok)
         self.active_causes = frozenset(causes)
         why = ""
@@ -251,6 +260,10 @@ class TaxiStateMachine:
             if new:
                 self.latched |= new & LATCHING_CAUSES
                 why = ", ".join(sorted(new))
+        if mocap_recovered and mocap_ok and self.latched == {MOCAP_STALE} and not self.active_causes:
+            self.latched.clear()
+            why = "mocap back: failsafe cleared"
+            self._event(mavlink.MAV_SEVERITY_NOTICE, "mocap good again while at rest: leaving failsafe")
         if self._pending_approval_until is not None and now > self._pending_approval_until:
             self._pending_approval_until = None
             self._event(mavlink.MAV_SEVERITY_WARNING, "approval expired before a clearance came")

@@ -34,3 +34,12 @@ COORD_MAX_M = 10_000.0
 #: The greatest taxi speed (m/s) any file may give (an aircraft's speed, the controller's
 #: v_max): a reported speed above it is physically impossible for these aircraft and refused.
 TAXI_SPEED_MAX_M_S = 10.0
+
+#: The most aircraft of one scenario, airport layout or SOC (the paper has 4, the SOC
+#: benchmark 50): bounds the planner's and the simulator's work per run.
+MAX_AIRCRAFT = 100
+
+#: The most work one simulated run may be: aircraft x control steps (max_time / dt) x MPC
+#: horizon. The paper scenario is 4 x 600 x 15 = 36,000; this bound (~1,000 x that) keeps a
+#: run of the 2-core machine under about half an hour, so a typo cannot ask for days.
+MAX_RUN_WORK = 30_000_000

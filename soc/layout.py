@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from safetaxi.constants import COORD_MAX_M as COORD_M
+from safetaxi.constants import MAX_AIRCRAFT
 from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
 from safetaxi.files.companion_config import bounds_problems
 from safetaxi.files.scenario_file import (MAX_ITEMS, ROUTE_CHECKS, ControllerTable, load_scenario, scenario_of,
@@ -58,7 +59,7 @@ class AirportFile:
     holding_point: tuple[HoldingPoint, ...] = field(default=(), metadata={"max_len": MAX_ITEMS,
                                                                           "doc": "points drawn on the console"})
     route: tuple[AircraftSpec, ...] = field(default=(), metadata={
-        "min_len": 1, "max_len": MAX_ITEMS, "doc": "the aircraft routes (id = the aircraft id of the SOC config)"})
+        "min_len": 1, "max_len": MAX_AIRCRAFT, "doc": "the aircraft routes (id = the aircraft id of the SOC config)"})
     planner: PlannerParams = field(default_factory=PlannerParams, metadata={"doc": "as in a scenario file"})
     controller: ControllerTable = field(default_factory=ControllerTable, metadata={"doc": "as in a scenario file"})
     intersection: tuple[Intersection, ...] = field(default=(), metadata={"max_len": MAX_ITEMS,

@@ -402,6 +402,14 @@ class QtmServer:
         for s in list(self._sessions):
             s.send(qf.encode_event(self.state))
 
+    def send_raw(self, data: bytes) -> int:
+        """Send ``data`` as it is to every streaming client (malformed-input tests); returns how many."""
+        n = 0
+        for s in list(self._sessions):
+            if s.state.stream is not None and s.send(bytes(data)):
+                n += 1
+        return n
+
     def publish(
         self,
         frame_number: int,

@@ -123,6 +123,10 @@ class FailsafeConfig:
                                                         "doc": "consecutive brake fallbacks -> failsafe"})
     step_deadline_s: float = field(default=0.1, metadata={"gt": 0, "le": 10, "unit": "s",
                                                           "doc": "a control step longer than this -> failsafe"})
+    mocap_recover_frames: int = field(default=0, metadata={
+        "ge": 0, "le": 10_000,
+        "doc": "a mocap_stale failsafe ends by itself after this many consecutive good own-body frames while the "
+               "aircraft is at rest (then it goes on with its approved clearance); 0 = only an operator's RESUME"})
 
 
 @dataclass(frozen=True)

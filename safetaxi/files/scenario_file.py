@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
+from safetaxi.constants import MAX_AIRCRAFT, MAX_RUN_WORK
 from safetaxi.core.mpc import MpcParams
 from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
 
@@ -22,7 +23,7 @@ from .toml_schema import Format, FormatError, read_toml
 _MPC = {f.name: f for f in fields(MpcParams)}
 #: MpcParams fields a [controller] table of a scenario (or airport) does not set
 CONTROLLER_EXCLUDE = ("dt", "accept_step", "kkt_tol", "feas_tol", "deadline_s")
-MAX_ITEMS = 10_000  # intersections, aircraft, obstacles of one file at most
+MAX_ITEMS = 10_000  # intersections, obstacles, taxiways, holding points of one file at most
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,7 @@ class ScenarioFile:
     intersection: tuple[Intersection, ...] = field(default=(), metadata={
         "max_len": MAX_ITEMS, "doc": "the conflict zones"})
     aircraft: tuple[AircraftSpec, ...] = field(default=(), metadata={
-        "min_len": 1, "max_len": MAX_ITEMS, "doc": "the aircraft and their routes"})
+        "min_len": 1, "max_len": MAX_AIRCRAFT, "doc": "the aircraft and their routes"})
     obstacle: tuple[ObstacleSpec, ...] = field(default=(), metadata={
         "max_len": MAX_ITEMS, "doc": "unplanned obstacles, each at a constant velocity"})
 
@@ -103,8 +104,20 @@ def traffic_problems(params: MpcParams, aircraft: tuple[AircraftSpec, ...], obst
                        f"{bodies[i][0]} starts in collision with {bodies[j][0]} (overlap {-gap:.3f} m)")
 
 
+def run_work(n_aircraft: int, max_time: float, dt: float, horizon: int) -> int:
+    """A run's work: aircraft x control steps x horizon (bounded by MAX_RUN_WORK)."""
+    return n_aircraft * math.ceil(max_time / dt) * horizon
+
+
 def _scenario_problems(f: Any) -> Iterator[tuple[str, str]]:
     yield from traffic_problems(f.controller.params, f.aircraft, f.obstacle, f.intersection)
+    steps = math.ceil(f.scenario.max_time / f.scenario.dt)
+    work = run_work(len(f.aircraft), f.scenario.max_time, f.scenario.dt, f.controller.params.horizon)
+    if work > MAX_RUN_WORK:
+        yield "scenario.max_time", (f"the run would be {len(f.aircraft)} aircraft x {steps} steps x horizon "
+                                    f"{f.controller.params.horizon} = {work:,} solver steps, more than the "
+                                    f"{MAX_RUN_WORK:,} allowed: shorten max_time, or fewer aircraft or a shorter "
+                                    "controller.horizon")
 
 
 #: the per-type checks of every file holding routes (scenario and airport files)
@@ -133,5 +146,5 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 __all__ = ["ScenarioTable", "ControllerTable", "ScenarioFile", "SCENARIO", "CONTROLLER_EXCLUDE", "ROUTE_CHECKS",
-           "controller_problems", "route_problems", "traffic_problems", "scenario_of", "parse_scenario",
+           "controller_problems", "route_problems", "traffic_problems", "run_work", "scenario_of", "parse_scenario",
            "load_scenario", "read_toml", "FormatError"]

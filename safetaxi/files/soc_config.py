@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
-from safetaxi.constants import SOC_SYSTEM_ID
+from safetaxi.constants import MAX_AIRCRAFT, SOC_SYSTEM_ID
 from safetaxi.wire.lockstep import parse_lockstep_url
 from safetaxi.wire.mavlink.clearance import GeoReference
 from safetaxi.wire.mavlink.signing import KeyFileError, SigningStateError, SigningStateStore, load_key
@@ -160,7 +160,7 @@ class SocConfig:
                "an aircraft, unchanged, and the SOC's HEARTBEAT; nothing from a GCS is read"})
     signing_state_file: Path = field(metadata={"toml": "signing.state_file",
                                                "doc": "persisted signing timestamps (per aircraft)"})
-    aircraft: tuple[AircraftEntry, ...] = field(default=(), metadata={"min_len": 1, "max_len": 1000,
+    aircraft: tuple[AircraftEntry, ...] = field(default=(), metadata={"min_len": 1, "max_len": MAX_AIRCRAFT,
                                                                        "doc": "one per aircraft"})
     geo: GeoReference = field(metadata={"doc": "geodetic origin of the ENU (mocap) frame, like the companions'"})
     map: MapSource = field(metadata={"doc": "the map the SOC plans on and draws: exactly one of its two keys"})

@@ -31,7 +31,10 @@ states its bounds without importing this module:
 =================  ==============================================================
 
 Strings never hold control characters (but newlines and tabs in ``text``) nor
-bidirectional controls (Trojan-source text). Unknown keys and sections are
+bidirectional controls (Trojan-source text). An identifier (``name``) holds only
+letters, digits, spaces and the punctuation of :data:`NAME_PUNCTUATION`: no
+symbol (emoji), no combining mark, no zero-width or other format character,
+so that what the console and the logs show is what the id is. Unknown keys and sections are
 errors; so is every problem, as one :class:`FormatError` naming the file, the
 dotted key (``links.soc``, ``aircraft[2].waypoints[1]``) and what is wrong
 with which value. Cross-field checks are the format's ``checks``: per
@@ -61,6 +64,7 @@ import re
 import tomllib
 import types
 import typing
+import unicodedata
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -70,6 +74,7 @@ T = TypeVar("T")
 Check = Callable[[Any], Iterable[tuple[str, str]]]
 
 NAME_MAX = 64  # characters of an identifier
+NAME_PUNCTUATION = " _-.:/()#+,'*"  # the punctuation an identifier may hold (besides letters and digits)
 TEXT_MAX = 10_000  # characters of any other string
 _BIDI = re.compile("[\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]")
 CONTROL = re.compile("[\x00-\x1f\x7f-\x9f]")
@@ -306,6 +311,10 @@ def _text(ctx: _Ctx, v: Any, key: str, meta: Mapping[str, Any], what: str = "a s
             raise ctx.fail(key, f"must not start or end with a space, got {v!r}")
         if len(v) > NAME_MAX:
             raise ctx.fail(key, f"longer than {NAME_MAX} characters: {v!r}")
+        bad = next((c for c in v if unicodedata.category(c)[0] not in "LN" and c not in NAME_PUNCTUATION), None)
+        if bad is not None:
+            raise ctx.fail(key, f"holds {bad!r} (U+{ord(bad):04X}): an identifier holds letters, digits, "
+                                f"spaces and {NAME_PUNCTUATION.strip()} only")
     elif len(v) > TEXT_MAX:
         raise ctx.fail(key, f"longer than {TEXT_MAX} characters")
     return v
@@ -500,4 +509,4 @@ def walk(cls: type, exclude: tuple[str, ...] = (), prefix: str = "", *,
 
 
 __all__ = ["FormatError", "Format", "Slot", "slots", "walk", "join", "interval", "number_text", "read_toml",
-           "unwrap_optional", "variants", "excluded", "ELEMENT_META", "CONTROL", "NAME_MAX", "TEXT_MAX"]
+           "unwrap_optional", "variants", "excluded", "ELEMENT_META", "CONTROL", "NAME_MAX", "NAME_PUNCTUATION", "TEXT_MAX"]

@@ -156,3 +156,103 @@ def test_unknown_own_body_and_unreachable_server():
     run(main())
     with pytest.raises(ValueError):
         QtmClient("qtm://h?body=a", StateEstimator("b"))
+
+
+def _raw(ptype: int, payload: bytes, size: int | None = None) -> bytes:
+    """A QTM RT packet: little-endian (size, type) header, then the payload."""
+    import struct
+
+    return struct.pack("<II", 8 + len(payload) if size is None else size, ptype) + payload
+
+
+async def _streaming_client(bodies=("cub1",)):
+    srv = QtmServer("127.0.0.1", 0, list(bodies))
+    await srv.start()
+    clock = ManualClock(100.0)
+    est = StateEstimator("cub1")
+    client = QtmClient(f"qtm://127.0.0.1:{srv.port}?body=cub1", est, clock=clock)
+    await client.connect()
+    await client.start()
+    assert await until(lambda: srv.streaming_client_count == 1)
+    return srv, clock, client
+
+
+async def _frame(srv, client, clock, k: int) -> bool:
+    clock.set(100.0 + 0.01 * k)
+    srv.publish(k, k * 10_000, {"cub1": ((10.0 * k, 0.0, 0.0), yaw(0.0))})
+    return await until(lambda: client.last_frame_number == k)
+
+
+def test_malformed_qtm_packets_are_dropped_and_counted_without_losing_the_stream():
+    """Issue 13, break 8: one packet of a type qtm_rt does not know made it raise in
+    data_received and the connection die; now it is dropped and counted, and so are 1,500
+    fuzzed packets (fixed seed) with valid framing: the stream goes on, frames keep coming."""
+    import random
+
+    async def main():
+        srv, clock, client = await _streaming_client()
+        try:
+            assert await _frame(srv, client, clock, 1)
+            srv.send_raw(_raw(42, b"\x00" * 16))  # an unknown packet type
+            assert await _frame(srv, client, clock, 2)
+            assert client.malformed_packets == 1 and client.connected and client.disconnects == 0
+            rng = random.Random(13)
+            for i in range(1500):
+                ptype = rng.choice([0, 1, 2, 3, 4, 5, 6, 7, 8, 9, rng.randrange(10, 2**32)])
+                srv.send_raw(_raw(ptype, rng.randbytes(rng.randrange(0, 200))))
+                if i % 100 == 99:
+                    assert await _frame(srv, client, clock, 3 + i // 100), i
+            assert client.connected and client.disconnects == 0 and client.framing_errors == 0
+            assert client.malformed_packets > 500 and client.own_streak >= 1
+            assert client.estimator.state()[0] == pytest.approx(0.01 * (3 + 1499 // 100), abs=1e-3)
+        finally:
+            await client.close()
+            await srv.stop()
+
+    run(main())
+
+
+def test_a_bad_qtm_size_header_loses_the_framing_and_disconnects():
+    """A size below the header's (qtm_rt looped on it) or of 0x7FFFFFF0 (qtm_rt waited for 2 GiB,
+    still 'connected'): the framing is lost, counted, and the connection closed at once, so the
+    companion reconnects."""
+    async def main():
+        for size in (0, 3, 0x7FFFFFF0):
+            srv, clock, client = await _streaming_client()
+            try:
+                assert await _frame(srv, client, clock, 1)
+                srv.send_raw(_raw(3, b"", size=size))
+                assert await until(lambda: not client.connected), size
+                assert client.framing_errors == 1
+            finally:
+                await client.close()
+                await srv.stop()
+
+    run(main())
+
+
+def test_a_wedged_stream_is_seen_by_its_frame_clock():
+    """Connected and streaming, but no frame: stalled after STALL_S of the companion's clock,
+    whatever the socket says."""
+    from companion.mocap import STALL_S
+
+    async def main():
+        srv, clock, client = await _streaming_client()
+        try:
+            assert await _frame(srv, client, clock, 1)
+            assert not client.stalled(clock.now())
+            # a legal size the stream never completes: qtm_rt and the guard both wait for it
+            srv.send_raw(_raw(3, b"\x00" * 8, size=8 * 2**20))
+            for k in range(2, 10):
+                srv.publish(k, k * 10_000, {"cub1": ((0.0, 0.0, 0.0), yaw(0.0))})
+            clock.advance(STALL_S / 2)
+            assert client.connected and not client.stalled(clock.now())
+            clock.advance(STALL_S)
+            assert client.connected and client.stalled(clock.now()) and client.last_frame_number == 1
+            await client.restart()
+            assert client.stalls == 1 and not client.connected
+        finally:
+            await client.close()
+            await srv.stop()
+
+    run(main())

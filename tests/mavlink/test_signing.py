@@ -223,17 +223,18 @@ def test_fc_link_whitelist(links):
     radio = links.send_to(rx, dialect.SIK_RADIO_SYSTEM_ID, dialect.COMP_TELEMETRY_RADIO)
     hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                            0, 0, mavlink.MAV_STATE_STANDBY, 3)
-    fc.mav.send(hb)
-    assert [m.get_type() for m in pump(rx)] == ["HEARTBEAT"]  # whitelisted
-    other.mav.send(hb)  # a heartbeat claiming another component: not whitelisted
+    fc.mav.send(hb)  # the FC's own unsigned heartbeat: refused (ArduPilot accepts only RADIO_STATUS unsigned)
+    other.mav.send(hb)  # a heartbeat claiming another component: refused
     fc.mav.send(dialect.hold_command(AIRCRAFT))  # commands never pass unsigned
-    fc.write(hb.pack(fc.mav, force_mavlink1=True))  # heartbeat rule does not allow MAVLink 1
+    fc.write(hb.pack(fc.mav, force_mavlink1=True))  # nor MAVLink 1
     rs = mavlink.MAVLink_radio_status_message(200, 190, 50, 40, 30, 0, 0)
     radio.write(rs.pack(radio.mav, force_mavlink1=True))  # SiK radio, MAVLink 1: allowed
-    got = pump(rx, n=4)
-    assert [m.get_type() for m in got] == ["BAD_DATA", "BAD_DATA", "BAD_DATA", "RADIO_STATUS"]
-    assert pol.stats.count("unsigned") == 2 and pol.stats.count("mavlink1") == 1
-    assert pol.stats.accepted_unsigned == {"HEARTBEAT": 1, "RADIO_STATUS": 1}
+    got = pump(rx, n=5)
+    assert [m.get_type() for m in got] == ["BAD_DATA"] * 4 + ["RADIO_STATUS"]
+    assert pol.stats.count("unsigned") == 3 and pol.stats.count("mavlink1") == 1
+    assert fc_link_whitelist(1) == (UnsignedAllow("RADIO_STATUS", dialect.SIK_RADIO_SYSTEM_ID,
+                                                  dialect.COMP_TELEMETRY_RADIO, allow_mavlink1=True),)
+    assert pol.stats.accepted_unsigned == {"RADIO_STATUS": 1}
 
 
 def test_forged_future_timestamp_does_not_poison_the_stream(links):

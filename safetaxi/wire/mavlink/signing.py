@@ -35,13 +35,14 @@ What it adds to pymavlink 2.4.50
   rules naming a state-changing message (:data:`dialect.COMMAND_MESSAGES`)
   are refused at construction. Suggested whitelists:
 
-  - flight-controller link, :func:`fc_link_whitelist`: ``HEARTBEAT`` from the
-    autopilot (sysid of the FC, component 1) so a FC whose signing is not set
-    up (fresh parameters, swapped board) is *seen* and reported instead of
-    looking like a dead link -- link-health logic should still treat an
-    unsigned heartbeat as "FC unsigned", not as healthy; and ``RADIO_STATUS``
+  - flight-controller link, :func:`fc_link_whitelist`: only ``RADIO_STATUS``
     from a SiK radio (51/68), which the radio itself generates and cannot
-    sign. Both carry no commands.
+    sign -- what ArduPilot itself accepts unsigned once signing is on. An
+    unsigned ``HEARTBEAT`` is refused like any other unsigned packet: if it
+    were let through, anyone on the link could make the companion believe the
+    FC armed, disarmed or changed mode. An FC whose signing is not set up
+    (fresh parameters, swapped board) then shows as rejected unsigned
+    heartbeats (counted, reported to the SOC) and as a lost FC link.
   - SOC link: empty -- everything from the SOC must be signed.
 
 * **MAVLink 1** packets carry no signature. They are always rejected (reason
@@ -351,7 +352,6 @@ class UnsignedAllow:
 def fc_link_whitelist(fc_system_id: int) -> tuple[UnsignedAllow, ...]:
     """Suggested whitelist for the flight-controller link (see module text)."""
     return (
-        UnsignedAllow("HEARTBEAT", fc_system_id, dialect.COMP_AUTOPILOT),
         UnsignedAllow("RADIO_STATUS", dialect.SIK_RADIO_SYSTEM_ID, dialect.COMP_TELEMETRY_RADIO,
                       allow_mavlink1=True),
     )
