@@ -245,6 +245,26 @@ def bench_hil(
     typer.echo(json.dumps(report, indent=2) if as_json else text)
 
 
+@bench_app.command("fuzz")
+def bench_fuzz(
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    examples: int = typer.Option(500, min=1, max=1_000_000, help="inputs per target"),
+    seed: int = typer.Option(0, min=0, help="hypothesis seed (the same seed: the same inputs)"),
+    target: Optional[list[str]] = typer.Option(None, help="only these targets (repeatable)"),
+) -> None:
+    """The fuzz campaign (hypothesis): MAVLink into the SOC and the companion, PPM, QTM, the web API and every
+    file format; exit 1 when a property failed."""
+    from safetaxi.bench.fuzz import TARGETS, run
+
+    chosen = tuple(target or TARGETS)
+    if any(t not in TARGETS for t in chosen):
+        _fail(f"--target must be one of {', '.join(TARGETS)}, got {', '.join(chosen)}")
+    report = run(examples=examples, seed=seed, targets=chosen)
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+    raise typer.Exit(1 if report["failures"] else 0)
+
+
 def main() -> None:
     """The console entry point: the BLAS thread limit first (nothing here has imported numpy yet)."""
     limit_blas_threads()

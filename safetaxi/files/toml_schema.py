@@ -401,7 +401,7 @@ def _table(ctx: _Ctx, tp: Any, meta: Mapping[str, Any], v: Any, key: str) -> Any
     by_tag = {_tag_of(c, tag): c for c in variants(tp)}
     if tag not in v:
         raise ctx.fail(join(key, tag), "missing (required)")
-    if v[tag] not in by_tag:
+    if not isinstance(v[tag], str) or v[tag] not in by_tag:
         raise ctx.fail(join(key, tag), f"{v[tag]!r} is not one of {', '.join(by_tag)}")
     return _read_dataclass(ctx, by_tag[v[tag]], v, key)
 
