@@ -365,9 +365,15 @@ class Companion:
                         self.events["flightlog_errors"] += 1
                 try:
                     handler(msg, now)
-                except Exception:  # out-of-range fields etc.: keep running, keep state
+                except Exception as exc:  # out-of-range fields etc.: keep running, keep state
                     self.events["handler_errors"] += 1
-                    log.exception("error handling %s on link %s", msg.get_type(), link.name)
+                    key = f"handler_errors_{link.name}_{msg.get_type()}"
+                    self.events[key] += 1
+                    if self.events[key] == 1:  # the traceback once per link and message type, then counted
+                        log.exception("error handling %s on link %s", msg.get_type(), link.name)
+                    elif self.events[key] % 1000 == 0:
+                        log.error("error handling %s on link %s (%d so far): %r", msg.get_type(), link.name,
+                                  self.events[key], exc)
         assert self.receiver is not None
         for m in self.receiver.poll(now):
             self._send(self.soc, m, now)
