@@ -302,9 +302,12 @@ class QtmClient:
     def _on_packet(self, packet: Any) -> None:
         try:
             self.handle_packet(packet)
-        except Exception:  # never let one bad packet kill the SDK's protocol
+        except Exception as exc:  # never let one bad packet kill the SDK's protocol
             self.callback_errors += 1
-            LOG.exception("error handling a QTM packet")
+            if self.callback_errors == 1:  # the traceback once, then counted
+                LOG.exception("error handling a QTM packet")
+            else:
+                self._warn(f"error handling a QTM packet ({self.callback_errors} so far): {exc!r}")
 
     def handle_packet(self, packet: Any) -> None:
         """Process one ``qtm_rt`` packet (public for replay / tests)."""

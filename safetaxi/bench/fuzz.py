@@ -259,6 +259,7 @@ def _qtm(examples: int, seed: int) -> _Count:
     from companion.estimator import StateEstimator
     from companion.mocap import GuardedReceiver, QtmClient
     from safetaxi.clock import ManualClock
+    from safetaxi.wire import qtm_frame as qf
 
     count = _Count()
     loop = asyncio.new_event_loop()
@@ -267,7 +268,7 @@ def _qtm(examples: int, seed: int) -> _Count:
     proto = QTMProtocol(loop=loop)
     proto.set_on_packet(client._on_packet)
     proto._start_streaming = False
-    state = {"lost": 0}
+    state = {"lost": 0, "waiting": 0}
 
     def lost(why: str) -> None:
         state["lost"] += 1
@@ -286,16 +287,24 @@ def _qtm(examples: int, seed: int) -> _Count:
     try:
         def body(rng: random.Random) -> None:
             data = b""
-            for _ in range(rng.randrange(1, 10)):
+            for k in range(rng.randrange(1, 10)):
+                if rng.random() < 0.4:  # a real 6D frame (the own body and an obstacle), then maybe mutated
+                    pose = ((rng.uniform(-1e4, 1e4), rng.uniform(-1e4, 1e4), 0.0),
+                            ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)))
+                    frame = qf.encode_6d_frame(k * 10_000, k + 1, qf.bodies_from_poses(["nv1", "box"],
+                                                                                     {"nv1": pose, "box": pose}))
+                    data += mutate(rng, frame) if rng.random() < 0.5 else frame
+                    continue
                 payload = rng.randbytes(rng.randrange(0, 120))
                 size = 8 + len(payload) if rng.random() < 0.95 else rng.randrange(0, 2**32)
                 data += struct.pack("<II", size, rng.choice((0, 1, 2, 3, 3, 3, 4, 5, 6, 7, 8, 9, 99))) + payload
+            fresh()  # each input is one connection's stream (the real client reconnects when framing is lost)
             proto.data_received(data)
-            if proto._receiver.lost:  # the real client reconnects: a fresh receiver
-                fresh()
+            state["waiting"] += bool(proto._receiver._buf)  # a packet not complete: the frame clock's case
 
         _drive(count, examples, body, seed)
         count.notes = {"malformed": client.malformed_packets, "framing_lost": state["lost"],
+                       "incomplete": state["waiting"],
                        "frames": client.frames, "callback_errors": client.callback_errors}
     finally:
         loop.close()
