@@ -100,13 +100,14 @@ def soc_export_audit(
     out: Optional[Path] = typer.Option(None, "--out", help="output file (default: stdout)"),
 ) -> None:
     """Write the audit trail as CSV or JSON."""
-    from soc.db import export_audit
+    from soc.db import AuditFileError, export_audit
 
     if fmt not in ("csv", "json"):
         _fail(f"--format must be csv or json, got {fmt!r}")
-    if not db.exists():
-        _fail(f"{db}: no such database")
-    n = export_audit(db, fmt, None if out is None else out)
+    try:
+        n = export_audit(db, fmt, None if out is None else out)
+    except AuditFileError as exc:
+        _fail(str(exc))
     typer.echo(f"{n} audit rows", err=True)
 
 
@@ -265,6 +266,26 @@ def bench_hil(
     report = run(runs=runs, realtime=realtime)
     text = report.pop("text")
     typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
+@bench_app.command("fuzz")
+def bench_fuzz(
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    examples: int = typer.Option(500, min=1, max=1_000_000, help="inputs per target"),
+    seed: int = typer.Option(0, min=0, help="hypothesis seed (the same seed: the same inputs)"),
+    target: Optional[list[str]] = typer.Option(None, help="only these targets (repeatable)"),
+) -> None:
+    """The fuzz campaign (hypothesis): MAVLink into the SOC and the companion, PPM, QTM, the web API and every
+    file format; exit 1 when a property failed."""
+    from safetaxi.bench.fuzz import TARGETS, run
+
+    chosen = tuple(target or TARGETS)
+    if any(t not in TARGETS for t in chosen):
+        _fail(f"--target must be one of {', '.join(TARGETS)}, got {', '.join(chosen)}")
+    report = run(examples=examples, seed=seed, targets=chosen)
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+    raise typer.Exit(1 if report["failures"] else 0)
 
 
 def main() -> None:
