@@ -150,15 +150,20 @@ def clearance_reference(clearance: TaxiClearance, *, length: float, phi_max: flo
     ``speed`` / ``accel``; they are then warped, piecewise linearly in ETA
     time, so that the knot at each waypoint's arc length falls on its planned
     time (``epoch + t_i``, Unix seconds, minus ``clock_offset`` = Unix time -
-    clock time); ``reference.route_reference`` fits the minimum-snap timing
+    clock time), and each hold's on its planned time too (a hold on an arc is
+    no waypoint); ``reference.route_reference`` fits the minimum-snap timing
     through them. The slots are not used for timing: the SOC derived the
     planned times from its resolved slots.
     """
     route = clearance_route(clearance, length=length, phi_max=phi_max)
-    planned = np.array([clearance.epoch + w.t - clock_offset for w in clearance.waypoints], float)
+    holds = guard_holds(clearance, route, clock_offset)
     s_wp = np.array([route.project(np.array([w.east, w.north])) for w in clearance.waypoints])
     s_wp[0], s_wp[-1] = 0.0, route.length
     s_wp = np.maximum.accumulate(s_wp)
+    pairs = sorted([(float(x), clearance.epoch + w.t - clock_offset) for x, w in zip(s_wp, clearance.waypoints)]
+                   + [(h.s, h.t_plan) for h in holds if 0.0 < h.s < route.length])
+    s_wp = np.array([p[0] for p in pairs])
+    planned = np.array([p[1] for p in pairs])
     # keep strictly increasing (arc, time) pairs for the warp
     keep = [0]
     for i in range(1, len(s_wp)):
@@ -177,7 +182,7 @@ def clearance_reference(clearance: TaxiClearance, *, length: float, phi_max: flo
     s_k, t_k = s_k[ok], t_k[ok]
     ref = route_reference(route, s_k, t_k, dt)
     return PlannedRoute(clearance, ref, route, float(t_k[0]), float(ref.t_end), route.points[-1].copy(),
-                        tuple(guard_holds(clearance, route, clock_offset)), speed, accel)
+                        tuple(holds), speed, accel)
 
 
 def amended_route(current: PlannedRoute, clearance: TaxiClearance, *, clock_offset: float,

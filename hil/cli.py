@@ -85,6 +85,10 @@ def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep"
 def _print_report(result: RunResult, checks: list[Criterion]) -> None:
     h = result.hil
     print(table([result]))
+    if h is None:  # refused before anything started
+        if result.refusal is not None:
+            print(f"  refused: {result.refusal.reason}")
+        return
     print(f"  {h.sim_time_s} s simulated in {h.wall_time_s} s (x{h.real_time_factor}), "
           f"deadline misses {h.deadline_misses}, actuator latency {h.actuator_latency_ms.median} ms median")
     for f in result.faults:
@@ -93,7 +97,7 @@ def _print_report(result: RunResult, checks: list[Criterion]) -> None:
             print(f"    {c.expect}: {'ok' if c.ok else 'FAILED'} {c.detail}")
     if result.soc is not None:
         r = result.soc
-        print(f"  SOC: planned order {h.planned_order}, decisions "
+        print(f"  SOC: planned order {result.planned_order}, decisions "
               f"{', '.join(f'{a} by {o}' for o, a, _c in r.decisions) or 'none'}, audit rows {r.audit_rows}")
     for c in checks:
         if not c.ok:

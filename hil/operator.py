@@ -94,7 +94,8 @@ class ScriptedOperator:
         self.now = 0.0
         self.clearance: Optional[TaxiClearance] = None
         self.uploader: Optional[MissionUploader] = None
-        self.on_board = False  # the current clearance was accepted by the aircraft
+        self.on_board = False  # the current clearance (or amendment) was accepted by the aircraft
+        self.accepted = False  # a clearance set by set_clearance was (its amendments need no approval)
         self.approved = False  # ... and approved by us
         self.denying = False
         self.states: list[tuple[float, int]] = []  # (scenario time, state code), changes only
@@ -149,7 +150,7 @@ class ScriptedOperator:
     def set_clearance(self, c: TaxiClearance) -> None:
         """Make ``c`` the clearance to upload (now, if the aircraft is reachable)."""
         self.clearance = c
-        self.on_board = self.approved = False
+        self.on_board = self.approved = self.accepted = False
         self.uploader = None
         self._start_upload()
 
@@ -162,12 +163,10 @@ class ScriptedOperator:
         self.amendments += 1
         self._start_upload()
 
-    def release(self, hold: int) -> bool:
-        """Release hold ``hold`` of the current clearance."""
-        if self.clearance is None:
-            return False
+    def release(self, hold: int, clearance_id: int) -> bool:
+        """Release hold ``hold`` of clearance ``clearance_id`` (the one on board)."""
         self.releases += 1
-        return self.send(release_command(self.system_id, self.clearance.clearance_id, hold))
+        return self.send(release_command(self.system_id, clearance_id, hold))
 
     def _start_upload(self) -> None:
         if self.clearance is None or not self._peer_known:
@@ -225,7 +224,7 @@ class ScriptedOperator:
             return
         if up.done:
             self.uploader = None
-            self.on_board = True
+            self.on_board = self.accepted = True
             self.stats.uploads_done += 1
             self._note(f"clearance {self.clearance.clearance_id} accepted on board")
         elif up.failed:
@@ -246,7 +245,7 @@ class ScriptedOperator:
                 code = int(round(m.value))
                 if self.state != code:
                     self.states.append((round(self.t, 3), code))
-                    if code in (0, 1) and self.on_board:
+                    if code in (0, 1) and self.accepted:
                         self._clearance_lost(code)
         elif mtype == "STATUSTEXT":
             text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
@@ -266,7 +265,7 @@ class ScriptedOperator:
     def _clearance_lost(self, code: int) -> None:
         self._note(f"aircraft reports {state_name(code)}: clearance "
                    f"{self.clearance.clearance_id if self.clearance else '-'} no longer on board")
-        self.on_board = self.approved = False
+        self.on_board = self.approved = self.accepted = False
         if self.replan is not None:
             self.replans += 1
             self.set_clearance(self.replan())
@@ -281,7 +280,7 @@ class ScriptedOperator:
             return
         if self.clearance is None:
             return
-        if not self.on_board:
+        if not self.accepted:
             if self.uploader is None:
                 self._start_upload()
             return  # approve on the request that follows the accepted upload

@@ -140,7 +140,7 @@ def make_plan(scenario: Scenario, method: str, epoch: float) -> Plan:
     if method == "safetaxi":
         traffic = Traffic(members_of(scenario), intersections_of(scenario), coordination_params(scenario),
                           dt=scenario.dt, replan_tolerance_s=scenario.planner.replan_tolerance_s,
-                          replan_interval_s=scenario.planner.replan_interval_s)
+                          replan_interval_s=scenario.planner.replan_interval_s, instant=False)
         plan = Plan(scenario, method, epoch, plans, out, sysids, traffic.passing_order(), traffic)
         for spec in scenario.aircraft:
             out[spec.id] = flight_plan_clearance(plan, spec.id, 1)

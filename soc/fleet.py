@@ -53,7 +53,7 @@ from typing import Any, Callable
 from safetaxi.constants import TAXI_SPEED_MAX_M_S
 from safetaxi.wire.mavlink.clearance import GeoReference, MapBounds
 from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, TaxiState, abort_command,
-                                       clearance_ack, hold_command, mavlink, resume_command)
+                                       clearance_ack, hold_command, mavlink, release_command, resume_command)
 from safetaxi.wire.mavlink.mission_transfer import MissionUploader
 from safetaxi.wire.mavlink.telemetry import VALUE_NAMES, StatusTextAssembler, heading_enu, soc_heartbeat, text_of
 
@@ -356,6 +356,9 @@ class Fleet:
 
     def resume(self, aircraft_id: str) -> bool:
         return self.send(aircraft_id, resume_command(self.by_id[aircraft_id].system_id))
+
+    def release(self, aircraft_id: str, clearance_id: int, hold: int) -> bool:
+        return self.send(aircraft_id, release_command(self.by_id[aircraft_id].system_id, clearance_id, hold))
 
     def abort(self, aircraft_id: str) -> bool:
         return self.send(aircraft_id, abort_command(self.by_id[aircraft_id].system_id))

@@ -18,9 +18,24 @@ approval ACK was lost) gets the approval again, one that reports ``ready``
 audited once (``request``); its repeats are counted, not audited.
 
 Planning batch: when the first request of a window is ``batch_window_s``
-old, every ``requested`` and ``pending`` / ``uploading`` aircraft is planned
-together by the core (``planning.ClearancePlanner``); approved clearances
-still in progress are fixed and checked for conflicts.
+old, every ``requested`` aircraft is planned together into the traffic
+(``planning.TrafficPlanner``): the aircraft already cleared keep their orders
+and go first at their conflicts with the newcomers. A batch no order of
+passing makes safe is refused: each entry ``failed`` with the reason, a
+``refused`` alert naming the aircraft and the place, the request DENIED (it
+asks again later and is planned again then).
+
+In the loop (every ``TRAFFIC_PERIOD_S``): the traffic watches every cleared
+aircraft's position and speed and releases its holds as the aircraft ahead of
+it pass their gates (``COMMAND_LONG`` RELEASE, audited once; sent again every
+``RELEASE_RESEND_S`` until the aircraft is past the hold); when it re-plans
+(an aircraft late or early beyond the tolerance, a batch joining), every
+clearance is amended: a new clearance with the same route from where the
+aircraft is, new timing and holds, uploaded and taken by the aircraft without
+a new approval -- the SOC's policy approves amendments (they keep every
+order), audited as a ``plan`` row and a ``decision`` of ``auto``. A release
+goes out only for a clearance of the plan in force; an aircraft whose
+amendment is still on its way waits at its holds meanwhile.
 """
 from __future__ import annotations
 
@@ -30,6 +45,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from safetaxi.core.coordination import Unresolvable
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, ClearanceError
 from safetaxi.wire.mavlink.dialect import CMD_ARM_DISARM, CMD_PAUSE_CONTINUE, mavlink, state_name
 from safetaxi.wire.mavlink.mission_transfer import MissionUploader, result_name
@@ -41,7 +57,7 @@ from .fleet import AircraftTrack, Fleet, Limits, soc_heartbeat
 from .gcs import GcsOutput
 from .layout import AirfieldMap, load_map
 from .mavlink_endpoint import MavlinkEndpoint
-from .planning import Alert, ClearancePlanner, Monitor, PlannedClearance, PlanResult
+from .planning import MAX_CLEARANCE_ID, Alert, Monitor, PlannedClearance, PlanResult, TrafficPlanner
 from .refusals import CounterWatch, RefusalLog
 
 log = logging.getLogger("soc")
@@ -53,6 +69,9 @@ STATE_READY, STATE_CLEARED, STATE_ARRIVED = 1, 2, 5
 TELEMETRY_LAG_S = 1.0
 COMMANDS = ("approve", "deny", "hold", "resume", "abort")
 AUTO_OPERATOR = "auto"  # the operator name of ``[planning] auto_approve`` decisions in the audit trail
+TRAFFIC_PERIOD_S = 0.1  # the traffic watches the aircraft this often (their control period)
+RELEASE_RESEND_S = 1.0  # a release not yet acted on (the aircraft not past its hold) goes out again
+AMEND_RETRY_S = 2.0  # a failed amendment upload is tried again after this
 #: an aircraft with a value refused this recently has its position distrusted: no planning,
 #: and the ``implausible`` alert stays raised
 IMPLAUSIBLE_HOLD_S = 5.0
@@ -79,6 +98,8 @@ class ClearanceEntry:
     error: str = ""
     uploaded_at: float | None = None  # monotonic s: the aircraft accepted the upload (MISSION_ACK)
     start: tuple[float, float] | None = None  # ENU m: it asked from here, along its route (e.g. a restart)
+    amending: bool = False  # an amendment of its clearance is being uploaded
+    amend_after: float = 0.0  # monotonic s: no new amendment before (after a failed one)
 
     def to_json(self) -> dict[str, Any]:
         c = self.planned.clearance if self.planned else None
@@ -117,8 +138,8 @@ class SocCore:
                            limits=Limits(self.map.bounds), on_implausible=self._on_implausible)
         for a in cfg.aircraft:
             self.fleet.add(a.id, a.system_id, a.key)
-        self.planner = ClearancePlanner(self.map.scenario, {a.id: a.system_id for a in cfg.aircraft},
-                                        start_delay_s=cfg.planning.start_delay_s)
+        self.planner = TrafficPlanner(self.map.scenario, {a.id: a.system_id for a in cfg.aircraft},
+                                      start_delay_s=cfg.planning.start_delay_s)
         self.codec = ClearanceCodec(cfg.geo, self.map.bounds)
         self.monitor = Monitor(self.map.scenario, route_tolerance_m=cfg.alerts.route_tolerance_m,
                                slot_tolerance_s=cfg.alerts.slot_tolerance_s, link_timeout_s=cfg.link_timeout_s)
@@ -132,6 +153,9 @@ class SocCore:
         self._next_heartbeat = 0.0
         self._next_persist = 0.0
         self._next_monitor = 0.0
+        self._next_traffic = 0.0
+        self._next_resend = 0.0
+        self.releases_sent = 0
         self.version = 0  # bumped on every change the console should see at once
         self.audit_listeners: list[Callable[[Any], None]] = []
 
@@ -233,26 +257,25 @@ class SocCore:
         e.status = status
         if why:
             e.error = why
-        if self.monitor.clear("conflict", e.aircraft) is not None:
-            self.audit.append("alert", aircraft=e.aircraft, details={"kind": "conflict", "cleared": True,
-                                                                     "why": status})
+        self.planner.forget(e.aircraft)
         self.fleet.uploads.pop(e.aircraft, None)
         self.version += 1
 
     # ============================================================== planning
     def plan_now(self) -> PlanResult | None:
         self._batch_due = None
-        batch = [a for a, e in self.entries.items() if e.status in ("requested", "uploading", "pending")]
+        batch = [a for a, e in self.entries.items() if e.status == "requested"]
         if not batch:
             return None
         wall = self.wall()
         now = self.mono()
-        fixed = [e.planned for e in self.entries.values()
-                 if e.status == "approved" and e.planned is not None
-                 and e.planned.epoch + e.planned.clearance.waypoints[-1].t > wall]
         try:
-            result = self.planner.plan(batch, epoch=wall, first_clearance_id=self._next_clearance_id, fixed=fixed,
-                                       starts={a: self.entries[a].start for a in batch if self.entries[a].start})
+            result = self.planner.plan(batch, epoch=wall, first_clearance_id=self._next_clearance_id,
+                                       starts={a: self.entries[a].start for a in batch if self.entries[a].start},
+                                       speeds=self._speeds())
+        except Unresolvable as exc:
+            self._refuse_batch(batch, exc, wall)
+            return None
         except Exception as exc:
             log.exception("planning failed")
             for a in batch:
@@ -265,28 +288,127 @@ class SocCore:
         for a in batch:
             e = self.entries[a]
             pc = result.clearances[a]
-            if e.status in ("uploading", "pending") and e.planned is not None:
-                self.audit.append("plan", aircraft=a, details={
-                    "superseded_clearance_id": e.planned.clearance.clearance_id, "by": pc.clearance.clearance_id})
             e.planned, e.batch_epoch, e.error = pc, result.epoch, ""
-            c = pc.clearance
-            self.audit.append("plan", aircraft=a, details={
-                "clearance_id": c.clearance_id, "epoch": c.epoch, "batch": sorted(batch),
-                "waypoints": [[w.east, w.north, w.t] for w in c.waypoints],
-                "slots": [[self.map.scenario.intersections[s.intersection_id].id, s.t_in, s.t_out] for s in c.slots],
-                "eta_slots": [[s.id, s.eta_in[s.aircraft.index(a)], s.eta_out[s.aircraft.index(a)]]
-                              for s in result.schedules if a in s.aircraft],
-                "passing_order": {s.id: s.order for s in result.schedules if a in s.aircraft}})
+            self._audit_plan(e, pc, batch=sorted(batch), result=result)
+            if self.monitor.clear("refused", a) is not None:
+                self.audit.append("alert", aircraft=a, details={"kind": "refused", "cleared": True})
             self._upload(e, now)
-        for conf in result.conflicts:
-            al = Alert("conflict", conf["aircraft"],
-                       f"conflicts with {conf['with']}'s clearance at {conf['intersection']}: entries "
-                       f"{conf['separation_s']:.1f} s apart (< {conf['delta_t_safe']:.1f} s)", wall, conf)
-            if al.key not in self.monitor.active:
-                self.monitor.active[al.key] = al
-                self.audit.append("alert", aircraft=al.aircraft, details={"kind": "conflict", "text": al.text, **conf})
         self.version += 1
         return result
+
+    def _refuse_batch(self, batch: list[str], exc: Unresolvable, wall: float) -> None:
+        """No safe order for the batch: each request refused with the reason (module text)."""
+        where = [list(w) for w in exc.where]
+        for a in batch:
+            e = self.entries[a]
+            e.status, e.error = "failed", f"refused: {exc.reason}"
+            self.fleet.answer_request(a, mavlink.MAV_RESULT_DENIED, reason=mavlink.MAV_ARM_AUTH_DENIED_REASON_GENERIC)
+            al = Alert("refused", a, f"no safe order of passing: {exc.reason}", wall,
+                       {"aircraft": list(exc.aircraft), "where": where})
+            if al.key not in self.monitor.active:
+                self.monitor.active[al.key] = al
+            self.audit.append("alert", aircraft=a, details={"kind": "refused", "reason": exc.reason,
+                                                             "aircraft": list(exc.aircraft), "where": where})
+        self.version += 1
+
+    def _audit_plan(self, e: ClearanceEntry, pc: PlannedClearance, **extra: Any) -> None:
+        c = pc.clearance
+        result = extra.pop("result", None) or self.planner.last
+        self.audit.append("plan", aircraft=e.aircraft, details={
+            "clearance_id": c.clearance_id, "epoch": c.epoch, "amends": c.amends, "version": pc.version, **extra,
+            "waypoints": [[w.east, w.north, w.t] for w in c.waypoints],
+            "slots": [[self.map.scenario.intersections[s.intersection_id].id, s.t_in, s.t_out] for s in c.slots],
+            "holds": [{"index": h.index, "at": [h.east, h.north], "t": h.t, "for": self._aircraft_of(h.leader)}
+                      for h in c.holds],
+            "passing_order": {s.id: s.order for s in result.schedules if e.aircraft in s.aircraft} if result else {}})
+
+    def _aircraft_of(self, system_id: int) -> str:
+        return next((a.id for a in self.cfg.aircraft if a.system_id == system_id), str(system_id))
+
+    def _speeds(self) -> dict[str, float]:
+        return {tr.id: float(tr.speed) for tr in self.fleet.tracks.values() if tr.speed is not None}
+
+    # ============================================================== the traffic
+    def _traffic_step(self, now: float, wall: float) -> None:
+        """Releases, re-plans and amendments (module text)."""
+        if self.planner.traffic is None:
+            return
+        positions = {tr.id: tr.position for tr in self.fleet.tracks.values()
+                     if tr.position is not None and not self._position_distrusted(tr, now)}
+        waiting = {a for a, e in self.entries.items() if e.status != "approved"}
+        up = self.planner.observe(wall, positions, self._speeds(), waiting)
+        if up.replanned:
+            self.audit.append("system", details={"event": "replan", "version": self.planner.traffic.version,
+                                                 "lateness_s": {a: round(v, 2) for a, v in
+                                                                self.planner.traffic.lateness(self.planner.t(wall),
+                                                                                              self.planner.done).items()}})
+            self.last_plan = self.planner.last
+            self.version += 1
+        for a, indices in up.releases.items():
+            for k in indices:
+                if self._release(a, k):
+                    e = self.entries[a]
+                    self.audit.append("command", operator=AUTO_OPERATOR, aircraft=a, details={
+                        "command": "release", "clearance_id": e.planned.clearance.clearance_id, "hold": k})
+        if now >= self._next_resend:
+            self._next_resend = now + RELEASE_RESEND_S
+            for a in list(self.planner.traffic.flight_plans):
+                for k in self.planner.traffic.released_ahead(a):
+                    self._release(a, k)
+        version = self.planner.traffic.version
+        for e in self.entries.values():
+            if e.status in ("pending", "approved") and e.planned is not None and e.planned.version != version \
+                    and not e.amending and now >= e.amend_after and e.aircraft in self.planner.traffic.flight_plans:
+                self._amend(e, now, wall)
+
+    def _take(self, e: ClearanceEntry) -> None:
+        """The aircraft accepted the clearance: it acts on that plan (its holds are released)."""
+        try:
+            self.planner.traffic.take(e.aircraft, e.planned.version)
+        except KeyError as exc:  # a plan too old to be kept: the next amendment brings it up to date
+            log.warning("%s", exc)
+
+    def _release(self, aircraft: str, hold: int) -> bool:
+        """A release of a hold of the clearance the aircraft holds (module text)."""
+        e = self.entries.get(aircraft)
+        if e is None or e.planned is None or e.status not in ("pending", "approved"):
+            return False
+        self.releases_sent += 1
+        return self.fleet.release(aircraft, e.planned.clearance.clearance_id, hold)
+
+    def _amend(self, e: ClearanceEntry, now: float, wall: float) -> None:
+        old = e.planned.clearance.clearance_id
+        pc = self.planner.clearance(e.aircraft, self._next_clearance_id % (MAX_CLEARANCE_ID + 1), round(wall, 3),
+                                    amends=old)
+        self._next_clearance_id += 1
+        self._audit_plan(e, pc, reason="re-plan")
+        try:
+            items = self.codec.encode(pc.clearance, now=wall)
+        except ClearanceError as exc:
+            e.amend_after = now + AMEND_RETRY_S
+            self.audit.append("alert", aircraft=e.aircraft, details={"kind": "upload_failed", "error": str(exc)})
+            return
+
+        def done(up: MissionUploader) -> None:
+            e.amending = False
+            self.audit.append("upload", aircraft=e.aircraft, details={
+                "clearance_id": pc.clearance.clearance_id, "amends": old, "result": result_name(up.result),
+                "ok": up.done, "error": up.error, "items": len(up.items), "retries": up.retries})
+            if up.done and self.entries.get(e.aircraft) is e and e.planned is not None \
+                    and e.planned.clearance.clearance_id == old:
+                e.planned = pc
+                self._take(e)
+                self.audit.append("decision", operator=AUTO_OPERATOR, aircraft=e.aircraft, details={
+                    "command": "amend", "clearance_id": pc.clearance.clearance_id, "amends": old,
+                    "policy": "an amendment keeps the route and every order: approved"})
+            elif not up.done:
+                e.amend_after = self.mono() + AMEND_RETRY_S
+            self.version += 1
+
+        if self.fleet.upload(e.aircraft, items, now, done):
+            e.amending = True
+        else:
+            e.amend_after = now + AMEND_RETRY_S
 
     def _upload(self, e: ClearanceEntry, now: float) -> None:
         assert e.planned is not None
@@ -307,6 +429,7 @@ class SocCore:
                 "items": len(up.items), "retries": up.retries})
             if ok:
                 e.status, e.uploaded_at = "pending", self.mono()
+                self._take(e)
                 if self.cfg.planning.auto_approve:
                     try:
                         self.command(AUTO_OPERATOR, e.aircraft, "approve")
@@ -391,6 +514,9 @@ class SocCore:
         if now >= self._next_persist:
             self._next_persist = now + 0.1  # often, so each link's save falls near its own phase
             self.endpoint.persist(now)
+        if now >= self._next_traffic:
+            self._next_traffic = now + TRAFFIC_PERIOD_S
+            self._traffic_step(now, wall)
         if now >= self._next_monitor:
             self._next_monitor = now + 0.2
             self._monitor(now, wall)
@@ -466,8 +592,7 @@ class SocCore:
             "queue": [e.to_json() for e in self.entries.values()],
             "alerts": [a.to_json() for a in self.monitor.active.values()] + self._audit_alerts(wall),
             "schedule": None if plan is None else {"epoch": plan.epoch,
-                                                   "intersections": [s.to_json() for s in plan.schedules],
-                                                   "conflicts": plan.conflicts},
+                                                   "intersections": [s.to_json() for s in plan.schedules]},
             "endpoint": {"port": self.endpoint.port if self.endpoint.transport else None,
                          "unknown_systems": dict(self.endpoint.unknown_system),
                          "adsb_ignored": self.fleet.adsb_ignored,

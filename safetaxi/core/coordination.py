@@ -87,7 +87,7 @@ class Intersection:
 @dataclass(frozen=True)
 class CoordinationParams:
     d_safe: float = 0.35  # m, the D-CBF safety distance
-    margin_m: float = 0.15  # m, added to the separation: tracking error
+    margin_m: float = 0.25  # m, added to the separation: tracking error (the MPC swerves, the plants lag)
     block_m: float = 0.5  # m, block length along a follower's route (crossings, head-on segments)
     trail_block_m: float = 0.25  # m, the same along a segment shared in the same direction (in-trail)
     hold_margin_m: float = 0.05  # m, a follower holds this far short of a block

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 from safetaxi.constants import COORD_MAX_M as COORD_M
 
+from .coordination import CoordinationParams
 from .mpc import MpcParams
 
 _POINT = {"point": True, "ge": -COORD_M, "le": COORD_M, "unit": "m"}
@@ -49,18 +50,18 @@ class ObstacleSpec:
 
 @dataclass(frozen=True)
 class PlannerParams:
-    delta_t_safe: float = field(default=2.5, metadata={
+    delta_t_safe: float = field(default=CoordinationParams.delta_t_safe, metadata={
         "ge": 0, "le": 600, "unit": "s", "doc": "between consecutive entries into a conflict zone"})
     accel: float = field(default=0.5, metadata={"gt": 0, "le": 10, "unit": "m/s^2",
                                                 "doc": "assumed when estimating ETAs from rest"})
-    separation: str = field(default="geometry", metadata={
+    separation: str = field(default=CoordinationParams.separation, metadata={
         "choices": ("geometry", "delta_t_safe"),
         "doc": "geometry: each conflict's spacing from its geometry; delta_t_safe: the paper's eq. (timeslots)"})
-    margin_m: float = field(default=0.15, metadata={
+    margin_m: float = field(default=CoordinationParams.margin_m, metadata={
         "ge": 0, "le": 10, "unit": "m", "doc": "added to max(r_i, r_j) + d_safe: the separation of two routes"})
-    gap_s: float = field(default=1.0, metadata={
+    gap_s: float = field(default=CoordinationParams.gap_s, metadata={
         "ge": 0, "le": 600, "unit": "s", "doc": "a follower is planned at its hold this long after its leader passed the gate"})
-    trail_gap_s: float = field(default=0.6, metadata={
+    trail_gap_s: float = field(default=CoordinationParams.trail_gap_s, metadata={
         "ge": 0, "le": 600, "unit": "s", "doc": "the same for a follower in-trail (same direction on a shared segment)"})
     replan_tolerance_s: float = field(default=1.5, metadata={
         "gt": 0, "le": 3600, "unit": "s", "doc": "this far behind or ahead of its plan makes the planner re-plan"})

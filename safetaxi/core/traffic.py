@@ -5,7 +5,11 @@ the HIL harness's scripted SOC): they feed it positions and speeds and hand out 
 
 Arc lengths here are along each aircraft's *whole* route (from its first waypoint), also
 after a re-plan that starts from where it stands; hold indices count within one plan
-(``version``): a release names the version and the index.
+(``version``). Each aircraft's holds are released from the flight plan it *acts on*: in
+``simulate`` every aircraft takes every plan at once (``instant``); in operation an aircraft
+takes a plan when its clearance (or amendment) of it was accepted (:meth:`Traffic.take`), and
+until then it is released by the holds of the one it has -- an aircraft whose amendment is
+late (a slow link) is never left waiting at a hold of a plan it does not know.
 
 Re-plans (:meth:`Traffic.observe`): when some started aircraft is more than
 ``replan_tolerance_s`` behind or ahead of its plan (a cart made it give way, a hold, a late
@@ -26,6 +30,11 @@ from .coordination import Agent, CoordinationParams, CoordinationPlan, Intersect
 from .order_guard import Coordinator, GuardHold
 from .reference import Reference, route_reference
 from .route import Route
+
+
+#: plan versions whose flight plans are kept for :meth:`Traffic.take` (an aircraft whose
+#: amendment is on its way still acts on an older one)
+KEEP_VERSIONS = 32
 
 
 @dataclass(frozen=True)
@@ -80,7 +89,7 @@ class Update:
 class Traffic:
     def __init__(self, members: Sequence[Member], intersections: Sequence[Intersection],
                  params: CoordinationParams, *, dt: float, replan_tolerance_s: float,
-                 replan_interval_s: float) -> None:
+                 replan_interval_s: float, instant: bool = True) -> None:
         self.members = {m.id: m for m in members}
         self.intersections = list(intersections)
         self.params = params
@@ -91,6 +100,9 @@ class Traffic:
         self.replans = 0
         self.last_replan = -math.inf
         self.progress = {a: 0.0 for a in self.members}
+        self.instant = instant
+        self.acting: dict[str, FlightPlan] = {}
+        self._versions: dict[int, dict[str, FlightPlan]] = {}
         agents = [Agent(m.id, m.route, m.priority, m.speed, m.accel, m.radius, m.start_time) for m in members]
         self._install(coordinate(agents, self.intersections, params), {a: 0.0 for a in self.members})
 
@@ -99,7 +111,6 @@ class Traffic:
         self.plan, self.offsets = plan, offsets
         self.version += 1
         self.flight_plans: dict[str, FlightPlan] = {}
-        holds: dict[str, list[tuple[int, str, float]]] = {}
         for a, agent in plan.agents.items():
             off = offsets[a]
             s_k, t_k = plan.knots(a)
@@ -107,7 +118,28 @@ class Traffic:
             hs = tuple(PlannedHold(k, off + h.s, plan.time_at(a, h.s), h.leader, offsets[h.leader] + h.gate, h.where,
                                    h.trail) for k, h in enumerate(plan.holds[a]))
             self.flight_plans[a] = FlightPlan(a, self.version, off, ref, hs)
-            holds[a] = [(h.index, h.leader, h.gate, h.trail) for h in hs]
+        self._versions[self.version] = dict(self.flight_plans)
+        for v in [v for v in self._versions if v <= self.version - KEEP_VERSIONS]:
+            del self._versions[v]
+        if self.instant:
+            self.acting.update(self.flight_plans)
+        self._watch()
+
+    def take(self, aircraft: str, version: int) -> None:
+        """``aircraft`` now acts on its flight plan of plan ``version`` (its clearance of it was
+        accepted): its holds are released from now on."""
+        fp = self._versions.get(version, {}).get(aircraft)
+        if fp is None:
+            raise KeyError(f"no flight plan of {aircraft} in plan {version} (kept: {sorted(self._versions)})")
+        self.acting[aircraft] = fp
+        self._watch()
+
+    def _watch(self) -> None:
+        """The releases follow the holds each aircraft acts on (the plan it took, maybe older than
+        the one in force: gates are arc lengths along whole routes, valid in every version)."""
+        for a in [a for a in self.acting if a not in self.members]:
+            del self.acting[a]
+        holds = {a: [(h.index, h.leader, h.gate, h.trail) for h in fp.holds] for a, fp in self.acting.items()}
         self.coordinator = Coordinator({a: m.route for a, m in self.members.items()}, holds,
                                        progress=dict(self.progress))
 
@@ -116,20 +148,22 @@ class Traffic:
 
     # ------------------------------------------------------------------ in the loop
     def observe(self, t: float, positions: Mapping[str, Sequence[float]], speeds: Mapping[str, float],
-                arrived: set[str]) -> Update:
-        """Progress from the positions (ENU m); the holds released now; a re-plan if one is due
-        (then ``flight_plans`` hold the new plan, and releases refer to it)."""
+                arrived: set[str], waiting: set[str] = frozenset()) -> Update:
+        """Progress from the positions (ENU m); the holds released now (of the flight plan each
+        aircraft acts on); a re-plan if one is due (then ``flight_plans`` hold the new plan)."""
         up = Update(self.coordinator.observe(positions, speeds))
         self.progress = dict(self.coordinator.progress)
-        if self._replan(t, speeds, arrived):
+        if self._replan(t, speeds, arrived, waiting):
             up = Update(self.coordinator.observe(positions, speeds), replanned=True)
         return up
 
-    def lateness(self, t: float, arrived: set[str]) -> dict[str, float]:
-        """How far behind (+) or ahead (-) of its plan each started aircraft is, s."""
+    def lateness(self, t: float, arrived: set[str], waiting: set[str] = frozenset()) -> dict[str, float]:
+        """How far behind (+) or ahead (-) of its plan each started aircraft is, s (one that acts
+        on no plan yet -- its clearance still on its way -- or is ``waiting`` for its approval is
+        neither: it is planned again when it goes)."""
         out = {}
         for a in self.plan.agents:
-            if a in arrived or t < self.members[a].start_time:
+            if a in arrived or a in waiting or t < self.members[a].start_time or a not in self.acting:
                 continue
             s = self.progress[a] - self.offsets[a]
             out[a] = t - self.plan.time_at(a, s)
@@ -138,14 +172,14 @@ class Traffic:
     def released_ahead(self, aircraft: str) -> list[int]:
         """The holds of ``aircraft`` released and not yet passed (what a lost release command
         would leave it waiting at: sent again until it is past)."""
-        fp = self.flight_plans.get(aircraft)
+        fp = self.acting.get(aircraft)
         if fp is None:
             return []
         done = self.coordinator.released.get(aircraft, set())
         return [h.index for h in fp.holds if h.index in done and h.s > self.progress[aircraft] - 1e-6]
 
-    def _replan(self, t: float, speeds: Mapping[str, float], arrived: set[str]) -> bool:
-        late = self.lateness(t, arrived)
+    def _replan(self, t: float, speeds: Mapping[str, float], arrived: set[str], waiting: set[str]) -> bool:
+        late = self.lateness(t, arrived, waiting)
         if not late or max(abs(v) for v in late.values()) <= self.replan_tolerance_s:
             return False
         if t - self.last_replan < self.replan_interval_s:
@@ -156,40 +190,73 @@ class Traffic:
         """Plan every aircraft not arrived again now, from its progress and speed, keeping every
         order (module text); False (the plan in force stays) if no timing is safe."""
         self.last_replan = t
-        agents, offsets = [], {}
-        for a in self.plan.agents:
-            m, s = self.members[a], self.progress[a]
-            if a in arrived or m.route.length - s < 0.05:
-                continue
-            agents.append(Agent(a, m.route.between(s, m.route.length), m.priority, m.speed, m.accel, m.radius,
-                                max(t, m.start_time), max(float(speeds.get(a, 0.0)), 0.0)))
-            offsets[a] = s
         try:
-            plan = coordinate(agents, self.intersections, self.params, keep=self._in_force(offsets))
+            self._plan_again(t, speeds, arrived, ())
         except Unresolvable:
             return False  # the plan in force keeps the order with its holds
         self.replans += 1
-        self._install(plan, offsets)
         return True
 
-    def _in_force(self, offsets: Mapping[str, float]):
+    def admit(self, members: Sequence[Member], t: float, speeds: Mapping[str, float], arrived: set[str]) -> None:
+        """New aircraft join: everyone is planned again from now; the orders in force stay and
+        at a conflict of a newcomer with an aircraft already planned, the one already planned
+        goes first (first come, first served: what it was cleared for does not change).
+        :class:`Unresolvable` if that leaves no safe plan (then nothing changes)."""
+        known = set(self.members)
+        clash = [m.id for m in members if m.id in known]
+        if clash:
+            raise ValueError(f"already in the traffic: {', '.join(clash)}")
+        self.members.update({m.id: m for m in members})
+        self.progress.update({m.id: 0.0 for m in members})
+        try:
+            self._plan_again(t, speeds, arrived, [m.id for m in members])
+        except Unresolvable:
+            for m in members:
+                del self.members[m.id], self.progress[m.id]
+            raise
+
+    def withdraw(self, aircraft: str) -> None:
+        """An aircraft leaves the traffic (it asks afresh from where it stands: :meth:`admit` it
+        again); the holds of others on it go with the next plan."""
+        self.members.pop(aircraft, None)
+        self.progress.pop(aircraft, None)
+        self.flight_plans.pop(aircraft, None)
+        self.acting.pop(aircraft, None)
+        self.plan.agents.pop(aircraft, None)
+
+    def _plan_again(self, t: float, speeds: Mapping[str, float], arrived: set[str], new: Sequence[str]) -> None:
+        agents, offsets = [], {}
+        for a in [*self.plan.agents, *new]:
+            m, s = self.members[a], self.progress[a]
+            if a in arrived or m.route.length - s < 0.05:
+                continue
+            agents.append(Agent(a, m.route.between(s, m.route.length) if s > 0.0 else m.route, m.priority, m.speed,
+                                m.accel, m.radius, max(t, m.start_time), max(float(speeds.get(a, 0.0)), 0.0)))
+            offsets[a] = s
+        plan = coordinate(agents, self.intersections, self.params, keep=self._in_force(offsets, set(new)))
+        self._install(plan, offsets)
+
+    def _in_force(self, offsets: Mapping[str, float], new: set[str]):
         """The leader of each conflict of the plan in force, found again in the re-plan's
-        conflicts by the pair and overlapping arc-length ranges: those orders stay."""
+        conflicts by the pair and overlapping arc-length ranges: those orders stay; at a
+        conflict with a newcomer, the other one leads."""
         old = []
         for c, lead in zip(self.plan.conflicts, self.plan.leaders):
             ranges = {w: (self.offsets[w] + c.range_of(w)[0], self.offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
             old.append((frozenset((c.a, c.b)), ranges, lead))
 
         def keep(c) -> str | None:
+            if (c.a in new) != (c.b in new):
+                return c.b if c.a in new else c.a
             for pair, ranges, lead in old:
                 if pair != frozenset((c.a, c.b)):
                     continue
-                new = {w: (offsets[w] + c.range_of(w)[0], offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
-                if all(new[w][0] <= ranges[w][1] + 1e-6 and ranges[w][0] <= new[w][1] + 1e-6 for w in pair):
+                now = {w: (offsets[w] + c.range_of(w)[0], offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
+                if all(now[w][0] <= ranges[w][1] + 1e-6 and ranges[w][0] <= now[w][1] + 1e-6 for w in pair):
                     return lead
             return None
 
         return keep
 
 
-__all__ = ["Member", "PlannedHold", "FlightPlan", "Update", "Traffic"]
+__all__ = ["Member", "PlannedHold", "FlightPlan", "Update", "Traffic", "KEEP_VERSIONS"]

@@ -31,8 +31,27 @@ def test_table_one_ordering(results):
     for r in results.values():
         assert r.collisions == 0 and min(r.min_clearance) >= 0
     assert min(st.min_h) >= 0  # every D-CBF value at every step
-    # SAFE-TAXI passes in the planned order
-    assert st.passing_order == st.planned_order
+
+
+def test_table_one_figures_are_pinned(results):
+    """Table I's figures within a tolerance (the last committed figures, docs/results.md):
+    a change that moves them is a change to explain there."""
+    st, wg = results["safetaxi"], results["wait-and-go"]
+    assert st.comp_time_s == pytest.approx(29.3, abs=0.3) and st.avg_acc_var == pytest.approx(0.0304, rel=0.12)
+    assert wg.comp_time_s == pytest.approx(35.6, abs=0.5) and wg.avg_acc_var == pytest.approx(0.078, rel=0.12)
+
+
+def test_safetaxi_enters_in_the_papers_passing_order(results):
+    """The order the aircraft entered X1, read off their traces here (not the monitor's, not
+    the plan's): the paper's v* for this scenario."""
+    st = results["safetaxi"]
+    entry = {}
+    for a, tr in st.traces.items():
+        x = np.array(tr.x)
+        inside = np.hypot(x[:, 0], x[:, 1]) <= 1.5
+        entry[a] = tr.t[int(np.argmax(inside))] if inside.any() else np.inf
+    assert sorted(entry, key=entry.get) == ["nv2", "nv1", "nv3", "nv4"]
+    assert st.passing_order == {"X1": ["nv2", "nv1", "nv3", "nv4"]}
 
 
 def test_safetaxi_solver_never_falls_back_on_the_paper_scenario(results):

@@ -43,7 +43,9 @@ def test_passes_waypoints_at_their_times_and_is_smooth(case):
     pts, times = case
     p = min_snap(pts, times)
     np.testing.assert_allclose(p.evaluate(times), pts, atol=1e-6)
-    np.testing.assert_allclose(p.evaluate(times[[0, -1]], 1), 0.0, atol=1e-6)  # at rest at both ends
+    for d in range(1, SNAP):  # at rest at both ends: speed, acceleration and jerk 0
+        scale = max(1.0, float(np.abs(p.evaluate(np.linspace(times[0], times[-1], 200), d)).max()))
+        np.testing.assert_allclose(p.evaluate(times[[0, -1]], d), 0.0, atol=1e-6 * scale)
     eps = 1e-9
     for tk in times[1:-1]:
         for d in range(1, 2 * SNAP - 1):  # imposed up to r-1; the optimum is C^(2r-2)

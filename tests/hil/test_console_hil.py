@@ -123,4 +123,4 @@ def test_operator_approves_a_hil_run_in_chromium(tmp_path):
     assert result["outcome"] == "completed" and result["collisions"] == 0
     assert sorted(a for o, a, c in result["soc"]["decisions"] if o == "carol" and c == "approve") == list(AIRCRAFT)
     assert result["soc"]["audit_rows"]["refused"] >= 1  # the viewer's hold
-    assert result["hil"]["planned_order"] == {"X1": ["nv2", "nv1", "nv3", "nv4"]}
+    assert result["passing_order"] == {"X1": ["nv2", "nv1", "nv3", "nv4"]}

@@ -41,13 +41,14 @@ def test_paper_scenario_completes_through_the_full_stack(paper_run):
     r, _ = paper_run
     assert r.outcome == "completed", json.dumps({k: r.to_json()[k] for k in ("outcome", "aircraft")})
     assert r.collisions == 0 and r.min_clearance_m > 0
-    # the planned (Alg. 1) order is the order observed on the FMU plants
-    assert r.passing_order == r.hil.planned_order, (r.passing_order, r.hil.planned_order)
+    # the paper's passing order, observed on the FMU plants
+    assert r.passing_order == {"X1": ["nv2", "nv1", "nv3", "nv4"]}, r.passing_order
+    assert not r.incidents and not r.struck_while_stopped and not r.stuck
     assert all(a.arrival_s is not None for a in r.aircraft)
     # everything went through the real links
     h = r.hil
     assert h.control_steps > 4 * 200  # four companions at 10 Hz for > 20 s
-    assert h.deadline_misses >= 0 and h.actuator_latency_ms.samples > 0
+    assert h.deadline_misses == 0 and h.actuator_latency_ms.samples > 0
     assert 0.0 <= h.actuator_latency_ms.median <= 42.0  # <= 20 ms poll + 22 ms frame
     for aid in ("nv1", "nv2", "nv3", "nv4"):
         link = h.links.aircraft[aid]

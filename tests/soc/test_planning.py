@@ -1,5 +1,6 @@
-"""The SOC's planner calls the core: its clearances for the paper scenario match
-the core's resolution; alerts (conflict, off-route, off-slot, lost link, failsafe)."""
+"""The SOC's planner is the core's traffic: its clearances carry the traffic's flight plans
+(timing, slots, holds); a later batch goes after the cleared aircraft; alerts (off-route,
+off-slot, lost link, failsafe)."""
 from __future__ import annotations
 
 import dataclasses
@@ -7,12 +8,14 @@ import dataclasses
 import numpy as np
 import pytest
 
+from safetaxi.core.planner import coordination_params, intersections_of, members_of
+from safetaxi.core.traffic import Traffic
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, MapBounds
-from safetaxi.core.planner import plan_intersections, safetaxi_references
+from safetaxi.wire.mavlink.flight_plan import time_at
 from companion.taxi import clearance_reference
 from soc.config import FormatError, load_config
 from soc.layout import load_map
-from soc.planning import ClearancePlanner, Monitor
+from soc.planning import Monitor, TrafficPlanner
 
 from .helpers import AIRCRAFT, GEO, ROOT, load, write_config
 
@@ -22,70 +25,58 @@ EPOCH = 1_700_000_000.0
 
 
 @pytest.mark.parametrize("kind,path", [("scenario", SCEN), ("airport", AIRPORT)])
-def test_paper_clearances_match_core_resolution(kind, path):
+def test_paper_clearances_carry_the_core_traffic_plan(kind, path):
     m = load_map(kind, path)
-    planner = ClearancePlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
+    planner = TrafficPlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
     res = planner.plan(list(AIRCRAFT), epoch=EPOCH, first_clearance_id=7)
-    # the core, called directly on the same batch
-    # (each route's own start_time counts from the batch's start)
+    # the core, called directly on the same batch (each route's own start time counts from the batch's start)
     sc = dataclasses.replace(m.scenario, aircraft=tuple(dataclasses.replace(a, start_time=5.0 + a.start_time)
                                                         for a in m.scenario.aircraft))
-    plans = plan_intersections(sc)
-    refs = safetaxi_references(sc, plans)
-    core = plans[0]
-    assert res.schedules[0].order == core.passing_order == ["nv2", "nv1", "nv3", "nv4"]
-    assert len(res.schedules[0].conflict_edges) == 6  # G^c complete, as in the paper's Fig. 3
+    core = Traffic(members_of(sc), intersections_of(sc), coordination_params(sc), dt=sc.dt,
+                   replan_tolerance_s=1.5, replan_interval_s=2.0)
+    assert res.schedules[0].order == core.passing_order()["X1"] == ["nv2", "nv1", "nv3", "nv4"]
+    assert len(res.schedules[0].conflict_edges) == 6  # every pair meets in X1, as in the paper's Fig. 3
+    assert ("nv2", "nv1") in res.schedules[0].priority_edges
     codec = ClearanceCodec(GEO, m.bounds)
     for a, pc in res.clearances.items():
-        c = pc.clearance
-        i = core.aircraft.index(a)
-        assert c.aircraft_id == AIRCRAFT[a] and c.epoch == EPOCH
-        assert len(c.slots) == 1 and c.slots[0].intersection_id == 0
-        assert c.slots[0].t_in == pytest.approx(core.resolution.t_in[i])
-        assert c.slots[0].t_out == pytest.approx(core.resolution.t_out[i])
-        assert res.schedules[0].eta_in[i] == pytest.approx(core.resolution.eta_in[i])
-        # waypoints: the map's corners plus the zone's entry and exit on the route, timed by the reference
+        c, fp = pc.clearance, core.flight_plans[a]
+        assert c.aircraft_id == AIRCRAFT[a] and c.epoch == EPOCH and c.amends is None
+        # its holds: the traffic's, each with the system id of the aircraft it waits for
+        assert [(h.index, h.leader) for h in c.holds] == [(h.index, AIRCRAFT[h.leader]) for h in fp.holds]
+        for h, ph in zip(c.holds, fp.holds):
+            assert (h.east, h.north) == pytest.approx(ph.where, abs=1e-3) and h.t == pytest.approx(ph.t_plan, abs=0.01)
+        # one slot, the reference's times at the zone's entry and exit; waypoints timed by it
+        (slot,) = c.slots
+        cin, cout = pc.route.zone_crossing(np.zeros(2), 1.5)
+        assert (slot.t_in, slot.t_out) == pytest.approx((time_at(fp.reference, cin), time_at(fp.reference, cout)), abs=2e-3)
         spec = next(s for s in m.scenario.aircraft if s.id == a)
         assert (c.waypoints[0].east, c.waypoints[0].north) == spec.waypoints[0]
-        assert (c.waypoints[-1].east, c.waypoints[-1].north) == pytest.approx(spec.waypoints[-1])
-        corners = {tuple(np.round(w, 4)) for w in np.array(spec.waypoints, float)}
-        extra = []
-        for w in c.waypoints:
-            q = np.array([w.east, w.north])
-            if tuple(np.round(q, 4)) not in corners:
-                assert np.linalg.norm(pc.route.point_at(pc.route.project(q)) - q) < 1e-3
-                extra.append(pc.route.project(q))
-        zone = [core.s_in[i], core.s_out[i]]
-        assert sorted(extra) == pytest.approx(sorted(zone), abs=1e-3)
         assert c.waypoints[0].t == pytest.approx(5.0 + spec.start_time)
-        assert c.waypoints[-1].t == pytest.approx(refs[a].t_end, abs=0.11)
+        for w in c.waypoints[1:-1]:
+            assert w.t == pytest.approx(time_at(fp.reference, pc.route.project(np.array([w.east, w.north]))), abs=0.02)
         ts = [w.t for w in c.waypoints]
         assert all(b > a_ for a_, b in zip(ts, ts[1:]))
-        # the reference passes the zone entry at the resolved slot time
-        ref = refs[a]
-        k = int(np.argmax(np.hypot(ref.states[:, 0], ref.states[:, 1]) <= 1.5 + 1e-3))
-        assert ref.t0 + k * ref.dt == pytest.approx(core.resolution.t_in[i], abs=0.25)
-        # it encodes, and the companion's own reference from it enters the zone on time too
+        # it encodes; the companion's reference from it reaches each hold no earlier than planned
         decoded = codec.decode(codec.encode(c, now=EPOCH))
-        assert [v for x in decoded.slots for v in (x.t_in, x.t_out)] == pytest.approx([v for x in c.slots for v in (x.t_in, x.t_out)], abs=1e-3)
         pr = clearance_reference(decoded, length=0.5, phi_max=m.scenario.controller.phi_max, speed=0.5,
                                  accel=0.5, dt=0.1)
-        st = pr.reference.states
-        k2 = int(np.argmax(np.hypot(st[:, 0], st[:, 1]) <= 1.5 + 1e-3))
-        assert pr.reference.t0 + k2 * 0.1 - EPOCH == pytest.approx(core.resolution.t_in[i], abs=0.15)
+        assert [h.index for h in pr.holds] == [h.index for h in c.holds]
+        for h in pr.holds:
+            assert time_at(pr.reference, h.s) >= h.t_plan - 0.3
 
 
-def test_conflict_with_earlier_clearance():
+def test_a_later_batch_goes_after_the_aircraft_already_cleared():
     m = load_map("scenario", SCEN)
-    planner = ClearancePlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
+    planner = TrafficPlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
     first = planner.plan(["nv1"], epoch=EPOCH, first_clearance_id=1)
-    assert not first.conflicts
-    # nv3 planned on its own 0.5 s later: its zone entry is < delta_t_safe after nv1's
-    second = planner.plan(["nv3"], epoch=EPOCH + 0.5, first_clearance_id=2, fixed=first.clearances.values())
-    assert second.conflicts and second.conflicts[0]["with"] == "nv1"
-    # long after nv1's slot: no conflict
-    third = planner.plan(["nv3"], epoch=EPOCH + 60, first_clearance_id=3, fixed=first.clearances.values())
-    assert not third.conflicts
+    assert first.clearances["nv1"].clearance.holds == ()
+    # nv3 asks 0.5 s later: it waits for nv1 where their routes meet, nv1 goes on as cleared
+    second = planner.plan(["nv3"], epoch=EPOCH + 0.5, first_clearance_id=2)
+    c3 = second.clearances["nv3"].clearance
+    assert c3.holds and {h.leader for h in c3.holds} == {AIRCRAFT["nv1"]}
+    assert planner.traffic.flight_plans["nv1"].holds == ()
+    assert planner.traffic.version == 2  # nv1's clearance is to be amended (re-timed), not re-ordered
+    assert planner.clearance("nv1", 3, EPOCH + 0.5, amends=1).clearance.amends == 1
 
 
 @dataclasses.dataclass
@@ -99,12 +90,13 @@ class Track:
 
 def test_monitor_alerts():
     m = load_map("scenario", SCEN)
-    planner = ClearancePlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
+    planner = TrafficPlanner(m.scenario, AIRCRAFT, start_delay_s=5.0)
     res = planner.plan(list(AIRCRAFT), epoch=EPOCH, first_clearance_id=1)
+    assert res.clearances["nv3"].slot_unix(0)[0] > EPOCH + 10.0  # nv3 is planned in X1 well after t = 1 s
     mon = Monitor(m.scenario, route_tolerance_m=0.5, slot_tolerance_s=2.0, link_timeout_s=3.0)
     on_route = Track("nv1", (-3.0, 0.1), 3, 100.0)
     off_route = Track("nv2", (1.0, -3.0), 3, 100.0)  # nv2's route is the x = 0 line
-    in_zone_early = Track("nv3", (1.0, 0.0), 3, 100.0)  # in X1 at t = 1 s, slot at 19.1 s
+    in_zone_early = Track("nv3", (1.0, 0.0), 3, 100.0)  # in X1 at t = 1 s, long before its slot
     silent = Track("nv4", (0.0, 4.9), 1, 90.0)
     tracks = [on_route, off_route, in_zone_early, silent]
     raised, cleared = mon.evaluate(tracks, res.clearances, EPOCH + 1.0, 100.0)
@@ -152,7 +144,7 @@ def test_rest_of_route_from_where_the_aircraft_stands():
     """An aircraft that asks again mid-route (e.g. its companion restarted) is planned from its
     point on the route: before the intersection it gets a slot, past it none."""
     m = load_map("scenario", SCEN)
-    planner = ClearancePlanner(m.scenario, AIRCRAFT, start_delay_s=2.0)
+    planner = TrafficPlanner(m.scenario, AIRCRAFT, start_delay_s=2.0)
     goal = m.scenario.aircraft[1].waypoints[-1]  # nv2: north, then out to the north-west
     past = planner.plan(["nv2"], epoch=EPOCH, first_clearance_id=1, starts={"nv2": (-1.2, 1.25)})
     c = past.clearances["nv2"].clearance
