@@ -1,6 +1,6 @@
 """The companion's MAVLink links (pymavlink).
 
-* :class:`MavLink` -- one pymavlink connection opened from a config URL
+* :class:`MavLink` -- one pymavlink connection (``fc``, ``soc`` or ``gcsN``) opened from a config URL
   (``safetaxi.wire.mavlink.url``) as system ``system_id``, component
   ``MAV_COMP_ID_ONBOARD_COMPUTER`` (191), with MAVLink 2 signing attached
   through :class:`safetaxi.wire.mavlink.signing.SigningPolicy` before the first
@@ -157,6 +157,20 @@ class MavLink:
             if self.send_errors <= 10 or self.send_errors % 100 == 0:
                 log.warning("link %s: send %s failed (%d so far): %r", self.name,
                             msg.get_type(), self.send_errors, exc)
+            return False
+
+    def write(self, data: bytes) -> bool:
+        """Raw bytes (a routed packet, already signed for this link); never raises."""
+        if self.conn is None:
+            return False
+        try:
+            self.conn.write(data)
+            self.sent += 1
+            return True
+        except Exception as exc:
+            self.send_errors += 1
+            if self.send_errors <= 10 or self.send_errors % 100 == 0:
+                log.warning("link %s: forward failed (%d so far): %r", self.name, self.send_errors, exc)
             return False
 
     def maybe_persist(self, now: float) -> None:

@@ -49,14 +49,16 @@ from .calibration import Calibration
 from safetaxi.clock import MonotonicClock
 from .config import CompanionConfig
 from .estimator import StateEstimator
-from .failsafe import Body, FailsafeMonitor, RuntimeAssurance
+from .failsafe import ACTUATOR, Body, FailsafeMonitor, RuntimeAssurance
 from safetaxi.wire.lockstep import LockstepFollower, SimClock
 from .links import FcStatus, MavLink
 from safetaxi.wire.mavlink.telemetry import (StatusText, adsb_vehicle, attitude, command_ack, global_position_int,
-                                             heartbeat, local_position_ned, named_value_float, odometry)
+                                             gps_global_origin, heartbeat, local_position_ned,
+                                             message_interval_command, named_value_float, odometry, text_of)
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, ClearanceError, TaxiClearance
-from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_ONBOARD_COMPUTER, TaxiCommand,
+from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, TaxiCommand,
                               classify_command, clearance_request_command, mavlink)
+from safetaxi.wire.mavlink.routing import RoutingTable, target_of
 from safetaxi.wire.mavlink.mission_transfer import MissionReceiver
 from safetaxi.wire.mavlink.signing import SigningStateStore, fc_link_whitelist
 from safetaxi.core.controller import MpcController
@@ -69,6 +71,12 @@ MONOTONIC_POLL_S = 0.01
 HEARTBEAT_PERIOD_S = 1.0
 MOCAP_RETRY_S = 1.0
 ARRIVED_SPEED = 0.05  # m/s
+FC_SETUP_RETRY_S = 5.0
+#: the autopilot's telemetry streams: routed to the SOC and every GCS, not copied to the flight
+#: log packet by packet (the SOC's and the harness's recordings have them)
+ROUTED_STREAMS = frozenset({"SYS_STATUS", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD",
+                            "SERVO_OUTPUT_RAW", "RC_CHANNELS", "HOME_POSITION", "EKF_STATUS_REPORT",
+                            "GPS_RAW_INT", "BATTERY_STATUS", "POWER_STATUS", "MEMINFO", "SYSTEM_TIME"})
 
 
 def clearance_plan(cfg: CompanionConfig, clearance: TaxiClearance, clock_offset: float) -> PlannedRoute:
@@ -119,7 +127,16 @@ class Companion:
         # set in start()
         self.fc: MavLink | None = None
         self.soc: MavLink | None = None
-        self.fc_status = FcStatus(cfg.links.fc_system_id)
+        self.fc_status = FcStatus(cfg.aircraft.system_id)
+        #: MAVLink routing between the links (safetaxi.wire.mavlink.routing): the autopilot's
+        #: packets reach the SOC and every GCS, theirs addressed to it reach it
+        self.router = RoutingTable(cfg.aircraft.system_id, COMP_ONBOARD_COMPUTER)
+        self.links: list[MavLink] = []
+        self.gcs: list[MavLink] = []
+        self.forward_errors = 0
+        self._fc_setup_at: float | None = None
+        self.fc_origin_confirmed = False
+        self._early_texts: list[tuple[str, str]] = []
         self.actuators: Any = None
         self.flightlog: Any = None
         self.mocap: Any = None
@@ -128,11 +145,8 @@ class Companion:
         self.receiver: MissionReceiver | None = None
         self.t_start = 0.0
         self._next_control: float | None = None
-        self._next_telemetry = 0.0
-        self._next_obstacles = 0.0
-        self._next_heartbeat = 0.0
-        self._next_odometry = 0.0
-        self._next_signing = 0.0
+        self._deadlines: dict[str, float] = {}
+        self._heading_prev: tuple[float, float] | None = None
         self.last_solve_ms = math.nan
         self.last_min_h = math.nan
         self.last_source = ""
@@ -163,14 +177,26 @@ class Companion:
         sysid = cfg.aircraft.system_id
         if cfg.links.fc is not None:
             self.fc = MavLink("fc", cfg.links.fc, system_id=sysid, key=cfg.signing.key,
-                              state_store=store, whitelist=fc_link_whitelist(cfg.links.fc_system_id))
+                              state_store=store, whitelist=fc_link_whitelist(sysid), link_id=1)
             self.fc.open()
+            self.links.append(self.fc)
         self.soc = MavLink("soc", cfg.links.soc, system_id=sysid, key=cfg.signing.key,
-                           state_store=store, whitelist=())
+                           state_store=store, whitelist=(), link_id=2)
         self.soc.open()
+        self.links.append(self.soc)
+        for i, url in enumerate(cfg.links.gcs):
+            g = MavLink(f"gcs{i}", url, system_id=sysid, key=cfg.signing.key, state_store=store, whitelist=(),
+                        link_id=3 + i)
+            g.open()
+            self.gcs.append(g)
+            self.links.append(g)
+        for link in self.links:
+            # the SOC tells aircraft apart by system id: its link carries this system's packets only
+            self.router.add_link(link.name, only_system=sysid if link is self.soc else None)
         from .actuators import open_actuators
 
-        deps = {"connection": self.fc.conn} if cfg.links.actuators.scheme == "mavlink-rc" else {}
+        deps = ({"connection": self.fc.conn, "target_system": sysid, "clock": self.clock}
+                if cfg.links.actuators.scheme == "mavlink-rc" else {})
         self.actuators = open_actuators(cfg.links.actuators, **deps)
         self.actuators.send_safe()
         if not self.lockstep:
@@ -189,6 +215,9 @@ class Companion:
         """Everything that measures time from the start: link timeouts, the taxi machine, boot time."""
         cfg = self.cfg
         self.t_start = now
+        for text, level in self._early_texts:  # logged before the lockstep clock had a time
+            self._log_text(text, level, now)
+        self._early_texts.clear()
         self.monitor = FailsafeMonitor.from_config(cfg.failsafe, start=now, fc_enabled=self.fc is not None)
         self.taxi = TaxiStateMachine(system_id=cfg.aircraft.system_id, request_interval_s=cfg.taxi.request_interval_s,
                                      approval_validity_s=cfg.taxi.approval_validity_s,
@@ -224,6 +253,10 @@ class Companion:
 
     def _log_text(self, text: str, level: str = "info", now: float | None = None) -> None:
         getattr(log, "warning" if level == "warning" else "error" if level == "error" else "info")(text)
+        if self.lockstep and now is None and not self.clock.started:
+            # the flight log's one time base is Unix time: it has none before the first TICK
+            self._early_texts.append((text, level))
+            return
         if self.flightlog is not None:
             try:
                 self.flightlog.log_text("/events", text, level, now)
@@ -284,13 +317,47 @@ class Companion:
 
     def _handle_fc(self, msg: Any, now: float) -> None:
         assert self.monitor is not None
-        if msg.get_type() == "HEARTBEAT":
+        mtype = msg.get_type()
+        if msg.get_srcSystem() != self.fc_status.system_id or msg.get_srcComponent() != COMP_AUTOPILOT:
+            return
+        if mtype == "HEARTBEAT":
+            gap = self.fc_status.last_heartbeat is None or \
+                now - self.fc_status.last_heartbeat > self.cfg.failsafe.fc_timeout_s
             if self.fc_status.on_heartbeat(msg, now):
                 if self.fc_status.signed:
                     self.monitor.fc_heartbeat(now)
                 for text in self.fc_status.changes:
                     self.statustext(mavlink.MAV_SEVERITY_NOTICE, text, now)
                 self.fc_status.changes.clear()
+                if gap:  # a new (or rebooted) autopilot: tell it the EKF origin again
+                    self.fc_origin_confirmed = False
+                self._set_up_fc(now)
+        elif mtype == "GPS_GLOBAL_ORIGIN":
+            self.fc_origin_confirmed = True
+        elif mtype == "SERVO_OUTPUT_RAW" and hasattr(self.actuators, "on_servo_output"):
+            self.actuators.on_servo_output(msg, now)
+        elif mtype == "STATUSTEXT":
+            self._log_text(f"FC: {text_of(msg.text)}", "warning" if int(msg.severity) <= 4 else "info", now)
+
+    def _set_up_fc(self, now: float) -> None:
+        """What the autopilot needs from its companion (sent until it confirms, every
+        FC_SETUP_RETRY_S): the EKF origin for external navigation (SET_GPS_GLOBAL_ORIGIN, answered
+        with GPS_GLOBAL_ORIGIN) and, driving it by RC override, SERVO_OUTPUT_RAW at 10 Hz to check
+        that the overrides take effect."""
+        if self.fc_origin_confirmed or (self._fc_setup_at is not None and now - self._fc_setup_at < FC_SETUP_RETRY_S):
+            return
+        self._fc_setup_at = now
+        sysid = self.cfg.aircraft.system_id
+        self._send(self.fc, gps_global_origin(sysid, self.cfg.geo, int(self.unix_now(now) * 1e6)), now)
+        if hasattr(self.actuators, "on_servo_output"):
+            self._send(self.fc, message_interval_command(sysid, mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 10.0), now)
+
+    def _handle_gcs(self, link: MavLink, msg: Any, now: float) -> None:
+        """A ground station's packet addressed to the companion itself: only taxi commands that
+        stop (HOLD, ABORT) are obeyed; resuming is the SOC's (the operator's) decision."""
+        if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT") and target_of(msg) == (self.cfg.aircraft.system_id,
+                                                                                   COMP_ONBOARD_COMPUTER):
+            self._on_command(msg, (msg.get_srcSystem(), msg.get_srcComponent()), now, reply=link, stop_only=True)
 
     def _handle_soc(self, msg: Any, now: float) -> None:
         assert self.monitor is not None and self.taxi is not None and self.receiver is not None
@@ -305,7 +372,7 @@ class Companion:
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             if int(msg.target_system) not in (0, sysid) or int(msg.target_component) not in (0, COMP_ONBOARD_COMPUTER):
                 return
-            self._on_command(msg, src, now)
+            self._on_command(msg, src, now, reply=self.soc)
             return
         if mtype == "COMMAND_ACK":
             if int(msg.command) == CMD_CLEARANCE_REQUEST and src[0] == soc_sys \
@@ -329,19 +396,21 @@ class Companion:
                                 f"clearance rejected: {self.receiver.last_error}", now)
             self._flush_taxi_events(now)
 
-    def _on_command(self, msg: Any, src: tuple[int, int], now: float) -> None:
+    def _on_command(self, msg: Any, src: tuple[int, int], now: float, *, reply: MavLink | None,
+                    stop_only: bool = False) -> None:
         assert self.taxi is not None
         cmd = int(msg.command)
         kind = classify_command(msg)
-        if kind is None or kind.kind is TaxiCommand.CLEARANCE_REQUEST:
+        if kind is None or kind.kind is TaxiCommand.CLEARANCE_REQUEST or \
+                (stop_only and kind.kind not in (TaxiCommand.HOLD, TaxiCommand.ABORT)):
             result = mavlink.MAV_RESULT_UNSUPPORTED if kind is None else mavlink.MAV_RESULT_DENIED
             if cmd in (mavlink.MAV_CMD_DO_PAUSE_CONTINUE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
                        mavlink.MAV_CMD_DO_FLIGHTTERMINATION):
-                result = mavlink.MAV_RESULT_DENIED  # ours, but invalid parameters
-            self._send(self.soc, command_ack(cmd, result, *src), now)
+                result = mavlink.MAV_RESULT_DENIED  # ours, but invalid parameters (or not a GCS's to give)
+            self._send(reply, command_ack(cmd, result, *src), now)
             return
         result, text = self.taxi.on_command(kind.kind, now)
-        self._send(self.soc, command_ack(cmd, result, *src), now)
+        self._send(reply, command_ack(cmd, result, *src), now)
         self.events[f"cmd_{kind.kind.value}"] += 1
         self._log("/commands", {"command": kind.kind.value, "result": result, "text": text,
                                 "from": list(src)}, now)
@@ -354,17 +423,26 @@ class Companion:
     # ============================================================ the step
     def step(self, now: float) -> None:
         """Process inputs and run everything due at ``now`` (see module text)."""
-        for link, handler in ((self.fc, self._handle_fc), (self.soc, self._handle_soc)):
-            if link is None:
-                continue
+        by_name = {l.name: l for l in self.links}
+        for link in self.links:
             for msg in link.receive():
-                if self.flightlog is not None:
+                local, out = self.router.route(link.name, msg)
+                for name in out:
+                    self._forward(by_name[name], msg)
+                if not local:
+                    continue
+                if self.flightlog is not None and msg.get_type() not in ROUTED_STREAMS:
                     try:
                         self.flightlog.log_mavlink(f"/mavlink/{link.name}/in", msg, now, "in")
                     except Exception:
                         self.events["flightlog_errors"] += 1
                 try:
-                    handler(msg, now)
+                    if link is self.fc:
+                        self._handle_fc(msg, now)
+                    elif link is self.soc:
+                        self._handle_soc(msg, now)
+                    else:
+                        self._handle_gcs(link, msg, now)
                 except Exception:  # out-of-range fields etc.: keep running, keep state
                     self.events["handler_errors"] += 1
                     log.exception("error handling %s on link %s", msg.get_type(), link.name)
@@ -379,6 +457,16 @@ class Companion:
             k = math.floor((now - self._next_control) / self.dt + 1e-9) + 1
             self._next_control += k * self.dt
         self._periodic(now)
+
+    def _forward(self, link: MavLink, msg: Any) -> None:
+        """Resend a packet another link accepted (routing), signed for ``link``."""
+        try:
+            data = link.policy.sign_forwarded(bytes(msg.get_msgbuf()))
+        except (ValueError, RuntimeError):  # MAVLink 1 (only a SiK radio's RADIO_STATUS gets in): not routed
+            self.events["not_routed"] += 1
+            return
+        if not link.write(data):
+            self.forward_errors += 1
 
     def _mocap_ok(self, now: float) -> tuple[bool, float]:
         age = self.estimator.age(now) if self.estimator.has_state else math.inf
@@ -451,11 +539,12 @@ class Companion:
             throttle, rudder = self.calibration.to_actuators(float(u[0]), float(u[1]), float(x[3]))
         except ValueError:
             throttle, rudder = 0.0, 0.0
+        actuator_error = None
         try:
             self.actuators.send(throttle, rudder)
             self.last_command = (throttle, rudder)
         except Exception as exc:
-            self.monitor.actuator_failed()
+            actuator_error = exc
             self.events["actuator_errors"] += 1
             log.error("actuator send failed: %s", exc)
         if len(obstacles):
@@ -468,6 +557,10 @@ class Companion:
             self.events[f"fallback_{source}"] += 1
         step_s = time.perf_counter() - t0
         raised = self.monitor.control_step(source, step_s)
+        if actuator_error is not None:  # after control_step, which starts the step's events afresh
+            self.monitor.actuator_failed()
+            raised.add(ACTUATOR)
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, f"actuators: {actuator_error}", now)
         self._log("/controller", {"x": x, "xref0": xref[0], "u": u, "source": source,
                                   "solve_ms": solve_ms, "step_ms": step_s * 1000,
                                   "min_h": self.last_min_h, "ra_safe": verdict.safe,
@@ -487,39 +580,52 @@ class Companion:
         assert self.taxi is not None
         st = self.taxi.state
         have = self.estimator.has_state
-        if have and self.fc is not None and now >= self._next_odometry:
-            self._next_odometry = now + 1.0 / self.cfg.telemetry.odometry_hz
+        tel = self.cfg.telemetry
+        if have and self.fc is not None and self._due("odometry", now, 1.0 / tel.odometry_hz):
             ok, _age = self._mocap_ok(now)
             if ok:
                 x = self.estimator.state()
-                self._send(self.fc, odometry(int(self.unix_now(now) * 1e6), x,
-                                             self.estimator.own.velocity), now)
-        if now >= self._next_heartbeat:
-            self._next_heartbeat = now + HEARTBEAT_PERIOD_S
+                self._send(self.fc, odometry(int(self.unix_now(now) * 1e6), x, self.estimator.own.velocity,
+                                             self._yaw_rate(now, float(x[2]))), now)
+        if self._due("heartbeat", now, HEARTBEAT_PERIOD_S):
             hb = heartbeat(st.code, moving=self.taxi.moving, failsafe=st is TaxiState.FAILSAFE)
-            self._send(self.soc, hb, now)
-            self._send(self.fc, hb, now)
-        if now >= self._next_telemetry:
-            self._next_telemetry = now + 1.0 / self.cfg.telemetry.rate_hz
+            for link in self.links:
+                self._send(link, hb, now)
+        if self._due("telemetry", now, 1.0 / tel.rate_hz):
             self._telemetry(now)
-        if now >= self._next_obstacles:
-            self._next_obstacles = now + 1.0 / self.cfg.telemetry.obstacle_hz
+        if self._due("obstacles", now, 1.0 / tel.obstacle_hz):
             self._report_obstacles(now)
         self._rejections(now)
-        if now >= self._next_signing:
-            self._next_signing = now + 1.0
-            for link in (self.fc, self.soc):
-                if link is not None:
-                    link.policy.advance_clock(time.time())
-                    link.maybe_persist(now)
+        if self._due("signing", now, 1.0):
+            for link in self.links:
+                link.policy.advance_clock(time.time())
+                link.maybe_persist(now)
         if self.flightlog is not None:
             try:
                 self.flightlog.maybe_flush(now)
             except Exception:
                 self.events["flightlog_errors"] += 1
 
+    def _due(self, stream: str, now: float, period: float) -> bool:
+        """Is a periodic stream due at ``now``? Its next deadline is the previous one plus the
+        period (no drift: the average rate is the configured one, whatever the loop's wake-up
+        grid); the first one, and the one after a stall longer than a period, is ``now`` (no burst)."""
+        deadline = self._deadlines.get(stream)
+        if deadline is not None and now < deadline - 1e-9:
+            return False
+        nxt = (now if deadline is None else deadline) + period
+        self._deadlines[stream] = nxt if nxt > now else now + period
+        return True
+
+    def _yaw_rate(self, now: float, theta: float) -> float:
+        """The heading's rate (rad/s, ENU, CCW), from the estimates at successive calls."""
+        prev, self._heading_prev = self._heading_prev, (now, theta)
+        if prev is None or now - prev[0] <= 0 or now - prev[0] > 1.0:
+            return 0.0
+        return math.atan2(math.sin(theta - prev[1]), math.cos(theta - prev[1])) / (now - prev[0])
+
     def rejected_total(self) -> int:
-        return sum(l.policy.stats.total_rejected for l in (self.fc, self.soc) if l is not None)
+        return sum(l.policy.stats.total_rejected for l in self.links)
 
     def _rejections(self, now: float) -> None:
         total = self.rejected_total()
@@ -527,12 +633,12 @@ class Companion:
             return
         new = total - self._last_rejected
         self._last_rejected = total
-        stats = {l.name: l.policy.stats.as_dict() for l in (self.fc, self.soc) if l is not None}
+        stats = {l.name: l.policy.stats.as_dict() for l in self.links}
         self._log("/signing", {"rejected_total": total, "links": stats}, now)
         if now - self._last_reject_text >= 1.0:
             self._last_reject_text = now
-            last = next((l.policy.stats.last_rejection for l in (self.soc, self.fc)
-                         if l is not None and l.policy.stats.last_rejection is not None), None)
+            last = next((l.policy.stats.last_rejection for l in reversed(self.links)
+                         if l.policy.stats.last_rejection is not None), None)
             what = f" last: {last.message} {last.reason.value}" if last is not None else ""
             self.statustext(mavlink.MAV_SEVERITY_WARNING, f"rejected {new} packet(s), {total} total;{what}", now)
 
@@ -640,7 +746,7 @@ class Companion:
 
     async def _run_monotonic(self, loop: asyncio.AbstractEventLoop) -> None:
         assert self._stop is not None and self._wake is not None
-        fds = [l.fileno() for l in (self.fc, self.soc) if l is not None]
+        fds = [l.fileno() for l in self.links]
         for fd in fds:
             if fd is not None:
                 try:
@@ -714,9 +820,8 @@ class Companion:
                 self.actuators.close()
             except Exception:
                 pass
-        for link in (self.fc, self.soc):
-            if link is not None:
-                link.close()
+        for link in self.links:
+            link.close()
         self._log_text("companion stopped", "info", now)
         if self.flightlog is not None:
             try:

@@ -219,7 +219,6 @@ class CompanionSetup:
     dir: Path
     key_file: Path
     lockstep: bool = True
-    fc_system_id: int | None = None
     #: bodies the scenario does not plan for (fault obstacles) -> radius, m: a lab's
     #: companion config lists every rigid body its QTM project can track
     extra_obstacles: dict[str, float] = field(default_factory=dict)
@@ -238,7 +237,7 @@ def companion_config(scenario: Scenario, s: CompanionSetup) -> str:
     cfg = lab_config(
         aircraft=aircraft, fc_port=s.fc_port, soc_port=s.soc_port, qtm_port=s.qtm_port, ppm_device=s.ppm_device,
         clock=f"lockstep://127.0.0.1:{s.lockstep_port}" if s.lockstep else "monotonic", key_file=s.key_file,
-        obstacles=others, geo=GEO, map=map_bounds(scenario), fc_system_id=s.fc_system_id or s.system_id,
+        obstacles=others, geo=GEO, map=map_bounds(scenario),
         # lockstep: no wall-clock budget may decide anything (deadline misses are
         # measured from the flight log against the deployment budget instead)
         controller=ControllerConfig(scenario.controller, capacity=max(scenario.max_obstacles, len(others)),

@@ -11,6 +11,9 @@ pi/2 - yaw), ``NAMED_VALUE_FLOAT`` (``state``, ``solve_ms``, ``min_h``,
 ``id``), ``COMMAND_ACK`` (answers to our commands), the mission protocol (the
 clearance uploads), ``COMMAND_LONG`` clearance requests (passed on), and
 ``ADSB_VEHICLE`` (the obstacles each aircraft tracks, ``companion.links.adsb_vehicle``).
+All of it from the companion (component 191); of the aircraft's other components (its
+autopilot, component 1, whose packets the companion routes here for the GCS output) only
+``STATUSTEXT`` is read.
 
 Tracked obstacles (:class:`TrackedObstacle`), one per ICAO address (a hash of
 the body's name, the same on every aircraft): lat / lon -> scaled ENU with the
@@ -151,6 +154,12 @@ class Fleet:
         tr.last_seen = now
         tr.messages += 1
         t = msg.get_type()
+        if msg.get_srcComponent() != COMP_ONBOARD_COMPUTER:
+            # the aircraft's other components (its autopilot, routed by the companion) reach the
+            # GCS output; the taxi picture is the companion's: only their texts are shown
+            if t == "STATUSTEXT":
+                self._statustext(tr, msg, now)
+            return
         if t == "GLOBAL_POSITION_INT":
             e, n = self.geo.to_enu(msg.lat / 1e7, msg.lon / 1e7)
             self._position(tr, (e, n), now)

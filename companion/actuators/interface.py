@@ -3,9 +3,9 @@
 URLs (:func:`open_actuators`)::
 
     ppm:/dev/ttyACM0?baud=57600&mode=2000          companion.actuators.ppm
-    mavlink-rc:?sysid=1&compid=1&throttle=3&rudder=4&rudder_sign=-1
-                                                   companion.actuators.mavlink_rc
-                                                   (needs connection=<pymavlink conn>)
+    mavlink-rc:?throttle=3&rudder=1&rudder_sign=-1      companion.actuators.mavlink_rc
+                                                   (needs connection=<FC link>, target_system=,
+                                                   clock=)
     dronecan:virtual:CHANNEL?node=N&esc=0&actuator=0
     dronecan:udp_multicast:239.74.163.2?node=N     companion.actuators.dronecan
     null:                                          NullActuators (records, sends nothing)
@@ -30,7 +30,7 @@ def open_actuators(url: "str | ActuatorUrl", **deps: Any) -> ActuatorBus:
 
     ``deps`` are handed to the backend: ``serial=`` (an open pyserial-like
     object) for ``ppm:``, ``connection=`` (pymavlink connection, required) for
-    ``mavlink-rc:``, ``bus=`` (an open python-can bus) for ``dronecan:``.
+    ``mavlink-rc:`` (with ``target_system=``, the aircraft's system id, and ``clock=``), ``bus=`` (an open python-can bus) for ``dronecan:``.
     Raises ``ValueError`` naming the URL for a malformed or unknown URL.
     """
     spec = parse_actuator_url(url) if isinstance(url, str) else url

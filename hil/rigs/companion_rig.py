@@ -47,7 +47,6 @@ from hil.emulators.qtm_server import QtmServer
 
 KEY = hashlib.sha256(b"safe-taxi companion process test").digest()
 WRONG_KEY = hashlib.sha256(b"not the aircraft's key").digest()
-FC_SYS = 1
 GEO = GeoReference(*LAB_ORIGIN, 1.0)
 IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
@@ -265,7 +264,7 @@ def write_config(tmp: Path, *, name: str = "nv3", system_id: int = 3, fc_port: i
     cfg = lab_config(aircraft=AircraftConfig(id=name, system_id=system_id, length=0.5, radius=0.2, speed=0.4),
                      fc_port=fc_port, soc_port=soc_port, qtm_port=qtm_port, ppm_device=ppm_dev, clock=clock,
                      key_file="nv.key", obstacles=obstacles if obstacles is not None else {"box": 0.2}, geo=GEO,
-                     map=MapBounds(-20.0, 20.0, -20.0, 20.0), fc_system_id=FC_SYS,
+                     map=MapBounds(-20.0, 20.0, -20.0, 20.0),
                      failsafe=FailsafeConfig(step_deadline_s=0.5))
     path = tmp / f"{name}.toml"
     checked = COMPANION.parse(merged(to_toml(cfg), overrides), path)
@@ -362,7 +361,7 @@ class Rig:
         try:
             self.qtm = QtmThread(bodies or [self.NAME, "box", "stranger"])
             self.ppm = PtyPpmConverter(now=self.now)
-            self.fc = Peer("fc", FC_SYS, 1)
+            self.fc = Peer("fc", self.AIRCRAFT, 1)  # the autopilot: component 1 of the aircraft's system
             self.soc = Peer("soc", SOC_SYSTEM_ID, COMP_MISSIONPLANNER)
             self.lockstep_port = free_udp_port()
             self.cfg = write_config(tmp, name=self.NAME, system_id=self.AIRCRAFT, fc_port=self.fc.port,
@@ -516,6 +515,6 @@ def start_taxiing(rig: Rig, clearance: TaxiClearance, max_ticks: int = 50) -> No
     assert rig.tick_until(lambda: rig.state() == 3.0, max_ticks), (rig.soc.nvf("state")[-5:], rig.soc.texts())
 
 
-__all__ = ["KEY", "WRONG_KEY", "FC_SYS", "GEO", "IDENTITY",
+__all__ = ["KEY", "WRONG_KEY", "GEO", "IDENTITY",
            "free_udp_port", "rotation", "QtmThread", "fc_heartbeat", "soc_heartbeat", "Peer",
            "write_config", "CompanionProcess", "Rig", "upload", "download", "approve", "start_taxiing"]

@@ -68,8 +68,12 @@ class LinksConfig:
     actuators: ActuatorUrl = field(metadata={
         "parse": parse_actuator_url, "doc": "ppm:/dev/ttyX?baud=N, mavlink-rc:?..., dronecan:IFACE:CHANNEL?node=N or null:"})
     fc: LinkUrl | None = field(default=None, metadata={
-        "parse": parse_link_url, "doc": "flight controller (MAVLink link URL); \"\" or absent: none (FC watch off)"})
-    fc_system_id: int = field(default=1, metadata={**_SYSID, "doc": "the autopilot's system id (component 1)"})
+        "parse": parse_link_url,
+        "doc": "the autopilot, component 1 of this aircraft's system id (MAVLink link URL); \"\" or absent: none"})
+    gcs: tuple[LinkUrl, ...] = field(default=(), metadata={
+        "parse": parse_link_url, "what": "a MAVLink link URL (a string)", "max_len": 8,
+        "doc": "ground stations beside the SOC (QGroundControl, MAVProxy), e.g. [\"udpout:192.168.1.50:14550\"]: "
+               "routed like the SOC link, signed with the aircraft's key"})
     soc_system_id: int = field(default=SOC_SYSTEM_ID, metadata={
         **_SYSID, "doc": "the SOC's system id (commands, approvals)"})
 
@@ -194,8 +198,24 @@ def bounds_problems(b: Any) -> Iterator[tuple[str, str]]:
         yield "north_max", f"{b.north_max} must be greater than north_min {b.north_min}"
 
 
+def _link_endpoint(u: LinkUrl) -> tuple[str, ...]:
+    """What two links may not share: a serial device, or a local (listening) or remote UDP/TCP port."""
+    if u.scheme == "serial":
+        return ("serial", str(u.device))
+    return (u.scheme, str(u.host), str(u.port))
+
+
 def _problems(c: Any) -> Iterator[tuple[str, str]]:
     a, links = c.aircraft, c.links
+    seen: dict[tuple[str, ...], str] = {}
+    named = [("links.fc", links.fc), ("links.soc", links.soc)] + [(f"links.gcs[{i}]", u)
+                                                                  for i, u in enumerate(links.gcs)]
+    for key, u in named:
+        if u is None:
+            continue
+        other = seen.setdefault(_link_endpoint(u), key)
+        if other != key:  # start-up could not open both (or would send one peer's traffic to the other)
+            yield key, f"{u} is the same endpoint as {other}"
     if links.actuators.scheme == "mavlink-rc" and links.fc is None:
         yield "links.actuators", "mavlink-rc needs a flight controller link (links.fc)"
     if links.soc_system_id == a.system_id:
@@ -241,7 +261,27 @@ def parse_config(doc: Mapping[str, Any], path: str | os.PathLike[str] = "<config
         raise FormatError(p, "signing.state_file", str(exc)) from None
     if cfg.log.dir.exists() and not cfg.log.dir.is_dir():
         raise FormatError(p, "log.dir", f"{cfg.log.dir} exists and is not a directory")
+    # start-up writes the restart marker and the signing state beside the state file, and the
+    # flight log into log.dir: a directory it cannot create or write is refused here, not there
+    for key, d in (("signing.state_file", cfg.signing.state_file.parent), ("log.dir", cfg.log.dir)):
+        problem = _unwritable(d)
+        if problem:
+            raise FormatError(p, key, problem)
     return cfg
+
+
+def _unwritable(d: Path) -> str:
+    """Why start-up could not create or write directory ``d`` ("" if it can)."""
+    probe = d
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"{d}: {probe} is not a directory"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"{d}: {probe} is not writable by this user"
+    return ""
 
 
 def load_config(path: str | os.PathLike[str], *, load_keys: bool = True) -> CompanionConfig:
@@ -252,7 +292,7 @@ def load_config(path: str | os.PathLike[str], *, load_keys: bool = True) -> Comp
 # ------------------------------------------------------------------ writing
 def lab_config(*, aircraft: AircraftConfig, fc_port: int | None, soc_port: int, qtm_port: int, ppm_device: str,
                clock: str, key_file: str | os.PathLike[str], obstacles: Mapping[str, float], geo: GeoReference,
-               map: MapBounds | None, fc_system_id: int = 1, **changes: Any) -> CompanionConfig:
+               map: MapBounds | None, **changes: Any) -> CompanionConfig:
     """The one builder of the companions the harness and the process tests start: every peer on
     127.0.0.1 (FC and SOC links ``udpout``, the QTM server, the PPM converter's pty at 57600 baud),
     the signing state and the flight log beside the config; ``fc_port`` None: no FC link;
@@ -263,7 +303,7 @@ def lab_config(*, aircraft: AircraftConfig, fc_port: int | None, soc_port: int, 
         soc=parse_link_url(f"udpout:127.0.0.1:{soc_port}"),
         mocap=parse_mocap_url(f"qtm://127.0.0.1:{qtm_port}?body={aircraft.id}"),
         actuators=parse_actuator_url(f"ppm:{ppm_device}?baud=57600" if ppm_device else "null:"),
-        fc_system_id=fc_system_id, soc_system_id=SOC_SYSTEM_ID)
+        soc_system_id=SOC_SYSTEM_ID)
     base: dict[str, Any] = dict(
         aircraft=aircraft, links=links, geo=geo, map=map, clock=ClockConfig(clock), obstacles=dict(obstacles),
         signing=SigningConfig(key_file=Path(key_file), state_file=Path("state/signing.json")),

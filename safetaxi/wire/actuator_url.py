@@ -3,8 +3,8 @@
 ::
 
     ppm:/dev/ttyACM0?baud=57600&mode=2000&write_timeout=0.05   the PPM converter
-    mavlink-rc:?sysid=1&compid=1&throttle=3&rudder=4&aileron=1&elevator=2&rudder_sign=-1
-                                                               RC_CHANNELS_OVERRIDE on the FC link
+    mavlink-rc:?throttle=3&rudder=1&rudder_sign=-1&servo_throttle=3&servo_rudder=1
+                                                               RC_CHANNELS_OVERRIDE to the autopilot
     dronecan:INTERFACE:CHANNEL?node=N&esc=0&actuator=0&priority=16&bitrate=B&fd=0
                                                                DroneCAN on a python-can bus
     null:                                                      nothing sent (dry runs)
@@ -30,6 +30,9 @@ from . import ppm
 
 SCHEMES = ("ppm", "mavlink-rc", "dronecan", "null")
 RC_CHANNELS = 18  # RC_CHANNELS_OVERRIDE carries chan1..chan18
+SERVO_OUTPUTS = 16  # SERVO_OUTPUT_RAW reports servo1..servo16
+#: ArduPilot's RCn_MIN / RCn_TRIM / RCn_MAX defaults (us): the range of an RC input
+RC_MIN_US, RC_TRIM_US, RC_MAX_US = 1100, 1500, 1900
 _USE = "use ppm:/dev/ttyX?baud=N, mavlink-rc:?..., dronecan:IFACE:CHANNEL?node=N or null:"
 
 
@@ -57,34 +60,28 @@ def parse_query(url: str, query: str, allowed: dict[str, type]) -> dict[str, Any
 
 @dataclass(frozen=True)
 class RcMapping:
-    """Where RC_CHANNELS_OVERRIDE goes and which 1-based channels it sets (0 = not sent)."""
+    """Which RC inputs (1-based) carry throttle and steering, and which servo outputs (1-based,
+    SERVO_OUTPUT_RAW) show their effect; defaults: ArduPilot Rover's RCMAP_THROTTLE 3,
+    RCMAP_ROLL 1 (steering), SERVO3 Throttle, SERVO1 GroundSteering."""
 
-    target_system: int = 1
-    target_component: int = 1
     throttle: int = 3
-    rudder: int = 4
-    aileron: int = 1
-    elevator: int = 2
+    rudder: int = 1
     rudder_sign: int = -1
+    servo_throttle: int = 3
+    servo_rudder: int = 1
 
     def __post_init__(self) -> None:
-        if not 1 <= int(self.target_system) <= 255 or not 0 <= int(self.target_component) <= 255:
-            raise ValueError(f"bad target system/component {self.target_system}/{self.target_component}")
-        chans = self.channels()
-        for name, c in chans.items():
-            if c and not 1 <= int(c) <= RC_CHANNELS:
-                raise ValueError(f"{name} channel {c} outside 1..{RC_CHANNELS} (0 = not sent)")
-        if not self.throttle or not self.rudder:
-            raise ValueError("throttle and rudder channels are required")
-        used = [c for c in chans.values() if c]
-        if len(set(used)) != len(used):
-            raise ValueError(f"RC channel mapping has duplicates: {chans}")
+        for name, c, top in (("throttle", self.throttle, RC_CHANNELS), ("rudder", self.rudder, RC_CHANNELS),
+                             ("servo_throttle", self.servo_throttle, SERVO_OUTPUTS),
+                             ("servo_rudder", self.servo_rudder, SERVO_OUTPUTS)):
+            if not 1 <= int(c) <= top:
+                raise ValueError(f"{name} channel {c} outside 1..{top}")
+        if self.throttle == self.rudder:
+            raise ValueError(f"throttle and rudder are both RC channel {self.throttle}")
+        if self.servo_throttle == self.servo_rudder:
+            raise ValueError(f"servo_throttle and servo_rudder are both servo output {self.servo_throttle}")
         if self.rudder_sign not in (1, -1):
             raise ValueError(f"rudder_sign must be +1 or -1, got {self.rudder_sign!r}")
-
-    def channels(self) -> dict[str, int]:
-        return {"throttle": self.throttle, "rudder": self.rudder, "aileron": self.aileron,
-                "elevator": self.elevator}
 
 
 @dataclass(frozen=True)
@@ -183,12 +180,11 @@ def _mavlink_rc(url: str, rest: str) -> MavlinkRcUrl:
     path, _, query = rest.partition("?")
     if path.strip("/"):
         raise ValueError(f"actuator URL {url!r}: mavlink-rc takes options only "
-                         "(the link is the FC connection), e.g. mavlink-rc:?sysid=1")
-    o = parse_query(url, query, {"sysid": int, "compid": int, "throttle": int, "rudder": int, "aileron": int,
-                                 "elevator": int, "rudder_sign": int})
+                         "(the link is the FC connection), e.g. mavlink-rc:?rudder=1")
+    o = parse_query(url, query, {"throttle": int, "rudder": int, "rudder_sign": int, "servo_throttle": int,
+                                 "servo_rudder": int})
     try:
-        mapping = RcMapping(o.get("sysid", 1), o.get("compid", 1), o.get("throttle", 3), o.get("rudder", 4),
-                            o.get("aileron", 1), o.get("elevator", 2), o.get("rudder_sign", -1))
+        mapping = RcMapping(**o)
     except ValueError as e:
         raise ValueError(f"actuator URL {url!r}: {e}") from None
     return MavlinkRcUrl(url, mapping)
@@ -242,5 +238,5 @@ def parse_actuator_url(url: str) -> ActuatorUrl:
     raise ValueError(f"actuator URL {url!r}: unsupported, unknown scheme {scheme!r} ({_USE})")
 
 
-__all__ = ["SCHEMES", "RC_CHANNELS", "ActuatorUrl", "PpmUrl", "MavlinkRcUrl", "DroneCanUrl", "NullUrl", "RcMapping",
+__all__ = ["SCHEMES", "RC_CHANNELS", "SERVO_OUTPUTS", "RC_MIN_US", "RC_TRIM_US", "RC_MAX_US", "ActuatorUrl", "PpmUrl", "MavlinkRcUrl", "DroneCanUrl", "NullUrl", "RcMapping",
            "DroneCanNode", "parse_actuator_url", "parse_query"]

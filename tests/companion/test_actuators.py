@@ -109,54 +109,100 @@ def test_mavlink_rc_override_over_udp():
 
     links = Links()
     try:
-        fc = links.listen(system=1, component=1)  # the "flight controller"
+        fc = links.listen(system=42, component=1)  # the autopilot: component 1 of the aircraft's system
         companion = links.send_to(fc, system=42, component=191)
-        bus = open_actuators("mavlink-rc:?sysid=1&compid=1", connection=companion)
+        bus = open_actuators("mavlink-rc:", connection=companion, target_system=42)
         assert isinstance(bus, MavlinkRcActuators)
-        bus.send(0.25, 0.5)  # rudder +0.5 = left -> stick convention -> 1250 us
+        bus.send(0.25, 0.5)  # rudder +0.5 = left -> stick convention -> 1300 us
         bus.send_safe()
         msgs = [m for m in real(pump(fc, n=2)) if m.get_type() == "RC_CHANNELS_OVERRIDE"]
         assert len(msgs) == 2
         m = msgs[0]
-        assert (m.target_system, m.target_component) == (1, 1)
+        assert (m.target_system, m.target_component) == (42, 1)
         assert m.get_srcSystem() == 42 and m.get_srcComponent() == 191
-        assert (m.chan1_raw, m.chan2_raw, m.chan3_raw, m.chan4_raw) == (1500, 1500, 1250, 1250)
+        # ArduPilot Rover: steering on RC1, throttle on RC3 (centred: 1500 = stop, 1900 = full forward)
+        assert (m.chan1_raw, m.chan2_raw, m.chan3_raw, m.chan4_raw) == (1300, IGNORE_1_8, 1600, IGNORE_1_8)
         assert [getattr(m, f"chan{i}_raw") for i in range(5, 9)] == [IGNORE_1_8] * 4
         assert [getattr(m, f"chan{i}_raw") for i in range(9, 19)] == [IGNORE_9_18] * 10
         s = msgs[1]
-        assert (s.chan1_raw, s.chan2_raw, s.chan3_raw, s.chan4_raw) == (1500, 1500, 1000, 1500)
-        # rudder_sign=1 and a Rover-style mapping (steering on ch1, no aileron/elevator)
-        bus2 = open_actuators("mavlink-rc:?rudder=1&aileron=0&elevator=0&rudder_sign=1",
-                              connection=companion)
+        assert (s.chan1_raw, s.chan3_raw) == (1500, 1500)
+        # rudder_sign=1, steering moved to RC4
+        bus2 = open_actuators("mavlink-rc:?rudder=4&rudder_sign=1", connection=companion, target_system=42)
         bus2.send(1.0, 0.5)
         bus2.close()  # safe, then release
         got = [m for m in real(pump(fc, n=3)) if m.get_type() == "RC_CHANNELS_OVERRIDE"]
         assert len(got) == 3
         a, safe, rel = got
-        assert (a.chan1_raw, a.chan2_raw, a.chan3_raw, a.chan4_raw) == (1750, IGNORE_1_8, 2000, IGNORE_1_8)
-        assert (safe.chan1_raw, safe.chan3_raw) == (1500, 1000)
-        assert (rel.chan1_raw, rel.chan3_raw) == (RELEASE_1_8, RELEASE_1_8)
-        assert rel.chan2_raw == IGNORE_1_8
+        assert (a.chan1_raw, a.chan3_raw, a.chan4_raw) == (IGNORE_1_8, 1900, 1700)
+        assert (safe.chan3_raw, safe.chan4_raw) == (1500, 1500)
+        assert (rel.chan3_raw, rel.chan4_raw) == (RELEASE_1_8, RELEASE_1_8) and rel.chan1_raw == IGNORE_1_8
         bus.close()
     finally:
         links.close_all()
 
 
-def test_mavlink_rc_bad_arguments():
-    class Fake:
-        class mav:  # noqa: N801
-            @staticmethod
-            def rc_channels_override_send(*a):
-                pass
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
 
+    def now(self) -> float:
+        return self.t
+
+
+class _Conn:
+    class mav:  # noqa: N801
+        @staticmethod
+        def rc_channels_override_send(*a):
+            pass
+
+
+def _servo(steer: int, thr: int):
+    from safetaxi.wire.mavlink.dialect import mavlink
+
+    return mavlink.MAVLink_servo_output_raw_message(0, 0, steer, 1500, thr, *([0] * 13))
+
+
+def test_mavlink_rc_read_back_refusal_within_a_second():
+    """An override the autopilot does not act on (its SERVO_OUTPUT_RAW stays at trim) makes every
+    command but the safe one fail within 1 s of the first one refused; outputs that follow confirm."""
+    clock = _Clock()
+    bus = MavlinkRcActuators(_Conn(), 42, clock=clock)
+    for _ in range(20):  # stopped: the outputs at trim confirm the safe command
+        bus.send_safe()
+        bus.on_servo_output(_servo(1500, 1500), clock.t)
+        clock.t += 0.1
+    t_go = clock.t
+    failed_at = None
+    for _ in range(30):  # now it should move, but the outputs stay at trim
+        try:
+            bus.send(0.5, 0.2)
+        except ActuatorError as exc:
+            failed_at = clock.t
+            assert "refuses the RC override" in str(exc)
+            break
+        bus.on_servo_output(_servo(1500, 1500), clock.t)
+        clock.t += 0.1
+    assert failed_at is not None and failed_at - t_go <= 1.0 + 1e-9, (t_go, failed_at)
+    bus.send_safe()  # stopping never raises
+    bus.on_servo_output(_servo(1500, 1500), clock.t)  # ... and the outputs at trim confirm it
+    clock.t += 0.1
+    # an autopilot that follows (throttle 1700 us, steering 1420 us) confirms the moving commands
+    for _ in range(15):
+        bus.send(0.5, 0.2)
+        bus.on_servo_output(_servo(1420, 1700), clock.t)
+        clock.t += 0.1
+    assert not bus.refused(clock.t) and bus.confirmations >= 20
+
+
+def test_mavlink_rc_bad_arguments():
     with pytest.raises(ValueError, match="connection"):
-        open_actuators("mavlink-rc:?sysid=1")
-    with pytest.raises(ValueError, match="duplicates"):
-        open_actuators("mavlink-rc:?rudder=3", connection=Fake())
+        open_actuators("mavlink-rc:")
+    with pytest.raises(ValueError, match="both RC channel 3"):
+        open_actuators("mavlink-rc:?rudder=3", connection=_Conn(), target_system=1)
     with pytest.raises(ValueError, match="unknown option"):
-        open_actuators("mavlink-rc:?sysd=1", connection=Fake())
+        open_actuators("mavlink-rc:?sysid=1", connection=_Conn(), target_system=1)
     with pytest.raises(ValueError):
-        MavlinkRcActuators(object())
+        MavlinkRcActuators(object(), 1)
 
 
 # ------------------------------------------------------------------ DroneCAN

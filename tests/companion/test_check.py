@@ -20,11 +20,17 @@ FC = 'fc = "udpout:127.0.0.1:14551"\n'
 
 @pytest.mark.parametrize("old, new, key, reason", [
     # the actuator URL: what the backends refused only when opening it
-    (PPM, 'actuators = "mavlink-rc:?rudder=3"', "links.actuators", "duplicates"),
+    (PPM, 'actuators = "mavlink-rc:?rudder=3"', "links.actuators", "both RC channel 3"),
     (PPM, 'actuators = "mavlink-rc:?rudder_sign=2"', "links.actuators", "rudder_sign"),
-    (PPM, 'actuators = "mavlink-rc:?throttle=0"', "links.actuators", "throttle and rudder channels are required"),
+    (PPM, 'actuators = "mavlink-rc:?throttle=0"', "links.actuators", "outside 1..18"),
     (PPM, 'actuators = "mavlink-rc:?throttle=19"', "links.actuators", "outside 1..18"),
-    (PPM, 'actuators = "mavlink-rc:?sysid=1"', "links.actuators", "needs a flight controller link"),
+    (PPM, 'actuators = "mavlink-rc:?servo_rudder=17"', "links.actuators", "outside 1..16"),
+    (PPM, 'actuators = "mavlink-rc:?sysid=1"', "links.actuators", "unknown option 'sysid'"),
+    (PPM, 'actuators = "mavlink-rc:"', "links.actuators", "needs a flight controller link"),
+    # two links on one endpoint: start-up could not open them both
+    (FC, FC + 'gcs = ["udpout:127.0.0.1:14551"]\n', "links.gcs[0]", "same endpoint as links.fc"),
+    # directories start-up must create
+    ('dir = "log"', 'dir = "nv1.key/log"', "log.dir", "is not a directory"),
     (PPM, 'actuators = "dronecan:virtual:x?node=200"', "links.actuators", "node id 200"),
     (PPM, 'actuators = "dronecan:virtual:x?node=1&esc=25"', "links.actuators", "ESC index"),
     (PPM, 'actuators = "dronecan:nosuchiface:x?node=1"', "links.actuators", "python-can interface"),
@@ -59,7 +65,7 @@ def test_check_refuses_a_corrupt_signing_state_file(tmp_path, capsys):
 
 
 def test_check_accepts_what_start_up_accepts(tmp_path, capsys):
-    for actuators in ("ppm:/dev/ttyACM0?baud=57600&mode=1000", "mavlink-rc:?rudder=1&aileron=0&elevator=0",
+    for actuators in ("ppm:/dev/ttyACM0?baud=57600&mode=1000", "mavlink-rc:?rudder=4&rudder_sign=1",
                       "dronecan:virtual:taxi?node=42&esc=3", "null:"):
         cfg = write(tmp_path, BASE.replace(PPM, f'actuators = "{actuators}"', 1))
         assert main(["--config", str(cfg), "--check"]) == 0, capsys.readouterr().err
@@ -72,4 +78,4 @@ def test_check_as_a_process_exits_2_with_one_line(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "Traceback" not in p.stderr
     lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and "links.actuators" in lines[0] and "duplicates" in lines[0], p.stderr
+    assert len(lines) == 1 and "links.actuators" in lines[0] and "both RC channel 3" in lines[0], p.stderr

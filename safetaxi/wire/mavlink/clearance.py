@@ -157,9 +157,18 @@ class GeoReference:
     h0: float = field(default=0.0, metadata={"toml": "alt", "ge": -500, "le": 10_000, "unit": "m",
                                              "doc": "ellipsoidal height of the origin"})
     scale: float = field(default=1.0, metadata={"gt": 0, "le": 1e6, "doc": "geodetic metres per ENU metre"})
+    geoid: float = field(default=0.0, metadata={
+        "toml": "geoid_height", "ge": -120, "le": 100, "unit": "m",
+        "doc": "geoid height (EGM96 undulation) at the origin: MSL altitude = alt - geoid_height "
+               "(MAVLink GLOBAL_POSITION_INT.alt is MSL)"})
+
+    @property
+    def msl0(self) -> float:
+        """The origin's altitude above mean sea level (m)."""
+        return self.h0 - self.geoid
 
     def __post_init__(self) -> None:
-        vals = (self.lat0, self.lon0, self.h0, self.scale)
+        vals = (self.lat0, self.lon0, self.h0, self.scale, self.geoid)
         if not all(math.isfinite(v) for v in vals):
             raise ValueError(f"geo-reference has a non-finite value: {vals}")
         if not (-90.0 < self.lat0 < 90.0 and -180.0 <= self.lon0 <= 180.0):

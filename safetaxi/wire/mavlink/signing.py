@@ -616,6 +616,19 @@ class SigningPolicy:
             self._mav.signing.timestamp = max(self._mav.signing.timestamp, unix_to_signing_timestamp(unix_s))
             self._check_reservation()
 
+    def sign_forwarded(self, raw: bytes) -> bytes:
+        """A packet another link accepted, signed for this one (``routing.resign``) with this
+        link's key, link id and next timestamp, as the packets it sends itself."""
+        if self._mav is None:
+            raise RuntimeError("this SigningPolicy is not attached to a connection")
+        from .routing import resign
+
+        s = self._mav.signing
+        out = resign(raw, self.key, s.link_id, s.timestamp)
+        s.timestamp += 1
+        self._check_reservation()
+        return out
+
     def close(self) -> None:
         self.persist()
 

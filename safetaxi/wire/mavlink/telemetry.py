@@ -61,15 +61,35 @@ def heartbeat(state_code: int, *, moving: bool, failsafe: bool) -> Any:
         mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(state_code), status, 3)
 
 
-def odometry(t_us: int, x: np.ndarray, velocity: np.ndarray, quality: int = 100) -> Any:
-    """ODOMETRY: position in MAV_FRAME_LOCAL_FRD-style local NED, velocity in body FRD."""
+def odometry(t_us: int, x: np.ndarray, velocity: np.ndarray, yaw_rate_enu: float = 0.0,
+             quality: int = 100) -> Any:
+    """ODOMETRY (external navigation for the autopilot's EKF): position north / east / down of the
+    mocap origin (MAV_FRAME_LOCAL_FRD, as ArduPilot takes it), velocity in body FRD (forward speed),
+    angular rates in body FRD (planar: roll and pitch rates 0, yaw rate = minus the ENU heading
+    rate); covariances unknown (MAVLink: NaN in their first element); estimator MOCAP."""
     px, py, th, v = (float(a) for a in x)
     yaw = yaw_ned(th)
-    nan21 = [math.nan] * 21
+    unknown = [math.nan] + [0.0] * 20
     return mavlink.MAVLink_odometry_message(
         int(t_us) & 0xFFFFFFFFFFFFFFFF, mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_BODY_FRD,
-        py, px, 0.0, _q_from_yaw(yaw), v, 0.0, 0.0, 0.0, 0.0, math.nan,
-        nan21, nan21, 0, mavlink.MAV_ESTIMATOR_TYPE_VISION, int(quality))
+        py, px, 0.0, _q_from_yaw(yaw), v, 0.0, 0.0, 0.0, 0.0, _finite(-float(yaw_rate_enu)),
+        unknown, unknown, 0, mavlink.MAV_ESTIMATOR_TYPE_MOCAP, int(quality))
+
+
+def gps_global_origin(target_system: int, geo: GeoReference, t_us: int) -> Any:
+    """SET_GPS_GLOBAL_ORIGIN: the EKF origin an autopilot needs to turn external navigation into a
+    global position (the mocap origin; altitude MSL, mm)."""
+    return mavlink.MAVLink_set_gps_global_origin_message(
+        int(target_system), int(round(geo.lat0 * 1e7)), int(round(geo.lon0 * 1e7)),
+        int(round(geo.msl0 * 1000)), int(t_us) & 0xFFFFFFFFFFFFFFFF)
+
+
+def message_interval_command(target_system: int, message_id: int, rate_hz: float,
+                             target_component: int = 1) -> Any:
+    """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL: ``message_id`` every 1/rate_hz s (param2 in us)."""
+    return mavlink.MAVLink_command_long_message(
+        int(target_system), int(target_component), mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+        float(message_id), float(round(1e6 / rate_hz)), 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def global_position_int(time_boot_ms: int, geo: GeoReference, x: np.ndarray,
@@ -80,7 +100,7 @@ def global_position_int(time_boot_ms: int, geo: GeoReference, x: np.ndarray,
     hdg = int(round(math.degrees(yaw_ned(th)) * 100)) % 36000
     return mavlink.MAVLink_global_position_int_message(
         time_boot_ms & 0xFFFFFFFF, int(round(lat * 1e7)), int(round(lon * 1e7)),
-        int(round(geo.h0 * 1000)), 0, _i16(vn * 100), _i16(ve * 100), 0, hdg)
+        int(round(geo.msl0 * 1000)), 0, _i16(vn * 100), _i16(ve * 100), 0, hdg)
 
 
 def local_position_ned(time_boot_ms: int, x: np.ndarray, velocity: np.ndarray) -> Any:
@@ -169,6 +189,10 @@ def adsb_vehicle(geo: GeoReference, obstacle: TrackedBody) -> Any:
         mavlink.ADSB_EMITTER_TYPE_SERVICE_SURFACE, min(255, int(max(0.0, obstacle.age))), flags, 0)
 
 
+def _finite(v: float) -> float:
+    return v if math.isfinite(v) else 0.0
+
+
 def _i16(v: float) -> int:
     if not math.isfinite(v):
         return 0
@@ -215,5 +239,5 @@ class StatusTextAssembler:
 
 
 __all__ = ["VALUE_NAMES", "TrackedBody", "StatusText", "StatusTextAssembler", "heartbeat", "odometry",
-           "global_position_int", "local_position_ned", "attitude", "named_value_float", "command_ack",
+           "global_position_int", "local_position_ned", "gps_global_origin", "message_interval_command", "attitude", "named_value_float", "command_ack",
            "adsb_vehicle", "adsb_icao", "adsb_callsign", "yaw_ned", "heading_enu", "soc_heartbeat", "text_of"]
