@@ -54,7 +54,9 @@ class AircraftSim:
         self.state = initial_state(self.spec)
         self.plant = TaxiPlant(params=dict(self.spec.plant), start_state=self.state, instance_name=aid)
         self.ppm = ActuatorPort(now)
+        # a lab's Rover: SYSID_MYGCS set to its companion (the same system id)
         self.fc = FlightControllerEmulator(system_id=self.system_id, key=self.key, mode=MODE_MANUAL, armed=True,
+                                           params={"SYSID_MYGCS": float(self.system_id)},
                                            drop=lambda d, t: injector.link_drop(aid, "fc", scenario_time()),
                                            delay=lambda d, t: injector.link_delay(aid, "fc", scenario_time()))
 

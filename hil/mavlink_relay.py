@@ -124,8 +124,9 @@ class MavlinkRelay:
             return
         for m in msgs:
             mtype = m.get_type()
-            if mtype == "BAD_DATA" or m.get_srcSystem() != self.system_id:
-                continue
+            if mtype == "BAD_DATA" or m.get_srcSystem() != self.system_id \
+                    or m.get_srcComponent() != mavlink.MAV_COMP_ID_ONBOARD_COMPUTER:
+                continue  # the companion's own telemetry (its autopilot's routed packets aside)
             self.received[mtype] += 1
             self.telemetry[mtype] += 1
             if mtype == "STATUSTEXT":

@@ -191,8 +191,8 @@ class ScriptedOperator:
             if self.drop is not None and self.drop("in", self.now):
                 self.stats.dropped_in += 1
                 continue
-            if m.get_srcSystem() != self.system_id:
-                continue
+            if m.get_srcSystem() != self.system_id or m.get_srcComponent() != COMP_ONBOARD_COMPUTER:
+                continue  # the SOC deals with the companion (its autopilot's routed packets aside)
             self._in.push(self.now, self.delay("in", self.now) if self.delay else 0.0, m)
         out.extend(self._in.pop_due(self.now))
         if out:

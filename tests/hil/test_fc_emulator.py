@@ -16,6 +16,8 @@ from safetaxi.wire.mavlink.signing import SigningPolicy
 from safetaxi.wire.mavlink.url import parse_link_url
 from hil.emulators.flight_controller import MODE_GUIDED, MODE_HOLD, FlightControllerEmulator
 
+MODE_STEERING = 3
+
 KEY = hashlib.sha256(b"fc emulator test").digest()
 SYS = 7
 
@@ -64,7 +66,9 @@ def _settle(fc: FlightControllerEmulator, comp: Companion, t: float) -> None:
 
 
 def test_heartbeat_commands_override_odometry_in_sim_time():
-    fc = FlightControllerEmulator(system_id=SYS, key=KEY, rc_override_timeout_s=3.0)
+    # the companion is SYSID_MYGCS (the lab's setting); arming checks off (ARMING_CHECK 0)
+    fc = FlightControllerEmulator(system_id=SYS, key=KEY, rc_override_timeout_s=3.0, arming_checks=False,
+                                  params={"SYSID_MYGCS": SYS})
     comp = Companion(fc.port)
     try:
         comp.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
@@ -95,13 +99,15 @@ def test_heartbeat_commands_override_odometry_in_sim_time():
         _settle(fc, comp, t)
         assert comp.of("HEARTBEAT")[-1].base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
-        # mode: DO_SET_MODE(custom, GUIDED) accepted, an unknown mode denied, SET_MODE message works
-        comp.send(_cmd(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODE_GUIDED))
+        # mode: DO_SET_MODE(custom, STEERING) accepted; GUIDED needs a position (none yet) and an
+        # unknown mode fails (ArduPilot: FAILED); the SET_MODE message works too
+        comp.send(_cmd(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODE_STEERING))
         _settle(fc, comp, t)
-        assert comp.of("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_ACCEPTED and fc.mode == MODE_GUIDED
-        comp.send(_cmd(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 99))
-        _settle(fc, comp, t)
-        assert comp.of("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_DENIED and fc.mode == MODE_GUIDED
+        assert comp.of("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_ACCEPTED and fc.mode == MODE_STEERING
+        for bad in (MODE_GUIDED, 99):
+            comp.send(_cmd(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, bad))
+            _settle(fc, comp, t)
+            assert comp.of("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_FAILED and fc.mode == MODE_STEERING
         comp.send(mavlink.MAVLink_set_mode_message(SYS, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODE_HOLD))
         _settle(fc, comp, t)
         assert fc.mode == MODE_HOLD
@@ -109,15 +115,18 @@ def test_heartbeat_commands_override_odometry_in_sim_time():
         _settle(fc, comp, t)
         assert comp.of("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_UNSUPPORTED
 
-        # RC override: taken, kept while refreshed, released after its own timeout (sim time)
-        ch = [1600, 65535, 1450, 65535, 65535, 65535, 65535, 65535] + [0] * 10
+        # RC override: taken, kept while refreshed, released after its own timeout (sim time); in
+        # HOLD the outputs stay at trim, in STEERING they follow (throttle RC3, steering RC1)
+        ch = [1600, 65535, 1700, 65535, 65535, 65535, 65535, 65535] + [0] * 10
         comp.send(mavlink.MAVLink_rc_channels_override_message(SYS, 1, *ch))
         _settle(fc, comp, t)
-        assert fc.rc_output() == (1450, 1600)
+        assert fc.rc_input(3) == 1700 and fc.outputs() == (1500, 1500)  # HOLD
+        fc.mode = MODE_STEERING
+        assert fc.outputs() == (1700, 1600)
         fc.step(t + 2.9)
         assert fc.rc_override_active
         fc.step(t + 3.1)
-        assert not fc.rc_override_active and fc.rc_output() == (None, None)
+        assert not fc.rc_override_active and fc.outputs() == (1500, 1500)
         assert fc.stats.rc_override_timeouts == 1
         t += 3.1
 
@@ -150,18 +159,71 @@ def test_heartbeat_commands_override_odometry_in_sim_time():
         fc.close()
 
 
-def test_prearm_requires_odometry_when_asked():
-    fc = FlightControllerEmulator(system_id=SYS, key=KEY, require_odometry=True)
+def test_arming_checks_need_external_navigation_and_the_ekf_origin():
+    from safetaxi.constants import LAB_ORIGIN
+    from safetaxi.wire.mavlink.clearance import GeoReference
+    from safetaxi.wire.mavlink.telemetry import gps_global_origin
+
+    fc = FlightControllerEmulator(system_id=SYS, key=KEY)
     comp = Companion(fc.port)
     try:
         comp.send(_cmd(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0))
         _settle(fc, comp, 10.0)
-        assert comp.of("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        assert comp.of("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_FAILED
         assert not fc.armed and any("PreArm" in m.text for m in comp.of("STATUSTEXT"))
+        sys_status = comp.of("SYS_STATUS")[-1]
+        assert not sys_status.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK
         comp.send(odometry(10_000_000, [0, 0, 0, 0], [0, 0]))
         comp.send(_cmd(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0))
         _settle(fc, comp, 10.1)
+        assert comp.of("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_FAILED  # no EKF origin yet
+        assert "EKF origin" in comp.of("STATUSTEXT")[-1].text
+        geo = GeoReference(*LAB_ORIGIN, 1.0, geoid=-33.0)
+        comp.send(gps_global_origin(SYS, geo, 0))
+        comp.send(odometry(10_200_000, [1.0, 2.0, 0.0, 0.0], [0, 0]))
+        comp.send(_cmd(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0))
+        _settle(fc, comp, 10.2)
         assert comp.of("COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_ACCEPTED and fc.armed
+        assert comp.of("GPS_GLOBAL_ORIGIN")[-1].altitude == round(geo.msl0 * 1000)
+        for k in range(1, 11):  # the EKF's output from the external navigation, 4 Hz
+            comp.send(odometry(int((10.2 + k / 4) * 1e6), [1.0, 2.0, 0.0, 0.0], [0, 0]))
+            _settle(fc, comp, 10.2 + k / 4)
+        gpi = comp.of("GLOBAL_POSITION_INT")[-1]
+        assert gpi.alt == round(geo.msl0 * 1000) and gpi.hdg == 9000  # heading East in ENU = 90 deg
+        lat, lon = geo.to_geodetic(1.0, 2.0)
+        assert gpi.lat == pytest.approx(lat * 1e7, abs=2) and gpi.lon == pytest.approx(lon * 1e7, abs=2)
+        assert comp.of("HOME_POSITION") and comp.of("SYS_STATUS")[-1].onboard_control_sensors_health \
+            & mavlink.MAV_SYS_STATUS_PREARM_CHECK
+    finally:
+        comp.close()
+        fc.close()
+
+
+def test_rc_override_refused_as_ardupilot_refuses_it():
+    """From a system that is not SYSID_MYGCS (default 255), or to another target: no effect,
+    no ACK; on a channel RCMAP does not use: taken as RC input but it steers nothing."""
+    fc = FlightControllerEmulator(system_id=SYS, key=KEY, arming_checks=False, armed=True)
+    comp = Companion(fc.port)  # system SYS: not 255
+    try:
+        ch = [1300, 65535, 1800, 65535, 65535, 65535, 65535, 65535] + [0] * 10
+        comp.send(mavlink.MAVLink_rc_channels_override_message(SYS, 1, *ch))
+        _settle(fc, comp, 1.0)
+        assert not fc.rc_override_active and fc.stats.rc_refused["sysid"] == 1
+        assert fc.outputs() == (1500, 1500) and not comp.of("COMMAND_ACK")
+        fc.params["SYSID_MYGCS"] = SYS
+        comp.send(mavlink.MAVLink_rc_channels_override_message(SYS + 1, 1, *ch))  # another system's
+        _settle(fc, comp, 1.1)
+        assert not fc.rc_override_active
+        moved = [65535, 1300, 65535, 1800, 65535, 65535, 65535, 65535] + [0] * 10  # RC2 / RC4: mapped away
+        comp.send(mavlink.MAVLink_rc_channels_override_message(SYS, 1, *moved))
+        _settle(fc, comp, 1.2)
+        assert fc.rc_input(4) == 1800 and fc.outputs() == (1500, 1500)
+        comp.send(mavlink.MAVLink_rc_channels_override_message(SYS, 1, *ch))
+        _settle(fc, comp, 1.3)
+        assert fc.outputs() == (1800, 1300)
+        _settle(fc, comp, 1.9)  # SERVO_OUTPUT_RAW at its 2 Hz
+        servo = comp.of("SERVO_OUTPUT_RAW")[-1]
+        assert (servo.servo1_raw, servo.servo3_raw) == (1300, 1800)
     finally:
         comp.close()
         fc.close()
@@ -169,7 +231,7 @@ def test_prearm_requires_odometry_when_asked():
 
 def test_drop_fault_cuts_both_directions():
     cut = {"on": True}
-    fc = FlightControllerEmulator(system_id=SYS, key=KEY, drop=lambda d, now: cut["on"])
+    fc = FlightControllerEmulator(system_id=SYS, key=KEY, drop=lambda d, now: cut["on"], arming_checks=False)
     comp = Companion(fc.port)
     try:
         comp.send(_cmd(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0))
@@ -184,9 +246,14 @@ def test_drop_fault_cuts_both_directions():
         fc.close()
 
 
+def _kinds(comp: Companion) -> list[str]:
+    return [m.get_type() for m in comp.got if m.get_type() in ("HEARTBEAT", "COMMAND_ACK")]
+
+
 def test_delay_fault_holds_packets_on_the_sim_clock_in_order():
     arm = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
-    fc = FlightControllerEmulator(system_id=SYS, key=KEY, delay=lambda d, now: 0.5 if now < 10.0 else 0.0)
+    fc = FlightControllerEmulator(system_id=SYS, key=KEY, delay=lambda d, now: 0.5 if now < 10.0 else 0.0,
+                                  arming_checks=False)
     comp = Companion(fc.port)
     try:
         comp.send(_cmd(arm, 1.0))
@@ -195,9 +262,9 @@ def test_delay_fault_holds_packets_on_the_sim_clock_in_order():
         _settle(fc, comp, 1.49)
         assert not fc.armed and not comp.got
         _settle(fc, comp, 1.5)
-        assert fc.armed and [m.get_type() for m in comp.got] == ["HEARTBEAT"]  # its ACK held until 2.0 s
+        assert fc.armed and _kinds(comp) == ["HEARTBEAT"]  # its ACK held until 2.0 s
         _settle(fc, comp, 2.0)
-        assert [m.get_type() for m in comp.got] == ["HEARTBEAT", "COMMAND_ACK"]
+        assert _kinds(comp) == ["HEARTBEAT", "COMMAND_ACK"]
         # the delay ends while a packet is held: a later packet does not overtake it
         comp.send(_cmd(arm, 0.0))
         _settle(fc, comp, 9.9)  # the disarm is due at 10.4 s
@@ -231,7 +298,7 @@ def test_mavsdk_connects_as_to_an_autopilot():
 
     port = _free_udp_port()
     # an FC whose signing is not set up: what a stock GCS such as MAVSDK talks to
-    fc = FlightControllerEmulator(f"udpout://127.0.0.1:{port}", system_id=SYS, key=None)
+    fc = FlightControllerEmulator(f"udpout://127.0.0.1:{port}", system_id=SYS, key=None, arming_checks=False)
     stop = threading.Event()
 
     def run_fc() -> None:  # real time for MAVSDK's own timeouts
