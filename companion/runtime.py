@@ -177,11 +177,11 @@ class Companion:
         sysid = cfg.aircraft.system_id
         if cfg.links.fc is not None:
             self.fc = MavLink("fc", cfg.links.fc, system_id=sysid, key=cfg.signing.key,
-                              state_store=store, whitelist=fc_link_whitelist(sysid), link_id=1)
+                              state_store=store, whitelist=fc_link_whitelist(sysid), link_id=2)
             self.fc.open()
             self.links.append(self.fc)
         self.soc = MavLink("soc", cfg.links.soc, system_id=sysid, key=cfg.signing.key,
-                           state_store=store, whitelist=(), link_id=2)
+                           state_store=store, whitelist=(), link_id=1)
         self.soc.open()
         self.links.append(self.soc)
         for i, url in enumerate(cfg.links.gcs):

@@ -21,8 +21,9 @@ ArduPilot's; :attr:`params`, readable and settable over the parameter protocol):
   ``frame_id`` MAV_FRAME_LOCAL_FRD and ``child_frame_id`` MAV_FRAME_BODY_FRD,
   others ignored (counted); SET_GPS_GLOBAL_ORIGIN sets the EKF origin once
   (answered with GPS_GLOBAL_ORIGIN; later ones only answered);
-* arming checks (``ARMING_CHECK`` 1): fresh external navigation and an EKF
-  origin; a refused arm sends ``STATUSTEXT "PreArm: ..."`` and ``COMMAND_ACK``
+* arming checks (``ARMING_CHECK`` 1): the board's safety switch
+  (``BRD_SAFETY_DEFLT`` 1: on, never pressed here), fresh external navigation
+  and an EKF origin; a refused arm sends ``STATUSTEXT "PreArm: ..."`` and ``COMMAND_ACK``
   FAILED; ``param2`` = 21196 forces it; ``arming_checks=False`` is
   ``ARMING_CHECK`` 0;
 * modes: ``MAV_CMD_DO_SET_MODE`` (custom-mode flag in param1, mode in param2)
@@ -107,7 +108,8 @@ _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSO
 def default_params(system_id: int) -> dict[str, float]:
     """The ArduPilot Rover parameters the emulator acts on, at ArduPilot's defaults."""
     p = {"SYSID_THISMAV": float(system_id), "SYSID_MYGCS": 255.0, "RC_OVERRIDE_TIME": RC_OVERRIDE_TIMEOUT_S,
-         "RCMAP_ROLL": 1.0, "RCMAP_THROTTLE": 3.0, "ARMING_CHECK": 1.0, "EK3_SRC1_POSXY": 6.0,
+         "RCMAP_ROLL": 1.0, "RCMAP_THROTTLE": 3.0, "ARMING_CHECK": 1.0, "BRD_SAFETY_DEFLT": 0.0,
+         "EK3_SRC1_POSXY": 6.0,
          "EK3_SRC1_YAW": 6.0, "VISO_TYPE": 1.0}
     for n in range(1, 17):
         p.update({f"RC{n}_MIN": 1100.0, f"RC{n}_TRIM": 1500.0, f"RC{n}_MAX": 1900.0,
@@ -546,9 +548,12 @@ class FlightControllerEmulator:
                                                       msg.get_srcComponent()))
 
     def prearm(self) -> tuple[bool, str]:
-        """The arming checks (``ARMING_CHECK`` != 0): external navigation and an EKF origin."""
+        """The arming checks (``ARMING_CHECK`` != 0): a board safety switch (``BRD_SAFETY_DEFLT`` 1:
+        on at boot; nobody presses it here), external navigation and an EKF origin."""
         if self._p("ARMING_CHECK") == 0:
             return True, ""
+        if self._p("BRD_SAFETY_DEFLT") == 1:
+            return False, "PreArm: Hardware safety switch"
         if not self.nav_fresh():
             return False, "PreArm: no external navigation (ODOMETRY)"
         if self.origin is None:
