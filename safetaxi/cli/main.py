@@ -25,6 +25,8 @@ soc_app = typer.Typer(help="The Smart Operation Center: central planner, live co
 app.add_typer(soc_app, name="soc")
 hil_app = typer.Typer(help="Hardware-in-the-loop: the exact companion program against emulated hardware.")
 app.add_typer(hil_app, name="hil")
+key_app = typer.Typer(help="MAVLink signing key files: new (MAVProxy-compatible), show, setup-fc (SETUP_SIGNING).")
+app.add_typer(key_app, name="key")
 
 
 def _fail(message: str) -> None:
@@ -242,6 +244,58 @@ def bench_hil(
     report = run(runs=runs, realtime=realtime)
     text = report.pop("text")
     typer.echo(json.dumps(report, indent=2) if as_json else text)
+
+
+@key_app.command("new")
+def key_new(path: Path = typer.Argument(..., help="the key file to write (mode 600; never overwritten)")) -> None:
+    """Write a random passphrase key file that MAVProxy takes too (ASCII, no spaces)."""
+    from .keys import new_passphrase_file
+
+    try:
+        new_passphrase_file(path)
+    except FileExistsError:
+        _fail(f"{path}: exists (not overwritten)")
+    typer.echo(f"wrote {path}")
+
+
+@key_app.command("show")
+def key_show(path: Path = typer.Argument(..., help="a signing key file"),
+             device: str = typer.Option("udpin:0.0.0.0:14550", help="MAVProxy's --master, for its signing.keys line"),
+             ) -> None:
+    """The key of a key file and how MAVProxy and ArduPilot take it."""
+    from safetaxi.wire.mavlink.signing import KeyFileError
+
+    from .keys import describe
+
+    try:
+        typer.echo(describe(path, device))
+    except KeyFileError as exc:
+        _fail(str(exc))
+
+
+@key_app.command("setup-fc")
+def key_setup_fc(config: Path = typer.Option(..., "--config", help="the companion's config: its FC link and key"),
+                 current_key: Optional[Path] = typer.Option(None, help="the key the autopilot signs with now"),
+                 timeout: float = typer.Option(10.0, help="seconds to wait for its signed HEARTBEAT")) -> None:
+    """Put the aircraft's key on its autopilot (SETUP_SIGNING over the FC link; stop the companion first)."""
+    from safetaxi.files.companion_config import FormatError, load_config
+    from safetaxi.wire.mavlink.signing import KeyFileError, load_key
+
+    from .keys import setup_fc
+
+    try:
+        cfg = load_config(config)
+        old = load_key(current_key) if current_key is not None else None
+    except (FormatError, KeyFileError) as exc:
+        _fail(str(exc))
+    if cfg.links.fc is None:
+        _fail(f"{config}: links.fc: no flight controller link")
+    try:
+        typer.echo(setup_fc(str(cfg.links.fc), cfg.aircraft.system_id, cfg.signing.key, current_key=old,
+                            timeout_s=timeout))
+    except (RuntimeError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
 
 
 def main() -> None:
