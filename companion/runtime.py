@@ -59,6 +59,7 @@ from safetaxi.wire.mavlink.clearance import ClearanceCodec, ClearanceError, Taxi
 from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_AUTOPILOT, COMP_ONBOARD_COMPUTER, TaxiCommand,
                               classify_command, clearance_request_command, mavlink)
 from safetaxi.wire.mavlink.routing import RoutingTable, target_of
+from safetaxi.files.foxglove_scene import horizon_entity, obstacle_entity
 from safetaxi.wire.mavlink.mission_transfer import MissionReceiver
 from safetaxi.wire.mavlink.signing import SigningStateStore, fc_link_whitelist
 from safetaxi.core.controller import MpcController
@@ -72,6 +73,7 @@ HEARTBEAT_PERIOD_S = 1.0
 MOCAP_RETRY_S = 1.0
 ARRIVED_SPEED = 0.05  # m/s
 FC_SETUP_RETRY_S = 5.0
+SCENE_LIFETIME_S = 0.3  # three control steps: a horizon no longer re-sent disappears
 #: the autopilot's telemetry streams: routed to the SOC and every GCS, not copied to the flight
 #: log packet by packet (the SOC's and the harness's recordings have them)
 ROUTED_STREAMS = frozenset({"SYS_STATUS", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "VFR_HUD",
@@ -170,7 +172,8 @@ class Companion:
         try:
             from safetaxi.files.flightlog import FlightLog
 
-            self.flightlog = FlightLog(cfg.log.dir, cfg.log.max_bytes, self.clock, name=cfg.aircraft.id)
+            self.flightlog = FlightLog(cfg.log.dir, cfg.log.max_bytes, self.clock, name=cfg.aircraft.id,
+                                       unix_offset=self.unix_offset)
         except ImportError:
             self.flightlog = None
         store = SigningStateStore(cfg.signing.state_file)
@@ -250,6 +253,19 @@ class Companion:
             self.events["flightlog_errors"] += 1
             if self.events["flightlog_errors"] <= 3:
                 log.exception("flight log write failed")
+
+    def _log_scene(self, now: float, horizon: np.ndarray, source: str, obstacles: list[Any]) -> None:
+        """``/scene`` (foxglove.SceneUpdate): the MPC's predicted horizon and the bodies it avoids,
+        each shown for SCENE_LIFETIME_S unless the next step re-sends it."""
+        try:
+            unix = self.flightlog.unix(now)
+            aid = self.cfg.aircraft.id
+            entities = [horizon_entity(unix, aid, horizon, source, lifetime_s=SCENE_LIFETIME_S)]
+            entities += [obstacle_entity(unix, f"{aid}:{o.name}", float(o.position[0]), float(o.position[1]),
+                                         o.radius, lifetime_s=SCENE_LIFETIME_S) for o in obstacles]
+            self.flightlog.log_scene("/scene", entities, now)
+        except Exception:
+            self.events["flightlog_errors"] += 1
 
     def _log_text(self, text: str, level: str = "info", now: float | None = None) -> None:
         getattr(log, "warning" if level == "warning" else "error" if level == "error" else "info")(text)
@@ -567,6 +583,8 @@ class Companion:
                                   "ra_min_clearance": verdict.min_clearance,
                                   "plan": plan_x, "obstacles": [o.name for o in obstacles]}, now)
         self._log("/actuators", {"throttle": throttle, "rudder": rudder, "safe": False}, now)
+        if plan_x is not None and self.flightlog is not None:
+            self._log_scene(now, np.asarray(plan_x)[:, :2], source, obstacles)
         if raised:
             ok, age = self._mocap_ok(now)
             self.taxi.update(now, mocap_ok=ok, causes=self.monitor.causes(now, age))
@@ -676,8 +694,8 @@ class Companion:
                   "deadlines": float(self.monitor.deadline_misses)}
         for name, v in values.items():
             self._send(self.soc, named_value_float(ms, name, v), now)
-        self._log("/status", {"state": self.taxi.state.value, "causes": sorted(self.taxi.active_causes),
-                              "latched": sorted(self.taxi.latched), **values,
+        self._log("/status", {**values, "state": self.taxi.state.value, "causes": sorted(self.taxi.active_causes),
+                              "latched": sorted(self.taxi.latched),
                               "fc_armed": self.fc_status.armed, "fc_mode": self.fc_status.mode,
                               **self._mocap_status(now)}, now)
 

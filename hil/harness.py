@@ -83,6 +83,7 @@ import asyncio
 import math
 import os
 import shutil
+import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -95,6 +96,7 @@ from safetaxi.constants import HIL_TICK_US, SIM_START_US
 from safetaxi.core.planner import route_of
 from safetaxi.core.scenario import Scenario
 from safetaxi.files.results import AircraftResult, HilStats, LinkStats, LockstepStats, QtmLinkStats, RunResult
+from safetaxi.files.foxglove_scene import map_entities
 from safetaxi.files.scenario_file import load_scenario
 from safetaxi.wire.lockstep import LockstepDriver
 
@@ -111,7 +113,8 @@ from .recording import AircraftTap, Recorder, RunInfo, RunTaps
 from .run_result import (DEPLOYMENT_STEP_BUDGET_MS, FlightLogStats, aircraft_links, control_steps, deadline_misses,
                          fallback_counts, fault_reports, latency_stats, obstacle_stats, read_flight_logs,
                          realtime_stats, rounded, solve_stats)
-from .scenario_run import GEO, CompanionSetup, Plan, crossing_clearance, hil_signing_key, make_plan, system_id_of
+from .scenario_run import (GEO, CompanionSetup, Plan, crossing_clearance, hil_signing_key, make_plan, map_bounds,
+                           system_id_of)
 from .soc_loop import SocLoop
 from .wait_and_go_soc import WaitAndGoSoc
 
@@ -164,7 +167,8 @@ class Harness:
                  faults: Any = None, record: Optional[str | os.PathLike] = None,
                  keep_dir: Optional[str | os.PathLike] = None, soc: str = "scripted",
                  auto_approve: bool = True, web_port: int = 0, soc_accounts: Optional[str | os.PathLike] = None,
-                 on_console: Optional[Callable[[Any], None]] = None, mocap_hz: float = MOCAP_HZ) -> None:
+                 on_console: Optional[Callable[[Any], None]] = None, mocap_hz: float = MOCAP_HZ,
+                 foxglove_port: Optional[int] = None) -> None:
         self.scenario_path = Path(scenario_path)
         self.scenario: Scenario = load_scenario(self.scenario_path)
         self.method = method
@@ -184,6 +188,8 @@ class Harness:
         self.web_port = int(web_port)
         self.on_console = on_console
         self.record = Path(record) if record else None
+        self.foxglove_port = foxglove_port  # a live Foxglove WebSocket view of the run (0: any free port)
+        self.live: Any = None
         self.keep_dir = Path(keep_dir) if keep_dir else None
         self.obstacles = obstacle_bodies(self.scenario, self.injector)
         self.epoch_k = int(round(PRELUDE_S * 1e6 / HIL_TICK_US))
@@ -269,8 +275,13 @@ class Harness:
         started = None if self.soc is None or self.auto_approve else (lambda aid: self.aircraft[aid].has_taxied())
         self.monitor = OutcomeMonitor(sc, self.aircraft, self.obstacles, operator_started=started)
         await self._start_companions()
-        if self.record is not None:
-            self.recorder = Recorder(self.record, self._recorder_taps())
+        if self.foxglove_port is not None:
+            from safetaxi.wire.foxglove_live import LiveView
+
+            self.live = LiveView("safetaxi-hil", port=self.foxglove_port)
+            print(f"Foxglove live view: {self.live.url}", file=sys.stderr, flush=True)
+        if self.record is not None or self.live is not None:
+            self.recorder = Recorder(self.record, self._recorder_taps(), live=self.live)
         self.camera = MocapCamera(self.qtm, self.mocap_hz, self.aircraft, self.obstacles, self.injector,
                                   self._scenario_time_of, self.recorder.mocap if self.recorder else None)
 
@@ -306,8 +317,20 @@ class Harness:
                                      ppm_packets=a.ppm.parser_packets,
                                      log_dir=lambda a=a: a.comp.log_dir if a.comp is not None else None)
                     for aid, a in self.aircraft.items()}
+        sc = self.scenario
+        routes = [(a.id, route_of(a, sc.controller.phi_max).points[::4].tolist() + [list(a.waypoints[-1])])
+                  for a in sc.aircraft]
+        bounds = map_bounds(sc)
+        box = None if bounds is None else (bounds.east_min, bounds.east_max, bounds.north_min, bounds.north_max)
+
+        def scene_map(t: float) -> list[dict]:
+            return map_entities(t, taxiways=[(a.id, a.waypoints) for a in sc.aircraft], routes=routes,
+                                zones=[(z.id, z.center, z.radius) for z in sc.intersections], bounds=box)
+
         return RunTaps(now=self.now, scenario_time=lambda: self.t_scn, faults=self.fault_list,
-                       bodies=self.qtm.bodies, aircraft=aircraft, run_info=self._run_info)
+                       bodies=self.qtm.bodies, aircraft=aircraft, run_info=self._run_info, scene_map=scene_map,
+                       shapes={a.id: (a.length, a.radius) for a in sc.aircraft},
+                       obstacle_radii={oid: o.radius for oid, o in self.obstacles.items()})
 
     def _run_info(self) -> RunInfo:
         return RunInfo(self.scenario_path, self.method, self.fault_list, self.epoch_k, PRELUDE_S, self.mocap_hz,
@@ -491,6 +514,8 @@ class Harness:
                 self.recorder.close()
             except Exception:
                 pass
+        if self.live is not None:
+            self.live.close()
         for a in self.aircraft.values():
             a.close()
         if self.lockstep is not None:

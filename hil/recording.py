@@ -54,16 +54,30 @@ Channels (``{id}`` = aircraft id, ``{link}`` = ``fc`` | ``soc``)
   for an instantaneous operator action);
 * ``/log`` (``foxglove.Log``): the harness's events (fault phases, the
   outcome) for Foxglove's Log panel;
+* ``/scene`` (``foxglove.SceneUpdate``, :mod:`safetaxi.files.foxglove_scene`) for the
+  3D panel: the taxiway map, every aircraft's route and the conflict zones
+  (re-sent every :data:`SCENE_STATIC_S`, so a view opened late has them), and
+  every :data:`SCENE_DYNAMIC_S` the aircraft (plant truth) and the obstacles
+  (the QTM bodies that are not aircraft, where they were last seen); each
+  companion's predicted MPC horizon is its own ``/{id}/scene``;
 * ``/{id}/...``: each companion's own flight log (:mod:`safetaxi.files.flightlog`:
   ``/{id}/mocap``, ``/{id}/controller``, ``/{id}/actuators``,
   ``/{id}/mavlink/soc/in``, ``/{id}/poses``, ``/{id}/events`` ...), merged in
   after the run with its schemas and times unchanged.
+
+Every channel has a schema and every log time is Unix time in ns (the lockstep
+clock is on the Unix scale, and so is every companion's flight log).
+
+Live: given a :class:`safetaxi.wire.foxglove_live.LiveView`, the recorder
+publishes every harness message to it as it writes it (``safetaxi hil run
+--foxglove-port N``; without ``--record`` it only publishes); the companions'
+flight logs are merged into the file only.
 """
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence
 
@@ -71,6 +85,7 @@ import numpy as np
 
 from safetaxi.constants import HIL_TICK_US, SIM_START_US
 from safetaxi.files.flightlog import FOXGLOVE_SCHEMAS, LOG_LEVELS, foxglove_time, read_messages, to_jsonable
+from safetaxi.files.foxglove_scene import aircraft_entity, obstacle_entity, scene_update
 from safetaxi.files.results import RunResult
 from safetaxi.wire.mavlink.dialect import mavlink
 
@@ -87,7 +102,9 @@ PPM_CHANNELS = ("throttle", "aileron", "elevator", "rudder", "mode")  # the conv
 
 #: Every channel of a recording; ``{id}`` / ``{link}`` / ``{direction}`` expand per aircraft, link, direction.
 CHANNELS = ("/mocap/qtm", "/mocap/tf", "/plant/{id}", "/plant/tf", "/ppm/{id}/packets",
-            "/mavlink/{id}/{link}/{direction}", "/faults", "/log")
+            "/mavlink/{id}/{link}/{direction}", "/faults", "/log", "/scene")
+SCENE_STATIC_S = 2.0
+SCENE_DYNAMIC_S = 0.1
 
 _NUM3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
 #: JSON schemas of the channels Foxglove has no well-known schema for.
@@ -245,6 +262,11 @@ class RunTaps:
     bodies: Sequence[str]
     aircraft: Mapping[str, AircraftTap]
     run_info: Callable[[], RunInfo]  # called at the end: with the real SOC, scenario time 0 is known late
+    #: the 3D scene: the static entities (map, routes, zones) at a time, each aircraft's (length,
+    #: radius) and each obstacle's radius (m)
+    scene_map: Callable[[float], Sequence[dict]] = lambda t: ()
+    shapes: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    obstacle_radii: Mapping[str, float] = field(default_factory=dict)
 
 
 class Recorder:
@@ -255,15 +277,22 @@ class Recorder:
     companions stopped; :meth:`close` (also on an exception) merges the
     companions' flight logs and completes the file."""
 
-    def __init__(self, path: str | Path, taps: RunTaps) -> None:
+    def __init__(self, path: str | Path | None, taps: RunTaps, live: Any = None) -> None:
         from mcap.writer import CompressionType, Writer
 
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = Path(path) if path is not None else None
         self.taps = taps
-        self._f = open(self.path, "wb")
-        self.w = Writer(self._f, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
-        self.w.start(profile="", library=LIBRARY)
+        self.live = live
+        self._f: Any = None
+        self.w: Any = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "wb")
+            self.w = Writer(self._f, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
+            self.w.start(profile="", library=LIBRARY)
+        self._body_xy: dict[str, tuple[float, float]] = {}  # obstacles where the QTM last saw them
+        self._next_static: float | None = None
+        self._next_dynamic: float | None = None
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[str, int] = {}
         self._seen_packets: dict[str, int] = {aid: 0 for aid in taps.aircraft}
@@ -296,8 +325,29 @@ class Recorder:
     def _write(self, topic: str, schema: str, t: float, obj: Any) -> None:
         ns = int(round(t * 1e6)) * 1000  # t is k ticks of whole microseconds: keep it on that grid
         data = json.dumps(to_jsonable(obj), allow_nan=False, separators=(",", ":")).encode()
-        self.w.add_message(self._ch(topic, schema), ns, data, ns)
+        if self.w is not None:
+            self.w.add_message(self._ch(topic, schema), ns, data, ns)
+        if self.live is not None:
+            self.live.publish(topic, schema, FOXGLOVE_SCHEMAS.get(schema) or SCHEMAS[schema], ns, data)
         self._t_last = max(self._t_last, t)
+
+    def _scene(self, t: float) -> None:
+        """``/scene``: the static picture every SCENE_STATIC_S, the moving one every SCENE_DYNAMIC_S."""
+        if self._next_static is None or t >= self._next_static - 1e-9:
+            self._next_static = t + SCENE_STATIC_S
+            self._write("/scene", "foxglove.SceneUpdate", t, scene_update(self.taps.scene_map(t)))
+        if self._next_dynamic is not None and t < self._next_dynamic - 1e-9:
+            return
+        self._next_dynamic = t + SCENE_DYNAMIC_S
+        ents = []
+        for k, (aid, a) in enumerate(self.taps.aircraft.items()):
+            px, py, th, v = (float(x) for x in a.plant_state())
+            length, radius = self.taps.shapes.get(aid, (0.5, 0.25))
+            ents.append(aircraft_entity(t, aid, k, px, py, th, length, radius, f"{v:.2f} m/s"))
+        for name, (x, y) in self._body_xy.items():
+            ents.append(obstacle_entity(t, name, x, y, self.taps.obstacle_radii.get(name, 0.25),
+                                        lifetime_s=3 * SCENE_DYNAMIC_S))
+        self._write("/scene", "foxglove.SceneUpdate", t, scene_update(ents))
 
     def _log(self, t: float, text: str, level: str = "info") -> None:
         self._write("/log", "foxglove.Log", t, {"timestamp": foxglove_time(t), "level": LOG_LEVELS[level],
@@ -323,6 +373,8 @@ class Recorder:
                 continue
             pos = [_f32(v) for v in p[0]]
             rot = [[_f32(v) for v in row] for row in p[1]]
+            if name not in self.taps.aircraft:
+                self._body_xy[name] = (pos[0] / 1000.0, pos[1] / 1000.0)
             bodies[name] = {"position_mm": pos, "rotation": rot}
             tf.append((f"mocap/{name}", pos[0] / 1000.0, pos[1] / 1000.0, pos[2] / 1000.0, rot))
         self._write("/mocap/qtm", "safetaxi.QtmFrame", t,
@@ -353,6 +405,7 @@ class Recorder:
                             {"values_us": list(vals), "unplugged": unplugged})
             self._seen_packets[aid] = len(a.ppm_packets)
         self._write("/plant/tf", "foxglove.FrameTransforms", t, self._transforms(t, tf))
+        self._scene(t)
         self._faults(t, self.taps.scenario_time())
 
     def _faults(self, t: float, t_scn: float) -> None:
@@ -375,7 +428,8 @@ class Recorder:
     def finish(self, result: RunResult) -> None:
         """The run's outcome and result (after the companions stopped), then :meth:`close`."""
         self._log(self._t_last, f"outcome: {result.outcome}", "info")
-        self.w.add_metadata(META_RESULT, {"json": json.dumps(to_jsonable(result.to_json()))})
+        if self.w is not None:
+            self.w.add_metadata(META_RESULT, {"json": json.dumps(to_jsonable(result.to_json()))})
         self.close()
 
     # ------------------------------------------------------------ flight logs
@@ -403,6 +457,8 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
+        if self.w is None:
+            return
         try:
             # at the end: with the real SOC the scenario's start (epoch_k) is known only once it planned
             self.w.add_metadata(META_RUN, {"json": json.dumps(self.taps.run_info().to_json())})

@@ -56,9 +56,14 @@ class Soc:
         self._lockstep: LockstepFollower | None = None
         self.web_port = 0
         self._started: dict[str, object] = {}
+        self.foxglove: Any = None  # soc.foxglove_view.SocFoxgloveView when [foxglove] is configured
 
     async def start(self) -> None:
         await self.core.endpoint.open()
+        if self.cfg.foxglove is not None:
+            from .foxglove_view import SocFoxgloveView
+
+            self.foxglove = SocFoxgloveView(self.core, self.cfg.foxglove)
         self.runner = web.AppRunner(self.app, access_log=None)
         await self.runner.setup()
         site = web.TCPSite(self.runner, self.cfg.web.host, self.cfg.web.port)
@@ -68,7 +73,8 @@ class Soc:
         self._started = {"event": "soc started", "web": self.web_url, "mavlink_port": self.mavlink_port,
                          "pid": os.getpid(), "map": self.core.map.source, "clock": self.cfg.clock.source,
                          "aircraft": {a.id: a.system_id for a in self.cfg.aircraft},
-                         "gcs": [str(u) for u in self.cfg.gcs]}
+                         "gcs": [str(u) for u in self.cfg.gcs],
+                         "foxglove": self.foxglove.view.url if self.foxglove is not None else None}
         if self.clock is None:
             self.core.audit.append("system", details=self._started)
             self._tick_task = asyncio.ensure_future(self._ticker())
@@ -89,12 +95,20 @@ class Soc:
             host = "127.0.0.1"
         return f"http://{host}:{self.web_port}/"
 
+    def _publish_view(self) -> None:
+        if self.foxglove is not None:
+            try:
+                self.foxglove.maybe_publish()
+            except Exception:  # a viewer must never stop the SOC
+                log.exception("Foxglove view failed")
+
     async def _ticker(self) -> None:
         while True:
             try:
                 self.core.tick()
             except Exception:
                 log.exception("SOC tick failed")
+            self._publish_view()
             await asyncio.sleep(TICK_S)
 
     def _on_tick(self, now: float, first: bool) -> None:
@@ -105,6 +119,7 @@ class Soc:
             self.core.tick()
         except Exception:
             log.exception("SOC tick failed")
+        self._publish_view()
 
     async def stop(self) -> None:
         if self._tick_task is not None:
@@ -120,6 +135,9 @@ class Soc:
         if self.runner is not None:
             await self.runner.cleanup()
             self.runner = None
+        if self.foxglove is not None:
+            self.foxglove.close()
+            self.foxglove = None
         try:
             self.core.audit.append("system", details={"event": "soc stopped"})
         except Exception:
@@ -137,7 +155,8 @@ async def serve(cfg: SocConfig, *, ready: Any = None) -> int:
         except (NotImplementedError, RuntimeError):
             pass
     await soc.start()
-    print(f"SOC console: {soc.web_url}  MAVLink: udp port {soc.mavlink_port}  audit: {cfg.database}", flush=True)
+    print(f"SOC console: {soc.web_url}  MAVLink: udp port {soc.mavlink_port}  audit: {cfg.database}"
+          + (f"  Foxglove: {soc.foxglove.view.url}" if soc.foxglove is not None else ""), flush=True)
     if ready is not None:
         ready(soc)
     try:

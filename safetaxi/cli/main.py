@@ -144,6 +144,8 @@ def hil_run(
     web_port: int = typer.Option(0, help="--soc real: the console's port (0 = any free port)"),
     soc_accounts: Optional[Path] = typer.Option(None, help="--soc real: your SOC accounts file (the harness then only watches)"),
     mocap_hz: float = typer.Option(100.0, help="the emulated QTM camera frequency, 100 .. 1000 Hz (e.g. 240)"),
+    foxglove_port: Optional[int] = typer.Option(None, help="serve a live Foxglove WebSocket view on this port "
+                                                          "(127.0.0.1; 0 = any free port; use with --speed 1)"),
 ) -> None:
     """Run a scenario through companions, emulators and FMU plants; non-zero exit when a pass criterion fails.
 
@@ -154,7 +156,8 @@ def hil_run(
     raise typer.Exit(run(str(scenario), None if faults is None else str(faults), speed,
                          None if record is None else str(record), None if junit is None else str(junit),
                          as_json, method, soc=soc, auto_approve=auto_approve, web_port=web_port,
-                         soc_accounts=None if soc_accounts is None else str(soc_accounts), mocap_hz=mocap_hz))
+                         soc_accounts=None if soc_accounts is None else str(soc_accounts), mocap_hz=mocap_hz,
+                         foxglove_port=foxglove_port))
 
 
 @hil_app.command("replay")

@@ -9,31 +9,35 @@ at or a little under ``max_bytes`` (plus the summary written at rotation). Every
 schemas and channels repeated, summary, footer after :meth:`FlightLog.close`
 or rotation).
 
-Channels (message encoding ``json``):
+Channels (message encoding ``json``), every one with a JSON Schema:
 
 * :meth:`FlightLog.log` ``(topic, obj, t)``: any JSON-able object (dicts,
   lists, numbers, strings, numpy arrays and scalars, dataclasses); NaN and
-  infinities become ``null`` (JSON has no NaN). Schemaless (schema id 0)
-  unless ``schema=`` names one registered with :meth:`FlightLog.register_schema`.
-* Foxglove schemas (JSON Schema, the field names Foxglove documents, so the
-  3D and Map panels understand them): ``foxglove.PosesInFrame``
-  (:meth:`FlightLog.log_poses`), ``foxglove.LocationFix``
-  (:meth:`FlightLog.log_location`), ``foxglove.Log`` (:meth:`FlightLog.log_text`);
+  infinities become ``null`` (JSON has no NaN). Its schema is ``schema=``
+  (registered with :meth:`FlightLog.register_schema`) or the topic's in
+  :data:`TOPIC_SCHEMAS` (``/mavlink/...``: ``safetaxi.MavlinkMessage``); a topic
+  with neither is refused -- there are no schemaless channels.
+* Foxglove's well-known schemas where one fits (JSON Schema, the field names
+  Foxglove documents, so its 3D, Map and Log panels understand them):
+  ``foxglove.PosesInFrame`` (:meth:`FlightLog.log_poses`),
+  ``foxglove.LocationFix`` (:meth:`FlightLog.log_location`), ``foxglove.Log``
+  (:meth:`FlightLog.log_text`), ``foxglove.SceneUpdate``
+  (:meth:`FlightLog.log_scene`; :mod:`safetaxi.files.foxglove_scene`);
   ``foxglove.FrameTransforms`` is defined here too, for the HIL recordings
   (:mod:`hil.recording`), so every writer takes its Foxglove schemas from here.
-* :meth:`FlightLog.log_mavlink`: ``{"dir", "type", "hex", "fields"}`` with
-  the raw packet in hex and pymavlink's decoded fields.
+* our own JSON Schemas (:data:`SAFETAXI_SCHEMAS`) for the rest: the companion's
+  ``/mocap``, ``/controller``, ``/actuators``, ``/status``, ``/clearance``,
+  ``/commands``, ``/signing`` and, from :meth:`FlightLog.log_mavlink`,
+  ``/mavlink/<link>/in|out`` (``{"dir", "type", "hex", "fields"}``: the raw
+  packet in hex and pymavlink's decoded fields).
 
-Suggested topics (for the runtime): ``/mocap/raw``, ``/state`` (own estimate),
-``/poses`` (PosesInFrame of all bodies, frame ``map``), ``/location``
-(LocationFix), ``/mavlink/fc/in``, ``/mavlink/fc/out``, ``/mavlink/soc/in``,
-``/mavlink/soc/out``, ``/actuators``, ``/controller`` (plan, h values, solve
-ms, source), ``/events``.
-
-Time: ``t`` is seconds on the companion's clock (``clock.now()`` when
-omitted); MCAP log_time/publish_time are ``round(t * 1e9)`` ns (times < 0 are
-clamped to 0). Foxglove timestamps inside messages are the same instant as
-``{"sec", "nsec"}``.
+Time: one time base in every file, Unix time. ``t`` is seconds on the
+writer's clock (``clock.now()`` when omitted) and ``unix_offset`` what turns
+it into Unix time (0 for a clock on the Unix scale, e.g. the lockstep
+simulation time); MCAP log_time / publish_time are ``round((t + unix_offset)
+* 1e9)`` ns, and a time before :data:`MIN_UNIX_S` (2001) is refused, so a
+clock that is not on the Unix scale cannot slip in. Foxglove timestamps
+inside messages are the same instant as ``{"sec", "nsec"}``.
 
 Durability: chunks (zstd) are closed and flushed to the OS whenever the log
 time has advanced ``flush_interval`` (default 1 s) since the last flush
@@ -61,7 +65,10 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 
-__all__ = ["FlightLog", "FOXGLOVE_SCHEMAS", "to_jsonable", "read_messages", "foxglove_time"]
+from .foxglove_scene import SCENE_UPDATE_SCHEMA, foxglove_time
+
+__all__ = ["FlightLog", "FOXGLOVE_SCHEMAS", "SAFETAXI_SCHEMAS", "TOPIC_SCHEMAS", "MIN_UNIX_S", "schema_of_topic",
+           "to_jsonable", "read_messages", "foxglove_time"]
 
 PROFILE = ""  # no ROS profile: plain JSON channels
 LIBRARY = "safetaxi-companion"
@@ -118,7 +125,65 @@ FOXGLOVE_SCHEMAS: dict[str, dict] = {
                        "message": {"type": "string"}, "name": {"type": "string"},
                        "file": {"type": "string"}, "line": {"type": "integer", "minimum": 0}},
     },
+    "foxglove.SceneUpdate": SCENE_UPDATE_SCHEMA,
 }
+
+_NUMBER_OR_NULL = {"type": ["number", "null"]}
+_NUMS = {"type": "array", "items": _NUMBER_OR_NULL}
+_STRS = {"type": "array", "items": {"type": "string"}}
+
+
+def _record(title: str, props: dict, required: tuple[str, ...] | None = None, *, more: bool = False) -> dict:
+    return {"title": title, "type": "object", "properties": props,
+            "required": list(props if required is None else required), "additionalProperties": more}
+
+
+#: JSON schemas of the companion's own topics (Foxglove has no well-known schema for them).
+SAFETAXI_SCHEMAS: dict[str, dict] = {
+    "safetaxi.MocapInput": _record("safetaxi.MocapInput", {
+        "frame": {"type": "integer"},
+        "bodies": {"type": "array", "items": _record("body", {
+            "name": {"type": "string"}, "position_mm": _NUMS,
+            "rotation": {"type": ["array", "null"], "items": _NUMS}})}}),
+    "safetaxi.ControllerStep": _record("safetaxi.ControllerStep", {
+        "x": _NUMS, "xref0": _NUMS, "u": _NUMS, "source": {"type": "string"}, "solve_ms": _NUMBER_OR_NULL,
+        "step_ms": _NUMBER_OR_NULL, "min_h": _NUMBER_OR_NULL, "ra_safe": {"type": "boolean"},
+        "ra_min_clearance": _NUMBER_OR_NULL, "plan": {"type": ["array", "null"], "items": _NUMS},
+        "obstacles": _STRS}),
+    "safetaxi.ActuatorCommand": _record("safetaxi.ActuatorCommand", {
+        "throttle": {"type": "number"}, "rudder": {"type": "number"}, "safe": {"type": "boolean"}}),
+    "safetaxi.CompanionStatus": _record("safetaxi.CompanionStatus", {
+        "state": {"type": "string"}, "causes": _STRS, "latched": _STRS, "fc_armed": {"type": ["boolean", "null"]},
+        "fc_mode": {"type": ["integer", "null"]}}, more=True),
+    "safetaxi.Clearance": _record("safetaxi.Clearance", {
+        "clearance_id": {"type": "integer"}, "epoch": {"type": "number"},
+        "waypoints": {"type": "array", "items": _NUMS}, "slots": {"type": "array"},
+        "t_start": {"type": "number"}, "t_end": {"type": "number"}}),
+    "safetaxi.TaxiCommand": _record("safetaxi.TaxiCommand", {
+        "command": {"type": "string"}, "result": {"type": "integer"}, "text": {"type": "string"},
+        "from": {"type": "array", "items": {"type": "integer"}}}),
+    "safetaxi.SigningRejections": _record("safetaxi.SigningRejections", {
+        "rejected_total": {"type": "integer"}, "links": {"type": "object"}}),
+    "safetaxi.MavlinkMessage": _record("safetaxi.MavlinkMessage", {
+        "dir": {"type": "string"}, "type": {"type": "string"}, "hex": {"type": "string", "pattern": "^[0-9a-f]*$"},
+        "fields": {"type": "object"}}),
+}
+#: the schema of each of the companion's topics (``/mavlink/...``: :func:`schema_of_topic`)
+TOPIC_SCHEMAS: dict[str, str] = {
+    "/mocap": "safetaxi.MocapInput", "/controller": "safetaxi.ControllerStep", "/actuators": "safetaxi.ActuatorCommand",
+    "/status": "safetaxi.CompanionStatus", "/clearance": "safetaxi.Clearance", "/commands": "safetaxi.TaxiCommand",
+    "/signing": "safetaxi.SigningRejections", "/events": "foxglove.Log", "/poses": "foxglove.PosesInFrame",
+    "/location": "foxglove.LocationFix", "/scene": "foxglove.SceneUpdate",
+}
+#: 2001-09-09: a log time before it is not on the Unix scale
+MIN_UNIX_S = 1e9
+
+
+def schema_of_topic(topic: str) -> str:
+    """The schema name of one of the companion's topics; "" if it has none."""
+    if topic.startswith("/mavlink/"):
+        return "safetaxi.MavlinkMessage"
+    return TOPIC_SCHEMAS.get(topic, "")
 LOG_LEVELS = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 
@@ -148,11 +213,6 @@ def to_jsonable(obj: Any) -> Any:
     return str(obj)
 
 
-def foxglove_time(t: float) -> dict:
-    ns = _ns(t)
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-
-
 def _ns(t: float) -> int:
     t = float(t)
     if not math.isfinite(t):
@@ -178,6 +238,7 @@ class FlightLog:
         chunk_size: int = 256 * 1024,
         compression: CompressionType = CompressionType.ZSTD,
         fsync: bool = False,
+        unix_offset: float = 0.0,
     ) -> None:
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
             raise ValueError(f"log name {name!r}: use letters, digits, '_', '-', '.'")
@@ -194,6 +255,7 @@ class FlightLog:
         self.chunk_size = int(chunk_size)
         self.compression = compression
         self.fsync = bool(fsync)
+        self.unix_offset = float(unix_offset)
         self.files: list[str] = []
         self.messages_written = 0
         self.rotations = 0
@@ -210,7 +272,7 @@ class FlightLog:
         self._last_flush_ns: Optional[int] = None
         self._closed = False
         self.messages_in_file = 0
-        for n, s in FOXGLOVE_SCHEMAS.items():
+        for n, s in {**FOXGLOVE_SCHEMAS, **SAFETAXI_SCHEMAS}.items():
             self.register_schema(n, s)
         self._open()
 
@@ -237,9 +299,7 @@ class FlightLog:
         self._seq.clear()
         self._pending = 0
         self.messages_in_file = 0
-        for n in self._schemas:
-            self._schema_id(n)
-        for key in self._channels:
+        for key in self._channels:  # the channels (and their schemas) of the earlier files, again
             self._channel_id(*key)
 
     def _finish(self) -> None:
@@ -263,9 +323,7 @@ class FlightLog:
         data = schema if isinstance(schema, bytes) else (
             schema.encode() if isinstance(schema, str) else json.dumps(schema).encode())
         self._schemas[name] = (encoding, data)
-        if self._writer is not None:
-            self._schema_ids.pop(name, None)
-            self._schema_id(name)
+        self._schema_ids.pop(name, None)  # written (again) with the next message that uses it
 
     def _schema_id(self, name: str) -> int:
         sid = self._schema_ids.get(name)
@@ -275,6 +333,7 @@ class FlightLog:
             enc, data = self._schemas[name]
             assert self._writer is not None
             sid = self._schema_ids[name] = self._writer.register_schema(name, enc, data)
+            self._pending += len(data) + len(name) + 20  # the schema record, in the open chunk
         return sid
 
     def _channel_id(self, topic: str, schema: str) -> int:
@@ -290,19 +349,29 @@ class FlightLog:
 
     # ------------------------------------------------------------ writing
     def _now(self, t: Optional[float]) -> float:
-        if t is not None:
-            return float(t)
-        if self.clock is None:
-            raise ValueError("no time given and the FlightLog has no clock")
-        return float(self.clock.now())
+        """Unix time (s) of clock time ``t`` (``clock.now()`` when None)."""
+        if t is None:
+            if self.clock is None:
+                raise ValueError("no time given and the FlightLog has no clock")
+            t = self.clock.now()
+        u = float(t) + self.unix_offset
+        if not u >= MIN_UNIX_S:
+            raise ValueError(f"log time {u!r} s is not on the Unix time scale (clock time {t!r} + offset "
+                             f"{self.unix_offset!r})")
+        return u
 
     def log(self, topic: str, obj: Any, t: Optional[float] = None, *, schema: str = "") -> None:
-        """Write one JSON message on ``topic`` at time ``t`` (s; default ``clock.now()``)."""
+        """Write one JSON message on ``topic`` at time ``t`` (s on the clock; default ``clock.now()``)."""
         if self._closed:
             raise ValueError("FlightLog is closed")
         if not topic:
             raise ValueError("empty topic")
-        ns = _ns(self._now(t))
+        self._write(topic, obj, self._now(t), schema or schema_of_topic(topic))
+
+    def _write(self, topic: str, obj: Any, unix: float, schema: str) -> None:
+        if not schema:
+            raise ValueError(f"topic {topic!r} has no schema (give schema=, see TOPIC_SCHEMAS)")
+        ns = _ns(unix)
         try:  # most messages are plain JSON already: the C encoder alone, no Python recursion
             data = json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
         except (TypeError, ValueError):  # numpy values, dataclasses, NaN/inf (-> null)
@@ -335,8 +404,8 @@ class FlightLog:
             else:
                 raise ValueError(f"pose must have 3, 4 or 7 elements, got {len(p)}")
             out.append({"position": pos, "orientation": q})
-        self.log(topic, {"timestamp": foxglove_time(tt), "frame_id": frame_id, "poses": out}, tt,
-                 schema="foxglove.PosesInFrame")
+        self._write(topic, {"timestamp": foxglove_time(tt), "frame_id": frame_id, "poses": out}, tt,
+                    "foxglove.PosesInFrame")
 
     def log_location(self, topic: str, latitude: float, longitude: float, altitude: float,
                      t: Optional[float] = None, frame_id: str = "", covariance: Any = None,
@@ -346,11 +415,11 @@ class FlightLog:
         cov = [0.0] * 9 if covariance is None else [float(c) for c in np.asarray(covariance).reshape(-1)]
         if len(cov) != 9:
             raise ValueError("covariance must have 9 elements")
-        self.log(topic, {"timestamp": foxglove_time(tt), "frame_id": frame_id,
+        self._write(topic, {"timestamp": foxglove_time(tt), "frame_id": frame_id,
                          "latitude": float(latitude), "longitude": float(longitude),
                          "altitude": float(altitude), "position_covariance": cov,
                          "position_covariance_type": int(covariance_type)}, tt,
-                 schema="foxglove.LocationFix")
+                    "foxglove.LocationFix")
 
     def log_text(self, topic: str, message: str, level: str = "info", t: Optional[float] = None,
                  name: str = "companion") -> None:
@@ -358,9 +427,17 @@ class FlightLog:
         tt = self._now(t)
         if level not in LOG_LEVELS:
             raise ValueError(f"level must be one of {sorted(LOG_LEVELS)}")
-        self.log(topic, {"timestamp": foxglove_time(tt), "level": LOG_LEVELS[level],
-                         "message": str(message), "name": name, "file": "", "line": 0}, tt,
-                 schema="foxglove.Log")
+        self._write(topic, {"timestamp": foxglove_time(tt), "level": LOG_LEVELS[level],
+                         "message": str(message), "name": name, "file": "", "line": 0}, tt, "foxglove.Log")
+
+    def log_scene(self, topic: str, entities: Any, t: Optional[float] = None) -> None:
+        """``foxglove.SceneUpdate`` of ``entities`` (:mod:`safetaxi.files.foxglove_scene`: they carry
+        their own timestamps, so build them with the Unix time :meth:`unix` gives)."""
+        self._write(topic, {"deletions": [], "entities": list(entities)}, self._now(t), "foxglove.SceneUpdate")
+
+    def unix(self, t: Optional[float] = None) -> float:
+        """The Unix time of clock time ``t``, as this log stamps it."""
+        return self._now(t)
 
     def log_mavlink(self, topic: str, msg: Any, t: Optional[float] = None, direction: str = "") -> None:
         """A pymavlink message: raw packet as hex plus its decoded fields."""

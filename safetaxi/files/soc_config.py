@@ -119,6 +119,15 @@ class ClockConfig:
 
 
 @dataclass(frozen=True)
+class FoxgloveConfig:
+    """``[foxglove]``: a live Foxglove WebSocket view of what the SOC knows (``soc.foxglove_view``)."""
+
+    port: int = field(metadata={"ge": 1, "le": 65535, "doc": "the WebSocket port (the Foxglove app's ws://HOST:PORT)"})
+    host: str = field(default="127.0.0.1", metadata={"doc": "the address it listens on (0.0.0.0: every interface)"})
+    update_hz: float = field(default=5.0, metadata={"gt": 0, "le": 50, "unit": "Hz", "doc": "how often it publishes"})
+
+
+@dataclass(frozen=True)
 class AlertConfig:
     route_tolerance_m: float = field(default=0.5, metadata={"gt": 0, "le": 100, "unit": "m",
                                                             "doc": "off the cleared route beyond this -> alert"})
@@ -156,6 +165,7 @@ class SocConfig:
     clock: ClockConfig = field(default_factory=ClockConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     alerts: AlertConfig = field(default_factory=AlertConfig)
+    foxglove: FoxgloveConfig | None = field(default=None, metadata={"doc": "absent: no live Foxglove view"})
     source: Path = field(default=Path("<config>"), metadata={"toml": None})
 
     def aircraft_by_sysid(self, sysid: int) -> AircraftEntry | None:
@@ -223,5 +233,5 @@ def loopback_config(aircraft: Iterable[tuple[str, int, str | os.PathLike[str]]],
     return SocConfig(**{**base, **changes})
 
 
-__all__ = ["FormatError", "AircraftEntry", "MapSource", "WebConfig", "PlanningConfig", "AlertConfig",
+__all__ = ["FormatError", "AircraftEntry", "MapSource", "WebConfig", "PlanningConfig", "AlertConfig", "FoxgloveConfig",
            "ClockConfig", "SocConfig", "SOC", "load_config", "parse_config", "loopback_config"]

@@ -14,6 +14,9 @@ from mcap.reader import make_reader
 from safetaxi.clock import ManualClock
 from safetaxi.files.flightlog import FOXGLOVE_SCHEMAS, FlightLog, read_messages
 
+T0 = 1_700_000_000.0  # the Unix time of clock time 0 (the log's unix_offset)
+ANY = {"title": "test.Any", "type": "object"}
+
 
 def read_all(path):
     with open(path, "rb") as f:
@@ -24,13 +27,14 @@ def read_all(path):
 
 def test_write_rotate_read_back(tmp_path):
     clock = ManualClock(0.0)
-    log = FlightLog(tmp_path, max_bytes=20_000, clock=clock, name="cub1")
+    log = FlightLog(tmp_path, max_bytes=20_000, clock=clock, name="cub1", unix_offset=T0)
+    log.register_schema("test.Any", ANY)
     sent = []
     for k in range(1500):
         t = k * 0.01
         clock.set(t)
         obj = {"k": k, "state": np.array([t, 2 * t, math.nan, 0.5]), "ok": np.bool_(k % 2)}
-        log.log("/state", obj)  # time from the clock
+        log.log("/state", obj, schema="test.Any")  # time from the clock
         sent.append(("/state", k))
         if k % 10 == 0:
             log.log_poses("/poses", [(t, 1.0, 0.3), (2.0, 1.0, 0.5, -1.0)], t)
@@ -52,9 +56,9 @@ def test_write_rotate_read_back(tmp_path):
             obj = json.loads(m.data)
             if ch.topic == "/state":
                 assert obj["state"][2] is None  # NaN -> null
-                assert m.log_time == m.publish_time == round(obj["k"] * 0.01 * 1e9)
+                assert m.log_time == m.publish_time == round((obj["k"] * 0.01 + T0) * 1e9)
                 got.append(("/state", obj["k"]))
-                assert schema is None and ch.message_encoding == "json"
+                assert schema.name == "test.Any" and ch.message_encoding == "json"
             elif ch.topic == "/poses":
                 assert schema.name == "foxglove.PosesInFrame" and schema.encoding == "jsonschema"
                 assert json.loads(schema.data) == FOXGLOVE_SCHEMAS["foxglove.PosesInFrame"]
@@ -63,7 +67,7 @@ def test_write_rotate_read_back(tmp_path):
                 assert q["z"] == pytest.approx(math.sin(0.15)) and q["w"] == pytest.approx(math.cos(0.15))
                 assert obj["poses"][1]["position"]["z"] == 0.5
                 ts = obj["timestamp"]
-                k = round((ts["sec"] + ts["nsec"] / 1e9) / 0.01)
+                k = round((ts["sec"] - T0 + ts["nsec"] / 1e9) / 0.01)
                 assert set(ts) == {"sec", "nsec"}
                 got.append(("/poses", k))
             elif ch.topic == "/location":
@@ -79,17 +83,19 @@ def test_write_rotate_read_back(tmp_path):
     assert log.messages_written == len(sent)
     # a second log in the same directory continues the numbering
     log2 = FlightLog(tmp_path, max_bytes=20_000, name="cub1")
-    log2.log("/x", {"a": 1}, 0.0)
+    log2.register_schema("test.Any", ANY)
+    log2.log("/x", {"a": 1}, T0, schema="test.Any")
     log2.close()
     assert os.path.basename(log2.files[0]) == f"cub1-{len(files):04d}.mcap"
     assert [json.loads(m.data) for _, _, m in read_all(log2.files[0])] == [{"a": 1}]
 
 
 def test_flush_every_second_and_kill(tmp_path):
-    log = FlightLog(tmp_path, max_bytes=10_000_000, name="k")
+    log = FlightLog(tmp_path, max_bytes=10_000_000, name="k", unix_offset=T0)
+    log.register_schema("test.Any", ANY)
     n = 0
     for k in range(350):  # 3.49 s at 100 Hz
-        log.log("/raw", {"k": k}, k * 0.01)
+        log.log("/raw", {"k": k}, k * 0.01, schema="test.Any")
         n += 1
     assert log.flushes == 3  # at t = 1.0, 2.0, 3.0
     # simulate a kill: copy the file as it is on disk now, without close()
@@ -124,7 +130,11 @@ def test_mavlink_helper_and_errors(tmp_path):
     msg = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
     raw = msg.pack(mav)
     log = FlightLog(tmp_path, name="m")
-    log.log_mavlink("/mavlink/soc/out", msg, 1.0, direction="out")
+    log.log_mavlink("/mavlink/soc/out", msg, T0, direction="out")
+    with pytest.raises(ValueError, match="no schema"):
+        log.log("/x", {}, T0)  # every topic has a schema
+    with pytest.raises(ValueError, match="Unix time scale"):
+        log.log("/status", {}, 12.5)  # a clock not on the Unix scale (monotonic, an unset lockstep clock)
     with pytest.raises(ValueError):
         log.log("/x", {}, None)  # no clock, no time
     with pytest.raises(ValueError):
@@ -136,7 +146,7 @@ def test_mavlink_helper_and_errors(tmp_path):
         log.log("/x", {}, 2.0)
     ((_, ch, m),) = read_all(log.files[0])
     obj = json.loads(m.data)
-    assert obj["type"] == "HEARTBEAT" and obj["dir"] == "out"
+    assert obj["type"] == "HEARTBEAT" and obj["dir"] == "out" and m.log_time == int(T0 * 1e9)
     assert bytes.fromhex(obj["hex"]) == raw
     assert obj["fields"]["type"] == 18
     with pytest.raises(ValueError):

@@ -25,6 +25,7 @@ pytest.importorskip("qtm_rt")
 from mcap.reader import make_reader  # noqa: E402
 from mcap.writer import Writer  # noqa: E402
 
+from tests.files.mcap_check import check_mcap
 from hil.recording import CHANNELS, DIRECTIONS, LINKS, META_RESULT, META_RUN, read_metadata  # noqa: E402
 from hil.replay import TOLERANCE_US, hil_replay, load_recording, replay  # noqa: E402
 
@@ -213,6 +214,16 @@ def test_record_of_a_short_run_has_every_documented_channel(tmp_path):
     assert {d["type"] for _t, d in messages["/mavlink/nv1/fc/from_companion"]} >= {"HEARTBEAT", "ODOMETRY"}
     # every PPM packet the companion wrote: one per 0.1 s control step at least
     assert len(messages["/ppm/nv1/packets"]) >= 40
+    # Foxglove-native: every channel with a JSON Schema every message validates against, one time
+    # base (Unix ns), read alike by two readers; the 3D scene has everything it should
+    by_topic = check_mcap(out)
+    kinds = {(e["id"].split("/")[0], dict((kv["key"], kv["value"]) for kv in e["metadata"]).get("kind"))
+             for topic in by_topic if topic.endswith("/scene") for u in by_topic[topic] for e in u["entities"]}
+    assert {("map", "taxiway"), ("route", "route"), ("zone", "conflict_zone"), ("aircraft", "aircraft"),
+            ("horizon", "mpc_horizon"), ("obstacle", "obstacle")} <= kinds, kinds
+    assert len({topic for topic in by_topic if topic.endswith("/scene")}) == 1 + len(ids)  # /scene, /<id>/scene
+    first_events = [t for t, d in messages["/nv1/events"] if "started" in d["message"]]
+    assert first_events and first_events[0] >= run["t0_us"] * 1000  # the start event on the run's clock
 
 
 # ---------------------------------------------------------------- lab recording
