@@ -148,7 +148,7 @@ class Companion:
         self.t_start = 0.0
         self._next_control: float | None = None
         self._deadlines: dict[str, float] = {}
-        self._heading_prev: tuple[float, float] | None = None
+        self._heading_prev: dict[str, tuple[float, float]] = {}
         self.last_solve_ms = math.nan
         self.last_min_h = math.nan
         self.last_source = ""
@@ -604,7 +604,7 @@ class Companion:
             if ok:
                 x = self.estimator.state()
                 self._send(self.fc, odometry(int(self.unix_now(now) * 1e6), x, self.estimator.own.velocity,
-                                             self._yaw_rate(now, float(x[2]))), now)
+                                             self._yaw_rate("odometry", now, float(x[2]))), now)
         if self._due("heartbeat", now, HEARTBEAT_PERIOD_S):
             hb = heartbeat(st.code, moving=self.taxi.moving, failsafe=st is TaxiState.FAILSAFE)
             for link in self.links:
@@ -635,9 +635,10 @@ class Companion:
         self._deadlines[stream] = nxt if nxt > now else now + period
         return True
 
-    def _yaw_rate(self, now: float, theta: float) -> float:
-        """The heading's rate (rad/s, ENU, CCW), from the estimates at successive calls."""
-        prev, self._heading_prev = self._heading_prev, (now, theta)
+    def _yaw_rate(self, stream: str, now: float, theta: float) -> float:
+        """The heading's rate (rad/s, ENU, CCW), from the estimates at a stream's successive sends."""
+        prev = self._heading_prev.get(stream)
+        self._heading_prev[stream] = (now, theta)
         if prev is None or now - prev[0] <= 0 or now - prev[0] > 1.0:
             return 0.0
         return math.atan2(math.sin(theta - prev[1]), math.cos(theta - prev[1])) / (now - prev[0])
@@ -676,7 +677,7 @@ class Companion:
             vel = self.estimator.own.velocity
             self._send(self.soc, global_position_int(ms, self.cfg.geo, x, vel), now)
             self._send(self.soc, local_position_ned(ms, x, vel), now)
-            self._send(self.soc, attitude(ms, float(x[2])), now)
+            self._send(self.soc, attitude(ms, float(x[2]), self._yaw_rate("attitude", now, float(x[2]))), now)
             lat, lon = self.cfg.geo.to_geodetic(float(x[0]), float(x[1]))
             if self.flightlog is not None:
                 try:

@@ -249,6 +249,20 @@ def bench_hil(
     typer.echo(json.dumps(report, indent=2) if as_json else text)
 
 
+@bench_app.command("telemetry")
+def bench_telemetry(
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    seconds: float = typer.Option(20.0, min=2.0, help="counting time per configuration"),
+) -> None:
+    """The companion's telemetry and ODOMETRY rates against the configured ones (pass: within 2 %)."""
+    from safetaxi.bench.telemetry import run
+
+    report = run(seconds)
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+    raise typer.Exit(0 if report["ok"] else 1)
+
+
 @key_app.command("new")
 def key_new(path: Path = typer.Argument(..., help="the key file to write (mode 600; never overwritten)")) -> None:
     """Write a random passphrase key file that MAVProxy takes too (ASCII, no spaces)."""

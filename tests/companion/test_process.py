@@ -48,8 +48,11 @@ def test_companion_process_lockstep(rig: Rig):
     # 1. mocap -> ready, clearance request
     rig.tick(50)
     assert rig.soc.of("HEARTBEAT"), rig.stderr_text()
-    hb = rig.soc.of("HEARTBEAT")[-1]
-    assert hb.get_srcComponent() == COMP_ONBOARD_COMPUTER and hb.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+    hb = [m for m in rig.soc.of("HEARTBEAT") if m.get_srcComponent() == COMP_ONBOARD_COMPUTER][-1]
+    assert hb.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+    # one system: the autopilot's heartbeat (component 1 of the aircraft's system) routed to the SOC
+    assert any(m.get_srcSystem() == AIRCRAFT and m.get_srcComponent() == 1 and m.get_signed()
+               for m in rig.soc.of("HEARTBEAT"))
     assert hb.get_signed()
     assert rig.state() == 1.0  # ready
     reqs = [m for m in rig.soc.of("COMMAND_LONG") if m.command == CMD_CLEARANCE_REQUEST]

@@ -80,7 +80,7 @@ def test_harness_and_rig_configs_keep_their_choices(tmp_path):
         assert c.clock.lockstep == lockstep and (c.clock.lockstep_port == 14 or not lockstep)
         assert c.aircraft.peers == ("nv1", "nv3", "nv4") and set(c.obstacles) == {"nv1", "nv3", "nv4", "cart1",
                                                                                   "cart4", "walker"}
-        assert c.log.level == "warning" and c.links.fc_system_id == 2 and str(c.links.fc) == "udpout://127.0.0.1:11"
+        assert c.log.level == "warning" and c.aircraft.system_id == 2 and str(c.links.fc) == "udpout://127.0.0.1:11"
         assert c.links.actuators.device == "/dev/pts/5" and c.links.actuators.baud == 57600
         assert c.signing.state_file == tmp_path / "state" / "signing.json"
     rig = write_config(tmp_path, fc_port=None, soc_port=5, qtm_port=6, ppm_dev="/dev/pts/7", clock="monotonic",
