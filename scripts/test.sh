@@ -10,6 +10,11 @@ fi
 python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet -e '.[test]'
+# the stock tools the interop tests (tests/interop) run as peers, installed from the registry by
+# the [test] extra: MAVProxy's non-interactive mavproxy.py, MAVSDK-Python's bundled mavsdk_server,
+# foxglove-sdk's WebSocket server; fail here, not in the middle of the tests, if one is missing
+.venv/bin/mavproxy.py --help >/dev/null
+.venv/bin/python -c "import mavsdk, foxglove, jsonschema"
 mkdir -p out
 # Compile the controller's generated code once, before tests start several companion
 # processes at the same moment (each would otherwise compile it on its own).
