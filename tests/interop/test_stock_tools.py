@@ -171,6 +171,7 @@ def _mavsdk_view(port: int, timeout_s: float = 60.0) -> dict:
 @pytest.mark.parametrize("path", ["soc_mavsdk", "comp_mavsdk"])
 def test_mavsdk_sees_the_vehicle(lab, path):
     v = _mavsdk_view(lab.ports[path])
+    print(f"\nMAVSDK via {path}: {v}")
     assert v["system_id"] == SYSTEM_ID and v["autopilot"] == "ARDUPILOT", v
     assert v["flight_mode"] == "MANUAL" and v["armed"] is False, v
     lat, lon = lab.fc._global(POSE[1], POSE[0])
