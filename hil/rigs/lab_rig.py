@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import re
+from dataclasses import replace
 import subprocess
 import sys
 import threading
@@ -27,7 +28,7 @@ from typing import Any, Callable
 
 from safetaxi.constants import SOC_SYSTEM_ID
 from safetaxi.files.accounts import add_account
-from safetaxi.files.companion_config import AircraftConfig, FailsafeConfig, lab_config
+from safetaxi.files.companion_config import AircraftConfig, FailsafeConfig, TelemetryConfig, lab_config
 from safetaxi.files.soc_config import MapSource, loopback_config
 from safetaxi.files.toml_write import dumps
 from safetaxi.paths import program_env
@@ -139,17 +140,12 @@ class LabRig:
     def _start_companion(self) -> None:
         assert self.qtm is not None and self.fc is not None
         gcs = tuple(parse_link_url(f"udpout:127.0.0.1:{p}") for p in self.companion_gcs_ports)
-        from safetaxi.files.companion_config import LinksConfig, TelemetryConfig
-
         cfg = lab_config(aircraft=AircraftConfig(id=AIRCRAFT, system_id=SYSTEM_ID, length=0.5, radius=0.2),
                          fc_port=self.fc.port, soc_port=self.soc_port, qtm_port=self.qtm.port, ppm_device="",
                          clock="monotonic", key_file="nv1.key", obstacles={}, geo=GEO, map=None,
                          failsafe=FailsafeConfig(step_deadline_s=0.5),
                          telemetry=TelemetryConfig(rate_hz=self.telemetry_hz, odometry_hz=self.odometry_hz))
-        links = cfg.links
-        cfg = type(cfg)(**{**cfg.__dict__, "links": LinksConfig(
-            soc=links.soc, mocap=links.mocap, fc=links.fc, gcs=gcs, soc_system_id=links.soc_system_id,
-            actuators=parse_actuator_url("mavlink-rc:"))})
+        cfg = replace(cfg, links=replace(cfg.links, gcs=gcs, actuators=parse_actuator_url("mavlink-rc:")))
         (self.tmp / "nv1.toml").write_text(dumps(cfg, header="hil/rigs/lab_rig.py"))
         self._spawn("companion", ["companion", "--config", "nv1.toml"])
 
