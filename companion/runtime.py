@@ -445,13 +445,14 @@ class Companion:
                 local, out = self.router.route(link.name, msg)
                 for name in out:
                     self._forward(by_name[name], msg)
-                if not local:
-                    continue
+                # what passes through is logged too (a GCS's command to the autopilot), but the streams
                 if self.flightlog is not None and msg.get_type() not in ROUTED_STREAMS:
                     try:
                         self.flightlog.log_mavlink(f"/mavlink/{link.name}/in", msg, now, "in")
                     except Exception:
                         self.events["flightlog_errors"] += 1
+                if not local:
+                    continue
                 try:
                     if link is self.fc:
                         self._handle_fc(msg, now)
