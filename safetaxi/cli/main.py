@@ -25,6 +25,8 @@ soc_app = typer.Typer(help="The Smart Operation Center: central planner, live co
 app.add_typer(soc_app, name="soc")
 hil_app = typer.Typer(help="Hardware-in-the-loop: the exact companion program against emulated hardware.")
 app.add_typer(hil_app, name="hil")
+key_app = typer.Typer(help="MAVLink signing key files: new (MAVProxy-compatible), show, setup-fc (SETUP_SIGNING).")
+app.add_typer(key_app, name="key")
 
 
 def _fail(message: str) -> None:
@@ -166,6 +168,8 @@ def hil_run(
     web_port: int = typer.Option(0, help="--soc real: the console's port (0 = any free port)"),
     soc_accounts: Optional[Path] = typer.Option(None, help="--soc real: your SOC accounts file (the harness then only watches)"),
     mocap_hz: float = typer.Option(100.0, help="the emulated QTM camera frequency, 100 .. 1000 Hz (e.g. 240)"),
+    foxglove_port: Optional[int] = typer.Option(None, help="serve a live Foxglove WebSocket view on this port "
+                                                          "(127.0.0.1; 0 = any free port; use with --speed 1)"),
 ) -> None:
     """Run a scenario through companions, emulators and FMU plants; non-zero exit when a pass criterion fails.
 
@@ -176,7 +180,8 @@ def hil_run(
     raise typer.Exit(run(str(scenario), None if faults is None else str(faults), speed,
                          None if record is None else str(record), None if junit is None else str(junit),
                          as_json, method, soc=soc, auto_approve=auto_approve, web_port=web_port,
-                         soc_accounts=None if soc_accounts is None else str(soc_accounts), mocap_hz=mocap_hz))
+                         soc_accounts=None if soc_accounts is None else str(soc_accounts), mocap_hz=mocap_hz,
+                         foxglove_port=foxglove_port))
 
 
 @hil_app.command("replay")
@@ -286,6 +291,72 @@ def bench_fuzz(
     text = report.pop("text")
     typer.echo(json.dumps(report, indent=2) if as_json else text)
     raise typer.Exit(1 if report["failures"] else 0)
+
+
+@bench_app.command("telemetry")
+def bench_telemetry(
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    seconds: float = typer.Option(20.0, min=2.0, help="counting time per configuration"),
+) -> None:
+    """The companion's telemetry and ODOMETRY rates against the configured ones (pass: within 2 %)."""
+    from safetaxi.bench.telemetry import run
+
+    report = run(seconds)
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+    raise typer.Exit(0 if report["ok"] else 1)
+
+
+@key_app.command("new")
+def key_new(path: Path = typer.Argument(..., help="the key file to write (mode 600; never overwritten)")) -> None:
+    """Write a random passphrase key file that MAVProxy takes too (ASCII, no spaces)."""
+    from .keys import new_passphrase_file
+
+    try:
+        new_passphrase_file(path)
+    except FileExistsError:
+        _fail(f"{path}: exists (not overwritten)")
+    typer.echo(f"wrote {path}")
+
+
+@key_app.command("show")
+def key_show(path: Path = typer.Argument(..., help="a signing key file"),
+             device: str = typer.Option("udpin:0.0.0.0:14550", help="MAVProxy's --master, for its signing.keys line"),
+             ) -> None:
+    """The key of a key file and how MAVProxy and ArduPilot take it."""
+    from safetaxi.wire.mavlink.signing import KeyFileError
+
+    from .keys import describe
+
+    try:
+        typer.echo(describe(path, device))
+    except KeyFileError as exc:
+        _fail(str(exc))
+
+
+@key_app.command("setup-fc")
+def key_setup_fc(config: Path = typer.Option(..., "--config", help="the companion's config: its FC link and key"),
+                 current_key: Optional[Path] = typer.Option(None, help="the key the autopilot signs with now"),
+                 timeout: float = typer.Option(10.0, help="seconds to wait for its signed HEARTBEAT")) -> None:
+    """Put the aircraft's key on its autopilot (SETUP_SIGNING over the FC link; stop the companion first)."""
+    from safetaxi.files.companion_config import FormatError, load_config
+    from safetaxi.wire.mavlink.signing import KeyFileError, load_key
+
+    from .keys import setup_fc
+
+    try:
+        cfg = load_config(config)
+        old = load_key(current_key) if current_key is not None else None
+    except (FormatError, KeyFileError) as exc:
+        _fail(str(exc))
+    if cfg.links.fc is None:
+        _fail(f"{config}: links.fc: no flight controller link")
+    try:
+        typer.echo(setup_fc(str(cfg.links.fc), cfg.aircraft.system_id, cfg.signing.key, current_key=old,
+                            timeout_s=timeout))
+    except (RuntimeError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1)
 
 
 def main() -> None:

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-import pytest
 
 from safetaxi.clock import ManualClock
 from companion.failsafe import ACTUATOR, DEADLINE, FC_LOST, MOCAP_STALE, SOC_LOST, SOLVER, FailsafeMonitor

@@ -199,14 +199,14 @@ def test_missed_step_deadline_counted_in_telemetry(make_rig):
     assert rig.soc.nvf("deadlines") and rig.soc.nvf("deadlines")[-1] >= 1
 
 
-# ------------------------------------------------------------------ runtime assurance
-def test_runtime_assurance_brakes_before_a_tracked_body(make_rig):
+# ------------------------------------------------------------------ the safety net
+def test_the_safety_net_brakes_before_a_tracked_body(make_rig):
     """The MPC is made blind to obstacles (``capacity = 0``) so only the
-    independent runtime-assurance monitor stands between the aircraft and a
-    tracked body (``box``, r = 0.2 m) 1.2 m ahead on its route. The mocap pose
-    rolls forward at 0.4 m/s: the monitor must brake (throttle idle) before
-    the footprints (0.2 + 0.2 + 0.05 m margin) touch, report it (STATUSTEXT,
-    ``ra_brakes``) and not brake while the body is far."""
+    independent safety net (run-time assurance) stands between the aircraft and
+    a tracked body (``box``, r = 0.2 m) 1.2 m ahead on its route. The mocap pose
+    rolls forward at 0.4 m/s: the net must brake (throttle idle) before h < 0
+    (the body's r + d_safe), report it (STATUSTEXT, ``ra_brakes``) and not brake
+    while the body is far."""
     rig = make_rig(overrides={"controller": {"capacity": 0}})
     box = (1.2, 0.0)
     rig.others = lambda t: {"box": ((box[0] * 1000, box[1] * 1000, 0.0), IDENTITY),
@@ -224,15 +224,15 @@ def test_runtime_assurance_brakes_before_a_tracked_body(make_rig):
             break
     assert first is not None, (rig.soc.texts(since), rig.soc.nvf("ra_brakes")[-3:])
     x = 0.4 * (first - go[0])
-    gap = (box[0] - x) - (0.2 + 0.2)
-    assert 0.0 < gap < 0.6, (x, gap)  # braked before contact, not while far away
-    assert any("RA brake: box" in t for t in rig.soc.texts(since)), rig.soc.texts(since)
+    gap = (box[0] - x) - (0.2 + 0.35)  # beyond the D-CBF radius r_box + d_safe
+    assert 0.0 < gap < 0.6, (x, gap)  # braked before h < 0, not while far away
+    assert any("safety net: box" in t for t in rig.soc.texts(since)), rig.soc.texts(since)
     rig.tick(2)
     assert safe(rig), rig.channels()
     assert rig.state() == 3.0  # a per-command override: no state change
     assert rig.stop() == 0
     ctl = log_records(rig, "/controller")
-    braked = [c for c in ctl if not c["ra_safe"]]
+    braked = [c for c in ctl if not c["net_safe"]]
     assert braked and all("box" in c["obstacles"] for c in braked)
     assert any(c["source"] == "mpc" for c in braked)  # the MPC would have driven on
 

@@ -63,3 +63,56 @@ def test_it_gives_way_before_a_slow_cart_sweeps_across_its_path():
     assert NET.check([1.2, 0, 0, 0.5], [0.0, 0.0], [cart]).safe
     # an aircraft there (it brakes for us as well) is not given way to like that
     assert NET.check([0.75, 0, 0, 0.5], [0.0, 0.0], [Body("a2", (1.5, 0.7), (0.0, -0.1), 0.2, decel=1.0)]).safe
+
+
+def monitor(**kw):
+    return OutcomeMonitor({"a": AircraftInfo(0.25, (9.0, 0.0)), "b": AircraftInfo(0.25, (-9.0, 0.0))},
+                          {"cart": 0.2}, 0.35, 0.15, kw.get("deadlock_time", 5.0), 60.0)
+
+
+def test_a_centimetre_of_overlap_is_a_collision_with_its_details():
+    m = monitor()
+    out = m.step(1.0, {"a": [0, 0, 0, 0.3], "b": [0.49, 0, math.pi, 0.2]}, {})
+    assert out == COLLISION
+    inc = m.collided
+    assert inc.bodies == ("a", "b") and inc.t == 1.0 and inc.min_clearance == pytest.approx(-0.01)
+    assert inc.speeds == (0.3, 0.2)
+
+
+def test_struck_while_stopped_is_reported_apart_and_does_not_end_the_run():
+    m = monitor()
+    # the aircraft is at rest; the cart moves into it
+    out = m.step(1.0, {"a": [0, 0, 0, 0.0], "b": [-5, 0, 0, 0.0]}, {"cart": ((0.5, 0.0), (-0.3, 0.0))})
+    assert out is None
+    assert [i.kind for i in m.incidents] == [STRUCK] and m.violations == []
+    assert m.min_h[-1] > 0  # left out of min h
+    # a moving aircraft that gets too close is not "struck"
+    m2 = monitor()
+    m2.step(1.0, {"a": [0, 0, 0, 0.4], "b": [-5, 0, 0, 0.0]}, {"cart": ((0.5, 0.0), (0.0, 0.0))})
+    assert m2.violations and m2.min_h[-1] < 0
+
+
+def test_deadlock_names_who_is_stuck_but_not_while_a_cart_moves_near():
+    m = monitor(deadlock_time=2.0)
+    still = {"a": [0, 0, 0, 0.0], "b": [-5, 0, 0, 0.0]}
+    cart = {"cart": ((0.0, 1.5), (0.1, 0.0))}
+    for k in range(40):
+        assert m.step(k * 0.1, still, cart, {"a": "waiting for cart1"}) is None
+    for k in range(40, 80):
+        out = m.step(k * 0.1, still, {}, {"a": "holding for b"})
+        if out:
+            break
+    assert out == "deadlock"
+    assert {s.aircraft for s in m.stuck} == {"a", "b"}
+    reasons = {s.aircraft: s.reason for s in m.stuck}
+    assert reasons["a"] == "holding for b" and "from its goal" in reasons["b"]
+
+
+def test_completed_only_when_everyone_arrived_and_passing_order_has_everyone():
+    m = OutcomeMonitor({"a": AircraftInfo(0.25, (1.0, 0.0)), "b": AircraftInfo(0.25, (0.0, 1.0))},
+                       {}, 0.35, 0.15, 5.0, 60.0, [("X", (0.0, 0.0), 0.5)])
+    m.step(0.0, {"a": [0.1, 0.0, 0, 0.5], "b": [0.0, -3, 0, 0.5]}, {})
+    m.step(1.0, {"a": [1.0, 0.0, 0, 0.0], "b": [0.0, 0.2, 0, 0.5]}, {})
+    assert m.passing_order() == {"X": ["a", "b"]}
+    assert m.step(2.0, {"a": [1.0, 0.0, 0, 0.0], "b": [0.0, 1.0, 0, 0.0]}, {}) == "completed"
+    assert m.comp_time == 2.0
