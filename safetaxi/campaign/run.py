@@ -59,7 +59,9 @@ def failing(row: dict[str, Any]) -> bool:
 
 
 def cases(families: Iterable[str], n: int, methods: Iterable[str], first_seed: int = 0) -> list[Case]:
-    return [Case(f, s, m) for f in families for s in range(first_seed, first_seed + n) for m in methods]
+    """Seed by seed across the families, so a campaign cut short covers every family alike."""
+    families, methods = list(families), list(methods)
+    return [Case(f, s, m) for s in range(first_seed, first_seed + n) for f in families for m in methods]
 
 
 def load_results(out_dir: Path) -> list[dict[str, Any]]:

@@ -273,6 +273,24 @@ def bench_hil(
     typer.echo(json.dumps(report, indent=2) if as_json else text)
 
 
+@bench_app.command("campaign-hil")
+def bench_campaign_hil(
+    out: Path = typer.Option(Path("out/campaign"), help="a campaign's directory (safetaxi campaign --out)"),
+    per_family: int = typer.Option(8, min=1, max=1000, help="scenarios per family (the first seeds)"),
+    resume: bool = typer.Option(False, help="keep the runs already in OUT/hil.jsonl"),
+) -> None:
+    """A sample of a campaign's scenarios through the HIL harness (lockstep), each outcome against
+    simulate's; writes OUT/hil.jsonl and OUT/hil_report.md. Exit 1 when an outcome differs."""
+    from safetaxi.bench.campaign_hil import run
+
+    try:
+        report = run(out, per_family, resume=resume)
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(report["text"])
+    raise typer.Exit(0 if report["same_outcome"] == report["runs"] else 1)
+
+
 @bench_app.command("fuzz")
 def bench_fuzz(
     as_json: bool = typer.Option(False, "--json", help="machine-readable output"),

@@ -49,7 +49,7 @@ class AircraftConfig:
     id: str = field(metadata={"name": True, "doc": "name used in logs and STATUSTEXT"})
     system_id: int = field(metadata={**_SYSID, "doc": "MAVLink system id of this aircraft"})
     length: float = field(metadata={"gt": 0, "le": 10, "unit": "m", "doc": "main gear to tail wheel (kinematic L)"})
-    radius: float = field(metadata={"gt": 0, "le": 10, "unit": "m", "doc": "footprint radius for runtime assurance"})
+    radius: float = field(metadata={"gt": 0, "le": 10, "unit": "m", "doc": "footprint radius (the others keep r + d_safe from it)"})
     speed: float = field(default=0.4, metadata={"gt": 0, "le": 5, "unit": "m/s",
                                                 "doc": "operating taxi speed (timing law)"})
     accel: float = field(default=0.5, metadata={"gt": 0, "le": 10, "unit": "m/s^2", "doc": "timing-law acceleration"})
@@ -119,10 +119,10 @@ class FailsafeConfig:
                                                        "doc": "no FC HEARTBEAT for this long -> failsafe"})
     soc_timeout_s: float = field(default=3.0, metadata={"gt": 0, "le": 600, "unit": "s",
                                                         "doc": "no SOC HEARTBEAT for this long -> failsafe"})
-    ra_horizon_s: float = field(default=1.0, metadata={"gt": 0, "le": 30, "unit": "s",
-                                                       "doc": "runtime-assurance look-ahead"})
-    ra_margin_m: float = field(default=0.05, metadata={"ge": 0, "le": 10, "unit": "m",
-                                                       "doc": "runtime assurance: added to both radii"})
+    ra_horizon_s: float = field(default=1.2, metadata={"gt": 0, "le": 30, "unit": "s",
+                                                       "doc": "safety net look-ahead (at least v_max / beta_max)"})
+    ra_margin_m: float = field(default=0.0, metadata={"ge": 0, "le": 10, "unit": "m",
+                                                      "doc": "safety net: added to r_j + d_safe"})
     solver_fail_limit: int = field(default=3, metadata={"ge": 1, "le": 1000,
                                                         "doc": "consecutive brake fallbacks -> failsafe"})
     step_deadline_s: float = field(default=0.1, metadata={"gt": 0, "le": 10, "unit": "s",
