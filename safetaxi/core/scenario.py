@@ -7,11 +7,16 @@ there. Units SI, frame ENU, priority 1 = highest.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from safetaxi.constants import COORD_MAX_M as COORD_M
 
 from .coordination import CoordinationParams
 from .mpc import MpcParams
+
+if TYPE_CHECKING:  # a scenario on a layout only; the graph's packages stay out of every other import
+    from .airfield import Airfield
+    from .taxi_routing import TaxiRoute
 
 _POINT = {"point": True, "ge": -COORD_M, "le": COORD_M, "unit": "m"}
 _NAME = {"name": True}
@@ -83,6 +88,8 @@ class Scenario:
     intersections: tuple[Intersection, ...]
     aircraft: tuple[AircraftSpec, ...]
     obstacles: tuple[ObstacleSpec, ...]
+    airfield: Airfield | None = None  # the layout the routes were found on (a scenario on a layout)
+    taxi_routes: tuple[TaxiRoute, ...] = ()  # those routes, one per aircraft routed on it
 
 
 __all__ = ["AircraftSpec", "Intersection", "ObstacleSpec", "PlannerParams", "Scenario"]

@@ -18,6 +18,7 @@ from safetaxi.constants import MAX_AIRCRAFT, MAX_RUN_WORK
 from safetaxi.core.mpc import MpcParams
 from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
 
+from .scenario_layout import ROUTING_MODES, expand_layout
 from .toml_schema import Format, FormatError, read_toml
 
 _MPC = {f.name: f for f in fields(MpcParams)}
@@ -39,6 +40,10 @@ class ScenarioTable:
         "gt": 0, "le": 3600, "unit": "s", "doc": "this long with no aircraft progressing -> deadlock"})
     goal_tolerance: float = field(default=0.15, metadata={"gt": 0, "le": 100, "unit": "m",
                                                           "doc": "arrived within this of the last waypoint"})
+    layout: str | None = field(default=None, metadata={
+        "doc": "a GeoJSON airport layout (relative to this file): the aircraft give from / to"})
+    routing: str = field(default="shortest", metadata={
+        "choices": ROUTING_MODES, "doc": "on a layout: each aircraft's shortest route, or conflict-aware routes"})
 
 
 @dataclass(frozen=True)
@@ -135,10 +140,13 @@ def scenario_of(name: str, table: ScenarioTable | None, controller: ControllerTa
                     intersections, aircraft, obstacles)
 
 
-def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>") -> Scenario:
-    """A scenario document (a dict) -> Scenario; :class:`FormatError` naming source, key and problem."""
+def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>", base: Path | None = None) -> Scenario:
+    """A scenario document (a dict) -> Scenario; :class:`FormatError` naming source, key and problem.
+    ``base``: the directory a ``[scenario] layout`` path is relative to (default: the source's)."""
+    data, airfield, routes = expand_layout(data, source, base if base is not None else Path(source).parent)
     f = SCENARIO.parse(data, source)
-    return scenario_of(f.scenario.name, f.scenario, f.controller, f.planner, f.intersection, f.aircraft, f.obstacle)
+    sc = scenario_of(f.scenario.name, f.scenario, f.controller, f.planner, f.intersection, f.aircraft, f.obstacle)
+    return replace(sc, airfield=airfield, taxi_routes=routes) if airfield is not None else sc
 
 
 def load_scenario(path: str | Path) -> Scenario:

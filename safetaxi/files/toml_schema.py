@@ -320,6 +320,11 @@ def _text(ctx: _Ctx, v: Any, key: str, meta: Mapping[str, Any], what: str = "a s
     return v
 
 
+def identifier(file: str | os.PathLike[str], key: str, v: Any) -> str:
+    """``v`` checked as an identifier (the ``name`` rules) outside a TOML file (a GeoJSON ``ref``)."""
+    return _text(_Ctx(str(file), Path("."), {}), v, key, {"name": True})
+
+
 def _number(ctx: _Ctx, tp: type, meta: Mapping[str, Any], v: Any, key: str) -> Any:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         if isinstance(v, str) and _NUMBER_TEXT.match(v):
