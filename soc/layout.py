@@ -9,7 +9,9 @@ example ``fixtures/airports/paper_intersection.toml``) adds ``[airport]``,
 ``[bounds]``, ``[[taxiway]]``, ``[[holding_point]]`` and names the aircraft
 routes ``[[route]]``; ``[planner]``, ``[controller]``, ``[[intersection]]`` and
 ``[[obstacle]]`` are those of a scenario file, checked the same way. For a
-scenario file the taxiways drawn are the aircraft routes.
+scenario file the taxiways drawn are the aircraft routes, unless it is a scenario on a GeoJSON
+layout (``[scenario] layout``): then the layout's taxiways, runways, aprons, stands and holding
+positions are drawn, and each aircraft's cleared route names its taxiways and holding positions.
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from typing import Any, Iterator
 
 from safetaxi.constants import COORD_MAX_M as COORD_M
 from safetaxi.constants import MAX_AIRCRAFT
+from safetaxi.core.airfield import HOLDING, STAND, TAXI_KINDS
 from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
 from safetaxi.files.companion_config import bounds_problems
 from safetaxi.files.scenario_file import (MAX_ITEMS, ROUTE_CHECKS, ControllerTable, load_scenario, scenario_of,
@@ -88,6 +91,17 @@ class AirfieldMap:
     holding_points: tuple[tuple[str, tuple[float, float]], ...]
     bounds: MapBounds
     source: str
+    stands: tuple[tuple[str, tuple[float, float]], ...] = ()
+    runways: tuple[Taxiway, ...] = ()
+    aprons: tuple[tuple[tuple[float, float], ...], ...] = ()
+    scale: float = 1.0  # ENU metres per metre on the ground (a small-scale lab floor: < 1)
+
+    def cleared_routes(self) -> dict[str, dict[str, Any]]:
+        """Per aircraft routed on the layout: its taxiways in order and the holding positions on
+        it with their arc lengths (m along the route)."""
+        return {r.aircraft: {"taxiways": list(r.taxiways),
+                             "holding_positions": [{"id": h, "s": s} for h, s in r.holding_positions]}
+                for r in self.scenario.taxi_routes}
 
     def to_json(self) -> dict[str, Any]:
         sc = self.scenario
@@ -102,6 +116,11 @@ class AirfieldMap:
             "routes": {a.id: [list(w) for w in a.waypoints] for a in sc.aircraft},
             "obstacles": [{"id": o.id, "position": list(o.position), "velocity": list(o.velocity),
                            "radius": o.radius} for o in sc.obstacles],
+            "stands": [{"id": i, "position": list(p)} for i, p in self.stands],
+            "runways": [{"id": t.id, "points": [list(p) for p in t.points]} for t in self.runways],
+            "aprons": [[list(p) for p in ring] for ring in self.aprons],
+            "scale": self.scale,
+            "cleared": self.cleared_routes(),
         }
 
 
@@ -129,11 +148,26 @@ def load_map(kind: str, path: str | Path) -> AirfieldMap:
     """``kind`` = ``"scenario"`` or ``"airport"``; ``FormatError`` on any problem."""
     if kind == "scenario":
         sc = load_scenario(path)
+        if sc.airfield is not None:
+            return _layout_map(sc, str(path))
         taxiways = tuple(Taxiway(a.id, a.waypoints) for a in sc.aircraft)
         return AirfieldMap(sc.name, sc, taxiways, (), _bounds_of(_all_points(sc, taxiways)), str(path))
     if kind != "airport":
         raise ValueError(f"map kind must be 'scenario' or 'airport', got {kind!r}")
     return parse_airport(read_toml(path), str(path))
+
+
+def _layout_map(sc: Scenario, source: str) -> AirfieldMap:
+    af = sc.airfield
+    assert af is not None
+    taxi = tuple(Taxiway(w.ref or f"feature {w.feature}", w.points) for w in af.ways if w.kind in TAXI_KINDS)
+    runways = tuple(Taxiway(w.ref or f"feature {w.feature}", w.points) for w in af.ways if w.kind not in TAXI_KINDS)
+    holds = tuple((s.ref, s.position) for s in af.spots if s.kind == HOLDING)
+    stands = tuple((s.ref, s.position) for s in af.spots if s.kind == STAND)
+    margin = 2.0 * max(w.width for w in af.ways)
+    bounds = _bounds_of(_all_points(sc, taxi + runways), margin)
+    return AirfieldMap(sc.name, sc, taxi, holds, bounds, source, stands, runways, tuple(a.ring for a in af.aprons),
+                       af.scale)
 
 
 def parse_airport(data: dict[str, Any], source: str = "<airport>") -> AirfieldMap:

@@ -25,6 +25,8 @@ soc_app = typer.Typer(help="The Smart Operation Center: central planner, live co
 app.add_typer(soc_app, name="soc")
 hil_app = typer.Typer(help="Hardware-in-the-loop: the exact companion program against emulated hardware.")
 app.add_typer(hil_app, name="hil")
+layout_app = typer.Typer(help="Airport layout files (GeoJSON of OpenStreetMap aeroway tagging): check, show.")
+app.add_typer(layout_app, name="layout")
 key_app = typer.Typer(help="MAVLink signing key files: new (MAVProxy-compatible), show, setup-fc (SETUP_SIGNING).")
 app.add_typer(key_app, name="key")
 
@@ -311,6 +313,21 @@ def bench_fuzz(
     raise typer.Exit(1 if report["failures"] else 0)
 
 
+@bench_app.command("layout")
+def bench_layout(
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    repeats: int = typer.Option(3, min=1, max=100, help="timed repeats of each measurement"),
+) -> None:
+    """Routing and resolving on an airport layout: 50 aircraft on 30 junctions (target <= 100 ms), a re-plan
+    after one aircraft's delay (target <= 20 ms); exit 1 when a target is missed."""
+    from safetaxi.bench.layout import run
+
+    report = run(repeats)
+    text = report.pop("text")
+    typer.echo(json.dumps(report, indent=2) if as_json else text)
+    raise typer.Exit(0 if report["ok"] else 1)
+
+
 @bench_app.command("telemetry")
 def bench_telemetry(
     as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
@@ -323,6 +340,57 @@ def bench_telemetry(
     text = report.pop("text")
     typer.echo(json.dumps(report, indent=2) if as_json else text)
     raise typer.Exit(0 if report["ok"] else 1)
+
+
+def _load_layout(path: Path):
+    from safetaxi.core.taxiway_graph import TaxiwayGraph
+    from safetaxi.files.airport_geojson import LayoutFileError, load_layout
+    from safetaxi.files.toml_schema import FormatError
+
+    try:
+        s = load_layout(path)
+    except LayoutFileError as exc:
+        for key, problem in exc.problems:
+            typer.echo(f"error: {path}: {key + ': ' if key else ''}{problem}", err=True)
+        raise typer.Exit(2)
+    except FormatError as exc:
+        _fail(str(exc))
+    return s, TaxiwayGraph(s.airfield)
+
+
+@layout_app.command("check")
+def layout_check(path: Path = typer.Argument(..., help="a GeoJSON layout file")) -> None:
+    """Validate a layout (tags, geometry, dangling ends, crossings, widths); exit 2 with every problem."""
+    from .layout import summary
+
+    s, graph = _load_layout(path)
+    typer.echo(summary(s, graph))
+    typer.echo("ok")
+
+
+@layout_app.command("show")
+def layout_show(
+    path: Path = typer.Argument(..., help="a GeoJSON layout file"),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="draw it to scale into this PNG file"),
+    radius: float = typer.Option(0.25, min=0.01, max=50.0, help="aircraft radius (m, ENU) for the junction zones"),
+    d_safe: float = typer.Option(0.35, min=0.01, max=100.0, help="d_safe (m) for the junction zones"),
+) -> None:
+    """The layout's stands, holding positions, junctions (with their conflict zones) and one-way taxiways."""
+    from safetaxi.core.coordination import CoordinationParams
+
+    from .layout import details, plot as draw, summary
+
+    s, graph = _load_layout(path)
+    sep = CoordinationParams(d_safe=d_safe).separation_m(radius, radius)
+    typer.echo(summary(s, graph))
+    typer.echo(details(graph, radius, sep))
+    if plot is not None:
+        try:
+            typer.echo(f"wrote {draw(graph, plot, radius, sep)}", err=True)
+        except ImportError:
+            _fail("--plot needs matplotlib (pip install 'safetaxi[sim]')")
+        except OSError as exc:
+            _fail(f"{plot}: cannot write: {exc.strerror}")
 
 
 @key_app.command("new")

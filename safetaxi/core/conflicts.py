@@ -24,6 +24,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .route import Route
@@ -63,8 +65,10 @@ class Conflict:
 
 def sample_step(sep: float) -> float:
     """The sampling step for a separation: fine enough that no conflict is missed between
-    samples (at most a quarter of the separation), no finer than 2 cm."""
-    return max(0.02, min(0.1, sep / 4.0))
+    samples (at most a quarter of the separation), no finer than 2 cm; 10 cm at the lab's
+    separations (up to 2 m), a twentieth of the separation beyond (full-size aircraft, tens of
+    metres apart: the cells of a conflict grow with (length / step) x (separation / step))."""
+    return max(0.02, min(max(0.1, sep / 20.0), sep / 4.0))
 
 
 def samples(route: Route, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -99,28 +103,32 @@ def pair_conflicts(a: str, route_a: Route, b: str, route_b: Route, sep: float) -
 
 
 def _components(cells: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
-    """Connected components of grid cells (8-neighbourhood), by union-find."""
-    index = {c: k for k, c in enumerate(cells)}
-    parent = list(range(len(cells)))
-
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for (i, j), k in index.items():
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                n = index.get((i + di, j + dj))
-                if n is not None:
-                    ra, rb = find(k), find(n)
-                    if ra != rb:
-                        parent[ra] = rb
-    groups: dict[int, list[tuple[int, int]]] = {}
-    for c, k in index.items():
-        groups.setdefault(find(k), []).append(c)
-    return sorted(groups.values(), key=lambda g: min(g))
+    """Connected components of grid cells (8-neighbourhood), each in the order of ``cells``,
+    sorted by their smallest cell. Vectorized (a shared segment of two long routes is tens of
+    thousands of cells): the neighbours are found by sorted cell keys, the components by
+    scipy's connected_components."""
+    c = np.asarray(cells, dtype=np.int64)
+    width = int(c[:, 1].max()) + 3
+    keys = (c[:, 0] + 1) * width + (c[:, 1] + 1)
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    rows, cols = [], []
+    for di, dj in ((0, 1), (1, -1), (1, 0), (1, 1)):  # half the 8-neighbourhood: the graph is undirected
+        nk = keys + di * width + dj
+        pos = np.searchsorted(sorted_keys, nk)
+        pos = np.minimum(pos, len(sorted_keys) - 1)
+        hit = sorted_keys[pos] == nk
+        rows.append(np.nonzero(hit)[0])
+        cols.append(order[pos[hit]])
+    r, k = np.concatenate(rows), np.concatenate(cols)
+    n = len(cells)
+    adj = coo_matrix((np.ones(len(r), dtype=np.int8), (r, k)), shape=(n, n))
+    _, labels = connected_components(adj, directed=False)
+    groups: dict[int, list[int]] = {}
+    for idx, lab in enumerate(labels.tolist()):
+        groups.setdefault(lab, []).append(idx)
+    comps = [[cells[i] for i in g] for g in groups.values()]
+    return sorted(comps, key=lambda g: min(g))
 
 
 def _kind(sa: np.ndarray, sb: np.ndarray, sep: float) -> str:

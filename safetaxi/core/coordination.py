@@ -13,7 +13,7 @@ The model
   aircraft would be closer than their separation (:mod:`safetaxi.core.conflicts`).
 * At each conflict one aircraft *leads*: it passes freely. The other *follows*: it may enter
   the region only after the leader has passed a *gate*. A region is cut along the follower's
-  route into blocks of ``block_m``; for each block the gate is the farthest point of the
+  route into blocks (``block_len``); for each block the gate is the farthest point of the
   leader's route that is still within the separation of the block, and the follower holds
   short of the block (``hold_margin_m`` before it) until the leader is past that gate. At a
   crossing that is one hold and one gate (the leader clears the crossing, then the follower
@@ -101,6 +101,12 @@ class CoordinationParams:
 
     def separation_m(self, ra: float, rb: float) -> float:
         return max(ra, rb) + self.d_safe + self.margin_m
+
+    def block_len(self, sep: float, trail: bool) -> float:
+        """A block's length along a follower's route for a conflict of separation ``sep``:
+        ``block_m`` (``trail_block_m`` in-trail), or half (a quarter) of the separation when that
+        is longer (full-size aircraft: a hold every few metres, not every 0.5 m)."""
+        return max(self.trail_block_m, 0.25 * sep) if trail else max(self.block_m, 0.5 * sep)
 
     def stop_m(self, v0: float) -> float:
         """How far ahead an aircraft at speed ``v0`` can still hold short of a conflict."""
@@ -285,7 +291,7 @@ def _blocks(c: Conflict, leader: str, params: CoordinationParams) -> list[tuple[
     fa, la = c.axis(c.other(leader)), c.axis(leader)
     f_s, l_s = c.cells[:, fa], c.cells[:, la]
     lo = float(f_s.min())
-    block = params.trail_block_m if c.kind == SAME_DIRECTION else params.block_m
+    block = params.block_len(c.sep, c.kind == SAME_DIRECTION)
     k = np.floor((f_s - lo) / block).astype(int)
     out: list[tuple[float, float]] = []
     best = -math.inf
@@ -493,23 +499,27 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
         for h in hs:
             gates[h.leader].append(h.gate)
     delays: dict[str, list[ZoneTiming]] = {a: [] for a in by_id}
+    knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}  # (aircraft, delays so far): its knots
+
+    def time_at(who: str, s: float) -> float:
+        key = (who, len(delays[who]))  # an aircraft's delays only grow: their count names them
+        if key not in knots:
+            a = by_id[who]
+            knots[key] = timing_knots(a.route, a.speed, a.accel, a.start_time,
+                                      sorted(delays[who], key=lambda z: z.s_in), a.v0)
+        return float(np.interp(s, *knots[key]))
+
     for v in _topological(nodes, succ):
         who, s, kind = nodes[v]
         if kind != 0:
             continue
-        need = max(_time_at(by_id[h.leader], delays[h.leader], h.gate) + gaps[h.conflict]
+        need = max(time_at(h.leader, h.gate) + gaps[h.conflict]
                    for h in holds[who] if math.isclose(h.s, s, abs_tol=1e-12))
-        late = need - _time_at(by_id[who], delays[who], s)
+        late = need - time_at(who, s)
         if late > 1e-3:
             ramp_from = max((g for g in gates[who] if g < s - 1e-12), default=0.0)
             delays[who].append(ZoneTiming(s, s, late, ramp_from))
     return delays
-
-
-def _time_at(agent: Agent, delays: list[ZoneTiming], s: float) -> float:
-    s_k, t_k = timing_knots(agent.route, agent.speed, agent.accel, agent.start_time,
-                            sorted(delays, key=lambda z: z.s_in), agent.v0)
-    return float(np.interp(s, s_k, t_k))
 
 
 def _topological(nodes: list, succ: list[list[tuple[int, Hold | None]]]) -> list[int]:

@@ -24,6 +24,8 @@ never early at a hold.
 """
 from __future__ import annotations
 
+import bisect
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -99,14 +101,17 @@ def timing_knots(
     speed when it enters the zone. ``v0``: the speed at the route's start (0: at rest; a
     re-timed reference starts where the aircraft is, at its speed).
     """
-    s_all = [0.0, route.length]
+    accepted = sorted([0.0, route.length])
     # the zones' own knots are kept (a hold is reached at its time); the law's spacing knots
-    # give way to them
+    # give way to them. A candidate is kept when it is farther than its gap from every knot
+    # kept so far: the nearest are its neighbours in the sorted list.
     own = [x for z in zones for x in (z.s_in, z.s_out, z.ramp_from) if 0.0 < x < route.length]
     for s, gap in [(x, _SAME) for x in own] + [(x, _MIN_GAP) for x in np.arange(KNOT_SPACING, route.length, KNOT_SPACING)]:
-        if min(abs(s - x) for x in s_all) > gap:
-            s_all.append(s)
-    s_all = np.array(sorted(s_all))
+        k = bisect.bisect_left(accepted, s)
+        near = min(abs(s - accepted[j]) for j in (k - 1, k) if 0 <= j < len(accepted))
+        if near > gap:
+            accepted.insert(k, s)
+    s_all = np.array(accepted)
     zones = sorted(zones, key=lambda z: z.s_in)
     times = _law(s_all, route.length, speed, accel, t_start, zones, v0)
     # where a delay stretches a knot interval, more knots: a polynomial through knots of very

@@ -13,6 +13,7 @@ An intersection's conflict zone is the disc (center, radius); the slot
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -29,7 +30,7 @@ class Route:
             raise ValueError("consecutive waypoints must be distinct")
         object.__setattr__(self, "points", pts)
 
-    @property
+    @cached_property  # the points never change after construction
     def arclength(self) -> np.ndarray:
         """Cumulative arc length at each waypoint (K,)."""
         return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.points, axis=0), axis=1))])
@@ -114,10 +115,17 @@ class Route:
         inner = [p for p, s in zip(self.points, cum) if s0 + 1e-6 < s < s1 - 1e-6]
         return Route(np.array([self.point_at(s0), *inner, self.point_at(s1)]))
 
+    def _distance_to(self, c: np.ndarray) -> float:
+        a, d = self.points[:-1], np.diff(self.points, axis=0)
+        f = np.clip(np.einsum("ij,ij->i", c - a, d) / np.einsum("ij,ij->i", d, d), 0.0, 1.0)
+        return float(np.min(np.linalg.norm(a + f[:, None] * d - c, axis=1)))
+
     def zone_crossing(self, center: np.ndarray, radius: float) -> tuple[float, float] | None:
         """Arc lengths (s_in, s_out) of the first entry into and exit from a disc, or None."""
         cum = self.arclength
         c = np.asarray(center, dtype=float)
+        if self._distance_to(c) > radius:  # no segment reaches the disc: no root below
+            return None
         s_in = 0.0 if np.linalg.norm(self.points[0] - c) <= radius else None
         for i in range(len(self.points) - 1):
             a, b = self.points[i], self.points[i + 1]

@@ -27,7 +27,7 @@ from .airfield import HOLDING
 from .taxiway_graph import TaxiwayGraph
 
 MODES = ("shortest", "conflict_aware")
-HEAD_ON_FACTOR = 4.0
+HEAD_ON_FACTOR = 2.0
 TRAIL_FACTOR = 0.25
 JUNCTION_LOAD_M = 10.0  # full-scale metres; multiplied by the layout's scale
 

@@ -146,7 +146,10 @@ class _Reader:
     def text(self, v: Any, key: str) -> str:
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             v = str(v)
-        return identifier(self.file, key, v)
+        try:
+            return identifier(self.file, key, v)
+        except FormatError as exc:
+            raise self.fail(exc.key, exc.problem) from None
 
 
 def _width(r: _Reader, v: Any, key: str) -> float:

@@ -69,6 +69,7 @@ def expand_layout(data: Mapping[str, Any], source: str, base: Path
     graph = TaxiwayGraph(airfield)
     doc = copy.deepcopy(dict(data))
     requests, routed = [], []
+    goals: dict[str, str] = {}
     for i, a in enumerate(doc.get("aircraft") if isinstance(doc.get("aircraft"), list) else []):
         if not isinstance(a, dict) or ("from" not in a and "to" not in a):
             continue
@@ -82,6 +83,10 @@ def expand_layout(data: Mapping[str, Any], source: str, base: Path
         if not isinstance(goal, str):
             raise FormatError(source, key + ".to", "must be a stand or holding position's name")
         ident = a.get("id") if isinstance(a.get("id"), str) else key
+        if goal in goals:  # an arrived aircraft stays where it stopped: one place, one aircraft
+            raise FormatError(source, key + ".to", f"{goal!r} is already {goals[goal]}'s destination: two aircraft "
+                                                   "cannot stop at one place")
+        goals[goal] = ident
         prio = a.get("priority") if isinstance(a.get("priority"), int) else 1
         requests.append(RouteRequest(ident, start, goal, prio))
         routed.append((i, a))

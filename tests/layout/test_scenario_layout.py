@@ -1,0 +1,126 @@
+"""Scenarios on a layout: from / to instead of waypoints, in the one scenario reader that
+simulate, campaign and hil run share; and the command line's layout check / show."""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import tomllib
+
+import pytest
+from typer.testing import CliRunner
+
+from safetaxi.cli.main import app
+from safetaxi.core.closed_loop import simulate
+from safetaxi.files.scenario_file import FormatError, load_scenario, parse_scenario
+from safetaxi.files.toml_write import dumps_toml
+from safetaxi.paths import FIXTURES
+
+from .helpers import collection, cross, write
+
+SCENARIOS = FIXTURES / "scenarios"
+LAB = tomllib.loads((SCENARIOS / "lab_floor.toml").read_text())
+
+
+def lab(mutate=None):
+    doc = copy.deepcopy(LAB)
+    if mutate:
+        mutate(doc)
+    return doc
+
+
+def test_from_to_become_waypoints_and_the_junctions_zones():
+    sc = load_scenario(SCENARIOS / "lab_floor.toml")
+    assert sc.airfield is not None and len(sc.taxi_routes) == len(sc.aircraft) == 8
+    for a, r in zip(sc.aircraft, sc.taxi_routes):
+        assert a.waypoints == r.points
+        start = sc.airfield.spot(dict(zip("12345678", ["S1", "S2", "S3", "S4", "HA", "HB", "HL1", "HL2"]))[a.id[-1]])
+        assert math.dist(a.waypoints[0], start.position) < 1e-3
+    ids = {z.id for z in sc.intersections}
+    assert "E/N/NE/NW/S/SE/SW/W" in ids  # the 8-way junction
+    eight = next(z for z in sc.intersections if z.id == "E/N/NE/NW/S/SE/SW/W")
+    assert math.dist(eight.center, (0.0, 0.0)) < 1e-3 and eight.radius > 0.4 + 0.25
+
+
+def test_intersections_given_in_the_file_are_kept():
+    doc = lab(lambda d: d.update(intersection=[{"id": "X", "center": [0.0, 0.0], "radius": 1.5}]))
+    sc = parse_scenario(doc, str(SCENARIOS / "lab_floor.toml"))
+    assert [z.id for z in sc.intersections] == ["X"]
+
+
+@pytest.mark.parametrize("mutate,key,match", [
+    (lambda d: d["aircraft"][0].update(to="NOWHERE"), "aircraft[0].to", "no stand or holding position named 'NOWHERE'"),
+    (lambda d: d["aircraft"][0].pop("to"), "aircraft[0].to", "needs from and to"),
+    (lambda d: d["aircraft"][0].update(waypoints=[[0, 0], [1, 1]]), "aircraft[0].waypoints", "not both"),
+    (lambda d: d["aircraft"][0].update(to=[1.0, 2.0]), "aircraft[0].to", "name"),
+    (lambda d: d["aircraft"][0].update({"from": [3.0, 1.5]}), "aircraft[0].to", "off the nearest taxiway"),
+    (lambda d: d["aircraft"][0].update({"from": {"x": 1}}), "aircraft[0].from", "[east, north]"),
+    (lambda d: d["scenario"].update(routing="fastest"), "scenario.routing", "shortest, conflict_aware"),
+    (lambda d: d["scenario"].update(layout=7), "scenario.layout", "path of a GeoJSON"),
+    (lambda d: d["scenario"].update(layout="missing.geojson"), None, "does not exist"),
+    (lambda d: d["aircraft"][1].update(to="HB"), "aircraft[1].to", "'HB' is already nv1's destination"),
+    (lambda d: d["aircraft"][1].update({"from": "S1"}), "aircraft[0].waypoints[0]", "starts in collision"),
+])
+def test_bad_layout_scenarios(mutate, key, match):
+    with pytest.raises(FormatError) as ei:
+        parse_scenario(lab(mutate), str(SCENARIOS / "lab_floor.toml"))
+    assert ei.value.key == key and match in str(ei.value), str(ei.value)
+
+
+def test_from_to_without_a_layout():
+    doc = tomllib.loads((SCENARIOS / "paper_intersection.toml").read_text())
+    doc["aircraft"][0]["from"] = "S1"
+    with pytest.raises(FormatError, match=r"needs \[scenario\] layout"):
+        parse_scenario(doc, "paper")
+
+
+def test_a_layout_relative_to_the_scenario_file(tmp_path):
+    write(tmp_path, collection(cross()), "cross.geojson")
+    doc = {"scenario": {"name": "c", "layout": "cross.geojson", "max_time": 80.0},
+           "controller": {"d_safe": 7.0, "v_max": 6.0},
+           "aircraft": [{"id": "a", "priority": 1, "speed": 5.0, "length": 1.6, "radius": 5.5, "from": "SW1", "to": "H1"},
+                        {"id": "b", "priority": 2, "speed": 5.0, "length": 1.6, "radius": 5.5, "from": "SE1", "to": "SS1"}]}
+    p = tmp_path / "sub" / "s.toml"
+    p.parent.mkdir()
+    p.write_text(dumps_toml(doc).replace('layout = "cross.geojson"', 'layout = "../cross.geojson"'))
+    sc = load_scenario(p)
+    assert [z.id for z in sc.intersections] == ["E/N/S/W"]
+    assert sc.aircraft[0].waypoints[-1] == pytest.approx((0.0, 60.0), abs=1e-3)
+
+
+def test_the_lab_floor_scenario_completes_in_simulate():
+    sc = load_scenario(SCENARIOS / "lab_floor.toml")
+    r = simulate(sc, "safetaxi")
+    assert r.outcome == "completed", (r.outcome, r.stuck if hasattr(r, "stuck") else None)
+    assert r.collisions == 0 if hasattr(r, "collisions") else True
+    order = r.passing_order["E/N/NE/NW/S/SE/SW/W"]
+    assert len(order) >= 5  # every aircraft through the 8-way junction, one at a time
+
+
+def invoke(*args: str):
+    return CliRunner().invoke(app, list(args))
+
+
+def test_layout_check_and_show(tmp_path):
+    r = invoke("layout", "check", str(FIXTURES / "airports" / "small_airfield.geojson"))
+    assert r.exit_code == 0 and "14 junctions" in r.stdout and "10 stands" in r.stdout and "ok" in r.stdout
+    png = tmp_path / "lab.png"
+    r = invoke("layout", "show", str(FIXTURES / "airports" / "lab_floor.geojson"), "--plot", str(png))
+    assert r.exit_code == 0, r.output
+    assert "E/N/NE/NW/S/SE/SW/W" in r.stdout and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_layout_check_lists_every_problem_without_a_traceback(tmp_path):
+    feats = cross() + [cross()[0]]  # W twice: overlapping centrelines
+    feats[-1] = json.loads(json.dumps(feats[-1]))
+    feats[-1]["properties"]["ref"] = "W2"
+    feats.append({"type": "Feature", "properties": {"aeroway": "parking_position", "ref": "FAR"},
+                  "geometry": {"type": "Point", "coordinates": [-86.9, 40.5]}})
+    p = write(tmp_path, collection(feats))
+    r = invoke("layout", "check", str(p))
+    assert r.exit_code == 2 and "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 2 and all(line.startswith(f"error: {p}: features[") for line in lines), r.stderr
+    assert "runs along" in lines[0] and "'FAR'" in lines[1]
+    r = invoke("layout", "check", str(tmp_path / "none.geojson"))
+    assert r.exit_code == 2 and r.stderr.count("\n") == 1 and "does not exist" in r.stderr
