@@ -87,6 +87,7 @@ from safetaxi.constants import HIL_TICK_US, SIM_START_US
 from safetaxi.files.flightlog import FOXGLOVE_SCHEMAS, LOG_LEVELS, foxglove_time, read_messages, to_jsonable
 from safetaxi.files.foxglove_scene import aircraft_entity, obstacle_entity, scene_update
 from safetaxi.files.results import RunResult
+from safetaxi.files.scenario_file import self_contained_text
 from safetaxi.wire.mavlink.dialect import mavlink
 
 from .faults import Fault
@@ -229,7 +230,7 @@ class RunInfo:
 
     def to_json(self) -> dict[str, Any]:
         return {"format": FORMAT, "version": VERSION, "scenario_file": self.scenario_path.name,
-                "scenario_text": self.scenario_path.read_text(), "method": self.method,
+                "scenario_text": self_contained_text(self.scenario_path), "method": self.method,
                 "faults": [{"kind": f.kind, "fault": f.describe(), "t0": f.t0, "t1": f.t1} for f in self.faults],
                 "t0_us": SIM_START_US, "tick_us": HIL_TICK_US, "epoch_k": self.epoch_k, "prelude_s": self.prelude_s,
                 "mocap_hz": self.mocap_hz,

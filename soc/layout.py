@@ -19,9 +19,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
+import numpy as np
+
 from safetaxi.constants import COORD_MAX_M as COORD_M
 from safetaxi.constants import MAX_AIRCRAFT
 from safetaxi.core.airfield import HOLDING, STAND, TAXI_KINDS
+from safetaxi.core.route import Route
 from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
 from safetaxi.files.companion_config import bounds_problems
 from safetaxi.files.scenario_file import (MAX_ITEMS, ROUTE_CHECKS, ControllerTable, load_scenario, scenario_of,
@@ -102,6 +105,15 @@ class AirfieldMap:
         return {r.aircraft: {"taxiways": list(r.taxiways),
                              "holding_positions": [{"id": h, "s": s} for h, s in r.holding_positions]}
                 for r in self.scenario.taxi_routes}
+
+    def next_holding_position(self, aircraft: str, position: tuple[float, ...]) -> str | None:
+        """The first holding position on ``aircraft``'s cleared route ahead of ``position`` (ENU m;
+        projected onto the route), None past the last or without a route on the layout."""
+        r = next((r for r in self.scenario.taxi_routes if r.aircraft == aircraft), None)
+        if r is None or not r.holding_positions:
+            return None
+        s = Route(np.asarray(r.points, float)).project(np.asarray(position[:2], float))
+        return next((h for h, at in r.holding_positions if at > s + 1e-6), None)
 
     def to_json(self) -> dict[str, Any]:
         sc = self.scenario

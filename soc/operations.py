@@ -580,6 +580,7 @@ class SocCore:
                 "trail": [[p[0], p[1]] for p in tr.trail][-60:],
                 "texts": [[t, s, x] for t, s, x in list(tr.texts)[-5:]],
                 "clearance": e.to_json() if e else None,
+                "next_hold": self.map.next_holding_position(tr.id, tr.position) if tr.position else None,
                 "route": (e.planned.route.points[:: max(1, len(e.planned.route.points) // 80)].round(3).tolist()
                           + [e.planned.route.points[-1].round(3).tolist()])
                 if e and e.planned and e.status in ACTIVE else None,

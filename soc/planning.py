@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -244,7 +244,7 @@ class TrafficPlanner:
 # ------------------------------------------------------------------ monitor
 @dataclass
 class Alert:
-    kind: str  # off_route | off_slot | lost_link | failsafe | ...
+    kind: str  # off_route | off_slot | stop_bar | conflicting_clearance | lost_link | failsafe | ...
     aircraft: str
     text: str
     since: float
@@ -273,6 +273,39 @@ class Monitor:
         self.slot_tol = slot_tolerance_s
         self.link_timeout = link_timeout_s
         self.active: dict[tuple[str, str], Alert] = {}
+        # A-SMGCS-style checks of a scenario on a layout: the stop bar at each cleared limit that
+        # is a holding position (its position and the route's direction there)
+        self.stop_bars: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
+        for r in scenario.taxi_routes:
+            if r.holding_positions and abs(r.holding_positions[-1][1] - r.length) < 1e-6:
+                pts = np.asarray(r.points, float)
+                d = pts[-1] - pts[-2]
+                self.stop_bars[r.aircraft] = (r.holding_positions[-1][0], pts[-1], d / np.linalg.norm(d))
+        self.radius = {a.id: a.radius for a in scenario.aircraft}
+
+    def _layout_conditions(self, aircraft: Iterable[Any], clearances: dict[str, PlannedClearance],
+                           now_unix: float) -> Iterator[Alert]:
+        """Stop-bar crossing (a holding position that is the cleared limit passed by more than the
+        route tolerance) and conflicting clearances (two cleared limits closer than the two
+        aircraft's separation: both would stop there)."""
+        for ac in aircraft:
+            bar = self.stop_bars.get(ac.id)
+            if bar is None or ac.position is None or ac.id not in clearances:
+                continue
+            name, at, along = bar
+            past = float(np.dot(np.asarray(ac.position[:2], float) - at, along))
+            if past > self.route_tol:
+                yield Alert("stop_bar", ac.id, f"{past:.2f} m past the stop bar at {name}", now_unix,
+                            {"holding_position": name, "past_m": past})
+        ends = sorted((a, pc.route.points[-1]) for a, pc in clearances.items())
+        d_safe = self.scenario.controller.d_safe
+        for i, (a, pa) in enumerate(ends):
+            for b, pb in ends[i + 1:]:
+                gap = float(np.linalg.norm(pa - pb))
+                if gap < max(self.radius.get(a, 0.0), self.radius.get(b, 0.0)) + d_safe:
+                    for x, y in ((a, b), (b, a)):
+                        yield Alert("conflicting_clearance", x, f"cleared to stop {gap:.2f} m from {y}'s cleared limit",
+                                    now_unix, {"other": y, "gap_m": gap})
 
     def conditions(self, aircraft: Iterable[Any], clearances: dict[str, PlannedClearance], now_unix: float,
                    now_mono: float) -> dict[tuple[str, str], Alert]:
@@ -305,6 +338,8 @@ class Monitor:
                     what = f"{early:.1f} s early" if early > 0 else f"{late:.1f} s late"
                     found[("off_slot", ac.id)] = Alert("off_slot", ac.id, f"in zone {x.id} {what}", now_unix,
                                                        {"intersection": x.id, "slot": list(slot)})
+        for al in self._layout_conditions(aircraft, clearances, now_unix):
+            found.setdefault(al.key, al)
         return found
 
     def evaluate(self, aircraft: Iterable[Any], clearances: dict[str, PlannedClearance], now_unix: float,

@@ -10,7 +10,7 @@ polynomial reference followable by a car-like vehicle:
   (N_p = 8, r = 4; ``minsnap.min_snap``) through timing knots (s_k, t_k),
   at rest at both ends. The knots are the zone entries and exits, with the
   resolved slot times as boundary conditions, plus one every ``KNOT_SPACING``
-  metres carrying the ETA timing law, so the speed profile stays close to the
+  metres (or ``KNOT_SPACING_S`` seconds at the operating speed, if farther) carrying the ETA timing law, so the speed profile stays close to the
   operating speed instead of bulging between sparse knots.
 
 State references [px, py, theta, v] sampled every dt: position on the route
@@ -33,7 +33,8 @@ import numpy as np
 from .minsnap import min_snap
 from .route import Route, eta
 
-KNOT_SPACING = 0.5  # m between timing knots along a route
+KNOT_SPACING = 0.5  # m between timing knots along a route, at least
+KNOT_SPACING_S = 1.0  # s: ... or as far as the operating speed goes in this long (full-size taxi speeds)
 _MIN_GAP = 0.05  # m: a spacing knot this close to another one is dropped
 _SAME = 1e-3  # m: a zone's knot this close to another one is the same knot
 KNOT_MAX_DT = 1.5  # s: the longest time between two timing knots
@@ -101,12 +102,13 @@ def timing_knots(
     speed when it enters the zone. ``v0``: the speed at the route's start (0: at rest; a
     re-timed reference starts where the aircraft is, at its speed).
     """
+    spacing = max(KNOT_SPACING, KNOT_SPACING_S * speed)
     accepted = sorted([0.0, route.length])
     # the zones' own knots are kept (a hold is reached at its time); the law's spacing knots
     # give way to them. A candidate is kept when it is farther than its gap from every knot
     # kept so far: the nearest are its neighbours in the sorted list.
     own = [x for z in zones for x in (z.s_in, z.s_out, z.ramp_from) if 0.0 < x < route.length]
-    for s, gap in [(x, _SAME) for x in own] + [(x, _MIN_GAP) for x in np.arange(KNOT_SPACING, route.length, KNOT_SPACING)]:
+    for s, gap in [(x, _SAME) for x in own] + [(x, _MIN_GAP) for x in np.arange(spacing, route.length, spacing)]:
         k = bisect.bisect_left(accepted, s)
         near = min(abs(s - accepted[j]) for j in (k - 1, k) if 0 <= j < len(accepted))
         if near > gap:

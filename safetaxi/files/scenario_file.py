@@ -20,6 +20,7 @@ from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, Pla
 
 from .scenario_layout import ROUTING_MODES, expand_layout
 from .toml_schema import Format, FormatError, read_toml
+from .toml_write import dumps_toml
 
 _MPC = {f.name: f for f in fields(MpcParams)}
 #: MpcParams fields a [controller] table of a scenario (or airport) does not set
@@ -153,6 +154,20 @@ def load_scenario(path: str | Path) -> Scenario:
     return parse_scenario(read_toml(path), str(path))
 
 
+def self_contained_text(path: str | Path) -> str:
+    """The scenario file's text; for a scenario on a layout, the same scenario with the routes
+    found written as waypoints and the zones as intersections (a recording of a run then replays
+    without the layout file)."""
+    text = Path(path).read_text(encoding="utf-8")
+    data = read_toml(path)
+    if not isinstance(data.get("scenario"), dict) or "layout" not in data["scenario"]:
+        return text
+    doc, _, _ = expand_layout(data, str(path), Path(path).parent)
+    doc = dict(doc)
+    doc["scenario"] = {k: v for k, v in doc["scenario"].items() if k not in ("layout", "routing")}
+    return dumps_toml(doc, header=f"{Path(path).name} with the routes found on {data['scenario']['layout']}")
+
+
 __all__ = ["ScenarioTable", "ControllerTable", "ScenarioFile", "SCENARIO", "CONTROLLER_EXCLUDE", "ROUTE_CHECKS",
            "controller_problems", "route_problems", "traffic_problems", "run_work", "scenario_of", "parse_scenario",
-           "load_scenario", "read_toml", "FormatError"]
+           "load_scenario", "self_contained_text", "read_toml", "FormatError"]

@@ -2,7 +2,7 @@
 "use strict";
 const SVG = "http://www.w3.org/2000/svg";
 const COLORS = ["#4fc3f7", "#81c784", "#ffb74d", "#e57373", "#ba68c8", "#fff176", "#4db6ac", "#f06292"];
-let MAP = null, USER = null, WS = null, LAST = null, frames = [], retry = 0;
+let MAP = null, USER = null, WS = null, LAST = null, frames = [], retry = 0, U = 1;
 const colorOf = {};
 const $ = (id) => document.getElementById(id);
 
@@ -111,19 +111,41 @@ function drawMap() {
   const [x0, x1, y0, y1] = MAP.bounds;
   svg.setAttribute("viewBox", `${x0} ${-y1} ${x1 - x0} ${y1 - y0}`);
   $("map-name").textContent = MAP.name;
+  // drawn to scale: one unit U of marker size per 20 m of map (1 on a lab floor), so that a
+  // full-size airfield's markers, lines and labels stay visible
+  U = Math.max(1, Math.max(x1 - x0, y1 - y0) / 20);
+  svg.style.setProperty("--u", U);
   gWorld = el("g", {transform: "scale(1,-1)"}, svg);
+  const line = (pts) => pts.map((p) => p.join(",")).join(" ");
+  for (const ring of MAP.aprons || []) el("polygon", {class: "apron", points: line(ring)}, gWorld);
+  for (const r of MAP.runways || []) el("polyline", {class: "runway", "data-testid": `runway-${r.id}`, points: line(r.points)}, gWorld);
   for (const t of MAP.taxiways) {
-    const pts = t.points.map((p) => p.join(",")).join(" ");
+    const pts = line(t.points);
     el("polyline", {class: "taxiway", points: pts}, gWorld);
     el("polyline", {class: "taxiway-centre", points: pts}, gWorld);
   }
   for (const x of MAP.intersections) el("circle", {class: "zone", cx: x.center[0], cy: x.center[1], r: x.radius}, gWorld);
-  for (const hp of MAP.holding_points || []) el("rect", {class: "holding", x: hp.position[0] - 0.15, y: hp.position[1] - 0.15, width: 0.3, height: 0.3}, gWorld);
+  const mark = (cls, id, p) => el("rect", {class: cls, "data-testid": `${cls}-${id}`, x: p[0] - 0.15 * U, y: p[1] - 0.15 * U, width: 0.3 * U, height: 0.3 * U}, gWorld);
+  for (const hp of MAP.holding_points || []) mark("holding", hp.id, hp.position);
+  for (const st of MAP.stands || []) mark("stand", st.id, st.position);
   for (const o of MAP.obstacles) el("circle", {class: "obstacle", "data-testid": `obstacle-${o.id}`, cx: o.position[0], cy: o.position[1], r: o.radius}, gWorld);
   gDyn = el("g", {}, gWorld);
   gLabels = el("g", {}, svg);
   for (const x of MAP.intersections) { const t = el("text", {x: x.center[0] + x.radius * 0.7, y: -(x.center[1] + x.radius * 0.8)}, gLabels); t.textContent = x.id; }
   for (const o of MAP.obstacles) { const t = el("text", {x: o.position[0] + 0.25, y: -o.position[1]}, gLabels); t.textContent = o.id; }
+  if (MAP.stands && MAP.stands.length) {  // a map from a layout: name the taxiways, stands and holding positions
+    for (const tw of MAP.taxiways) {
+      const p = tw.points[Math.floor(tw.points.length / 2)], q = tw.points[Math.max(0, Math.floor(tw.points.length / 2) - 1)];
+      const t = el("text", {class: "tw-label", x: (p[0] + q[0]) / 2 + 0.2 * U, y: -(p[1] + q[1]) / 2}, gLabels); t.textContent = tw.id;
+    }
+    for (const sp of [...MAP.stands, ...(MAP.holding_points || [])]) {
+      const t = el("text", {class: "hp-label", x: sp.position[0] + 0.25 * U, y: -sp.position[1] + 0.3 * U}, gLabels); t.textContent = sp.id;
+    }
+    for (const r of MAP.runways || []) {
+      const ends = r.id.includes("/") ? r.id.split("/") : [r.id, r.id];
+      [r.points[0], r.points[r.points.length - 1]].forEach((p, i) => { const t = el("text", {x: p[0], y: -p[1] - 0.4 * U}, gLabels); t.textContent = ends[i]; });
+    }
+  }
   Object.keys(MAP.routes).forEach((id, i) => { colorOf[id] = COLORS[i % COLORS.length]; });
 }
 function update(s) {
@@ -145,12 +167,15 @@ function drawAircraft(s) {
     if (a.trail && a.trail.length > 1) el("polyline", {class: "trail", stroke: c, points: a.trail.map((p) => p.join(",")).join(" ")}, gDyn);
     if (!a.position) continue;
     const deg = (a.heading || 0) * 180 / Math.PI;
+    const cleared = (MAP.cleared || {})[a.id];
     const g = el("g", {class: `aircraft-marker state-${a.state_name}`, id: `ac-${a.id}`, "data-testid": `marker-${a.id}`,
       "data-x": a.position[0].toFixed(3), "data-y": a.position[1].toFixed(3), "data-state": a.state_name,
-      transform: `translate(${a.position[0]},${a.position[1]}) rotate(${deg})`}, gDyn);
+      "data-next-hold": a.next_hold || "",
+      transform: `translate(${a.position[0]},${a.position[1]}) rotate(${deg}) scale(${U})`}, gDyn);
     el("polygon", {class: "aircraft-body", points: "0.32,0 -0.2,0.2 -0.1,0 -0.2,-0.2", fill: c}, g);
-    const t = el("text", {class: "ac-label", x: a.position[0] + 0.3, y: -a.position[1] - 0.25}, gLabels);
-    t.textContent = `${a.id} ${a.state_name}`;
+    const t = el("text", {class: "ac-label", x: a.position[0] + 0.3 * U, y: -a.position[1] - 0.25 * U}, gLabels);
+    // the cleared route (its taxiways) and the next holding point on it, as a tower says it
+    t.textContent = `${a.id} ${a.state_name}` + (cleared ? ` via ${cleared.taxiways.join(" ")}` : "") + (a.next_hold ? ` hold ${a.next_hold}` : "");
   }
 }
 // the obstacles the aircraft track live (ADSB_VEHICLE), unlike the map's planned ones:

@@ -1,0 +1,123 @@
+"""A real browser (Playwright driving Debian's Chromium) on the console of a SOC whose map is the
+full-scale small airfield (a scenario on the GeoJSON layout): the runway, taxiways, stands and
+holding positions drawn, each aircraft's cleared route and next holding point on its label, and
+the redraw rate with every aircraft reporting at 10 Hz."""
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from safetaxi.files.accounts import add_account
+from safetaxi.files.soc_config import MapSource, PlanningConfig, loopback_config
+from safetaxi.files.toml_write import dumps_toml, to_toml
+from safetaxi.paths import FIXTURES
+from soc.config import load_config
+from tests.soc.helpers import GEO, PASSWORDS, SOC_SYS, FakeCompanion, key_of
+
+CHROMIUM = "/usr/bin/chromium"
+SCENARIO = FIXTURES / "scenarios" / "small_airfield.toml"
+AIRCRAFT = {f"N172{c}": i for i, c in enumerate("ABCDEFGH", 1)}
+SHOTS = Path(__file__).resolve().parents[2] / "out" / "screenshots"
+
+
+def _config(tmp: Path):
+    for a, s in AIRCRAFT.items():
+        (tmp / f"{a}.key").write_text(key_of(s).hex() + "\n")
+        os.chmod(tmp / f"{a}.key", 0o600)
+    add_account(tmp / "accounts.json", "alice", "operator", PASSWORDS["alice"])
+    cfg = loopback_config([(a, s, f"{a}.key") for a, s in AIRCRAFT.items()], geo=GEO,
+                          map=MapSource(scenario=SCENARIO), system_id=SOC_SYS, link_timeout_s=2.0,
+                          signing_state_file=Path("state/soc-signing.json"), database=Path("audit.sqlite"),
+                          planning=PlanningConfig(start_delay_s=5.0, batch_window_s=0.2, validity_s=60))
+    path = tmp / "soc.toml"
+    path.write_text(dumps_toml(to_toml(cfg, omit_defaults=False)))
+    return load_config(path)
+
+
+class Rig:
+    """The SOC on its own loop and a stand-in per aircraft reporting at 10 Hz, rolling slowly
+    along its route from the start."""
+
+    def __init__(self, cfg) -> None:
+        from soc.app import Soc
+
+        self.loop = asyncio.new_event_loop()
+        self.soc = Soc(cfg)
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.thread.start()
+        asyncio.run_coroutine_threadsafe(self.soc.start(), self.loop).result(30)
+        self.routes = self.soc.core.map.to_json()["routes"]
+        self.peers = {a: FakeCompanion(self.soc.mavlink_port, s) for a, s in AIRCRAFT.items()}
+        self._stop = threading.Event()
+        self.sim = threading.Thread(target=self._run, daemon=True)
+        self.sim.start()
+
+    def _run(self) -> None:
+        k = 0
+        while not self._stop.is_set():
+            k += 1
+            for a, p in self.peers.items():
+                p.pump()
+                (x0, y0), (x1, y1) = self.routes[a][0], self.routes[a][1]
+                f = min(0.3, 0.002 * k)  # along the first piece of its route
+                p.telemetry(x0 + f * (x1 - x0), y0 + f * (y1 - y0))
+            time.sleep(0.1)  # the stand-ins' telemetry rate, not a test decision
+
+    def close(self) -> None:
+        self._stop.set()
+        self.sim.join(5)
+        for p in self.peers.values():
+            p.close()
+        asyncio.run_coroutine_threadsafe(self.soc.stop(), self.loop).result(30)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10)
+
+
+def test_full_scale_layout_in_chromium(tmp_path):
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    rig = Rig(_config(tmp_path))
+    try:
+        with sync_api.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
+                "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync"])
+            try:
+                page = browser.new_context(viewport={"width": 1500, "height": 1000}).new_page()
+                errors: list[str] = []
+                page.on("pageerror", lambda e: errors.append(str(e)))
+                page.goto(rig.soc.web_url)
+                page.fill("#username", "alice")
+                page.fill("#password", PASSWORDS["alice"])
+                page.click("#login-button")
+                for a in AIRCRAFT:
+                    page.locator(f"[data-testid=marker-{a}]").wait_for(timeout=20000)
+                assert page.locator("[data-testid='runway-09/27']").count() == 1
+                assert page.locator("rect.stand").count() == 10 and page.locator("rect.holding").count() == 3
+                labels = page.eval_on_selector_all("text.tw-label", "els => els.map((e) => e.textContent)")
+                assert {"A", "B1", "L"} <= set(labels)
+                # the marker of an aircraft at full scale is drawn at full scale (scaled up from the lab's)
+                assert "scale(" in page.locator("[data-testid=marker-N172A]").get_attribute("transform")
+                page.wait_for_function(
+                    "() => document.querySelector('[data-testid=marker-N172A]').getAttribute('data-next-hold') === 'A1 hold 09'",
+                    timeout=10000)
+                label = page.locator("text.ac-label", has_text="N172A").text_content()
+                assert "via L1 L B1 A A1" in label and "hold A1 hold 09" in label
+                # the redraw rate the page itself counts over its last 2 s
+                time.sleep(3.0)  # let the page's own 2 s window fill (its measurement, not a wait for state)
+                rate = float(page.locator("#rate").inner_text().split()[0])
+                print(f"\nconsole redraw with {len(AIRCRAFT)} aircraft on the full-scale layout: {rate:.1f} Hz")
+                assert rate >= 5.0, rate
+                page.screenshot(path=str(SHOTS / "soc_small_airfield.png"))
+                assert not errors, errors
+            finally:
+                browser.close()
+    finally:
+        rig.close()
