@@ -24,7 +24,10 @@ stay off the entry points), with starts staggered by up to 3 s and priorities 1-
 * ``late_priority``: 3-4 aircraft crossing one intersection and a priority-1 aircraft that
   starts late, arriving while they cross;
 * ``walkers``: one intersection, 2-4 aircraft, 2-4 carts and walkers of random speed (0.05-0.4
-  m/s) and heading crossing the area from random places.
+  m/s) and heading crossing the area from random places;
+* ``lab_floor``: a scenario on the lab floor layout (``fixtures/airports/lab_floor.geojson``):
+  2-4 aircraft, each from a stand or holding position to another (starts and destinations
+  apart), routed shortest or conflict-aware, the junctions on the routes as the zones.
 
 Every unplanned body (cart, walker) moves at constant velocity for ever; one whose sweep would
 pass over an aircraft's start or goal -- where it stands, and no command of it could keep
@@ -336,6 +339,28 @@ def walkers(seed: int) -> dict[str, Any]:
     return doc
 
 
+#: the stands and holding positions of the lab floor layout
+LAB_FLOOR_PLACES = ("S1", "S2", "S3", "S4", "HA", "HB", "HL1", "HL2")
+
+
+def lab_floor(seed: int) -> dict[str, Any]:
+    from safetaxi.paths import FIXTURES
+
+    rng = np.random.default_rng([8, seed])
+    doc = _base(f"lab_floor-{seed}", seed, 120.0)
+    del doc["intersection"]  # the routes' junctions
+    doc["scenario"]["layout"] = str(FIXTURES / "airports" / "lab_floor.geojson")
+    doc["scenario"]["routing"] = str(rng.choice(["shortest", "conflict_aware"]))
+    places = [str(p) for p in rng.permutation(LAB_FLOOR_PLACES)]
+    n = int(rng.integers(2, 5))
+    for k in range(n):
+        doc["aircraft"].append({"id": f"a{k + 1}", "priority": int(rng.integers(1, 4)), "speed": SPEED,
+                                "length": LENGTH, "radius": RADIUS, "from": places[k], "to": places[n + k],
+                                "start_time": round(float(rng.uniform(0.0, 3.0)), 2)})
+    return doc
+
+
+
 def _drop_conflicting_starts(doc: dict) -> dict:
     """Drop aircraft that would start in contact with an earlier one (a generated queue or
     crossing can put two starts too close; the scenario contract refuses those)."""
@@ -350,7 +375,7 @@ def _drop_conflicting_starts(doc: dict) -> dict:
 
 FAMILIES: dict[str, Callable[[int], dict[str, Any]]] = {
     "single": single, "dense8": dense8, "bidirectional": bidirectional, "chain": chain,
-    "intrail": intrail, "late_priority": late_priority, "walkers": walkers,
+    "intrail": intrail, "late_priority": late_priority, "walkers": walkers, "lab_floor": lab_floor,
 }
 
 __all__ = ["FAMILIES", *FAMILIES]

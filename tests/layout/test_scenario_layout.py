@@ -124,3 +124,12 @@ def test_layout_check_lists_every_problem_without_a_traceback(tmp_path):
     assert "runs along" in lines[0] and "'FAR'" in lines[1]
     r = invoke("layout", "check", str(tmp_path / "none.geojson"))
     assert r.exit_code == 2 and r.stderr.count("\n") == 1 and "does not exist" in r.stderr
+
+
+def test_campaign_runs_scenarios_on_the_layout(tmp_path):
+    r = invoke("campaign", "--families", "lab_floor", "--n", "2", "--methods", "safetaxi", "--workers", "1",
+               "--out", str(tmp_path))
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
+    assert [row["family"] for row in rows] == ["lab_floor", "lab_floor"]
+    assert all(row["outcome"] == "completed" for row in rows), rows
