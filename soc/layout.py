@@ -25,6 +25,7 @@ from safetaxi.constants import COORD_MAX_M as COORD_M
 from safetaxi.constants import MAX_AIRCRAFT
 from safetaxi.core.airfield import HOLDING, STAND, TAXI_KINDS
 from safetaxi.core.route import Route
+from safetaxi.core.taxi_routing import TaxiRoute
 from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
 from safetaxi.files.companion_config import bounds_problems
 from safetaxi.files.scenario_file import (MAX_ITEMS, ROUTE_CHECKS, ControllerTable, load_scenario, scenario_of,
@@ -106,15 +107,6 @@ class AirfieldMap:
                              "holding_positions": [{"id": h, "s": s} for h, s in r.holding_positions]}
                 for r in self.scenario.taxi_routes}
 
-    def next_holding_position(self, aircraft: str, position: tuple[float, ...]) -> str | None:
-        """The first holding position on ``aircraft``'s cleared route ahead of ``position`` (ENU m;
-        projected onto the route), None past the last or without a route on the layout."""
-        r = next((r for r in self.scenario.taxi_routes if r.aircraft == aircraft), None)
-        if r is None or not r.holding_positions:
-            return None
-        s = Route(np.asarray(r.points, float)).project(np.asarray(position[:2], float))
-        return next((h for h, at in r.holding_positions if at > s + 1e-6), None)
-
     def to_json(self) -> dict[str, Any]:
         sc = self.scenario
         return {
@@ -134,6 +126,15 @@ class AirfieldMap:
             "scale": self.scale,
             "cleared": self.cleared_routes(),
         }
+
+
+def next_holding_position(route: TaxiRoute, position: tuple[float, ...]) -> str | None:
+    """The first holding position on a cleared route ahead of ``position`` (ENU m; projected
+    onto the route), None past the last."""
+    if not route.holding_positions:
+        return None
+    s = Route(np.asarray(route.points, float)).project(np.asarray(position[:2], float))
+    return next((h for h, at in route.holding_positions if at > s + 1e-6), None)
 
 
 def _bounds_of(points: list[tuple[float, float]], margin: float = 2.0) -> MapBounds:
@@ -191,4 +192,5 @@ def parse_airport(data: dict[str, Any], source: str = "<airport>") -> AirfieldMa
     return AirfieldMap(sc.name, sc, tw, holds, bounds, source)
 
 
-__all__ = ["Taxiway", "HoldingPoint", "AirportFile", "AIRPORT", "AirfieldMap", "load_map", "parse_airport"]
+__all__ = ["Taxiway", "HoldingPoint", "AirportFile", "AIRPORT", "AirfieldMap", "load_map", "parse_airport",
+           "next_holding_position"]

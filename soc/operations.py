@@ -55,7 +55,7 @@ from .config import FormatError, SocConfig
 from .db import AuditLog
 from .fleet import AircraftTrack, Fleet, Limits, soc_heartbeat
 from .gcs import GcsOutput
-from .layout import AirfieldMap, load_map
+from .layout import AirfieldMap, load_map, next_holding_position
 from .mavlink_endpoint import MavlinkEndpoint
 from .planning import MAX_CLEARANCE_ID, Alert, Monitor, PlannedClearance, PlanResult, TrafficPlanner
 from .refusals import CounterWatch, RefusalLog
@@ -143,6 +143,10 @@ class SocCore:
         self.codec = ClearanceCodec(cfg.geo, self.map.bounds)
         self.monitor = Monitor(self.map.scenario, route_tolerance_m=cfg.alerts.route_tolerance_m,
                                slot_tolerance_s=cfg.alerts.slot_tolerance_s, link_timeout_s=cfg.link_timeout_s)
+        # a scenario on a layout: each aircraft's route found there (a reroute replaces it) and
+        # the taxiway graph a reroute is found on (built at the first)
+        self.taxi_routes = {r.aircraft: r for r in self.map.scenario.taxi_routes}
+        self._graph: Any = None
         self.entries: dict[str, ClearanceEntry] = {}
         self.history: list[ClearanceEntry] = []
         self.last_plan: PlanResult | None = None
@@ -490,6 +494,58 @@ class SocCore:
             raise CommandError(409, f"{aircraft} is not connected: command not sent")
         return {"ok": True, "aircraft": aircraft, "command": what}
 
+    # ============================================================== layout
+    def _cleared(self, tr: AircraftTrack) -> dict[str, Any] | None:
+        """An aircraft's route on the layout: its taxiways and the next holding point ahead."""
+        r = self.taxi_routes.get(tr.id)
+        if r is None:
+            return None
+        return {"taxiways": list(r.taxiways), "to": r.holding_positions[-1][0] if r.holding_positions and
+                abs(r.holding_positions[-1][1] - r.length) < 1e-6 else None,
+                "next_hold": next_holding_position(r, tr.position) if tr.position else None}
+
+    def reroute(self, operator: str, aircraft: str, to: str) -> dict[str, Any]:
+        """An operator's reroute (already authorised): the route on the layout from where the
+        aircraft stands to ``to`` (a stand or holding position) becomes its route; a clearance
+        not yet approved is superseded and planned again along it; a taxiing aircraft keeps its
+        clearance (hold it and abort it first). Audited; ``CommandError`` if it cannot be done."""
+        from safetaxi.core.taxi_routing import NoRoute, RouteRequest, find_route
+        from safetaxi.core.taxiway_graph import TaxiwayGraph
+
+        tr = self.fleet.by_id.get(aircraft)
+        if tr is None:
+            raise CommandError(404, f"no aircraft {aircraft!r}")
+        af = self.map.scenario.airfield
+        if af is None:
+            raise CommandError(409, "the map is no airport layout: nothing to route on")
+        e = self.entries.get(aircraft)
+        if e is not None and e.status in ("uploading", "approved"):
+            raise CommandError(409, f"{aircraft}'s clearance is {e.status}: hold and abort it first, then reroute")
+        if self._graph is None:
+            self._graph = TaxiwayGraph(af)
+        start = tuple(tr.position[:2]) if tr.position is not None else self.planner.specs[aircraft].waypoints[0]
+        try:
+            r = find_route(self._graph, RouteRequest(aircraft, (float(start[0]), float(start[1])), to))
+        except NoRoute as exc:
+            raise CommandError(409, str(exc)) from None
+        wall, now = self.wall(), self.mono()
+        superseded = e is not None and e.status in ("requested", "pending")
+        if superseded:
+            self._close(e, "superseded", f"rerouted by {operator}")
+        try:
+            self.planner.set_route(aircraft, r.points)
+        except ValueError as exc:
+            raise CommandError(409, str(exc)) from None
+        self.taxi_routes[aircraft] = r
+        self.monitor.set_route(r)
+        self.audit.append("command", operator=operator, aircraft=aircraft, details={
+            "command": "reroute", "to": to, "via": list(r.taxiways), "length_m": round(r.length, 2),
+            "from_position": [round(float(c), 3) for c in start], "superseded": superseded})
+        if superseded:
+            self._new_entry(tr, wall, now)  # planned again along the new route in the next batch
+        self.version += 1
+        return {"ok": True, "aircraft": aircraft, "command": "reroute", "to": to, "via": list(r.taxiways)}
+
     def hold_all(self, operator: str) -> dict[str, Any]:
         sent = {}
         for a in self.fleet.by_id:
@@ -580,7 +636,7 @@ class SocCore:
                 "trail": [[p[0], p[1]] for p in tr.trail][-60:],
                 "texts": [[t, s, x] for t, s, x in list(tr.texts)[-5:]],
                 "clearance": e.to_json() if e else None,
-                "next_hold": self.map.next_holding_position(tr.id, tr.position) if tr.position else None,
+                "cleared": self._cleared(tr),
                 "route": (e.planned.route.points[:: max(1, len(e.planned.route.points) // 80)].round(3).tolist()
                           + [e.planned.route.points[-1].round(3).tolist()])
                 if e and e.planned and e.status in ACTIVE else None,

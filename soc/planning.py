@@ -40,6 +40,7 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from safetaxi.core.coordination import Unresolvable
 from safetaxi.core.planner import coordination_params, intersections_of, route_through
 from safetaxi.core.route import Route, eta
 from safetaxi.core.scenario import Scenario
@@ -134,6 +135,13 @@ class TrafficPlanner:
         assert self.base is not None
         return unix - self.base
 
+    def set_route(self, aircraft: str, waypoints: Sequence[tuple[float, float]]) -> None:
+        """A new route for an aircraft not in the traffic (a reroute): it is planned along it when
+        it next asks."""
+        if self.traffic is not None and aircraft in self.traffic.members and aircraft not in self.done:
+            raise ValueError(f"{aircraft} is planned in the traffic: its clearance must end first")
+        self.specs[aircraft] = dataclasses.replace(self.specs[aircraft], waypoints=tuple(map(tuple, waypoints)))
+
     def rest_of_route(self, aircraft: str, position: Sequence[float]) -> list[tuple[float, float]]:
         """The map's route from where an aircraft stands (ENU m; e.g. restarted mid-route): its
         point on the route, then the corners still ahead. ``ValueError`` when less than the goal
@@ -177,7 +185,14 @@ class TrafficPlanner:
                                    replan_tolerance_s=sc.planner.replan_tolerance_s,
                                    replan_interval_s=sc.planner.replan_interval_s, instant=False)
         else:
-            self.traffic.admit(members, self.t(epoch), speeds or {}, self.done)
+            # no longer "done" before they are admitted: the traffic plans no aircraft it is told arrived
+            was_done = self.done & set(ids)
+            self.done -= set(ids)
+            try:
+                self.traffic.admit(members, self.t(epoch), speeds or {}, self.done)
+            except Unresolvable:
+                self.done |= was_done
+                raise
         self.done -= set(ids)
         cid = int(first_clearance_id)
         out = {}
@@ -277,11 +292,17 @@ class Monitor:
         # is a holding position (its position and the route's direction there)
         self.stop_bars: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
         for r in scenario.taxi_routes:
-            if r.holding_positions and abs(r.holding_positions[-1][1] - r.length) < 1e-6:
-                pts = np.asarray(r.points, float)
-                d = pts[-1] - pts[-2]
-                self.stop_bars[r.aircraft] = (r.holding_positions[-1][0], pts[-1], d / np.linalg.norm(d))
+            self.set_route(r)
         self.radius = {a.id: a.radius for a in scenario.aircraft}
+
+    def set_route(self, r: Any) -> None:
+        """The stop bar of an aircraft's cleared route on the layout (a reroute's too): its
+        destination, when that is a holding position."""
+        self.stop_bars.pop(r.aircraft, None)
+        if r.holding_positions and abs(r.holding_positions[-1][1] - r.length) < 1e-6:
+            pts = np.asarray(r.points, float)
+            d = pts[-1] - pts[-2]
+            self.stop_bars[r.aircraft] = (r.holding_positions[-1][0], pts[-1], d / np.linalg.norm(d))
 
     def _layout_conditions(self, aircraft: Iterable[Any], clearances: dict[str, PlannedClearance],
                            now_unix: float) -> Iterator[Alert]:

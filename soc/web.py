@@ -16,7 +16,8 @@ API (JSON):
 * ``GET /api/state`` (any session): the live snapshot; ``GET /api/map``.
 * ``GET /api/audit?limit=N`` (any session): the newest rows;
   ``GET /api/audit/export?format=csv|json`` (any session): the whole trail.
-* ``POST /api/aircraft/{id}/{approve|deny|hold|resume|abort}``,
+* ``POST /api/aircraft/{id}/{approve|deny|hold|resume|abort}``, ``POST /api/aircraft/{id}/reroute``
+  ``{"to": NAME}`` (a map on a layout: the route from where it stands to that stand or holding position),
   ``POST /api/hold-all``: operator session only. No or expired session -> 401,
   viewer -> 403; both refusals are audited (``refused``, aggregated). 409 when
   the command cannot be done now (nothing to approve, aircraft not connected).
@@ -276,6 +277,18 @@ async def command(request: web.Request) -> web.Response:
         return jresponse({"error": str(exc)}, exc.status)
 
 
+async def reroute(request: web.Request) -> web.Response:
+    aircraft = request.match_info["aircraft"]
+    s = await _require(request, operator=True, what="reroute")
+    to = (await request.json()).get("to")
+    if not isinstance(to, str) or not 0 < len(to) <= 64:
+        return jresponse({"error": 'give {"to": NAME}: a stand or holding position of the layout'}, 400)
+    try:
+        return jresponse(request.app[CORE].reroute(s.username, aircraft, to))
+    except CommandError as exc:
+        return jresponse({"error": str(exc)}, exc.status)
+
+
 async def hold_all(request: web.Request) -> web.Response:
     s = await _require(request, operator=True, what="hold_all")
     return jresponse(request.app[CORE].hold_all(s.username))
@@ -365,6 +378,7 @@ def make_app(core: SocCore, auth: Authenticator, *, update_hz: float = 10.0, tls
     app.router.add_get("/api/map", map_)
     app.router.add_get("/api/audit", audit_rows)
     app.router.add_get("/api/audit/export", audit_export)
+    app.router.add_post("/api/aircraft/{aircraft}/reroute", reroute)  # before the commands' pattern
     app.router.add_post("/api/aircraft/{aircraft}/{command}", command)
     app.router.add_post("/api/hold-all", hold_all)
     app.router.add_get("/ws", websocket)

@@ -64,10 +64,12 @@ $("logout").addEventListener("click", async () => {
   showLogin("logged out");
 });
 $("hold-all").addEventListener("click", () => send("/api/hold-all"));
+$("reroute-button").addEventListener("click", () =>
+  send(`/api/aircraft/${encodeURIComponent($("reroute-aircraft").value)}/reroute`, {to: $("reroute-to").value}));
 
-async function send(path) {
+async function send(path, body) {
   $("command-error").textContent = "";
-  const r = await api(path, {method: "POST"});
+  const r = await api(path, {method: "POST", body: body === undefined ? undefined : JSON.stringify(body)});
   if (r.status !== 200) $("command-error").textContent = `${r.status}: ${(r.body && r.body.error) || "refused"}`;
   return r;
 }
@@ -147,6 +149,14 @@ function drawMap() {
     }
   }
   Object.keys(MAP.routes).forEach((id, i) => { colorOf[id] = COLORS[i % COLORS.length]; });
+  // a layout: the operator reroutes an aircraft to a stand or holding position (built once, not per update)
+  const layout = Boolean(MAP.stands && MAP.stands.length);
+  $("reroute").classList.toggle("hidden", !layout);
+  if (layout) {
+    const fill = (sel, ids) => { sel.innerHTML = ""; for (const id of ids) sel.appendChild(h("option", {value: id}, id)); };
+    fill($("reroute-aircraft"), Object.keys(MAP.routes));
+    fill($("reroute-to"), [...(MAP.holding_points || []), ...MAP.stands].map((p) => p.id));
+  }
 }
 function update(s) {
   if (!MAP) return;
@@ -167,15 +177,15 @@ function drawAircraft(s) {
     if (a.trail && a.trail.length > 1) el("polyline", {class: "trail", stroke: c, points: a.trail.map((p) => p.join(",")).join(" ")}, gDyn);
     if (!a.position) continue;
     const deg = (a.heading || 0) * 180 / Math.PI;
-    const cleared = (MAP.cleared || {})[a.id];
+    const cleared = a.cleared;
     const g = el("g", {class: `aircraft-marker state-${a.state_name}`, id: `ac-${a.id}`, "data-testid": `marker-${a.id}`,
       "data-x": a.position[0].toFixed(3), "data-y": a.position[1].toFixed(3), "data-state": a.state_name,
-      "data-next-hold": a.next_hold || "",
+      "data-next-hold": (cleared && cleared.next_hold) || "",
       transform: `translate(${a.position[0]},${a.position[1]}) rotate(${deg}) scale(${U})`}, gDyn);
     el("polygon", {class: "aircraft-body", points: "0.32,0 -0.2,0.2 -0.1,0 -0.2,-0.2", fill: c}, g);
     const t = el("text", {class: "ac-label", x: a.position[0] + 0.3 * U, y: -a.position[1] - 0.25 * U}, gLabels);
     // the cleared route (its taxiways) and the next holding point on it, as a tower says it
-    t.textContent = `${a.id} ${a.state_name}` + (cleared ? ` via ${cleared.taxiways.join(" ")}` : "") + (a.next_hold ? ` hold ${a.next_hold}` : "");
+    t.textContent = `${a.id} ${a.state_name}` + (cleared ? ` via ${cleared.taxiways.join(" ")}` : "") + (cleared && cleared.next_hold ? ` hold ${cleared.next_hold}` : "");
   }
 }
 // the obstacles the aircraft track live (ADSB_VEHICLE), unlike the map's planned ones:
@@ -214,6 +224,7 @@ function drawQueue(s) {
         b.addEventListener("click", () => send(`/api/aircraft/${encodeURIComponent(a.id)}/${cmd}`));
         td.appendChild(b);
       }
+
     }
     tr.appendChild(td);
     tb.appendChild(tr);

@@ -10,6 +10,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from safetaxi.files.accounts import add_account
@@ -116,8 +117,75 @@ def test_full_scale_layout_in_chromium(tmp_path):
                 print(f"\nconsole redraw with {len(AIRCRAFT)} aircraft on the full-scale layout: {rate:.1f} Hz")
                 assert rate >= 5.0, rate
                 page.screenshot(path=str(SHOTS / "soc_small_airfield.png"))
+                # the operator reroutes N172D (no clearance yet) from stand 10 to stand 1: audited,
+                # and its label says the new route
+                page.select_option("[data-testid=reroute-aircraft]", "N172D")
+                page.select_option("[data-testid=reroute-to]", "1")
+                page.click("[data-testid=reroute]")
+                page.wait_for_selector("#audit tr[data-kind=command]", timeout=10000)
+                row = page.locator("#audit tr[data-kind=command]").first.inner_text()
+                assert "alice" in row and "N172D" in row and "reroute" in row
+                page.wait_for_function(
+                    "() => [...document.querySelectorAll('text.ac-label')].some((t) => t.textContent.startsWith('N172D') "
+                    "&& t.textContent.includes('via L') && !t.textContent.includes('L5'))", timeout=10000)
+                assert rig.soc.core.planner.specs["N172D"].waypoints[-1] == pytest.approx((-240.0, -160.0), abs=1e-3)
+                # a place the layout does not have: refused, said on the page
+                page.evaluate("() => { const o = document.createElement('option'); o.value = 'X9'; o.text = 'X9'; "
+                              "document.querySelector('[data-testid=reroute-to]').appendChild(o); }")
+                page.select_option("[data-testid=reroute-to]", "X9")
+                page.click("[data-testid=reroute]")
+                page.wait_for_function("() => document.querySelector('#command-error').textContent.includes('X9')",
+                                       timeout=5000)
                 assert not errors, errors
             finally:
                 browser.close()
     finally:
         rig.close()
+
+
+def test_reroute_supersedes_a_pending_clearance(tmp_path):
+    asyncio.run(_reroute_pending(tmp_path))
+
+
+async def _reroute_pending(tmp_path):
+    from soc.app import Soc
+    from soc.operations import CommandError
+    from tests.soc.helpers import wait_for
+
+    soc = Soc(_config(tmp_path))
+    await soc.start()
+    peers = {a: FakeCompanion(soc.mavlink_port, s) for a, s in AIRCRAFT.items()}
+    starts = {a: w[0] for a, w in soc.core.map.to_json()["routes"].items()}
+    try:
+        def pump() -> None:
+            for p in peers.values():
+                p.pump()
+
+        for a, p in peers.items():
+            p.telemetry(*starts[a])
+        assert await wait_for(lambda: all(t.position is not None for t in soc.core.fleet.tracks.values()), 5, pump)
+        peers["N172D"].request()
+        assert await wait_for(lambda: soc.core.entries.get("N172D") is not None
+                              and soc.core.entries["N172D"].status == "pending", 20, pump)
+        first = soc.core.entries["N172D"]
+        old_id = first.planned.clearance.clearance_id
+        out = soc.core.reroute("alice", "N172D", "1")
+        assert out["via"] == ["L"] and first.status == "superseded" and "alice" in first.error
+        assert await wait_for(lambda: soc.core.entries["N172D"] is not first
+                              and soc.core.entries["N172D"].status == "pending", 20, pump)
+        again = soc.core.entries["N172D"].planned
+        assert again.clearance.clearance_id != old_id
+        assert np.allclose(again.route.points[-1], (-240.0, -160.0), atol=1e-3)
+        rows = [r for r in soc.core.audit.rows(kind="command") if r.details.get("command") == "reroute"]
+        assert rows and rows[-1].operator == "alice" and rows[-1].details["superseded"] is True
+        # approved: the clearance stays; the operator must hold and abort it first
+        soc.core.command("alice", "N172D", "approve")
+        try:
+            soc.core.reroute("alice", "N172D", "6")
+            raise AssertionError("a reroute of an approved clearance went through")
+        except CommandError as exc:
+            assert exc.status == 409 and "abort" in str(exc)
+    finally:
+        for p in peers.values():
+            p.close()
+        await soc.stop()
