@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 
 from safetaxi.paths import FIXTURES
-from soc.layout import load_map
+from soc.layout import load_map, next_holding_position
 from soc.planning import Monitor, TrafficPlanner
 
 LAB = FIXTURES / "scenarios" / "lab_floor.toml"
@@ -39,9 +39,10 @@ def test_the_map_of_a_scenario_on_a_layout():
     for p in [q for t in j["taxiways"] + j["runways"] for q in t["points"]]:
         assert b.contains(*p)
     # the next holding point ahead of where an aircraft is on its route
-    assert m.next_holding_position("nv1", (-3.0, 0.0)) == "HB"
-    assert m.next_holding_position("nv5", (-4.0, 4.0)) is None  # nv5 starts at HA: none ahead
-    assert m.next_holding_position("nv3", (0.0, -5.5)) == "HL1"
+    routes = {r.aircraft: r for r in m.scenario.taxi_routes}
+    assert next_holding_position(routes["nv1"], (-3.0, 0.0)) == "HB"
+    assert next_holding_position(routes["nv5"], (-4.0, 4.0)) is None  # nv5 starts at HA: none ahead
+    assert next_holding_position(routes["nv3"], (0.0, -5.5)) == "HL1"
 
 
 def test_the_planner_clears_the_routes_found():
