@@ -11,7 +11,7 @@ routes ``[[route]]``; ``[planner]``, ``[controller]``, ``[[intersection]]`` and
 ``[[obstacle]]`` are those of a scenario file, checked the same way. For a
 scenario file the taxiways drawn are the aircraft routes, unless it is a scenario on a GeoJSON
 layout (``[scenario] layout``): then the layout's taxiways, runways, aprons, stands and holding
-positions are drawn, and each aircraft's cleared route names its taxiways and holding positions.
+positions are drawn (the SOC's snapshot names each aircraft's taxiways and next holding point).
 """
 from __future__ import annotations
 
@@ -100,13 +100,6 @@ class AirfieldMap:
     aprons: tuple[tuple[tuple[float, float], ...], ...] = ()
     scale: float = 1.0  # ENU metres per metre on the ground (a small-scale lab floor: < 1)
 
-    def cleared_routes(self) -> dict[str, dict[str, Any]]:
-        """Per aircraft routed on the layout: its taxiways in order and the holding positions on
-        it with their arc lengths (m along the route)."""
-        return {r.aircraft: {"taxiways": list(r.taxiways),
-                             "holding_positions": [{"id": h, "s": s} for h, s in r.holding_positions]}
-                for r in self.scenario.taxi_routes}
-
     def to_json(self) -> dict[str, Any]:
         sc = self.scenario
         return {
@@ -124,7 +117,6 @@ class AirfieldMap:
             "runways": [{"id": t.id, "points": [list(p) for p in t.points]} for t in self.runways],
             "aprons": [[list(p) for p in ring] for ring in self.aprons],
             "scale": self.scale,
-            "cleared": self.cleared_routes(),
         }
 
 

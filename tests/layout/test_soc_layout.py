@@ -33,13 +33,12 @@ def test_the_map_of_a_scenario_on_a_layout():
     assert [r["id"] for r in j["runways"]] == ["09/27"] and len(j["aprons"]) == 1
     assert {t["id"] for t in j["taxiways"]} >= {"W", "E", "N", "S", "NE", "NW", "SE", "SW", "L"}
     assert j["scale"] == 0.05
-    assert j["cleared"]["nv1"]["taxiways"] == ["W", "NE"]
-    assert j["cleared"]["nv1"]["holding_positions"][-1]["id"] == "HB"
     b = m.bounds  # everything drawn lies inside the map box
     for p in [q for t in j["taxiways"] + j["runways"] for q in t["points"]]:
         assert b.contains(*p)
     # the next holding point ahead of where an aircraft is on its route
     routes = {r.aircraft: r for r in m.scenario.taxi_routes}
+    assert routes["nv1"].taxiways == ("W", "NE") and routes["nv1"].holding_positions[-1][0] == "HB"
     assert next_holding_position(routes["nv1"], (-3.0, 0.0)) == "HB"
     assert next_holding_position(routes["nv5"], (-4.0, 4.0)) is None  # nv5 starts at HA: none ahead
     assert next_holding_position(routes["nv3"], (0.0, -5.5)) == "HL1"
