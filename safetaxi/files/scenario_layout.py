@@ -95,8 +95,16 @@ def expand_layout(data: Mapping[str, Any], source: str, base: Path
     except NoRoute as exc:
         k = next((n for n, r in enumerate(requests) if str(exc).startswith(f"{r.aircraft}:")), 0)
         raise FormatError(source, f"aircraft[{routed[k][0]}].to" if routed else "aircraft", str(exc)) from None
-    for req, (_, a) in zip(requests, routed):
-        a["waypoints"] = [list(p) for p in routes[req.aircraft].points]
+    for req, (i, a) in zip(requests, routed):
+        r = routes[req.aircraft]
+        span = 2.0 * _number(a.get("radius"), 0.0)
+        for u, v in zip(r.nodes[:-1], r.nodes[1:]):
+            e = graph.graph.edges[u, v]
+            if e["width"] < span:
+                raise FormatError(source, f"aircraft[{i}].radius", (
+                    f"{req.aircraft} ({span:g} m across) does not fit on taxiway {e['ref']!r} of its route "
+                    f"({e['width']:g} m wide in ENU)"))
+        a["waypoints"] = [list(p) for p in r.points]
     if "intersection" not in doc and routes:
         radius = max(_number(a.get("radius"), 0.0) for _, a in routed)
         ctl = doc.get("controller") if isinstance(doc.get("controller"), dict) else {}

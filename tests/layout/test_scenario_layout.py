@@ -60,6 +60,8 @@ def test_intersections_given_in_the_file_are_kept():
     (lambda d: d["scenario"].update(layout="missing.geojson"), None, "does not exist"),
     (lambda d: d["aircraft"][1].update(to="HB"), "aircraft[1].to", "'HB' is already nv1's destination"),
     (lambda d: d["aircraft"][1].update({"from": "S1"}), "aircraft[0].waypoints[0]", "starts in collision"),
+    (lambda d: [a.update(radius=0.45) for a in d["aircraft"]] and d["controller"].update(d_safe=0.5),
+     "aircraft[0].radius", "does not fit on taxiway 'W'"),
 ])
 def test_bad_layout_scenarios(mutate, key, match):
     with pytest.raises(FormatError) as ei:
