@@ -10,6 +10,7 @@ shared with the SOC's airport layout file (``soc.layout``).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Iterator, Mapping
@@ -126,9 +127,25 @@ def _scenario_problems(f: Any) -> Iterator[tuple[str, str]]:
                                     "controller.horizon")
 
 
+@dataclass(frozen=True)
+class ScenarioFormat(Format[ScenarioFile]):
+    """The scenario schema; a document on a layout is expanded first (``from`` / ``to`` ->
+    waypoints, its junctions -> intersections: :mod:`safetaxi.files.scenario_layout`)."""
+
+    def parse(self, doc: Mapping[str, Any], file: str | os.PathLike[str] = "<file>",
+              base: str | os.PathLike[str] | None = None) -> ScenarioFile:
+        doc, _, _ = expand_layout(doc, str(file), Path(base) if base is not None else Path(file).parent)
+        return self.parse_expanded(doc, file, base)
+
+    def parse_expanded(self, doc: Mapping[str, Any], file: str | os.PathLike[str] = "<file>",
+                       base: str | os.PathLike[str] | None = None) -> ScenarioFile:
+        """A document already expanded (or on no layout)."""
+        return super().parse(doc, file, base)
+
+
 #: the per-type checks of every file holding routes (scenario and airport files)
 ROUTE_CHECKS = {MpcParams: controller_problems, AircraftSpec: route_problems}
-SCENARIO = Format(ScenarioFile, {**ROUTE_CHECKS, ScenarioFile: _scenario_problems})
+SCENARIO = ScenarioFormat(ScenarioFile, {**ROUTE_CHECKS, ScenarioFile: _scenario_problems})
 
 
 def scenario_of(name: str, table: ScenarioTable | None, controller: ControllerTable, planner: PlannerParams,
@@ -145,7 +162,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>", base: Pa
     """A scenario document (a dict) -> Scenario; :class:`FormatError` naming source, key and problem.
     ``base``: the directory a ``[scenario] layout`` path is relative to (default: the source's)."""
     data, airfield, routes = expand_layout(data, source, base if base is not None else Path(source).parent)
-    f = SCENARIO.parse(data, source)
+    f = SCENARIO.parse_expanded(data, source)
     sc = scenario_of(f.scenario.name, f.scenario, f.controller, f.planner, f.intersection, f.aircraft, f.obstacle)
     return replace(sc, airfield=airfield, taxi_routes=routes) if airfield is not None else sc
 
@@ -168,6 +185,6 @@ def self_contained_text(path: str | Path) -> str:
     return dumps_toml(doc, header=f"{Path(path).name} with the routes found on {data['scenario']['layout']}")
 
 
-__all__ = ["ScenarioTable", "ControllerTable", "ScenarioFile", "SCENARIO", "CONTROLLER_EXCLUDE", "ROUTE_CHECKS",
+__all__ = ["ScenarioTable", "ControllerTable", "ScenarioFile", "ScenarioFormat", "SCENARIO", "CONTROLLER_EXCLUDE", "ROUTE_CHECKS",
            "controller_problems", "route_problems", "traffic_problems", "run_work", "scenario_of", "parse_scenario",
            "load_scenario", "self_contained_text", "read_toml", "FormatError"]
