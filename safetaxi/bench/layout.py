@@ -14,9 +14,11 @@ that every place is used once; the one from the stand follows the other out and 
   :func:`~safetaxi.core.coordination.coordinate` over the routes (the robust planner: every
   conflict ordered, holds, deadlock freedom, timing), the junctions as its intersections;
 * **re-plan after a delay**: the traffic (:class:`~safetaxi.core.traffic.Traffic`) of that
-  plan, observed 20 s in with every aircraft where its plan has it but one, 5 s behind: the
-  re-plan that lateness triggers (every aircraft planned again from where it is, every order
-  kept), timed alone.
+  plan, observed 3 s in with every aircraft where its plan has it but one (``a2``, a late
+  approval: still at its stand, 3 s behind): the re-plan that lateness triggers (every aircraft
+  planned again from where it is, every order kept), timed alone. (Later in the run, two
+  aircraft following each other out of a spur closer than their separation make the re-plan
+  refuse -- ``Unresolvable``, the plan in force stays -- in a few milliseconds: not a re-plan.)
 """
 from __future__ import annotations
 
@@ -102,25 +104,20 @@ def run(repeats: int = 3) -> dict[str, Any]:
         total_ms.append((t2 - t0) * 1e3)
     assert plan is not None
     members = [Member(a.id, a.route, a.priority, a.speed, a.accel, a.radius) for a in agents]
-    late_one = reqs[0].aircraft
+    late_one, t, delay = reqs[1].aircraft, 3.0, 3.0
     replanned = 0
     for _ in range(repeats + 1):
         traffic = Traffic(members, zones, params, dt=0.1, replan_tolerance_s=1.5, replan_interval_s=2.0)
-        t = 20.0
         positions, speeds = {}, {}
         for a in traffic.plan.agents:
             s_k, t_k = traffic.plan.knots(a)
-            s = float(np.interp(t - (5.0 if a == late_one else 0.0), t_k, s_k))
+            s = float(np.interp(t - (delay if a == late_one else 0.0), t_k, s_k))
             positions[a] = traffic.members[a].route.point_at(s)
-            speeds[a] = SPEED if s < traffic.members[a].route.length else 0.0
-        arrived = {a for a in traffic.plan.agents if positions[a] is not None
-                   and np.linalg.norm(positions[a] - traffic.members[a].route.points[-1]) < 0.05}
-        traffic.coordinator.observe(positions, speeds)
-        traffic.progress = dict(traffic.coordinator.progress)
+            speeds[a] = 0.0 if a == late_one else SPEED
         t0 = time.perf_counter()
-        ok = traffic.replan(t, speeds, arrived)
+        up = traffic.observe(t, positions, speeds, set())  # the lateness triggers the re-plan
         replan_ms.append((time.perf_counter() - t0) * 1e3)
-        replanned += ok
+        replanned += up.replanned
     drop = slice(1, None)
     out = {
         "layout": {"junctions": len(graph.junctions), "aircraft": len(reqs), "conflicts": len(plan.conflicts),
