@@ -24,7 +24,7 @@ import networkx as nx
 import numpy as np
 import shapely
 
-from .airfield import STAND, TAXI_KINDS, Airfield, Spot, Way
+from .airfield import TAXI_KINDS, Airfield, Spot, Way
 from .coordination import Intersection
 
 SNAP_M = 1e-3  # vertices closer than this are one node (OpenStreetMap ways meet at a shared node)
@@ -294,13 +294,6 @@ class TaxiwayGraph:
         return [Intersection(self.junction_name[n], tuple(float(c) for c in self.pos[n]),
                              self.zone_radius(n, aircraft_radius, separation))
                 for n in nodes if n in self.junction_name]
-
-    def spot_kind(self, ref: str) -> str | None:
-        s = self.airfield.spot(ref)
-        return None if s is None else s.kind
-
-    def stands(self) -> list[str]:
-        return [s.ref for s in self.airfield.spots if s.kind == STAND]
 
 
 def layout_problems(airfield: Airfield) -> list[LayoutProblem]:
