@@ -1,7 +1,7 @@
 """A real browser (Playwright driving Debian's Chromium) on the console of a SOC whose map is the
 full-scale small airfield (a scenario on the GeoJSON layout): the runway, taxiways, stands and
-holding positions drawn, each aircraft's cleared route and next holding point on its label, and
-the redraw rate with every aircraft reporting at 10 Hz."""
+holding positions drawn, each aircraft's cleared route and next holding point on its label, a
+reroute by the operator, and the redraw rate with 8 and with 50 aircraft reporting."""
 from __future__ import annotations
 
 import asyncio
@@ -26,13 +26,13 @@ AIRCRAFT = {f"N172{c}": i for i, c in enumerate("ABCDEFGH", 1)}
 SHOTS = Path(__file__).resolve().parents[2] / "out" / "screenshots"
 
 
-def _config(tmp: Path):
-    for a, s in AIRCRAFT.items():
+def _config(tmp: Path, aircraft: dict[str, int] = AIRCRAFT, scenario: Path = SCENARIO):
+    for a, s in aircraft.items():
         (tmp / f"{a}.key").write_text(key_of(s).hex() + "\n")
         os.chmod(tmp / f"{a}.key", 0o600)
     add_account(tmp / "accounts.json", "alice", "operator", PASSWORDS["alice"])
-    cfg = loopback_config([(a, s, f"{a}.key") for a, s in AIRCRAFT.items()], geo=GEO,
-                          map=MapSource(scenario=SCENARIO), system_id=SOC_SYS, link_timeout_s=2.0,
+    cfg = loopback_config([(a, s, f"{a}.key") for a, s in aircraft.items()], geo=GEO,
+                          map=MapSource(scenario=scenario), system_id=SOC_SYS, link_timeout_s=2.0,
                           signing_state_file=Path("state/soc-signing.json"), database=Path("audit.sqlite"),
                           planning=PlanningConfig(start_delay_s=5.0, batch_window_s=0.2, validity_s=60))
     path = tmp / "soc.toml"
@@ -44,7 +44,7 @@ class Rig:
     """The SOC on its own loop and a stand-in per aircraft reporting at 10 Hz, rolling slowly
     along its route from the start."""
 
-    def __init__(self, cfg) -> None:
+    def __init__(self, cfg, aircraft: dict[str, int] = AIRCRAFT) -> None:
         from soc.app import Soc
 
         self.loop = asyncio.new_event_loop()
@@ -53,7 +53,7 @@ class Rig:
         self.thread.start()
         asyncio.run_coroutine_threadsafe(self.soc.start(), self.loop).result(30)
         self.routes = self.soc.core.map.to_json()["routes"]
-        self.peers = {a: FakeCompanion(self.soc.mavlink_port, s) for a, s in AIRCRAFT.items()}
+        self.peers = {a: FakeCompanion(self.soc.mavlink_port, s) for a, s in aircraft.items()}
         self._stop = threading.Event()
         self.sim = threading.Thread(target=self._run, daemon=True)
         self.sim.start()
@@ -189,3 +189,48 @@ async def _reroute_pending(tmp_path):
         for p in peers.values():
             p.close()
         await soc.stop()
+
+
+FIFTY = {f"ac{i:02d}": i for i in range(1, 51)}
+
+
+def _fifty_scenario(tmp: Path) -> Path:
+    """50 aircraft standing on the small airfield's taxiways A and L, 24 m and 19 m apart, each
+    with a short route ahead of it (waypoints, beside the layout's from / to ones)."""
+    places = [(-290.0 + 24.0 * k, -80.0, 10.0) for k in range(25)] + [(-230.0 + 19.0 * k, -160.0, 8.0) for k in range(25)]
+    lines = ['[scenario]', 'name = "fifty"', f'layout = "{SCENARIO.parent.parent / "airports" / "small_airfield.geojson"}"',
+             "max_time = 240.0", "goal_tolerance = 1.0", "", "[controller]", "d_safe = 7.0", "v_max = 4.0", ""]
+    for (a, _), (x, y, ahead) in zip(FIFTY.items(), places):
+        lines += ["[[aircraft]]", f'id = "{a}"', "priority = 1", "speed = 3.0", "length = 1.6", "radius = 5.5",
+                  f"waypoints = [[{x}, {y}], [{x + ahead}, {y}]]", ""]
+    path = tmp / "fifty.toml"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def test_fifty_aircraft_on_the_full_scale_layout_redraw(tmp_path):
+    if not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+    rig = Rig(_config(tmp_path, FIFTY, _fifty_scenario(tmp_path)), FIFTY)
+    try:
+        with sync_api.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
+                "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync"])
+            try:
+                page = browser.new_context(viewport={"width": 1500, "height": 1000}).new_page()
+                page.goto(rig.soc.web_url)
+                page.fill("#username", "alice")
+                page.fill("#password", PASSWORDS["alice"])
+                page.click("#login-button")
+                page.wait_for_function("() => document.querySelectorAll('.aircraft-marker').length === 50", timeout=30000)
+                time.sleep(4.0)  # the page counts its redraws over its last 2 s (its measurement)
+                rate = float(page.locator("#rate").inner_text().split()[0])
+                print(f"\nconsole redraw with 50 aircraft on the full-scale layout: {rate:.1f} Hz")
+                page.screenshot(path=str(SHOTS / "soc_small_airfield_50.png"))
+                assert rate >= 5.0, rate
+            finally:
+                browser.close()
+    finally:
+        rig.close()
