@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -78,15 +79,38 @@ def samples(route: Route, step: float) -> tuple[np.ndarray, np.ndarray]:
     return s, route.points_at(s)
 
 
-def pair_conflicts(a: str, route_a: Route, b: str, route_b: Route, sep: float) -> list[Conflict]:
-    """Every conflict of two routes (empty when they never come within ``sep``)."""
+class Sampled:
+    """A route sampled every ``step`` (the end included): arc lengths, points, their box, and
+    their k-d tree (built when first asked for)."""
+
+    def __init__(self, route: Route, step: float) -> None:
+        self.s, self.p = samples(route, step)
+        self.lo, self.hi = self.p.min(axis=0), self.p.max(axis=0)
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        return cKDTree(self.p)
+
+
+def pair_conflicts(a: str, route_a: Route, b: str, route_b: Route, sep: float,
+                   cache: dict[tuple[str, float], Sampled] | None = None) -> list[Conflict]:
+    """Every conflict of two routes (empty when they never come within ``sep``). ``cache``: the
+    samples of each (aircraft, step) shared by the pairs of one coordination."""
     step = sample_step(sep)
-    sa, pa = samples(route_a, step)
-    sb, pb = samples(route_b, step)
-    # a quick reject on the bounding boxes before building the trees
-    if np.any(pa.min(axis=0) - sep > pb.max(axis=0)) or np.any(pb.min(axis=0) - sep > pa.max(axis=0)):
+
+    def sampled(who: str, route: Route) -> Sampled:
+        if cache is None:
+            return Sampled(route, step)
+        if (who, step) not in cache:
+            cache[(who, step)] = Sampled(route, step)
+        return cache[(who, step)]
+
+    A, B = sampled(a, route_a), sampled(b, route_b)
+    sa, pa, sb, pb = A.s, A.p, B.s, B.p
+    # a quick reject on the bounding boxes before the trees
+    if np.any(A.lo - sep > B.hi) or np.any(B.lo - sep > A.hi):
         return []
-    pairs = cKDTree(pa).query_ball_tree(cKDTree(pb), sep)
+    pairs = A.tree.query_ball_tree(B.tree, sep)
     cells = [(i, j) for i, js in enumerate(pairs) for j in js]
     if not cells:
         return []
@@ -140,4 +164,5 @@ def _kind(sa: np.ndarray, sb: np.ndarray, sep: float) -> str:
     return SAME_DIRECTION if c > 0 else OPPOSITE
 
 
-__all__ = ["Conflict", "CROSSING", "SAME_DIRECTION", "OPPOSITE", "pair_conflicts", "sample_step", "samples"]
+__all__ = ["Conflict", "CROSSING", "SAME_DIRECTION", "OPPOSITE", "Sampled", "pair_conflicts", "sample_step",
+           "samples"]

@@ -153,15 +153,19 @@ class CoordinationPlan:
     delays: dict[str, list[ZoneTiming]]  # per aircraft: the delay added at each of its holds
     passing_order: dict[str, list[str]]  # per intersection: the planned order of every aircraft through it
     forced: list[str] = field(default_factory=list)  # why a conflict's leader was forced, per conflict ("" = chosen)
+    _knots: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False, compare=False)
 
     def zones(self, who: str) -> list[ZoneTiming]:
         """``who``'s delays as the reference's timing knots take them."""
         return list(self.delays.get(who, []))
 
     def knots(self, who: str) -> tuple[np.ndarray, np.ndarray]:
-        """The timing knots (s_k, t_k) of ``who``'s planned reference."""
-        a = self.agents[who]
-        return timing_knots(a.route, a.speed, a.accel, a.start_time, self.zones(who), a.v0)
+        """The timing knots (s_k, t_k) of ``who``'s planned reference (computed once: a plan's
+        agents and delays do not change)."""
+        if who not in self._knots:
+            a = self.agents[who]
+            self._knots[who] = timing_knots(a.route, a.speed, a.accel, a.start_time, self.zones(who), a.v0)
+        return self._knots[who]
 
     def time_at(self, who: str, s: float) -> float:
         """When ``who``'s planned reference reaches arc length ``s``."""
@@ -204,10 +208,11 @@ def coordinate(agents: Sequence[Agent], intersections: Sequence[Intersection] = 
 
 def _conflicts(agents: list[Agent], params: CoordinationParams) -> list[Conflict]:
     out: list[Conflict] = []
+    cache: dict = {}  # each route sampled once per step, not once per pair
     for i, a in enumerate(agents):
         for b in agents[i + 1:]:
             sep = params.separation_m(a.radius, b.radius)
-            out.extend(pair_conflicts(a.id, a.route, b.id, b.route, sep))
+            out.extend(pair_conflicts(a.id, a.route, b.id, b.route, sep, cache))
     return out
 
 
