@@ -339,9 +339,7 @@ class SocCore:
         up = self.planner.observe(wall, positions, self._speeds(), waiting)
         if up.replanned:
             self.audit.append("system", details={"event": "replan", "version": self.planner.traffic.version,
-                                                 "lateness_s": {a: round(v, 2) for a, v in
-                                                                self.planner.traffic.lateness(self.planner.t(wall),
-                                                                                              self.planner.done).items()}})
+                                                 "lateness_s": {a: round(v, 2) for a, v in up.lateness.items()}})
             self.last_plan = self.planner.last
             self.version += 1
         for a, indices in up.releases.items():
@@ -378,7 +376,9 @@ class SocCore:
 
     def _amend(self, e: ClearanceEntry, now: float, wall: float) -> None:
         old = e.planned.clearance.clearance_id
-        pc = self.planner.clearance(e.aircraft, self._next_clearance_id % (MAX_CLEARANCE_ID + 1), round(wall, 3),
+        # timed from the traffic's time 0, as every plan is: an upload that goes up late (a retry,
+        # a slow link) still carries the plan's times, none of them before its epoch
+        pc = self.planner.clearance(e.aircraft, self._next_clearance_id % (MAX_CLEARANCE_ID + 1), self.planner.base,
                                     amends=old)
         self._next_clearance_id += 1
         self._audit_plan(e, pc, reason="re-plan")

@@ -171,6 +171,7 @@ class TrafficPlanner:
             if self.traffic is not None and a in self.traffic.members:
                 self.traffic.withdraw(a)
         members = [self._member(a, t0, starts.get(a)) for a in ids]
+        self.done -= set(ids)  # asking again: planned for once more (an aircraft forgotten after a restart)
         sc = self.scenario
         if self.traffic is None:
             self.traffic = Traffic(members, intersections_of(sc), coordination_params(sc), dt=sc.dt,
@@ -178,7 +179,6 @@ class TrafficPlanner:
                                    replan_interval_s=sc.planner.replan_interval_s, instant=False)
         else:
             self.traffic.admit(members, self.t(epoch), speeds or {}, self.done)
-        self.done -= set(ids)
         cid = int(first_clearance_id)
         out = {}
         for a in ids:

@@ -16,7 +16,7 @@ GOLDEN = ROOT / "fixtures" / "recordings" / "paper_intersection.mcap"
 
 @pytest.fixture(scope="module")
 def golden_result() -> dict:
-    """The result the golden recording stored (made before the result had types)."""
+    """The result the golden recording stored."""
     pytest.importorskip("mcap")
     from mcap.reader import make_reader
 
@@ -31,14 +31,21 @@ def golden_result() -> dict:
 def test_a_stored_hil_result_reads_back_to_the_same_json(golden_result):
     r = RunResult.from_json(golden_result)
     out = r.to_json()
-    # the keys it stored come back in the same order with the same values; the explanation
-    # keys it predates take their defaults
-    assert json.dumps({k: v for k, v in out.items() if k in golden_result}) == json.dumps(golden_result)
-    assert {k: v for k, v in out.items() if k not in golden_result} == {
-        "planned_order": {}, "incidents": [], "struck_while_stopped": [], "stuck": [], "replans": 0, "hold_stops": 0}
+    # every key it stored comes back in the same order with the same value, and nothing else
+    assert json.dumps(out) == json.dumps(golden_result)
+    assert r.planned_order == {"X1": ["nv2", "nv1", "nv3", "nv4"]} and r.stuck == [] and r.incidents == []
     assert r.hil.links.aircraft["nv1"].ppm.bad_checksums == 0 and r.hil.links.qtm.frames_published > 0
     assert r.aircraft[0].states[0] == (-2.99, "waiting_for_mocap")
     assert r.faults == [] and r.soc is None
+
+
+def test_a_result_stored_before_the_explanations_reads_back_with_their_defaults(golden_result):
+    later = ("planned_order", "incidents", "struck_while_stopped", "stuck", "replans", "hold_stops")
+    older = {k: v for k, v in golden_result.items() if k not in later}
+    out = RunResult.from_json(older).to_json()
+    assert {k: v for k, v in out.items() if k not in older} == {
+        "planned_order": {}, "incidents": [], "struck_while_stopped": [], "stuck": [], "replans": 0, "hold_stops": 0}
+    assert json.dumps({k: v for k, v in out.items() if k in older}) == json.dumps(older)
 
 
 def test_criteria_and_their_json(golden_result):

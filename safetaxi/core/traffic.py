@@ -84,6 +84,7 @@ class FlightPlan:
 class Update:
     releases: dict[str, list[int]] = field(default_factory=dict)  # aircraft -> hold indices released now
     replanned: bool = False
+    lateness: dict[str, float] = field(default_factory=dict)  # s, what made it re-plan (when it did)
 
 
 class Traffic:
@@ -153,8 +154,9 @@ class Traffic:
         aircraft acts on); a re-plan if one is due (then ``flight_plans`` hold the new plan)."""
         up = Update(self.coordinator.observe(positions, speeds))
         self.progress = dict(self.coordinator.progress)
-        if self._replan(t, speeds, arrived, waiting):
-            up = Update(self.coordinator.observe(positions, speeds), replanned=True)
+        late = self._replan(t, speeds, arrived, waiting)
+        if late is not None:
+            up = Update(self.coordinator.observe(positions, speeds), replanned=True, lateness=late)
         return up
 
     def lateness(self, t: float, arrived: set[str], waiting: set[str] = frozenset()) -> dict[str, float]:
@@ -178,13 +180,15 @@ class Traffic:
         done = self.coordinator.released.get(aircraft, set())
         return [h.index for h in fp.holds if h.index in done and h.s > self.progress[aircraft] - 1e-6]
 
-    def _replan(self, t: float, speeds: Mapping[str, float], arrived: set[str], waiting: set[str]) -> bool:
+    def _replan(self, t: float, speeds: Mapping[str, float], arrived: set[str],
+                waiting: set[str]) -> dict[str, float] | None:
+        """The lateness that made it re-plan, None when it did not."""
         late = self.lateness(t, arrived, waiting)
         if not late or max(abs(v) for v in late.values()) <= self.replan_tolerance_s:
-            return False
+            return None
         if t - self.last_replan < self.replan_interval_s:
-            return False
-        return self.replan(t, speeds, arrived)
+            return None
+        return late if self.replan(t, speeds, arrived) else None
 
     def replan(self, t: float, speeds: Mapping[str, float], arrived: set[str]) -> bool:
         """Plan every aircraft not arrived again now, from its progress and speed, keeping every

@@ -53,7 +53,8 @@ def _evidence(ff, r: RunResult) -> None:
             killed = r.hil.killed_companion_pids[aid]
             assert len(killed) == 1 and killed[0] != r.hil.companion_pids[aid]
             soc = links.aircraft[aid].soc
-            assert soc["replans"] == 1 and soc["uploads"]["done"] == 2, soc  # the re-clearance went up
+            # the re-clearance went up (an amendment sent while the companion was down never completes)
+            assert soc["replans"] == 1 and 2 <= soc["uploads"]["done"] <= 2 + soc["amendments"], soc
             assert links.aircraft[aid].ppm.watchdog_trips >= 1  # the converter idled the motor
         elif f.kind == "obstacle":
             ob = r.hil.obstacles[f.params["id"]]

@@ -53,7 +53,8 @@ def test_paper_scenario_completes_through_the_full_stack(paper_run):
     for aid in ("nv1", "nv2", "nv3", "nv4"):
         link = h.links.aircraft[aid]
         assert link.fc["odometry"] > 0 and link.fc["heartbeats_sent"] > 0
-        assert link.soc["uploads"]["done"] == 1 and link.soc["approvals"] >= 1
+        # the clearance, then each amendment of a re-plan, went up whole
+        assert link.soc["uploads"]["done"] == 1 + link.soc["amendments"] and link.soc["approvals"] >= 1
         assert link.soc["signing_rejected"] == 0 and link.fc["signing_rejected"] == 0
         assert link.ppm.bad_checksums == 0 and link.ppm.watchdog_trips == 0
         assert link.soc_telemetry_hz["GLOBAL_POSITION_INT"] >= 5.0

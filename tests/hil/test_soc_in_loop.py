@@ -30,9 +30,12 @@ def test_paper_scenario_planned_and_approved_by_the_real_soc():
     assert r.planned_order["X1"][:2] == ["nv2", "nv1"]  # the SOC's plan (re-timed: the order stays)
     assert r.passing_order == {"X1": ["nv2", "nv1", "nv3", "nv4"]}  # the paper's, on the plants
     rows = soc.audit_rows
-    for kind in ("request", "plan", "upload", "decision", "command"):
-        assert rows.get(kind) == 4, (kind, rows)
+    # four requests, four clearances, then the amendments of each re-plan: every plan went up and
+    # was decided (the amendments by policy), each approval commanded
+    assert rows["request"] == 4 and rows["plan"] == rows["upload"] == rows["decision"] >= 4, rows
     assert sorted(a for o, a, c in soc.decisions if o == "auto" and c == "approve") == AIRCRAFT
+    assert len([c for o, _a, c in soc.decisions if o == "auto" and c == "amend"]) == rows["plan"] - 4
+    assert rows["command"] >= 4
     assert "conflict" not in soc.alerts
     assert soc.exit_code == 0
     assert r.hil.deadline_misses == 0
@@ -59,7 +62,8 @@ def test_faults_through_the_real_soc(fault_file):
     assert r.soc.audit_rows["command"] >= 4 + len(cmds)  # 4 approvals + the scripted commands
     if fault_file == "companion_kill.toml":
         # the restarted nv2 asked again from mid-route: the SOC planned the rest of its route
-        assert r.soc.audit_rows["plan"] == 5 and r.outcome == "completed"
+        assert r.soc.audit_rows["request"] == 5 and r.outcome == "completed"
+        assert not {"planning_failed", "upload_failed"} & set(r.soc.alerts), r.soc.alerts
         names = [n for _t, n in next(a for a in r.aircraft if a.id == "nv2").states]
         assert names[names.index("holding"):][:4] == ["holding", "ready", "cleared", "taxiing"], names
     if fault_file == "soc_link_cut.toml":

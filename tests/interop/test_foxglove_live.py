@@ -129,7 +129,9 @@ def test_the_soc_serves_its_picture_live(tmp_path):
             def seen(g) -> bool:  # the aircraft and the map (re-sent every 2 s for a view opened late)
                 ids = {e["id"].split("/")[0] + ("/nv1" if e["id"] == "aircraft/nv1" else "")
                        for u in g.of("/soc/scene") for e in u["entities"]}
-                return {"aircraft/nv1", "map", "zone"} <= ids
+                # the location channel is advertised with its first fix, which a view subscribes to
+                # only after: wait for a fix it received
+                return {"aircraft/nv1", "map", "zone"} <= ids and bool(g.of("/soc/nv1/location"))
 
             got = asyncio.run(watch(f"ws://127.0.0.1:{port}", seen, timeout_s=30))
         finally:

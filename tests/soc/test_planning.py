@@ -157,3 +157,58 @@ def test_rest_of_route_from_where_the_aircraft_stands():
     assert len(cb.slots) == 1 and cb.waypoints[0].north == pytest.approx(-3.0, abs=0.01)
     with pytest.raises(ValueError, match="at its goal"):
         planner.plan(["nv2"], epoch=EPOCH, first_clearance_id=3, starts={"nv2": goal})
+
+
+def test_an_aircraft_forgotten_after_a_restart_is_planned_again_from_where_it_stands():
+    """A companion restarted mid-route: its clearance ended (forgotten), then it asks again."""
+    m = load_map("scenario", SCEN)
+    planner = TrafficPlanner(m.scenario, AIRCRAFT, start_delay_s=2.0)
+    planner.plan(list(AIRCRAFT), epoch=EPOCH, first_clearance_id=1)
+    planner.forget("nv2")
+    again = planner.plan(["nv2"], epoch=EPOCH + 12.0, first_clearance_id=5, starts={"nv2": (-1.2, 1.25)})
+    c = again.clearances["nv2"].clearance
+    assert c.epoch == EPOCH + 12.0 and c.waypoints[0].t == pytest.approx(2.0)
+    assert "nv2" in planner.traffic.flight_plans and "nv2" not in planner.done
+
+
+def test_an_amendment_timed_from_the_traffic_epoch_encodes_however_late_it_goes_up():
+    """A plan made while an aircraft is inside a zone, uploaded seconds later: no time before
+    the epoch, the zone it is in starts at 0, and it still encodes at the upload time."""
+    m = load_map("scenario", SCEN)
+    planner = TrafficPlanner(m.scenario, AIRCRAFT, start_delay_s=0.0)
+    planner.plan(["nv2"], epoch=EPOCH, first_clearance_id=1)
+    route = planner.traffic.members["nv2"].route
+    cin, cout = route.zone_crossing(np.zeros(2), 1.5)
+    fp = planner.traffic.flight_plans["nv2"]
+    t_mid = time_at(fp.reference, (cin + cout) / 2)
+    speed = float(m.scenario.aircraft[1].speed)
+    planner.observe(EPOCH + t_mid, {"nv2": route.point_at((cin + cout) / 2)}, {"nv2": speed}, set())
+    assert planner.traffic.replan(t_mid, {"nv2": speed}, planner.done)
+    c = planner.clearance("nv2", 2, planner.base, amends=1).clearance
+    (slot,) = c.slots
+    assert slot.t_in == pytest.approx(t_mid, abs=0.02) and slot.t_out > slot.t_in
+    assert all(w.t >= t_mid - 0.02 for w in c.waypoints)
+    codec = ClearanceCodec(GEO, m.bounds)
+    assert codec.decode(codec.encode(c, now=EPOCH + t_mid + 0.5)).slots == c.slots
+    # timed from a later epoch, the zone it is inside is occupied from time 0
+    later = planner.clearance("nv2", 3, EPOCH + t_mid + 0.3, amends=1).clearance
+    assert later.slots[0].t_in == 0.0 and later.slots[0].t_out == pytest.approx(slot.t_out - t_mid - 0.3, abs=2e-3)
+    codec.encode(later, now=EPOCH + t_mid + 0.3)
+
+
+def test_an_aircraft_behind_its_plan_is_re_planned_and_the_update_says_how_late():
+    m = load_map("scenario", SCEN)
+    planner = TrafficPlanner(m.scenario, AIRCRAFT, start_delay_s=0.0)
+    res = planner.plan(["nv1", "nv3"], epoch=EPOCH, first_clearance_id=1)
+    for a, pc in res.clearances.items():
+        planner.traffic.take(a, pc.version)
+    start = {a: m.scenario.aircraft[k].waypoints[0] for k, a in ((0, "nv1"), (2, "nv3"))}
+    # 4 s in, nv1 still stands at its start (a cart in the way), nv3 as planned
+    s3, v3, _a3 = planner.traffic.flight_plans["nv3"].reference.progress(4.0)
+    pos = {"nv1": start["nv1"], "nv3": planner.traffic.members["nv3"].route.point_at(s3)}
+    up = planner.observe(EPOCH + 4.0, pos, {"nv1": 0.0, "nv3": v3}, set())
+    assert up.replanned and up.lateness["nv1"] > m.scenario.planner.replan_tolerance_s
+    assert abs(up.lateness["nv3"]) < 0.5
+    assert planner.traffic.version == 2
+    # on time again under the new plan: no re-plan
+    assert not planner.observe(EPOCH + 4.1, pos, {"nv1": 0.0, "nv3": 0.0}, set()).replanned

@@ -82,8 +82,9 @@ def clearance_of(fp: FlightPlan, corners: Sequence[Sequence[float]], route: Rout
         if waypoints:
             t = max(t, waypoints[-1].t + _MIN_DT_S)
         waypoints.append(Waypoint(round(float(p[0]), 4), round(float(p[1]), 4), round(max(t, 0.0), 3)))
-    slots = tuple(IntersectionSlot(number, round(time_at(ref, a) - t_epoch, 3),
-                                   round(max(time_at(ref, b), time_at(ref, a) + 0.01) - t_epoch, 3))
+    # a zone the plan starts inside is occupied from the epoch on (its entry is behind)
+    slots = tuple(IntersectionSlot(number, round(max(time_at(ref, a) - t_epoch, 0.0), 3),
+                                   round(max(time_at(ref, b), time_at(ref, a) + 0.01, t_epoch + 0.01) - t_epoch, 3))
                   for number, a, b in zones if b > s0)
     holds = tuple(ClearanceHold(h.index, round(h.where[0], 4), round(h.where[1], 4),
                                 round(max(h.t_plan - t_epoch, 0.0), 2), system_ids[h.leader]) for h in fp.holds)
