@@ -88,6 +88,14 @@ class Calibration:
             return 0.0
         return _clamp(self.offset + self.gain_v * v_cmd + self.gain_a * beta, 0.0, self.throttle_max)
 
+    def idle_deceleration(self) -> tuple[float, float] | None:
+        """(a, b): the deceleration at idle throttle, a + b v m/s^2 at speed v, of the plant this
+        calibration describes (offset / gain_a = mu_roll g, gain_v / gain_a = c_drag / m: the
+        aircraft has no brakes); None when gain_a is 0 (the calibration says nothing of it)."""
+        if self.gain_a <= 0 or self.offset <= 0:
+            return None
+        return self.offset / self.gain_a, self.gain_v / self.gain_a
+
     def rudder(self, phi: float) -> float:
         phi = float(phi)
         if not math.isfinite(phi):

@@ -121,8 +121,12 @@ class Companion:
                                        rudder_sign=cfg.calibration.rudder_sign, dt=self.dt)
         self.controller = MpcController(self.params, a.length, cfg.controller.capacity)
         fs = cfg.failsafe
+        # the net predicts braking as the aircraft brakes (coasting at idle), never harder
+        idle = self.calibration.idle_deceleration()
         self.net = SafetyNet(length=a.length, d_safe=self.params.d_safe, dt=self.dt, beta_max=self.params.beta_max,
-                             horizon_s=fs.ra_horizon_s, margin=fs.ra_margin_m)
+                             horizon_s=fs.ra_horizon_s, margin=fs.ra_margin_m,
+                             brake_decel=idle[0] if idle else None, brake_drag=idle[1] if idle else 0.0,
+                             latency_s=fs.ra_latency_s)
         self.peers = frozenset(a.peers)  # tracked bodies that are aircraft: they brake too
         self.progress = 0.0  # m along the route held: the projection of the own position, only growing
         self.codec = ClearanceCodec(cfg.geo, cfg.map)

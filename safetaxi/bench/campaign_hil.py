@@ -19,7 +19,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from safetaxi.campaign.families import FAMILIES
+from safetaxi.campaign.families import FAMILIES, document
 from safetaxi.campaign.run import RESULTS, load_results
 from safetaxi.files.toml_write import dumps_toml
 
@@ -60,7 +60,7 @@ def run(out_dir: Path, per_family: int, *, resume: bool = False) -> dict[str, An
             if key in done:
                 continue
             scenario = Path(tmp) / f"{key[0]}-{key[1]}.toml"
-            scenario.write_text(dumps_toml(FAMILIES[key[0]](key[1]), header=f"campaign {key[0]}, seed {key[1]}"))
+            scenario.write_text(dumps_toml(document(*key, sim.get("separation")), header=f"campaign {key[0]}, seed {key[1]}"))
             w0 = time.monotonic()
             try:
                 r = run_scenario(scenario, METHOD).to_json()

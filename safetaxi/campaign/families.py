@@ -353,4 +353,18 @@ FAMILIES: dict[str, Callable[[int], dict[str, Any]]] = {
     "intrail": intrail, "late_priority": late_priority, "walkers": walkers,
 }
 
-__all__ = ["FAMILIES", *FAMILIES]
+SEPARATIONS = ("geometry", "delta_t_safe")  # the planner's [planner] separation modes
+
+
+def document(family: str, seed: int, separation: str | None = None) -> dict[str, Any]:
+    """A case's scenario document; ``separation`` (one of :data:`SEPARATIONS`) replaces the
+    project default, to compare the planner's modes on the same cases."""
+    doc = FAMILIES[family](seed)
+    if separation is not None:
+        if separation not in SEPARATIONS:
+            raise ValueError(f"separation {separation!r}: choose from {', '.join(SEPARATIONS)}")
+        doc.setdefault("planner", {})["separation"] = separation
+    return doc
+
+
+__all__ = ["FAMILIES", "SEPARATIONS", "document", *FAMILIES]

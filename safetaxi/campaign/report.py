@@ -37,7 +37,8 @@ def summarize(rows: Iterable[dict[str, Any]], wall_s: float | None = None, ran: 
     families = sorted({r["family"] for r in rows})
     methods = sorted({r["method"] for r in rows}, key=lambda m: ("safetaxi", "wait-and-go", "naive").index(m)
                      if m in ("safetaxi", "wait-and-go", "naive") else 9)
-    out: dict[str, Any] = {"families": {}, "cases": len(rows)}
+    out: dict[str, Any] = {"families": {}, "cases": len(rows),
+                           "separation": sorted({r.get("separation") or "default" for r in rows})}
     for fam in families:
         fam_out: dict[str, Any] = {}
         for m in methods:
@@ -122,7 +123,7 @@ def _fmt(v: Any, spec: str = ".3f") -> str:
 
 
 def markdown(summary: dict[str, Any]) -> str:
-    lines = ["# Campaign report", ""]
+    lines = ["# Campaign report", "", f"Planner separation: {', '.join(summary['separation'])}.", ""]
     if "wall_s" in summary:
         lines += [f"{summary['cases']} runs in {summary['wall_s']} s: {summary['throughput_cases_per_min']} runs/minute.", ""]
     lines += ["| family | method | runs | completed | refused | deadlock | timeout | collision | runs h<0 | struck stopped "

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from .families import FAMILIES
+from .families import document
 
 RESULTS = "results.jsonl"
 FAILING = "failing"
@@ -30,17 +30,18 @@ class Case:
     family: str
     seed: int
     method: str
+    separation: str | None = None  # the planner's mode, when not the project default
 
     @property
     def key(self) -> tuple[str, int, str]:
         return self.family, self.seed, self.method
 
 
-def scenario_of(family: str, seed: int):
+def scenario_of(family: str, seed: int, separation: str | None = None):
     """The scenario of a case (the family's document through the scenario reader)."""
     from safetaxi.files.scenario_file import parse_scenario
 
-    return parse_scenario(FAMILIES[family](seed), f"{family}-{seed}")
+    return parse_scenario(document(family, seed, separation), f"{family}-{seed}")
 
 
 def run_case(case: Case) -> dict[str, Any]:
@@ -49,8 +50,9 @@ def run_case(case: Case) -> dict[str, Any]:
     from safetaxi.files.results import RunResult
 
     t0 = time.perf_counter()
-    summary = RunResult.from_sim(simulate(scenario_of(case.family, case.seed), case.method)).to_json()
-    return {"family": case.family, "seed": case.seed, **summary, "wall_s": round(time.perf_counter() - t0, 3)}
+    summary = RunResult.from_sim(simulate(scenario_of(case.family, case.seed, case.separation), case.method)).to_json()
+    return {"family": case.family, "seed": case.seed, "separation": case.separation, **summary,
+            "wall_s": round(time.perf_counter() - t0, 3)}
 
 
 def failing(row: dict[str, Any]) -> bool:
@@ -58,10 +60,11 @@ def failing(row: dict[str, Any]) -> bool:
     return row["method"] == "safetaxi" and (row["outcome"] not in ("completed", "refused") or bool(row["incidents"]))
 
 
-def cases(families: Iterable[str], n: int, methods: Iterable[str], first_seed: int = 0) -> list[Case]:
+def cases(families: Iterable[str], n: int, methods: Iterable[str], first_seed: int = 0,
+          separation: str | None = None) -> list[Case]:
     """Seed by seed across the families, so a campaign cut short covers every family alike."""
     families, methods = list(families), list(methods)
-    return [Case(f, s, m) for s in range(first_seed, first_seed + n) for f in families for m in methods]
+    return [Case(f, s, m, separation) for s in range(first_seed, first_seed + n) for f in families for m in methods]
 
 
 def load_results(out_dir: Path) -> list[dict[str, Any]]:
@@ -80,7 +83,7 @@ def load_results(out_dir: Path) -> list[dict[str, Any]]:
 
 def run_campaign(todo: list[Case], out_dir: Path, *, workers: int | None = None, resume: bool = False,
                  on_result: Callable[[dict[str, Any], int, int], None] | None = None,
-                 scenario_text: Callable[[str, int], str] | None = None) -> list[dict[str, Any]]:
+                 scenario_text: Callable[[str, int, str | None], str] | None = None) -> list[dict[str, Any]]:
     """Run the cases not yet in ``out_dir`` (all of them unless ``resume``); every result is
     appended to ``results.jsonl`` as it arrives. Returns every result of the campaign."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -101,7 +104,8 @@ def run_campaign(todo: list[Case], out_dir: Path, *, workers: int | None = None,
                 try:
                     row = f.result()
                 except Exception as exc:  # a case that crashed is a result too, never lost
-                    row = {"family": c.family, "seed": c.seed, "method": c.method, "outcome": "error",
+                    row = {"family": c.family, "seed": c.seed, "separation": c.separation, "method": c.method,
+                           "outcome": "error",
                            "error": f"{type(exc).__name__}: {exc}", "incidents": [], "wall_s": None}
                 sink.write(json.dumps(row) + "\n")
                 sink.flush()
@@ -109,7 +113,7 @@ def run_campaign(todo: list[Case], out_dir: Path, *, workers: int | None = None,
                 if scenario_text is not None and (failing(row) or row["outcome"] == "error"):
                     d = out_dir / FAILING
                     d.mkdir(exist_ok=True)
-                    (d / f"{c.family}-{c.seed}.toml").write_text(scenario_text(c.family, c.seed))
+                    (d / f"{c.family}-{c.seed}.toml").write_text(scenario_text(c.family, c.seed, c.separation))
                 if on_result is not None:
                     on_result(row, len(rows), len(rows) + len(running) + len(queue) - 1)
                 if queue:

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from safetaxi.campaign.families import FAMILIES
+from safetaxi.campaign.families import FAMILIES, SEPARATIONS, document
 from safetaxi.campaign.report import markdown, write_report
 from safetaxi.campaign.run import FAILING, Progress, cases, load_results, run_campaign
 from safetaxi.core.closed_loop import METHODS
@@ -16,9 +16,9 @@ from safetaxi.files.toml_write import dumps_toml
 MAX_SCENARIOS = 100_000  # per family: a bound on the work one command line can ask for
 
 
-def scenario_text(family: str, seed: int) -> str:
+def scenario_text(family: str, seed: int, separation: str | None = None) -> str:
     """The case's scenario as a scenario file (rerun it with ``safetaxi simulate``)."""
-    return dumps_toml(FAMILIES[family](seed), header=f"safetaxi campaign: family {family!r}, seed {seed}")
+    return dumps_toml(document(family, seed, separation), header=f"safetaxi campaign: family {family!r}, seed {seed}")
 
 
 def parse_list(text: str, known: tuple[str, ...] | list[str], what: str) -> list[str]:
@@ -31,13 +31,20 @@ def parse_list(text: str, known: tuple[str, ...] | list[str], what: str) -> list
 
 
 def run(families: str, n: int, methods: str, out: Path, *, first_seed: int, workers: int | None,
-        resume: bool, progress: bool) -> int:
+        resume: bool, progress: bool, separation: str | None = None) -> int:
     """Run the campaign; 0 when every target holds, 1 when one does not (the report says which)."""
     fams = parse_list(families, list(FAMILIES), "family")
     meths = parse_list(methods, METHODS, "method")
     if not 1 <= n <= MAX_SCENARIOS:
         raise ValueError(f"--n {n}: must be 1..{MAX_SCENARIOS}")
-    todo = cases(fams, n, meths, first_seed)
+    if separation is not None and separation not in SEPARATIONS:
+        raise ValueError(f"--separation {separation}: choose from {', '.join(SEPARATIONS)}")
+    if resume:
+        other = {r.get("separation") for r in load_results(out)} - {separation}
+        if other:
+            raise ValueError(f"{out}: its results were run with --separation {sorted(map(str, other))[0]}; "
+                             "resume with that, or use another --out")
+    todo = cases(fams, n, meths, first_seed, separation)
     out.mkdir(parents=True, exist_ok=True)
     keys = {c.key for c in todo}
     before = sum(1 for r in load_results(out) if (r["family"], r["seed"], r["method"]) in keys) if resume else 0

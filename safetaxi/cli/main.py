@@ -140,6 +140,8 @@ def campaign(
     first_seed: int = typer.Option(0, min=0, help="the first seed"),
     workers: int = typer.Option(0, min=0, help="worker processes (0 = one per core)"),
     resume: bool = typer.Option(False, help="keep the cases already in OUT/results.jsonl, run the rest"),
+    separation: Optional[str] = typer.Option(None, help="the planner's separation for every case: geometry "
+                                                         "(the project default) or delta_t_safe (the paper's eq. (timeslots))"),
 ) -> None:
     """Randomized scenarios from named families, each method on each, on all cores; writes a report
     (Markdown, JSON, figures) and the failing scenarios as scenario files. Exit 1 when a target fails."""
@@ -147,7 +149,7 @@ def campaign(
 
     try:
         code = run_campaign(families, n, methods, out, first_seed=first_seed, workers=workers or None,
-                            resume=resume, progress=sys.stderr.isatty())
+                            resume=resume, progress=sys.stderr.isatty(), separation=separation)
     except ValueError as exc:
         _fail(str(exc))
     raise typer.Exit(code)

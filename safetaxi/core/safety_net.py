@@ -4,7 +4,19 @@ switches), the same code in ``simulate`` and on every companion.
 
 The complex function is the D-CBF MPC with its own fallbacks (shifted plan, braking;
 :mod:`safetaxi.core.controller`). The backup is braking at ``beta_max`` with the rudder centred
-(the kinematic model then holds its heading) down to standstill, never below. The monitor
+(the kinematic model then holds its heading) down to standstill, never below. An aircraft that
+cannot brake that hard -- the Night Vapor has no brakes: at idle it coasts to rest on rolling
+friction and drag -- is predicted with what it does achieve, ``brake_decel + brake_drag * v``
+(m/s^2, capped at ``beta_max``), for its own braking and for the step of a command that asks
+for more, and each step's distance is bounded by the faster of its two ends (a continuous plant
+is not eq. (1)'s Euler step); the induction below holds only if the prediction never brakes
+harder, nor moves less, than the aircraft.
+
+Latency. On an aircraft a command acts some time after the state it was computed from was
+measured (the mocap frame's age, the estimator, the actuator link, the motor's lag): over
+``latency_s`` the previous command still acts. The check then starts from the state advanced by
+that time under the commands still in force (with a latency longer than a step, the last two
+or more, each over its part of it), and predicts every body from the same time on. The monitor
 checks each command before it goes out: from the current state it applies the command for one
 step and then the backup until the look-ahead ``horizon_s`` ends, predicts every body at
 constant velocity over the same steps, and evaluates the D-CBF function of eq. (mpc)
@@ -67,11 +79,21 @@ class Verdict:
 
 class SafetyNet:
     def __init__(self, *, length: float, d_safe: float, dt: float, beta_max: float,
-                 horizon_s: float = 1.0, rest_horizon_s: float = REST_HORIZON_S, margin: float = 0.0) -> None:
+                 horizon_s: float = 1.0, rest_horizon_s: float = REST_HORIZON_S, margin: float = 0.0,
+                 brake_decel: float | None = None, brake_drag: float = 0.0, latency_s: float = 0.0) -> None:
         if length <= 0 or dt <= 0 or beta_max <= 0 or horizon_s <= 0 or d_safe < 0 or margin < 0:
             raise ValueError("safety net: length, dt, beta_max, horizon > 0; d_safe, margin >= 0")
+        if brake_decel is not None and not (brake_decel > 0 and brake_drag >= 0):
+            raise ValueError("safety net: brake_decel > 0, brake_drag >= 0")
         self.length, self.d_safe, self.dt = float(length), float(d_safe), float(dt)
         self.beta_max, self.margin = float(beta_max), float(margin)
+        # (a, b): the deceleration the aircraft is sure of at speed v, a + b v (None: beta_max)
+        self.coast = None if brake_decel is None else (float(brake_decel), float(brake_drag))
+        if not 0.0 <= latency_s <= 1.0:
+            raise ValueError("safety net: 0 <= latency_s <= 1 s")
+        self.latency = float(latency_s)
+        # the commands that went out, the newest last: the ones still acting over the latency
+        self.sent = [np.zeros(2)] * int(math.ceil(self.latency / self.dt - 1e-9))
         self.short = max(1, int(math.ceil(horizon_s / dt - 1e-9)))
         self.steps = max(self.short, int(math.ceil(rest_horizon_s / dt - 1e-9)))
         self.interventions = 0
@@ -80,28 +102,46 @@ class SafetyNet:
         v = max(float(x[3]), 0.0)
         return np.array([0.0, -min(self.beta_max, v / self.dt)])
 
+    def _advance(self, px: float, py: float, th: float, v: float, phi: float, beta: float,
+                 dt: float) -> tuple[float, float, float, float]:
+        """One step of ``dt`` under (phi, beta), never backwards (scalar maths: this runs for
+        every aircraft at every step)."""
+        coast, beta_max = self.coast, self.beta_max
+        if coast is None:  # the plant is eq. (1) itself (simulate): exactly its step
+            ds = dt * v
+            v_next = max(v + dt * beta, 0.0)
+        else:  # a real plant: bounds on what it does over the step
+            if beta < 0.0:  # it slows no faster than it can: the least deceleration of the step
+                v_low = max(v - dt * min(beta_max, coast[0] + coast[1] * v), 0.0)
+                beta = max(beta, -min(beta_max, coast[0] + coast[1] * v_low))
+            v_next = max(v + dt * beta, 0.0)
+            ds = dt * max(v, v_next)  # its speed stays between the two ends' over the step
+        return px + ds * math.cos(th), py + ds * math.sin(th), th + ds / self.length * math.tan(phi), v_next
+
     def trajectory(self, x: Sequence[float], u: Sequence[float]) -> np.ndarray:
-        """Positions p_0..p_K: ``u`` for one step, then the backup (scalar maths: this runs
-        for every aircraft at every step)."""
+        """Positions p_0..p_K at latency + k dt: the last command over the latency, ``u`` for
+        one step, then the backup."""
         px, py, th, v = (float(a) for a in x)
+        n, dt, lat = len(self.sent), self.dt, self.latency
+        for j, (phi_j, beta_j) in enumerate(self.sent):  # sent j steps before the newest: acts over [a, b]
+            a, b = max(0.0, (j - n) * dt + lat), min(lat, (j - n + 1) * dt + lat)
+            if b > a:
+                px, py, th, v = self._advance(px, py, th, v, float(phi_j), float(beta_j), b - a)
         phi, beta = float(u[0]), float(u[1])
         out = np.empty((self.steps + 1, 2))
         out[0] = px, py
-        dt, length = self.dt, self.length
+        beta_max = self.beta_max
         for k in range(self.steps):
-            px += dt * v * math.cos(th)
-            py += dt * v * math.sin(th)
-            th += dt * v / length * math.tan(phi)
-            v = max(v + dt * beta, 0.0)
+            px, py, th, v = self._advance(px, py, th, v, phi, beta, dt)
             out[k + 1] = px, py
-            phi, beta = 0.0, -min(self.beta_max, v / dt)
+            phi, beta = 0.0, -min(beta_max, v / dt)
         return out
 
     def _predictions(self, b: Body) -> list[np.ndarray]:
         """The body's positions over the look-ahead: at constant velocity, and braking to rest
         if it can (an aircraft ahead that stops is as much a danger as one that keeps going)."""
         p, v = np.asarray(b.position, float), np.asarray(b.velocity, float)
-        k = np.arange(self.steps + 1) * self.dt
+        k = self.latency + np.arange(self.steps + 1) * self.dt
         out = [p[None, :] + k[:, None] * v[None, :]]
         speed = float(np.hypot(*v))
         if b.decel > 0 and speed > 1e-9:
@@ -114,6 +154,14 @@ class SafetyNet:
         return np.einsum("ij,ij->i", d, d) - (float(radius) + self.d_safe + self.margin) ** 2
 
     def check(self, x: Sequence[float], u: Sequence[float], bodies: Iterable[Body]) -> Verdict:
+        """The verdict on ``u`` from state ``x``; what it returns to send is what acts over the
+        next check's latency."""
+        verdict = self._verdict(x, u, bodies)
+        if self.sent:
+            self.sent = [*self.sent[1:], np.asarray(verdict.u, float)]
+        return verdict
+
+    def _verdict(self, x: Sequence[float], u: Sequence[float], bodies: Iterable[Body]) -> Verdict:
         x = np.asarray(x, float)
         u = np.asarray(u, float)
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):

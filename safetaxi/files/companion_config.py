@@ -123,6 +123,10 @@ class FailsafeConfig:
                                                        "doc": "safety net look-ahead (at least v_max / beta_max)"})
     ra_margin_m: float = field(default=0.0, metadata={"ge": 0, "le": 10, "unit": "m",
                                                       "doc": "safety net: added to r_j + d_safe"})
+    ra_latency_s: float = field(default=0.15, metadata={
+        "ge": 0, "le": 1, "unit": "s",
+        "doc": "safety net: how long after its state a command acts (mocap age, estimator, actuator link, "
+               "motor lag); the last command acts meanwhile"})
     solver_fail_limit: int = field(default=3, metadata={"ge": 1, "le": 1000,
                                                         "doc": "consecutive brake fallbacks -> failsafe"})
     step_deadline_s: float = field(default=0.1, metadata={"gt": 0, "le": 10, "unit": "s",

@@ -54,3 +54,25 @@ def test_safe_and_errors():
         Calibration(rudder_sign=2)
     with pytest.raises(ValueError):
         Calibration(rudder_travel_rad=0.0)
+
+
+def test_idle_deceleration_is_the_plants_coast_down():
+    """What the safety net takes for braking: the FMU plant coasting at idle slows by a + b v."""
+    pytest.importorskip("fmpy")
+    from sim_models.plant import TaxiPlant
+
+    a, b = Calibration().idle_deceleration()
+    with TaxiPlant(start_state=(0.0, 0.0, 0.0, 0.4)) as p:
+        p.set_inputs(1000, 1500)  # idle throttle, rudder centred
+        t, dt, seen = 0.0, 0.001, []
+        for _ in range(300):
+            v0 = p.state()[3]
+            p.step(t, dt)
+            t += dt
+            v1 = p.state()[3]
+            if v1 > 0.02:
+                seen.append(((v0 - v1) / dt, 0.5 * (v0 + v1)))
+    assert len(seen) > 100
+    for decel, v in seen[50:]:  # past the motor's lag
+        assert decel == pytest.approx(a + b * v, rel=0.03), v
+    assert Calibration(gain_a=0.0).idle_deceleration() is None

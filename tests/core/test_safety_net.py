@@ -30,6 +30,49 @@ def test_a_leader_that_may_stop_is_checked_braking_too():
     assert not NET.check([0, 0, 0, 1.0], [0.0, 0.0], [braking]).safe
 
 
+def _coast_to_a_stop(net, v0, gap, *, coast=(0.294, 1.6), steps=300, delay_ms=0):
+    """An aircraft that cannot brake (idle: it slows by a + b v, the FMU plant's friction and
+    drag) running at a stopped one on its taxiway, at v0 from ``gap`` m, under the net whatever
+    the command asks (full throttle); each command acts ``delay_ms`` after the state it was
+    computed from; the plant integrated finely. Min h over the run."""
+    x, v, h_min = 0.0, v0, math.inf
+    acting = [0.0] * delay_ms  # ms by ms, the command in force (before the first: none)
+    for _ in range(steps):
+        verdict = net.check([x, 0.0, 0.0, v], [0.0, 1.0], [Body("parked", (gap, 0.0), (0.0, 0.0), 0.25)])
+        acting += [float(verdict.u[1])] * 100
+        for _k in range(100):  # 1 ms plant steps over the 0.1 s control period
+            beta = acting.pop(0)
+            a = beta if beta >= 0 else -(coast[0] + coast[1] * v)  # a negative command is idle
+            x += 1e-3 * v
+            v = max(v + 1e-3 * a, 0.0)
+            h_min = min(h_min, (gap - x) ** 2 - 0.6 ** 2)
+    return h_min
+
+
+@pytest.mark.parametrize("v0", [0.1, 0.17, 0.3, 0.5])
+def test_an_aircraft_without_brakes_is_stopped_in_time_when_the_net_knows_it(v0):
+    coasting = SafetyNet(length=0.5, d_safe=0.35, dt=0.1, beta_max=1.0, horizon_s=1.2, brake_decel=0.294,
+                         brake_drag=1.6)
+    gaps = (0.85, 1.0, 1.3, 2.0)  # from each it can still stop (0.6 m + 0.16 m coasting from 0.5 m/s)
+    for gap in gaps:
+        assert _coast_to_a_stop(coasting, v0, gap) >= 0.0, gap
+    # the net that takes beta_max for granted lets it run into the d_safe margin
+    assert min(_coast_to_a_stop(NET, v0, gap) for gap in gaps) < 0.0
+    with pytest.raises(ValueError):
+        SafetyNet(length=0.5, d_safe=0.35, dt=0.1, beta_max=1.0, brake_decel=0.0)
+
+
+def test_a_command_that_acts_late_is_checked_with_the_last_one_acting_meanwhile():
+    late = dict(length=0.5, d_safe=0.35, dt=0.1, beta_max=1.0, horizon_s=1.2, brake_decel=0.294, brake_drag=1.6)
+    gaps = (1.0, 1.3, 2.0)
+    for v0 in (0.2, 0.5):
+        assert min(_coast_to_a_stop(SafetyNet(**late, latency_s=0.15), v0, g, delay_ms=150) for g in gaps) >= 0.0
+    # the same aircraft checked as if its commands acted at once runs into the margin
+    assert min(_coast_to_a_stop(SafetyNet(**late), 0.5, g, delay_ms=150) for g in gaps) < 0.0
+    with pytest.raises(ValueError):
+        SafetyNet(**late, latency_s=-0.1)
+
+
 def test_nan_state_or_command_brakes():
     assert not NET.check([0, 0, math.nan, 0.3], [0, 0], []).safe
     assert not NET.check([0, 0, 0, 0.3], [math.nan, 0], []).safe
