@@ -180,20 +180,20 @@ class TrafficPlanner:
                 self.traffic.withdraw(a)
         members = [self._member(a, t0, starts.get(a)) for a in ids]
         sc = self.scenario
+        # asking again (an aircraft forgotten after a restart): no longer "done" before it is
+        # admitted, since the traffic plans no aircraft it is told arrived
+        was_done = self.done & set(ids)
+        self.done -= set(ids)
         if self.traffic is None:
             self.traffic = Traffic(members, intersections_of(sc), coordination_params(sc), dt=sc.dt,
                                    replan_tolerance_s=sc.planner.replan_tolerance_s,
                                    replan_interval_s=sc.planner.replan_interval_s, instant=False)
         else:
-            # no longer "done" before they are admitted: the traffic plans no aircraft it is told arrived
-            was_done = self.done & set(ids)
-            self.done -= set(ids)
             try:
                 self.traffic.admit(members, self.t(epoch), speeds or {}, self.done)
             except Unresolvable:
                 self.done |= was_done
                 raise
-        self.done -= set(ids)
         cid = int(first_clearance_id)
         out = {}
         for a in ids:
