@@ -203,31 +203,50 @@ function drawTracked(s) {
 }
 
 // ------------------------------------------------------------------ queue
+// The rows (and their buttons) are kept from one snapshot to the next and updated in place:
+// rebuilt at 10 Hz, a button would be replaced under the operator's pointer and the click lost.
+const COMMANDS = [["approve", "approve"], ["deny", "deny"], ["hold", "hold"], ["resume", ""], ["abort", "deny"]];
+const queueRows = new Map();  // aircraft id -> {tr, cells, buttons, op}
+function setText(e, t) { if (e.textContent !== t) e.textContent = t; }
+function queueRow(id, op) {
+  const old = queueRows.get(id);
+  if (old && old.op === op) return old;
+  if (old) old.tr.remove();
+  const tr = h("tr", {"data-testid": `queue-${id}`});
+  const cells = [{}, {}, {"data-testid": `status-${id}`}, {}].map((attrs) => tr.appendChild(h("td", attrs)));
+  const td = tr.appendChild(h("td", {}));
+  const buttons = {};
+  if (op) {
+    for (const [cmd, cls] of COMMANDS) {
+      const b = h("button", {class: cls, "data-testid": `${cmd}-${id}`}, cmd[0].toUpperCase() + cmd.slice(1));
+      b.addEventListener("click", () => send(`/api/aircraft/${encodeURIComponent(id)}/${cmd}`));
+      buttons[cmd] = td.appendChild(b);
+    }
+  }
+  const row = {tr, cells, buttons, op};
+  queueRows.set(id, row);
+  return row;
+}
 function drawQueue(s) {
   const tb = $("queue").tBodies[0];
-  tb.innerHTML = "";
-  const op = USER && USER.role === "operator";
-  for (const a of s.aircraft) {
+  const op = Boolean(USER && USER.role === "operator");
+  const seen = new Set();
+  s.aircraft.forEach((a, i) => {
     const q = a.clearance;
-    const tr = h("tr", {"data-testid": `queue-${a.id}`});
-    tr.appendChild(h("td", {}, `${a.id} (#${a.system_id})`));
-    tr.appendChild(h("td", {}, a.state_name));
-    tr.appendChild(h("td", {"data-testid": `status-${a.id}`}, q ? `${q.status}${q.clearance_id !== null ? " #" + q.clearance_id : ""}` : "–"));
-    tr.appendChild(h("td", {}, q && q.start ? utc(q.start) : "–"));
-    const td = h("td", {});
+    const row = queueRow(a.id, op);
+    seen.add(a.id);
+    setText(row.cells[0], `${a.id} (#${a.system_id})`);
+    setText(row.cells[1], a.state_name);
+    setText(row.cells[2], q ? `${q.status}${q.clearance_id !== null ? " #" + q.clearance_id : ""}` : "–");
+    setText(row.cells[3], q && q.start ? utc(q.start) : "–");
     if (op) {
-      const pending = q && q.status === "pending";
-      const open = q && ["requested", "uploading", "pending"].includes(q.status);
-      for (const [cmd, cls, enabled] of [["approve", "approve", pending], ["deny", "deny", open], ["hold", "hold", true], ["resume", "", true], ["abort", "deny", true]]) {
-        const b = h("button", {class: cls, "data-testid": `${cmd}-${a.id}`}, cmd[0].toUpperCase() + cmd.slice(1));
-        b.disabled = !enabled;
-        b.addEventListener("click", () => send(`/api/aircraft/${encodeURIComponent(a.id)}/${cmd}`));
-        td.appendChild(b);
-      }
-
+      row.buttons.approve.disabled = !(q && q.status === "pending");
+      row.buttons.deny.disabled = !(q && ["requested", "uploading", "pending"].includes(q.status));
     }
-    tr.appendChild(td);
-    tb.appendChild(tr);
+    if (tb.children[i] !== row.tr) tb.insertBefore(row.tr, tb.children[i] || null);
+  });
+  for (const [id, row] of queueRows) {
+    if (!seen.has(id)) { row.tr.remove(); queueRows.delete(id); }
   }
 }
 function drawHealth(s) {

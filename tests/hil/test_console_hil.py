@@ -17,13 +17,11 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
 from safetaxi.files.accounts import add_account
+from tests.browser import chromium, log_in, playwright_or_skip
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"
-CHROMIUM = "/usr/bin/chromium"
 SHOTS = ROOT / "out" / "screenshots"
 AIRCRAFT = ("nv1", "nv2", "nv3", "nv4")
 PASSWORDS = {"carol": "carol-operator-pw", "dave": "dave-viewer-pw"}
@@ -48,9 +46,7 @@ def _console_url(proc: subprocess.Popen, timeout_s: float) -> str:
 
 
 def test_operator_approves_a_hil_run_in_chromium(tmp_path):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+    sync_api = playwright_or_skip()
     SHOTS.mkdir(parents=True, exist_ok=True)
     accounts = tmp_path / "accounts.json"
     add_account(accounts, "carol", "operator", PASSWORDS["carol"])
@@ -61,52 +57,40 @@ def test_operator_approves_a_hil_run_in_chromium(tmp_path):
                             cwd=str(ROOT), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         url = _console_url(proc, 180)
-        with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
-                "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync"])
-            try:
-                page = browser.new_context(viewport={"width": 1500, "height": 1000}).new_page()
-                errors: list[str] = []
-                page.on("pageerror", lambda e: errors.append(str(e)))
-                page.goto(url)
-                page.fill("#username", "carol")
-                page.fill("#password", PASSWORDS["carol"])
-                page.click("#login-button")
-                for a in AIRCRAFT:
-                    page.locator(f"[data-testid=marker-{a}]").wait_for(timeout=30000)
-                for a in AIRCRAFT:  # the SOC planned them as one batch and uploaded the clearances
-                    page.wait_for_selector(f"[data-testid=approve-{a}]:not([disabled])", timeout=30000)
-                page.wait_for_selector("#timeline rect", timeout=5000)
-                page.screenshot(path=str(SHOTS / "hil_pending.png"))
-                for a in AIRCRAFT:
-                    page.click(f"[data-testid=approve-{a}]")
-                page.wait_for_function("() => document.querySelectorAll('#audit tr[data-kind=decision]').length >= 4",
-                                       timeout=10000)
-                rows = page.locator("#audit tr[data-kind=decision]").all_inner_texts()
-                assert all(any(a in r and "carol" in r and "approve" in r for r in rows) for a in AIRCRAFT), rows
-                # nv2 goes first (priority 1): it taxis and its marker moves along its route (north)
-                page.wait_for_function(
-                    "() => document.querySelector('[data-testid=marker-nv2]').getAttribute('data-state') === 'taxiing'",
-                    timeout=30000)
-                y0 = float(page.locator("[data-testid=marker-nv2]").get_attribute("data-y"))
-                page.wait_for_function(
-                    "y0 => parseFloat(document.querySelector('[data-testid=marker-nv2]').getAttribute('data-y')) > y0 + 0.3",
-                    arg=y0, timeout=30000)
-                page.screenshot(path=str(SHOTS / "hil_taxiing.png"))
-                assert not errors, errors
-                # a viewer watches the same run but cannot command it
-                vpage = browser.new_context().new_page()
-                vpage.goto(url)
-                vpage.fill("#username", "dave")
-                vpage.fill("#password", PASSWORDS["dave"])
-                vpage.click("#login-button")
-                vpage.locator("[data-testid=marker-nv1]").wait_for(timeout=15000)
-                assert vpage.locator("[data-testid=approve-nv1]").count() == 0
-                status = vpage.evaluate("() => fetch('/api/aircraft/nv1/hold', {method: 'POST'}).then(r => r.status)")
-                assert status == 403
-            finally:
-                browser.close()
+        with chromium(sync_api) as browser:
+            page = browser.new_context(viewport={"width": 1500, "height": 1000}).new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            log_in(page, url, "carol", PASSWORDS["carol"])
+            for a in AIRCRAFT:
+                page.locator(f"[data-testid=marker-{a}]").wait_for(timeout=30000)
+            for a in AIRCRAFT:  # the SOC planned them as one batch and uploaded the clearances
+                page.wait_for_selector(f"[data-testid=approve-{a}]:not([disabled])", timeout=30000)
+            page.wait_for_selector("#timeline rect", timeout=5000)
+            page.screenshot(path=str(SHOTS / "hil_pending.png"))
+            for a in AIRCRAFT:
+                page.click(f"[data-testid=approve-{a}]")
+            page.wait_for_function("() => document.querySelectorAll('#audit tr[data-kind=decision]').length >= 4",
+                                   timeout=10000)
+            rows = page.locator("#audit tr[data-kind=decision]").all_inner_texts()
+            assert all(any(a in r and "carol" in r and "approve" in r for r in rows) for a in AIRCRAFT), rows
+            # nv2 goes first (priority 1): it taxis and its marker moves along its route (north)
+            page.wait_for_function(
+                "() => document.querySelector('[data-testid=marker-nv2]').getAttribute('data-state') === 'taxiing'",
+                timeout=30000)
+            y0 = float(page.locator("[data-testid=marker-nv2]").get_attribute("data-y"))
+            page.wait_for_function(
+                "y0 => parseFloat(document.querySelector('[data-testid=marker-nv2]').getAttribute('data-y')) > y0 + 0.3",
+                arg=y0, timeout=30000)
+            page.screenshot(path=str(SHOTS / "hil_taxiing.png"))
+            assert not errors, errors
+            # a viewer watches the same run but cannot command it
+            vpage = browser.new_context().new_page()
+            log_in(vpage, url, "dave", PASSWORDS["dave"])
+            vpage.locator("[data-testid=marker-nv1]").wait_for(timeout=15000)
+            assert vpage.locator("[data-testid=approve-nv1]").count() == 0
+            status = vpage.evaluate("() => fetch('/api/aircraft/nv1/hold', {method: 'POST'}).then(r => r.status)")
+            assert status == 403
         out, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:

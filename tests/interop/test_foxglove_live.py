@@ -67,7 +67,9 @@ def test_the_harness_serves_its_run_live(tmp_path):
     from tests.hil.test_replay import SCENARIO
 
     scenario = tmp_path / "short.toml"
-    scenario.write_text(SCENARIO.read_text().replace("max_time = 60.0", "max_time = 2.0"))
+    # long enough (in real time) for the client to connect and subscribe on a loaded machine
+    # before the run ends and the server closes
+    scenario.write_text(SCENARIO.read_text().replace("max_time = 60.0", "max_time = 8.0"))
     import socket
 
     with socket.socket() as s:  # a free TCP port for the server

@@ -18,9 +18,9 @@ from safetaxi.files.soc_config import MapSource, PlanningConfig, loopback_config
 from safetaxi.files.toml_write import dumps_toml, to_toml
 from safetaxi.paths import FIXTURES
 from soc.config import load_config
+from tests.browser import chromium, log_in, playwright_or_skip
 from tests.soc.helpers import GEO, PASSWORDS, SOC_SYS, FakeCompanion, key_of
 
-CHROMIUM = "/usr/bin/chromium"
 SCENARIO = FIXTURES / "scenarios" / "small_airfield.toml"
 AIRCRAFT = {f"N172{c}": i for i, c in enumerate("ABCDEFGH", 1)}
 SHOTS = Path(__file__).resolve().parents[2] / "out" / "screenshots"
@@ -80,65 +80,54 @@ class Rig:
 
 
 def test_full_scale_layout_in_chromium(tmp_path):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+    sync_api = playwright_or_skip()
     SHOTS.mkdir(parents=True, exist_ok=True)
     rig = Rig(_config(tmp_path))
     try:
-        with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
-                "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync"])
-            try:
-                page = browser.new_context(viewport={"width": 1500, "height": 1000}).new_page()
-                errors: list[str] = []
-                page.on("pageerror", lambda e: errors.append(str(e)))
-                page.goto(rig.soc.web_url)
-                page.fill("#username", "alice")
-                page.fill("#password", PASSWORDS["alice"])
-                page.click("#login-button")
-                for a in AIRCRAFT:
-                    page.locator(f"[data-testid=marker-{a}]").wait_for(timeout=20000)
-                assert page.locator("[data-testid='runway-09/27']").count() == 1
-                assert page.locator("rect.stand").count() == 10 and page.locator("rect.holding").count() == 3
-                labels = page.eval_on_selector_all("text.tw-label", "els => els.map((e) => e.textContent)")
-                assert {"A", "B1", "L"} <= set(labels)
-                # the marker of an aircraft at full scale is drawn at full scale (scaled up from the lab's)
-                assert "scale(" in page.locator("[data-testid=marker-N172A]").get_attribute("transform")
-                page.wait_for_function(
-                    "() => document.querySelector('[data-testid=marker-N172A]').getAttribute('data-next-hold') === 'A1 hold 09'",
-                    timeout=10000)
-                label = page.locator("text.ac-label", has_text="N172A").text_content()
-                assert "via L1 L B1 A A1" in label and "hold A1 hold 09" in label
-                # the redraw rate the page itself counts over its last 2 s
-                time.sleep(3.0)  # let the page's own 2 s window fill (its measurement, not a wait for state)
-                rate = float(page.locator("#rate").inner_text().split()[0])
-                print(f"\nconsole redraw with {len(AIRCRAFT)} aircraft on the full-scale layout: {rate:.1f} Hz")
-                assert rate >= 5.0, rate
-                page.screenshot(path=str(SHOTS / "soc_small_airfield.png"))
-                # the operator reroutes N172D (no clearance yet) from stand 10 to stand 1: audited,
-                # and its label says the new route
-                page.select_option("[data-testid=reroute-aircraft]", "N172D")
-                page.select_option("[data-testid=reroute-to]", "1")
-                page.click("[data-testid=reroute]")
-                page.wait_for_selector("#audit tr[data-kind=command]", timeout=10000)
-                row = page.locator("#audit tr[data-kind=command]").first.inner_text()
-                assert "alice" in row and "N172D" in row and "reroute" in row
-                page.wait_for_function(
-                    "() => [...document.querySelectorAll('text.ac-label')].some((t) => t.textContent.startsWith('N172D') "
-                    "&& t.textContent.includes('via L') && !t.textContent.includes('L5'))", timeout=10000)
-                assert rig.soc.core.planner.specs["N172D"].waypoints[-1] == pytest.approx((-240.0, -160.0), abs=1e-3)
-                # a place the layout does not have: refused, said on the page
-                page.evaluate("() => { const o = document.createElement('option'); o.value = 'X9'; o.text = 'X9'; "
-                              "document.querySelector('[data-testid=reroute-to]').appendChild(o); }")
-                page.select_option("[data-testid=reroute-to]", "X9")
-                page.click("[data-testid=reroute]")
-                page.wait_for_function("() => document.querySelector('#command-error').textContent.includes('X9')",
-                                       timeout=5000)
-                assert not errors, errors
-            finally:
-                browser.close()
+        with chromium(sync_api) as browser:
+            page = browser.new_context(viewport={"width": 1500, "height": 1000}).new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            log_in(page, rig.soc.web_url, "alice", PASSWORDS["alice"])
+            for a in AIRCRAFT:
+                page.locator(f"[data-testid=marker-{a}]").wait_for(timeout=20000)
+            assert page.locator("[data-testid='runway-09/27']").count() == 1
+            assert page.locator("rect.stand").count() == 10 and page.locator("rect.holding").count() == 3
+            labels = page.eval_on_selector_all("text.tw-label", "els => els.map((e) => e.textContent)")
+            assert {"A", "B1", "L"} <= set(labels)
+            # the marker of an aircraft at full scale is drawn at full scale (scaled up from the lab's)
+            assert "scale(" in page.locator("[data-testid=marker-N172A]").get_attribute("transform")
+            page.wait_for_function(
+                "() => document.querySelector('[data-testid=marker-N172A]').getAttribute('data-next-hold') === 'A1 hold 09'",
+                timeout=10000)
+            label = page.locator("text.ac-label", has_text="N172A").text_content()
+            assert "via L1 L B1 A A1" in label and "hold A1 hold 09" in label
+            # the redraw rate the page itself counts over its last 2 s
+            time.sleep(3.0)  # let the page's own 2 s window fill (its measurement, not a wait for state)
+            rate = float(page.locator("#rate").inner_text().split()[0])
+            print(f"\nconsole redraw with {len(AIRCRAFT)} aircraft on the full-scale layout: {rate:.1f} Hz")
+            assert rate >= 5.0, rate
+            page.screenshot(path=str(SHOTS / "soc_small_airfield.png"))
+            # the operator reroutes N172D (no clearance yet) from stand 10 to stand 1: audited,
+            # and its label says the new route
+            page.select_option("[data-testid=reroute-aircraft]", "N172D")
+            page.select_option("[data-testid=reroute-to]", "1")
+            page.click("[data-testid=reroute]")
+            page.wait_for_selector("#audit tr[data-kind=command]", timeout=10000)
+            row = page.locator("#audit tr[data-kind=command]").first.inner_text()
+            assert "alice" in row and "N172D" in row and "reroute" in row
+            page.wait_for_function(
+                "() => [...document.querySelectorAll('text.ac-label')].some((t) => t.textContent.startsWith('N172D') "
+                "&& t.textContent.includes('via L') && !t.textContent.includes('L5'))", timeout=10000)
+            assert rig.soc.core.planner.specs["N172D"].waypoints[-1] == pytest.approx((-240.0, -160.0), abs=1e-3)
+            # a place the layout does not have: refused, said on the page
+            page.evaluate("() => { const o = document.createElement('option'); o.value = 'X9'; o.text = 'X9'; "
+                          "document.querySelector('[data-testid=reroute-to]').appendChild(o); }")
+            page.select_option("[data-testid=reroute-to]", "X9")
+            page.click("[data-testid=reroute]")
+            page.wait_for_function("() => document.querySelector('#command-error').textContent.includes('X9')",
+                                   timeout=5000)
+            assert not errors, errors
     finally:
         rig.close()
 
@@ -209,28 +198,17 @@ def _fifty_scenario(tmp: Path) -> Path:
 
 
 def test_fifty_aircraft_on_the_full_scale_layout_redraw(tmp_path):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+    sync_api = playwright_or_skip()
     rig = Rig(_config(tmp_path, FIFTY, _fifty_scenario(tmp_path)), FIFTY)
     try:
-        with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
-                "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync"])
-            try:
-                page = browser.new_context(viewport={"width": 1500, "height": 1000}).new_page()
-                page.goto(rig.soc.web_url)
-                page.fill("#username", "alice")
-                page.fill("#password", PASSWORDS["alice"])
-                page.click("#login-button")
-                page.wait_for_function("() => document.querySelectorAll('.aircraft-marker').length === 50", timeout=30000)
-                time.sleep(4.0)  # the page counts its redraws over its last 2 s (its measurement)
-                rate = float(page.locator("#rate").inner_text().split()[0])
-                print(f"\nconsole redraw with 50 aircraft on the full-scale layout: {rate:.1f} Hz")
-                page.screenshot(path=str(SHOTS / "soc_small_airfield_50.png"))
-                assert rate >= 5.0, rate
-            finally:
-                browser.close()
+        with chromium(sync_api) as browser:
+            page = browser.new_context(viewport={"width": 1500, "height": 1000}).new_page()
+            log_in(page, rig.soc.web_url, "alice", PASSWORDS["alice"])
+            page.wait_for_function("() => document.querySelectorAll('.aircraft-marker').length === 50", timeout=30000)
+            time.sleep(4.0)  # the page counts its redraws over its last 2 s (its measurement)
+            rate = float(page.locator("#rate").inner_text().split()[0])
+            print(f"\nconsole redraw with 50 aircraft on the full-scale layout: {rate:.1f} Hz")
+            page.screenshot(path=str(SHOTS / "soc_small_airfield_50.png"))
+            assert rate >= 5.0, rate
     finally:
         rig.close()

@@ -7,18 +7,15 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import threading
 import time
 
-import pytest
-
 from safetaxi.wire.mavlink.telemetry import adsb_icao
 from safetaxi.wire.mavlink.dialect import CMD_CLEARANCE_REQUEST, mavlink
+from tests.browser import chromium, log_in, playwright_or_skip
 
 from .helpers import AIRCRAFT, PASSWORDS, ROOT, FakeCompanion, load
 
-CHROMIUM = "/usr/bin/chromium"
 CART = "cart1"
 SHOTS = ROOT / "out" / "screenshots"
 
@@ -82,86 +79,77 @@ class SocThread:
 
 
 def test_console_in_chromium(tmp_path):
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+    sync_api = playwright_or_skip()
     SHOTS.mkdir(parents=True, exist_ok=True)
     rig = SocThread(load(tmp_path))
     try:
-        with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
-                "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync"])
-            try:
-                ctx = browser.new_context(viewport={"width": 1500, "height": 1000})
-                page = ctx.new_page()
-                errors: list[str] = []
-                page.on("pageerror", lambda e: errors.append(str(e)))
-                requests_out: list[str] = []
-                page.on("request", lambda r: requests_out.append(r.url))
-                page.goto(rig.soc.web_url)
-                page.fill("#username", "alice")
-                page.fill("#password", PASSWORDS["alice"])
-                page.click("#login-button")
-                marker = page.locator("[data-testid=marker-nv1]")
-                marker.wait_for(timeout=15000)
-                for a in AIRCRAFT:
-                    page.locator(f"[data-testid=marker-{a}]").wait_for(timeout=5000)
-                # the markers move (live over the WebSocket)
-                x0 = marker.get_attribute("data-x")
-                page.wait_for_function(
-                    "x0 => document.querySelector('[data-testid=marker-nv1]').getAttribute('data-x') !== x0",
-                    arg=x0, timeout=5000)
-                # the cart nv1 tracks is drawn live where nv1 reports it, apart from the map's obstacles
-                cart = page.locator(f"[data-testid=tracked-{adsb_icao(CART):06x}]")
-                cart.wait_for(timeout=5000)
-                assert cart.get_attribute("data-callsign") == CART
-                cx0 = float(cart.get_attribute("data-x"))
-                assert cx0 >= -1.02 and abs(float(cart.get_attribute("data-y")) - 2.0) < 0.02
-                page.wait_for_function(
-                    "([sel, x0]) => parseFloat(document.querySelector(sel).getAttribute('data-x')) > x0 + 0.05",
-                    arg=[f"[data-testid=tracked-{adsb_icao(CART):06x}]", cx0], timeout=5000)
-                page.wait_for_selector("[data-testid=approve-nv2]:not([disabled])", timeout=15000)
-                page.wait_for_selector("#timeline rect", timeout=5000)
-                page.screenshot(path=str(SHOTS / "soc_pending.png"))
-                page.click("[data-testid=approve-nv2]")
-                page.wait_for_selector("#audit tr[data-kind=decision]", timeout=10000)
-                row = page.locator("#audit tr[data-kind=decision]").first.inner_text()
-                assert "alice" in row and "nv2" in row and "approve" in row
-                page.wait_for_function(
-                    "() => document.querySelector('[data-testid=marker-nv2]').getAttribute('data-state') === 'taxiing'",
-                    timeout=10000)
-                y0 = float(page.locator("[data-testid=marker-nv2]").get_attribute("data-y"))
-                page.wait_for_function(
-                    "y0 => parseFloat(document.querySelector('[data-testid=marker-nv2]').getAttribute('data-y')) > y0 + 0.2",
-                    arg=y0, timeout=10000)
-                assert page.locator("[data-testid=status-nv2]").inner_text().startswith("approved")
-                page.screenshot(path=str(SHOTS / "soc_taxiing.png"))
-                assert not errors, errors
-                assert all(u.startswith(rig.soc.web_url.rstrip("/")) or u.startswith("ws://127.0.0.1")
-                           for u in requests_out), [u for u in requests_out if "127.0.0.1" not in u]
+        with chromium(sync_api) as browser:
+            ctx = browser.new_context(viewport={"width": 1500, "height": 1000})
+            page = ctx.new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            requests_out: list[str] = []
+            page.on("request", lambda r: requests_out.append(r.url))
+            log_in(page, rig.soc.web_url, "alice", PASSWORDS["alice"])
+            marker = page.locator("[data-testid=marker-nv1]")
+            marker.wait_for(timeout=15000)
+            for a in AIRCRAFT:
+                page.locator(f"[data-testid=marker-{a}]").wait_for(timeout=5000)
+            # the markers move (live over the WebSocket)
+            x0 = marker.get_attribute("data-x")
+            page.wait_for_function(
+                "x0 => document.querySelector('[data-testid=marker-nv1]').getAttribute('data-x') !== x0",
+                arg=x0, timeout=5000)
+            # the cart nv1 tracks is drawn live where nv1 reports it, apart from the map's obstacles
+            cart = page.locator(f"[data-testid=tracked-{adsb_icao(CART):06x}]")
+            cart.wait_for(timeout=5000)
+            assert cart.get_attribute("data-callsign") == CART
+            cx0 = float(cart.get_attribute("data-x"))
+            assert cx0 >= -1.02 and abs(float(cart.get_attribute("data-y")) - 2.0) < 0.02
+            page.wait_for_function(
+                "([sel, x0]) => parseFloat(document.querySelector(sel).getAttribute('data-x')) > x0 + 0.05",
+                arg=[f"[data-testid=tracked-{adsb_icao(CART):06x}]", cx0], timeout=5000)
+            page.wait_for_selector("[data-testid=approve-nv2]:not([disabled])", timeout=15000)
+            page.wait_for_selector("#timeline rect", timeout=5000)
+            page.screenshot(path=str(SHOTS / "soc_pending.png"))
+            # the rows are updated in place: a button under the operator's pointer is the same
+            # element after the next snapshot (a replaced one would lose the click)
+            page.evaluate("() => { document.querySelector('[data-testid=approve-nv2]').dataset.kept = '1'; window.seen = LAST; }")
+            page.wait_for_function("() => LAST !== window.seen", timeout=5000)
+            assert page.get_attribute("[data-testid=approve-nv2]", "data-kept") == "1"
+            page.click("[data-testid=approve-nv2]")
+            page.wait_for_selector("#audit tr[data-kind=decision]", timeout=10000)
+            row = page.locator("#audit tr[data-kind=decision]").first.inner_text()
+            assert "alice" in row and "nv2" in row and "approve" in row
+            page.wait_for_function(
+                "() => document.querySelector('[data-testid=marker-nv2]').getAttribute('data-state') === 'taxiing'",
+                timeout=10000)
+            y0 = float(page.locator("[data-testid=marker-nv2]").get_attribute("data-y"))
+            page.wait_for_function(
+                "y0 => parseFloat(document.querySelector('[data-testid=marker-nv2]').getAttribute('data-y')) > y0 + 0.2",
+                arg=y0, timeout=10000)
+            assert page.locator("[data-testid=status-nv2]").inner_text().startswith("approved")
+            page.screenshot(path=str(SHOTS / "soc_taxiing.png"))
+            assert not errors, errors
+            assert all(u.startswith(rig.soc.web_url.rstrip("/")) or u.startswith("ws://127.0.0.1")
+                       for u in requests_out), [u for u in requests_out if "127.0.0.1" not in u]
 
-                # a viewer sees everything but gets no buttons, and a forged command is refused
-                vctx = browser.new_context(viewport={"width": 1500, "height": 1000})
-                vpage = vctx.new_page()
-                vpage.goto(rig.soc.web_url)
-                vpage.fill("#username", "bob")
-                vpage.fill("#password", PASSWORDS["bob"])
-                vpage.click("#login-button")
-                vpage.locator("[data-testid=marker-nv1]").wait_for(timeout=15000)
-                assert vpage.locator("[data-testid=approve-nv1]").count() == 0
-                assert not vpage.locator("[data-testid=hold-all]").is_visible()
-                status = vpage.evaluate("() => fetch('/api/aircraft/nv1/approve', {method: 'POST'}).then(r => r.status)")
-                assert status == 403
-                vpage.screenshot(path=str(SHOTS / "soc_viewer.png"))
-                # unauthenticated
-                actx = browser.new_context()
-                apage = actx.new_page()
-                apage.goto(rig.soc.web_url)
-                apage.wait_for_selector("#login:not(.hidden)", timeout=10000)
-                assert apage.evaluate("() => fetch('/api/aircraft/nv1/hold', {method: 'POST'}).then(r => r.status)") == 401
-            finally:
-                browser.close()
+            # a viewer sees everything but gets no buttons, and a forged command is refused
+            vctx = browser.new_context(viewport={"width": 1500, "height": 1000})
+            vpage = vctx.new_page()
+            log_in(vpage, rig.soc.web_url, "bob", PASSWORDS["bob"])
+            vpage.locator("[data-testid=marker-nv1]").wait_for(timeout=15000)
+            assert vpage.locator("[data-testid=approve-nv1]").count() == 0
+            assert not vpage.locator("[data-testid=hold-all]").is_visible()
+            status = vpage.evaluate("() => fetch('/api/aircraft/nv1/approve', {method: 'POST'}).then(r => r.status)")
+            assert status == 403
+            vpage.screenshot(path=str(SHOTS / "soc_viewer.png"))
+            # unauthenticated
+            actx = browser.new_context()
+            apage = actx.new_page()
+            apage.goto(rig.soc.web_url)
+            apage.wait_for_selector("#login:not(.hidden)", timeout=10000)
+            assert apage.evaluate("() => fetch('/api/aircraft/nv1/hold', {method: 'POST'}).then(r => r.status)") == 401
         refused = rig.soc.core.audit.rows(kind="refused")
         assert {r.details["status"] for r in refused} == {401, 403}
     finally:
@@ -193,9 +181,7 @@ def test_hostile_page_on_another_port_cannot_command_or_watch(tmp_path):
     SameSite=Strict cookie goes along) auto-submits forms to hold-all and to the login, sends
     a no-cors fetch and opens the WebSocket, while the operator is logged in: all refused, and
     the refusals audited; nothing is held, no session is made."""
-    if not os.path.exists(CHROMIUM):
-        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
+    sync_api = playwright_or_skip()
     import http.server
     import json
 
@@ -216,31 +202,22 @@ def test_hostile_page_on_another_port_cannot_command_or_watch(tmp_path):
     evil = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Attacker)
     threading.Thread(target=evil.serve_forever, daemon=True).start()
     try:
-        with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, args=[
-                "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync"])
-            try:
-                ctx = browser.new_context()
-                page = ctx.new_page()
-                page.goto(soc_url)
-                page.fill("#username", "alice")
-                page.fill("#password", PASSWORDS["alice"])
-                page.click("#login-button")
-                page.locator("[data-testid=marker-nv1]").wait_for(timeout=15000)
-                evil_page = ctx.new_page()
-                evil_page.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
-                evil_page.wait_for_function(
-                    "() => { try { const o = JSON.parse(document.title); return o.ws && o.fetch; }"
-                    " catch (e) { return false; } }", timeout=10000)
-                seen = json.loads(evil_page.title())
-                assert seen["ws"] == "refused", seen  # no live state for the hostile page
-                evil_page.wait_for_timeout(300)  # the forms' posts land in the iframes (bounded)
-                # the operator's own console still commands (token and JSON from the page itself)
-                page.click("[data-testid=hold-all]")
-                page.wait_for_selector("#audit tr[data-kind=command]", timeout=10000)
-            finally:
-                browser.close()
+        with chromium(sync_api) as browser:
+            ctx = browser.new_context()
+            page = ctx.new_page()
+            log_in(page, soc_url, "alice", PASSWORDS["alice"])
+            page.locator("[data-testid=marker-nv1]").wait_for(timeout=15000)
+            evil_page = ctx.new_page()
+            evil_page.goto(f"http://127.0.0.1:{evil.server_address[1]}/")
+            evil_page.wait_for_function(
+                "() => { try { const o = JSON.parse(document.title); return o.ws && o.fetch; }"
+                " catch (e) { return false; } }", timeout=10000)
+            seen = json.loads(evil_page.title())
+            assert seen["ws"] == "refused", seen  # no live state for the hostile page
+            evil_page.wait_for_timeout(300)  # the forms' posts land in the iframes (bounded)
+            # the operator's own console still commands (token and JSON from the page itself)
+            page.click("[data-testid=hold-all]")
+            page.wait_for_selector("#audit tr[data-kind=command]", timeout=10000)
         core = rig.soc.core
         holds = [r for r in core.audit.rows(kind="command")]
         assert [r.details["command"] for r in holds] == ["hold_all"] and holds[0].operator == "alice"
