@@ -115,3 +115,25 @@ def test_serial_url_opens_a_pty():
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_a_udpin_link_owns_its_port_alone():
+    """pymavlink's SO_REUSEADDR would let the kernel hand one port to two links at port 0 (seen:
+    an FC emulator receiving another aircraft's companion); every link has its own, a port in
+    use is refused, and a datagram still arrives."""
+    links = [parse_link_url("udpin://127.0.0.1:0").open(source_system=1, source_component=1) for _ in range(800)]
+    try:
+        ports = [c.port.getsockname()[1] for c in links]
+        assert len(set(ports)) == len(ports)
+        with pytest.raises(OSError):
+            parse_link_url(f"udpin://127.0.0.1:{ports[0]}").open()
+        tx = parse_link_url(f"udpout:127.0.0.1:{ports[-1]}").open(source_system=255, source_component=190)
+        try:
+            tx.mav.heartbeat_send(6, 8, 0, 0, 0)
+            m = links[-1].recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+            assert m is not None and m.get_srcSystem() == 255
+        finally:
+            tx.close()
+    finally:
+        for c in links:
+            c.close()

@@ -16,10 +16,17 @@ need a concrete host (not 0.0.0.0) and a port 1..65535. Serial links need an
 absolute device path (or a Windows ``COMn``) and an explicit baud rate.
 IPv6 literals are refused: pymavlink's UDP/TCP classes are IPv4-only.
 Anything else raises ``ValueError`` naming the URL and the problem.
+
+A ``udpin`` link owns its port alone: pymavlink binds it with ``SO_REUSEADDR``, which on Linux
+lets a second such socket bind the same port (at port 0 the kernel itself hands one out that
+another holds), and each datagram then reaches only one of them -- two emulators on one port,
+one of them deaf. :meth:`LinkUrl.open` puts a socket bound without it in its place, so a
+port in use is an ``OSError`` (EADDRINUSE) at open.
 """
 from __future__ import annotations
 
 import re
+import socket
 from dataclasses import dataclass
 from typing import Any
 from urllib.parse import parse_qs
@@ -76,12 +83,28 @@ class LinkUrl:
         ``url.open(source_system=1, source_component=191)``."""
         from .dialect import mavutil
 
-        return mavutil.mavlink_connection(**self.connection_kwargs(), **kwargs)
+        conn = mavutil.mavlink_connection(**self.connection_kwargs(), **kwargs)
+        if self.scheme == "udpin":
+            _bind_exclusive(conn, self.host, self.port)
+        return conn
 
     def __str__(self) -> str:
         if self.scheme == "serial":
             return f"serial://{self.device}:{self.baud}"
         return f"{self.scheme}://{self.host}:{self.port}"
+
+
+def _bind_exclusive(conn: Any, host: str | None, port: int | None) -> None:
+    """Replace pymavlink's ``SO_REUSEADDR`` socket of a udpin link with one bound alone."""
+    conn.port.close()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind((host or "0.0.0.0", port or 0))
+    except OSError:
+        sock.close()
+        raise
+    sock.setblocking(False)
+    conn.port, conn.fd = sock, sock.fileno()
 
 
 def _fail(url: str, problem: str) -> ValueError:
