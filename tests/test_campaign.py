@@ -115,3 +115,26 @@ def test_the_command_runs_resumes_and_reports(tmp_path):
     r = _campaign(out, "--n", "3", "--resume", "--separation", "delta_t_safe")
     assert r.returncode == 2 and "resume with that" in r.stderr and "Traceback" not in r.stderr
     assert len(_lines(out)) == 12
+
+
+def test_the_hil_sample_report_counts_what_agrees_and_explains_what_does_not():
+    from safetaxi.bench.campaign_hil import summarize as hil_summary
+
+    def row(fam, seed, sim, hil, t_sim=None, t_hil=None, **kw):
+        return {"family": fam, "seed": seed, "sim": sim, "hil": hil, "comp_time_s": {"sim": t_sim, "hil": t_hil},
+                "wall_s": 30.0, **kw}
+
+    rows = [row("single", 0, "completed", "completed", 30.0, 30.4), row("single", 1, "refused", "refused"),
+            row("dense8", 0, "completed", "completed", 40.0, 43.0),
+            row("dense8", 1, "completed", "deadlock", 41.0, None,
+                stuck=[{"aircraft": "a2", "reason": "failsafe: S bad_signature"}]),
+            {"family": "chain", "seed": 0, "sim": "completed", "hil": "error", "error": "HarnessError: boom", "wall_s": 1.0}]
+    s = hil_summary(rows)
+    assert (s["runs"], s["same_outcome"]) == (5, 3)
+    assert s["families"]["dense8"] == {"runs": 2, "agree": 1, "disagreements": [
+        {"seed": 1, "sim": "completed", "hil": "deadlock", "stuck": rows[3]["stuck"], "incidents": None, "error": None}]}
+    assert s["wall_s"] == 121.0  # the runs' own wall time, also for a resumed sample
+    assert s["completion_time_delta_s"] == {"median": pytest.approx(1.7), "max": pytest.approx(3.0)}
+    assert "- dense8 seed 1: simulate completed, HIL deadlock: a2: failsafe: S bad_signature" in s["text"]
+    assert "- chain seed 0: simulate completed, HIL error: HarnessError: boom" in s["text"]
+    assert "5 scenarios, 3 with the same outcome (60.0%)" in s["text"]

@@ -13,6 +13,7 @@ aircraft and their last words, incidents).
 from __future__ import annotations
 
 import json
+import statistics
 import tempfile
 import time
 from collections import defaultdict
@@ -53,7 +54,6 @@ def run(out_dir: Path, per_family: int, *, resume: bool = False) -> dict[str, An
                 continue
     elif path.exists():
         path.unlink()
-    t0 = time.monotonic()
     with open(path, "a") as sink, tempfile.TemporaryDirectory(prefix="safetaxi-campaign-hil-") as tmp:
         for sim in sample:
             key = (sim["family"], sim["seed"])
@@ -75,13 +75,16 @@ def run(out_dir: Path, per_family: int, *, resume: bool = False) -> dict[str, An
             sink.flush()
             done[key] = row
     rows = [done[(r["family"], r["seed"])] for r in sample if (r["family"], r["seed"]) in done]
-    report = summarize(rows, time.monotonic() - t0)
+    report = summarize(rows)
     (out_dir / "hil_report.json").write_text(json.dumps(report, indent=1))
     (out_dir / "hil_report.md").write_text(report["text"])
     return report
 
 
-def summarize(rows: list[dict[str, Any]], wall_s: float) -> dict[str, Any]:
+def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per family the runs and how many agree; the disagreements; the wall time of the runs
+    (a resumed sample counts the runs it kept); where both completed, how far the HIL
+    completion time is from simulate's."""
     fams: dict[str, dict[str, Any]] = {}
     for r in rows:
         f = fams.setdefault(r["family"], {"runs": 0, "agree": 0, "disagreements": []})
@@ -92,9 +95,14 @@ def summarize(rows: list[dict[str, Any]], wall_s: float) -> dict[str, Any]:
             f["disagreements"].append({k: r.get(k) for k in ("seed", "sim", "hil", "stuck", "incidents", "error")})
     total = sum(f["runs"] for f in fams.values())
     agree = sum(f["agree"] for f in fams.values())
+    wall_s = sum(r.get("wall_s") or 0.0 for r in rows)
+    dt = sorted(abs(r["comp_time_s"]["hil"] - r["comp_time_s"]["sim"]) for r in rows
+                if r["sim"] == r["hil"] == "completed" and None not in (r["comp_time_s"]["hil"], r["comp_time_s"]["sim"]))
+    timing = (f"; where both completed ({len(dt)}), HIL's completion time is within "
+              f"{statistics.median(dt):.2f} s of simulate's at the median and {dt[-1]:.2f} s at most") if dt else ""
     lines = ["# A campaign through HIL (lockstep) against simulate", "",
-             f"{total} scenarios, {agree} with the same outcome ({agree / max(total, 1):.1%}); "
-             f"{wall_s / 60:.1f} min", "", "| family | runs | same outcome |", "|---|---|---|"]
+             f"{total} scenarios, {agree} with the same outcome ({agree / max(total, 1):.1%}){timing}; "
+             f"{wall_s / 60:.1f} min of HIL runs", "", "| family | runs | same outcome |", "|---|---|---|"]
     lines += [f"| {fam} | {f['runs']} | {f['agree']} |" for fam, f in sorted(fams.items())]
     for fam, f in sorted(fams.items()):
         for d in f["disagreements"]:
@@ -102,6 +110,7 @@ def summarize(rows: list[dict[str, Any]], wall_s: float) -> dict[str, Any]:
                          + (d.get("error") or "; ".join(f"{s['aircraft']}: {s['reason']}" for s in d.get("stuck") or [])
                             or json.dumps(d.get("incidents"))))
     return {"families": fams, "runs": total, "same_outcome": agree, "wall_s": round(wall_s, 1),
+            "completion_time_delta_s": {"median": statistics.median(dt), "max": dt[-1]} if dt else None,
             "text": "\n".join(lines) + "\n"}
 
 
