@@ -44,7 +44,7 @@ def _announce(soc: Any) -> None:
 def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep", record: Optional[str] = None,
             junit: Optional[str] = None, as_json: bool = False, method: str = "safetaxi", soc: str = "scripted",
             auto_approve: bool = False, web_port: int = 0, soc_accounts: Optional[str] = None,
-            mocap_hz: float = 100.0, foxglove_port: Optional[int] = None) -> int:
+            mocap_hz: float = 100.0, foxglove_port: Optional[int] = None, record_flight_logs: bool = True) -> int:
     from safetaxi.files.toml_schema import FormatError
 
     from .harness import run_scenario
@@ -56,7 +56,7 @@ def hil_run(scenario: str, faults: Optional[str] = None, speed: Any = "lockstep"
         result = run_scenario(scenario, method=method, speed=sp, faults=faults, record=record, soc=soc,
                               auto_approve=auto_approve or soc == "scripted", web_port=web_port,
                               soc_accounts=soc_accounts, on_console=_announce, mocap_hz=mocap_hz,
-                              foxglove_port=foxglove_port)
+                              foxglove_port=foxglove_port, record_flight_logs=record_flight_logs)
     except (FormatError, ValueError, FileNotFoundError) as exc:
         print(f"safetaxi hil run: {exc}", file=sys.stderr)
         if junit:

@@ -171,7 +171,7 @@ class Harness:
                  keep_dir: Optional[str | os.PathLike] = None, soc: str = "scripted",
                  auto_approve: bool = True, web_port: int = 0, soc_accounts: Optional[str | os.PathLike] = None,
                  on_console: Optional[Callable[[Any], None]] = None, mocap_hz: float = MOCAP_HZ,
-                 foxglove_port: Optional[int] = None) -> None:
+                 foxglove_port: Optional[int] = None, record_flight_logs: bool = True) -> None:
         self.scenario_path = Path(scenario_path)
         self.scenario: Scenario = load_scenario(self.scenario_path)
         self.method = method
@@ -191,6 +191,7 @@ class Harness:
         self.web_port = int(web_port)
         self.on_console = on_console
         self.record = Path(record) if record else None
+        self.record_flight_logs = record_flight_logs  # the companions' flight logs merged into the recording
         self.foxglove_port = foxglove_port  # a live Foxglove WebSocket view of the run (0: any free port)
         self.live: Any = None
         self.keep_dir = Path(keep_dir) if keep_dir else None
@@ -288,7 +289,8 @@ class Harness:
             self.live = LiveView("safetaxi-hil", port=self.foxglove_port)
             print(f"Foxglove live view: {self.live.url}", file=sys.stderr, flush=True)
         if self.record is not None or self.live is not None:
-            self.recorder = Recorder(self.record, self._recorder_taps(), live=self.live)
+            self.recorder = Recorder(self.record, self._recorder_taps(), live=self.live,
+                                     flight_logs=self.record_flight_logs)
         self.camera = MocapCamera(self.qtm, self.mocap_hz, self.aircraft, self.obstacles, self.injector,
                                   self._scenario_time_of, self.recorder.mocap if self.recorder else None)
 

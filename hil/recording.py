@@ -278,7 +278,7 @@ class Recorder:
     companions stopped; :meth:`close` (also on an exception) merges the
     companions' flight logs and completes the file."""
 
-    def __init__(self, path: str | Path | None, taps: RunTaps, live: Any = None) -> None:
+    def __init__(self, path: str | Path | None, taps: RunTaps, live: Any = None, flight_logs: bool = True) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path) if path is not None else None
@@ -300,7 +300,7 @@ class Recorder:
         self._fault_phase: dict[int, int] = {}  # fault index -> phases written (0, 1 start/at, 2 end)
         self._t_last = taps.now()
         self._closed = False
-        self._merged = False
+        self._merged = not flight_logs  # without them: nothing to merge (a smaller file, replays the same)
         self.link_taps: list[Any] = []
         for aid, a in taps.aircraft.items():
             self.link_taps.append(_LinkTap(self, aid, "fc", a.fc_conn))

@@ -163,6 +163,8 @@ def hil_run(
     faults: Optional[Path] = typer.Option(None, help="fault file (fixtures/faults/*.toml)"),
     speed: str = typer.Option("lockstep", help="lockstep | a real-time factor (1 = wall-clock speed)"),
     record: Optional[Path] = typer.Option(None, help="write an MCAP recording of the run"),
+    record_flight_logs: bool = typer.Option(True, help="merge the companions' flight logs into the recording "
+                                                       "(--no-record-flight-logs: a smaller file that replays the same)"),
     junit: Optional[Path] = typer.Option(None, help="write a JUnit XML report"),
     method: str = typer.Option("safetaxi", help="safetaxi | wait-and-go | naive"),
     as_json: bool = typer.Option(False, "--json", help="the result as one JSON object"),
@@ -185,7 +187,7 @@ def hil_run(
                          None if record is None else str(record), None if junit is None else str(junit),
                          as_json, method, soc=soc, auto_approve=auto_approve, web_port=web_port,
                          soc_accounts=None if soc_accounts is None else str(soc_accounts), mocap_hz=mocap_hz,
-                         foxglove_port=foxglove_port))
+                         foxglove_port=foxglove_port, record_flight_logs=record_flight_logs))
 
 
 @hil_app.command("replay")
