@@ -7,8 +7,12 @@ Every control step returns a command that is safe to send:
    elapsed since it was computed, if rolled out from the current state it
    still satisfies every D-CBF constraint and the speed limits against the
    current obstacle predictions;
-3. ``brake``: otherwise, maximum deceleration (never below standstill) with
-   the rudder centred, which holds the heading of the kinematic model.
+3. ``brake``: otherwise, maximum deceleration (never below standstill), steering onto the
+   reference path's heading where the aircraft is: an aircraft that brakes in a corner with
+   its rudder centred stops off its route, pointing the wrong way, and a car-like vehicle
+   cannot turn back onto the route from rest without straying from it by a turn's width.
+   The safety net (:mod:`safetaxi.core.safety_net`) checks this command as any other; its
+   own backup brakes with the rudder centred.
 
 Each fallback is counted by cause; the next step tries the solver again. The
 solver is the compiled ``mpc_native.NativeDcbfMpc`` where a C compiler is
@@ -16,6 +20,7 @@ available, else the Python ``mpc.DcbfMpc`` (same problem, same optimum).
 """
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 
@@ -24,6 +29,8 @@ import numpy as np
 from .model import dcbf, rollout
 from .mpc import MpcParams, SolveResult, Status
 from .mpc_native import make_solver
+
+BRAKE_TURN_S = 0.3  # s: the braking fallback turns a heading error away over this long
 
 
 @dataclass
@@ -64,11 +71,23 @@ class MpcController:
             return self._emit(shifted[0], "shifted", result)
         self.events["fallback_brake"] += 1
         self._plan = None
-        return self._emit(self.brake(x), "brake", result)
+        return self._emit(self.brake(x, xref), "brake", result)
 
-    def brake(self, x: np.ndarray) -> np.ndarray:
-        v = float(x[3])
-        return np.array([0.0, -min(self.params.beta_max, max(v, 0.0) / self.params.dt)])
+    def brake(self, x: np.ndarray, xref: np.ndarray) -> np.ndarray:
+        """Maximum deceleration to rest, steering onto the heading the reference path has where
+        the aircraft will be ``BRAKE_TURN_S`` ahead (its nearest reference sample)."""
+        p = self.params
+        v = max(float(x[3]), 0.0)
+        beta = -min(p.beta_max, v / p.dt)
+        ref = np.asarray(xref, float)
+        if v <= 0.0 or not np.all(np.isfinite(ref[:, :3])):
+            return np.array([0.0, beta])
+        ahead = x[:2] + v * BRAKE_TURN_S * np.array([math.cos(x[2]), math.sin(x[2])])
+        d = ref[:, :2] - ahead
+        k = int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        err = math.remainder(float(ref[k, 2] - x[2]), math.tau)
+        phi = math.atan2(self.length * err, v * BRAKE_TURN_S)
+        return np.array([float(np.clip(phi, -p.phi_max, p.phi_max)), beta])
 
     def _emit(self, u: np.ndarray, source: str, result: SolveResult) -> Command:
         self._u_last = np.asarray(u, dtype=float).copy()

@@ -35,7 +35,6 @@ from .route import Route, eta
 
 KNOT_SPACING = 0.5  # m between timing knots along a route, at least
 KNOT_SPACING_S = 1.0  # s: ... or as far as the operating speed goes in this long (full-size taxi speeds)
-_MIN_GAP = 0.05  # m: a spacing knot this close to another one is dropped
 _SAME = 1e-3  # m: a zone's knot this close to another one is the same knot
 KNOT_MAX_DT = 1.5  # s: the longest time between two timing knots
 
@@ -97,7 +96,7 @@ def timing_knots(
     pushed back by each zone's delay: knots at or after a zone's entry take the
     full delay, knots before it a share that grows with their arc length since
     the previous zone (or the zone's ``ramp_from``) along a smoothstep
-    (3f^2 - 2f^3), so the aircraft slows
+    (3f^2 - 2f^3; from the route's start an ease-out, f (2 - f)), so the aircraft slows
     down smoothly instead of hurrying and waiting and is back at its operating
     speed when it enters the zone. ``v0``: the speed at the route's start (0: at rest; a
     re-timed reference starts where the aircraft is, at its speed).
@@ -108,7 +107,7 @@ def timing_knots(
     # give way to them. A candidate is kept when it is farther than its gap from every knot
     # kept so far: the nearest are its neighbours in the sorted list.
     own = [x for z in zones for x in (z.s_in, z.s_out, z.ramp_from) if 0.0 < x < route.length]
-    for s, gap in [(x, _SAME) for x in own] + [(x, _MIN_GAP) for x in np.arange(spacing, route.length, spacing)]:
+    for s, gap in [(x, _SAME) for x in own] + [(x, 0.5 * spacing) for x in np.arange(spacing, route.length, spacing)]:
         k = bisect.bisect_left(accepted, s)
         near = min(abs(s - accepted[j]) for j in (k - 1, k) if 0 <= j < len(accepted))
         if near > gap:
@@ -144,7 +143,11 @@ def _law(s: np.ndarray, length: float, speed: float, accel: float, t_start: floa
         span = max(z.s_in - anchor_s, 1e-9)
         ramp = (s > anchor_s) & (s < z.s_in)
         f = (s[ramp] - anchor_s) / span
-        shift[ramp] = anchor_d + z.delay * f * f * (3.0 - 2.0 * f)
+        # from the route's start (at rest, or where a re-timed reference starts) the slow-down
+        # begins at once (ease-out, f (2 - f)), as smooth into the zone as a smoothstep and never
+        # earlier than one; elsewhere the aircraft leaves its last gate on the earlier timing
+        ease = f * (2.0 - f) if anchor_s <= 0.0 else f * f * (3.0 - 2.0 * f)
+        shift[ramp] = anchor_d + z.delay * ease
         shift[s >= z.s_in - 1e-9] = total
         anchor_s, anchor_d = z.s_in, total
     return times + shift

@@ -78,11 +78,37 @@ def test_infeasible_start_brakes_and_reports():
     cmd = ctrl.control(x0, straight_ref(1.0), obs, radii)
     assert cmd.result.status is Status.INFEASIBLE
     assert cmd.source == "brake"
-    np.testing.assert_allclose(cmd.u, [0.0, -P.beta_max])  # full braking, rudder centred (holds heading)
+    np.testing.assert_allclose(cmd.u, [0.0, -P.beta_max])  # full braking; on a straight reference, rudder centred
     assert ctrl.events["infeasible"] == 1 and ctrl.events["fallback_brake"] == 1
     # recovers on the next step once the problem is solvable again
     cmd = ctrl.control(np.array([0, 0, 0, 0.5]), straight_ref(), np.zeros((0, N + 1, 2)), np.zeros(0))
     assert cmd.source == "mpc" and cmd.result.ok
+
+
+def test_braking_in_a_corner_stays_on_the_route():
+    """An aircraft that must brake while its route turns (45 degrees to the left, an arc of
+    radius 1 m) turns with it as it stops, instead of going straight on and stopping off the
+    route, pointing the wrong way: from there a car-like vehicle cannot get back onto the route
+    without straying by a turn's width."""
+    radius, v0 = 1.0, 0.8
+    arc = np.linspace(0.0, np.pi / 4, 80)
+    path = np.column_stack([radius * np.sin(arc), radius * (1 - np.cos(arc)), arc, np.full(80, v0)])
+    ctrl = MpcController(P, L)
+
+    def stop(steer: bool) -> np.ndarray:
+        x = np.array([0.0, 0.0, 0.0, v0])
+        for _ in range(20):
+            u = ctrl.brake(x, path)
+            assert u[1] == pytest.approx(-min(P.beta_max, x[3] / P.dt)) and abs(u[0]) <= P.phi_max + 1e-12
+            x = rollout(x, (u if steer else u * [0.0, 1.0])[None], P.dt, L)[1]
+        assert x[3] == pytest.approx(0.0)
+        k = np.argmin(np.hypot(*(path[:, :2] - x[:2]).T))
+        return np.array([np.hypot(*(path[k, :2] - x[:2])), abs(path[k, 2] - x[2])])
+
+    (off, heading_err), (off_straight, heading_err_straight) = stop(True), stop(False)
+    assert heading_err < 0.05 < heading_err_straight and off < 0.5 * off_straight  # on the arc, turned with it
+    # at rest it does not steer: nothing moves
+    np.testing.assert_allclose(ctrl.brake(np.array([0.3, 0.05, 0.3, 0.0]), path), [0.0, 0.0])
 
 
 def test_iteration_cap_falls_back_to_shifted_plan_when_safe():
