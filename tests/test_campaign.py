@@ -113,28 +113,71 @@ def test_the_command_runs_resumes_and_reports(tmp_path):
     assert json.loads((out / "report.json").read_text())["cases"] == 12
     # results of one separation are not resumed with another
     r = _campaign(out, "--n", "3", "--resume", "--separation", "delta_t_safe")
-    assert r.returncode == 2 and "resume with that" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "--separation geometry --through sim; resume with those" in r.stderr and "Traceback" not in r.stderr
     assert len(_lines(out)) == 12
 
 
-def test_the_hil_sample_report_counts_what_agrees_and_explains_what_does_not():
-    from safetaxi.bench.campaign_hil import summarize as hil_summary
+def _hil_row(fam, seed, sim, hil, t_sim=None, t_hil=None, **kw):
+    return {"family": fam, "seed": seed, "method": "safetaxi", "through": "hil", "fault_file": None,
+            "outcome": hil, "comp_time_s": t_hil, "sim": {"outcome": sim, "comp_time_s": t_sim},
+            "diverged": sim != hil, "faults_ok": None, "incidents": [], "wall_s": 30.0, **kw}
 
-    def row(fam, seed, sim, hil, t_sim=None, t_hil=None, **kw):
-        return {"family": fam, "seed": seed, "sim": sim, "hil": hil, "comp_time_s": {"sim": t_sim, "hil": t_hil},
-                "wall_s": 30.0, **kw}
 
-    rows = [row("single", 0, "completed", "completed", 30.0, 30.4), row("single", 1, "refused", "refused"),
-            row("dense8", 0, "completed", "completed", 40.0, 43.0),
-            row("dense8", 1, "completed", "deadlock", 41.0, None,
-                stuck=[{"aircraft": "a2", "reason": "failsafe: S bad_signature"}]),
-            {"family": "chain", "seed": 0, "sim": "completed", "hil": "error", "error": "HarnessError: boom", "wall_s": 1.0}]
-    s = hil_summary(rows)
-    assert (s["runs"], s["same_outcome"]) == (5, 3)
-    assert s["families"]["dense8"] == {"runs": 2, "agree": 1, "disagreements": [
-        {"seed": 1, "sim": "completed", "hil": "deadlock", "stuck": rows[3]["stuck"], "incidents": None, "error": None}]}
-    assert s["wall_s"] == 121.0  # the runs' own wall time, also for a resumed sample
-    assert s["completion_time_delta_s"] == {"median": pytest.approx(1.7), "max": pytest.approx(3.0)}
-    assert "- dense8 seed 1: simulate completed, HIL deadlock: a2: failsafe: S bad_signature" in s["text"]
-    assert "- chain seed 0: simulate completed, HIL error: HarnessError: boom" in s["text"]
-    assert "5 scenarios, 3 with the same outcome (60.0%)" in s["text"]
+def test_the_hil_part_of_the_report_counts_what_agrees_and_explains_what_does_not():
+    from safetaxi.campaign.report import through_hil
+
+    rows = [_hil_row("single", 0, "completed", "completed", 30.0, 30.4), _hil_row("single", 1, "refused", "refused"),
+            _hil_row("dense8", 0, "completed", "completed", 40.0, 43.0),
+            _hil_row("dense8", 1, "completed", "deadlock", 41.0, None, recording="recordings/dense8-1-safetaxi-hil.mcap",
+                     stuck=[{"aircraft": "a2", "reason": "failsafe: S bad_signature"}]),
+            _hil_row("chain", 0, "completed", "completed", 20.0, 20.0, fault_file="/f/noise.toml", faults_ok=False,
+                     faults=[{"fault": "noise", "checks": [{"expect": "no_failsafe", "ok": False, "detail": "a1 at 3 s"}]}])]
+    h = through_hil(rows)
+    assert (h["runs"], h["same_outcome"], h["faults_failed"]) == (5, 4, 1)
+    assert h["families"]["dense8"]["agree"] == 1 and len(h["families"]["dense8"]["disagreements"]) == 1
+    assert h["wall_s"] == 150.0
+    assert h["completion_time_delta_s"] == {"median": pytest.approx(0.4), "max": pytest.approx(3.0)}
+    text = markdown(summarize(rows))
+    assert ("- dense8 seed 1 safetaxi: simulate completed, HIL deadlock: a2: failsafe: S bad_signature "
+            "(recording recordings/dense8-1-safetaxi-hil.mcap)") in text
+    assert "- chain seed 0 safetaxi (noise.toml): simulate completed, HIL completed: noise: no_failsafe: a1 at 3 s" in text
+    assert "FAIL all: HIL: the same outcome as simulate" in text
+    assert [failing(r) for r in rows] == [False, False, False, True, True]
+
+
+def test_the_junit_file_has_one_case_per_run_and_says_why_one_failed(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    from safetaxi.campaign.junit import write_junit
+
+    rows = [_row(0, "safetaxi", "completed"), _row(0, "wait-and-go", "deadlock"),
+            {**_row(1, "safetaxi", "deadlock"), "stuck": [{"aircraft": "a3", "reason": "order: waiting for a1"}]},
+            {**_row(2, "safetaxi", "error"), "error": "RuntimeError: <boom> & \"quotes\""},
+            _hil_row("single", 3, "completed", "deadlock", recording="recordings/x.mcap")]
+    write_junit(rows, tmp_path / "junit.xml")
+    suite = ET.parse(tmp_path / "junit.xml").getroot().find("testsuite")
+    assert (suite.get("tests"), suite.get("failures"), suite.get("errors")) == ("5", "2", "1")
+    cases_ = {c.get("name"): c for c in suite.findall("testcase")}
+    assert set(cases_) == {"single-0-safetaxi", "single-0-wait-and-go", "single-1-safetaxi", "single-2-safetaxi",
+                           "single-3-safetaxi-hil"}
+    assert cases_["single-0-wait-and-go"].find("failure") is None  # the baseline's deadlocks are its own
+    assert cases_["single-1-safetaxi"].find("failure").get("message") == "deadlock; a3 stuck: order: waiting for a1"
+    assert cases_["single-2-safetaxi"].find("error").get("message") == "RuntimeError: <boom> & \"quotes\""
+    assert "HIL deadlock, simulate completed; recording recordings/x.mcap" in cases_["single-3-safetaxi-hil"].find("failure").text
+
+
+def test_the_report_is_rewritten_as_results_arrive_not_after_every_one(tmp_path):
+    from safetaxi.campaign.report import LiveReport
+
+    live = LiveReport(tmp_path, every_s=3600.0, plots_every_s=3600.0)
+    rows = [_row(0, "safetaxi", "completed")]
+    live(rows[0], rows, 3)
+    assert json.loads((tmp_path / "report.json").read_text())["cases"] == 1  # the first result: written at once
+    assert (tmp_path / "junit.xml").is_file() and (tmp_path / "outcomes.png").is_file()
+    rows.append(_row(0, "wait-and-go", "completed"))
+    live(rows[1], rows, 3)
+    assert json.loads((tmp_path / "report.json").read_text())["cases"] == 1  # within every_s: not yet
+    rows.append(_row(1, "safetaxi", "completed"))
+    live(rows[2], rows, 3)
+    assert json.loads((tmp_path / "report.json").read_text())["cases"] == 3  # the last one: always
+    assert not list(tmp_path.glob("*.tmp"))

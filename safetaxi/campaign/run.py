@@ -1,20 +1,21 @@
-"""Running a campaign: every (family, seed, method) case on all cores, results as they arrive.
+"""Running a campaign: every (family, seed, method) case on a pool of workers, results as they arrive.
 
-Each case generates its scenario from the family and seed (:mod:`.families`), runs
-``simulate`` with one method and keeps the run's summary with the family, the seed and the
-wall time. Results go to ``results.jsonl`` in the output directory one line per case as soon
-as it finishes, so a cancelled campaign keeps what it finished and ``resume`` continues it
-(cases already in the file are not run again). A case whose SAFE-TAXI run did not complete
-(refusals aside), or had an incident, has its scenario written to ``failing/`` as a scenario
-file, to rerun with ``safetaxi simulate`` and keep as a regression fixture.
+Each case generates its scenario from the family and seed (:mod:`.families`) and runs it with
+one method: through ``simulate`` here (:func:`run_case`), or through the HIL harness with a
+fault file (``hil.campaign_case.run_case``, given as the ``runner``). Its row is the run's
+summary with the family, the seed and the wall time. Rows go to ``results.jsonl`` in the
+output directory one line per case as soon as it finishes, so a cancelled campaign keeps what
+it finished and ``resume`` continues it (cases already in the file are not run again). A
+failing case (:func:`failing`) has its scenario written to ``failing/`` as a scenario file, to
+rerun with ``safetaxi simulate`` and keep as a regression fixture. The pool is a local process
+pool or a Ray cluster (:mod:`.pools`): the same cases, the same rows.
 """
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -23,6 +24,7 @@ from .families import document
 
 RESULTS = "results.jsonl"
 FAILING = "failing"
+THROUGH = ("sim", "hil")
 
 
 @dataclass(frozen=True)
@@ -31,10 +33,23 @@ class Case:
     seed: int
     method: str
     separation: str | None = None  # the planner's mode, when not the project default
+    through: str = "sim"  # "sim": simulate; "hil": the HIL harness (lockstep), compared with simulate
+    fault_file: str | None = None  # a fault file for a HIL run (its path)
 
     @property
-    def key(self) -> tuple[str, int, str]:
-        return self.family, self.seed, self.method
+    def key(self) -> tuple[str, int, str, str, str | None]:
+        return self.family, self.seed, self.method, self.through, self.fault_file
+
+    @property
+    def name(self) -> str:
+        """Unique in a campaign: a file name and a JUnit test case's."""
+        tail = "" if self.fault_file is None else "-" + Path(self.fault_file).stem
+        return f"{self.family}-{self.seed}-{self.method}" + ("-hil" if self.through == "hil" else "") + tail
+
+
+def key_of(row: dict[str, Any]) -> tuple[str, int, str, str, str | None]:
+    """A result row's case key (rows written before HIL campaigns are ``sim`` without faults)."""
+    return row["family"], row["seed"], row["method"], row.get("through", "sim"), row.get("fault_file")
 
 
 def scenario_of(family: str, seed: int, separation: str | None = None):
@@ -44,27 +59,40 @@ def scenario_of(family: str, seed: int, separation: str | None = None):
     return parse_scenario(document(family, seed, separation), f"{family}-{seed}")
 
 
-def run_case(case: Case) -> dict[str, Any]:
-    """One case, in a worker process: the run's summary, the family, seed and wall time."""
+def row_of(case: Case) -> dict[str, Any]:
+    """The fields of a case every row starts with."""
+    return {"family": case.family, "seed": case.seed, "separation": case.separation, "through": case.through,
+            "fault_file": case.fault_file}
+
+
+def run_case(case: Case, out_dir: str | None = None) -> dict[str, Any]:
+    """One case through ``simulate``, in a worker: the run's summary with the case and the wall
+    time. (``out_dir``: where a runner may keep files; this one keeps none.)"""
     from safetaxi.core.closed_loop import simulate
     from safetaxi.files.results import RunResult
 
     t0 = time.perf_counter()
     summary = RunResult.from_sim(simulate(scenario_of(case.family, case.seed, case.separation), case.method)).to_json()
-    return {"family": case.family, "seed": case.seed, "separation": case.separation, **summary,
-            "wall_s": round(time.perf_counter() - t0, 3)}
+    return {**row_of(case), **summary, "wall_s": round(time.perf_counter() - t0, 3)}
 
 
 def failing(row: dict[str, Any]) -> bool:
-    """A SAFE-TAXI run to keep as a regression case."""
+    """A run to keep as a regression case: one that crashed, a HIL run whose outcome is not
+    simulate's or whose fault expectations failed, a SAFE-TAXI run that did not complete
+    (refusals aside) or had an incident."""
+    if row["outcome"] == "error" or row.get("diverged") or row.get("faults_ok") is False:
+        return True
     return row["method"] == "safetaxi" and (row["outcome"] not in ("completed", "refused") or bool(row["incidents"]))
 
 
 def cases(families: Iterable[str], n: int, methods: Iterable[str], first_seed: int = 0,
-          separation: str | None = None) -> list[Case]:
-    """Seed by seed across the families, so a campaign cut short covers every family alike."""
-    families, methods = list(families), list(methods)
-    return [Case(f, s, m, separation) for s in range(first_seed, first_seed + n) for f in families for m in methods]
+          separation: str | None = None, through: str = "sim",
+          fault_files: Iterable[str | None] = (None,)) -> list[Case]:
+    """Seed by seed across the families (then methods, then fault files), so a campaign cut
+    short covers every family alike."""
+    families, methods, fault_files = list(families), list(methods), list(fault_files)
+    return [Case(f, s, m, separation, through, x) for s in range(first_seed, first_seed + n)
+            for f in families for m in methods for x in fault_files]
 
 
 def load_results(out_dir: Path) -> list[dict[str, Any]]:
@@ -81,22 +109,26 @@ def load_results(out_dir: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def run_campaign(todo: list[Case], out_dir: Path, *, workers: int | None = None, resume: bool = False,
-                 on_result: Callable[[dict[str, Any], int, int], None] | None = None,
+def run_campaign(todo: list[Case], out_dir: Path, pool: Any, *, runner: Callable[[Case, str], dict[str, Any]] = run_case,
+                 resume: bool = False, on_result: Callable[[dict[str, Any], list[dict[str, Any]], int], None] | None = None,
                  scenario_text: Callable[[str, int, str | None], str] | None = None) -> list[dict[str, Any]]:
-    """Run the cases not yet in ``out_dir`` (all of them unless ``resume``); every result is
-    appended to ``results.jsonl`` as it arrives. Returns every result of the campaign."""
+    """Run the cases not yet in ``out_dir`` (all of them unless ``resume``) on ``pool``
+    (:mod:`.pools`; ``pool.slots`` cases are kept in flight); every result is appended to
+    ``results.jsonl`` as it arrives, then ``on_result(row, rows so far, total)``. Returns every
+    result of the campaign."""
     out_dir.mkdir(parents=True, exist_ok=True)
     done = load_results(out_dir) if resume else []
     if not resume:
         (out_dir / RESULTS).write_text("")
-    seen = {(r["family"], r["seed"], r["method"]) for r in done}
+    wanted = {c.key for c in todo}
+    seen = {key_of(r) for r in done}
     pending = [c for c in todo if c.key not in seen]
-    rows = [r for r in done if (r["family"], r["seed"], r["method"]) in {c.key for c in todo}]
-    workers = workers or max(1, os.cpu_count() or 1)
-    with open(out_dir / RESULTS, "a") as sink, ProcessPoolExecutor(workers) as pool:
-        running = {pool.submit(run_case, c): c for c in pending[: 2 * workers]}
-        queue = pending[2 * workers:]
+    rows = [r for r in done if key_of(r) in wanted]
+    total = len(rows) + len(pending)
+    in_flight = 2 * max(1, pool.slots)
+    with open(out_dir / RESULTS, "a") as sink:
+        running = {pool.submit(runner, c, str(out_dir)): c for c in pending[:in_flight]}
+        queue = pending[in_flight:]
         while running:
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for f in finished:
@@ -104,21 +136,20 @@ def run_campaign(todo: list[Case], out_dir: Path, *, workers: int | None = None,
                 try:
                     row = f.result()
                 except Exception as exc:  # a case that crashed is a result too, never lost
-                    row = {"family": c.family, "seed": c.seed, "separation": c.separation, "method": c.method,
-                           "outcome": "error",
+                    row = {**row_of(c), "method": c.method, "outcome": "error",
                            "error": f"{type(exc).__name__}: {exc}", "incidents": [], "wall_s": None}
                 sink.write(json.dumps(row) + "\n")
                 sink.flush()
                 rows.append(row)
-                if scenario_text is not None and (failing(row) or row["outcome"] == "error"):
+                if scenario_text is not None and failing(row):
                     d = out_dir / FAILING
                     d.mkdir(exist_ok=True)
                     (d / f"{c.family}-{c.seed}.toml").write_text(scenario_text(c.family, c.seed, c.separation))
                 if on_result is not None:
-                    on_result(row, len(rows), len(rows) + len(running) + len(queue) - 1)
+                    on_result(row, rows, total)
                 if queue:
                     nxt = queue.pop(0)
-                    running[pool.submit(run_case, nxt)] = nxt
+                    running[pool.submit(runner, nxt, str(out_dir))] = nxt
     return rows
 
 
@@ -133,8 +164,9 @@ class Progress:
         self.t0 = time.monotonic()
         self.failing = 0
 
-    def __call__(self, row: dict[str, Any], done: int, total: int) -> None:
-        self.failing += failing(row) or row["outcome"] == "error"
+    def __call__(self, row: dict[str, Any], rows: list[dict[str, Any]], total: int) -> None:
+        done = len(rows)
+        self.failing += failing(row)
         elapsed = time.monotonic() - self.t0
         eta = elapsed / max(done - self.already, 1) * max(self.total - done, 0)
         filled = int(self.WIDTH * done / self.total)
@@ -145,5 +177,5 @@ class Progress:
             self.stream.write("\n")
 
 
-__all__ = ["Case", "cases", "run_case", "run_campaign", "load_results", "failing", "scenario_of", "Progress",
-           "RESULTS", "FAILING"]
+__all__ = ["Case", "cases", "run_case", "run_campaign", "load_results", "failing", "scenario_of", "row_of", "key_of",
+           "Progress", "RESULTS", "FAILING", "THROUGH"]

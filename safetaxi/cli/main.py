@@ -140,18 +140,27 @@ def campaign(
     n: int = typer.Option(20, "--n", help="scenarios per family (seeds first_seed .. first_seed + n - 1)"),
     methods: str = typer.Option("safetaxi,wait-and-go", help="comma-separated methods or all"),
     first_seed: int = typer.Option(0, min=0, help="the first seed"),
-    workers: int = typer.Option(0, min=0, help="worker processes (0 = one per core)"),
+    workers: int = typer.Option(0, min=0, help="worker processes (0 = one per core; through hil, one per two cores)"),
     resume: bool = typer.Option(False, help="keep the cases already in OUT/results.jsonl, run the rest"),
     separation: Optional[str] = typer.Option(None, help="the planner's separation for every case: geometry "
                                                          "(the project default) or delta_t_safe (the paper's eq. (timeslots))"),
+    through: str = typer.Option("sim", help="sim: simulate; hil: the HIL harness in lockstep (the companion "
+                                            "processes), each outcome compared with simulate's"),
+    faults: str = typer.Option("", help="comma-separated fault files (fixtures/faults/*.toml), each case run "
+                                        "under each (needs --through hil)"),
+    ray: Optional[str] = typer.Option(None, help="run on a Ray cluster: auto, HOST:PORT or ray://HOST:10001 "
+                                                 "(the [cluster] extra)"),
 ) -> None:
-    """Randomized scenarios from named families, each method on each, on all cores; writes a report
-    (Markdown, JSON, figures) and the failing scenarios as scenario files. Exit 1 when a target fails."""
+    """Randomized scenarios from named families, each method on each, through simulate or the HIL
+    harness, on all cores or a Ray cluster; writes a report (Markdown, JSON, JUnit XML, figures) as
+    results arrive, the failing scenarios as scenario files and, through HIL, the failing runs'
+    recordings. Exit 1 when a target fails."""
     from .campaign import run as run_campaign
 
     try:
         code = run_campaign(families, n, methods, out, first_seed=first_seed, workers=workers or None,
-                            resume=resume, progress=sys.stderr.isatty(), separation=separation)
+                            resume=resume, progress=sys.stderr.isatty(), separation=separation, through=through,
+                            faults=[Path(x.strip()) for x in faults.split(",") if x.strip()], ray=ray)
     except ValueError as exc:
         _fail(str(exc))
     raise typer.Exit(code)
@@ -277,24 +286,6 @@ def bench_hil(
     report = run(runs=runs, realtime=realtime)
     text = report.pop("text")
     typer.echo(json.dumps(report, indent=2) if as_json else text)
-
-
-@bench_app.command("campaign-hil")
-def bench_campaign_hil(
-    out: Path = typer.Option(Path("out/campaign"), help="a campaign's directory (safetaxi campaign --out)"),
-    per_family: int = typer.Option(8, min=1, max=1000, help="scenarios per family (the first seeds)"),
-    resume: bool = typer.Option(False, help="keep the runs already in OUT/hil.jsonl"),
-) -> None:
-    """A sample of a campaign's scenarios through the HIL harness (lockstep), each outcome against
-    simulate's; writes OUT/hil.jsonl and OUT/hil_report.md. Exit 1 when an outcome differs."""
-    from safetaxi.bench.campaign_hil import run
-
-    try:
-        report = run(out, per_family, resume=resume)
-    except ValueError as exc:
-        _fail(str(exc))
-    typer.echo(report["text"])
-    raise typer.Exit(0 if report["same_outcome"] == report["runs"] else 1)
 
 
 @bench_app.command("fuzz")

@@ -1,0 +1,75 @@
+"""``safetaxi campaign --ray ADDRESS``: a local Ray head on loopback with two workers runs the
+same cases as the local process pool and gives the same report (timings aside)."""
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from safetaxi.paths import program_env
+
+pytest.importorskip("ray", reason="the [cluster] extra (scripts/test.sh installs it)")
+
+TIMINGS = {"wall_s", "wall_s_mean", "throughput_cases_per_min", "solver_p99_ms", "plots"}
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def ray_head():
+    ray = str(Path(sys.executable).with_name("ray"))
+    tmp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths must fit in 107 bytes
+    port = _free_tcp_port()
+    start = subprocess.run(
+        [ray, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}", "--num-cpus=2",
+         "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={tmp}", "--object-store-memory=100000000"],
+        env=program_env(), capture_output=True, text=True, timeout=180)
+    assert start.returncode == 0, start.stdout + start.stderr
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        subprocess.run([ray, "stop", "--force"], env=program_env(), capture_output=True, timeout=120)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _without_timings(x):
+    if isinstance(x, dict):
+        return {k: _without_timings(v) for k, v in x.items() if k not in TIMINGS}
+    if isinstance(x, list):
+        return [_without_timings(v) for v in x]
+    return x
+
+
+def _campaign(out: Path, *args: str) -> dict:
+    r = subprocess.run([sys.executable, "-m", "safetaxi.cli", "campaign", "--out", str(out), "--families",
+                        "single,walkers", "--n", "2", *args], env=program_env(), capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode in (0, 1), r.stderr  # 1: a target failed on so few cases; the report says which
+    return json.loads((out / "report.json").read_text())
+
+
+def test_a_campaign_on_ray_gives_the_local_pools_report(ray_head, tmp_path):
+    on_ray = _campaign(tmp_path / "ray", "--ray", ray_head)
+    local = _campaign(tmp_path / "local", "--workers", "2")
+    assert on_ray["cases"] == local["cases"] == 8
+    assert _without_timings(on_ray) == _without_timings(local)
+    rows = {(r["family"], r["seed"], r["method"]): r for r in
+            map(json.loads, (tmp_path / "ray" / "results.jsonl").read_text().splitlines())}
+    assert all(r["outcome"] != "error" for r in rows.values()), [r.get("error") for r in rows.values()]
+
+
+def test_an_unreachable_ray_address_is_a_clear_error(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "safetaxi.cli", "campaign", "--out", str(tmp_path / "c"), "--n", "1",
+                        "--ray", f"127.0.0.1:{_free_tcp_port()}"], env=program_env(), capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 2 and "no Ray cluster there" in r.stderr and "Traceback" not in r.stderr
