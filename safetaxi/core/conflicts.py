@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -111,13 +112,14 @@ def pair_conflicts(a: str, route_a: Route, b: str, route_b: Route, sep: float,
     if np.any(A.lo - sep > B.hi) or np.any(B.lo - sep > A.hi):
         return []
     pairs = A.tree.query_ball_tree(B.tree, sep)
-    cells = [(i, j) for i, js in enumerate(pairs) for j in js]
-    if not cells:
+    counts = np.fromiter((len(js) for js in pairs), dtype=np.int64, count=len(pairs))
+    if not counts.sum():
         return []
+    cells = np.column_stack([np.repeat(np.arange(len(pairs)), counts),
+                             np.fromiter((j for js in pairs for j in js), dtype=np.int64, count=int(counts.sum()))])
     out = []
-    for comp in _components(cells):
-        idx = np.array(comp)
-        ia, ib = idx[:, 0], idx[:, 1]
+    for idx in _components(cells):
+        ia, ib = cells[idx, 0], cells[idx, 1]
         d = np.linalg.norm(pa[ia] - pb[ib], axis=1)
         k = int(np.argmin(d))
         where = 0.5 * (pa[ia[k]] + pb[ib[k]])
@@ -126,12 +128,38 @@ def pair_conflicts(a: str, route_a: Route, b: str, route_b: Route, sep: float,
     return out
 
 
-def _components(cells: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
-    """Connected components of grid cells (8-neighbourhood), each in the order of ``cells``,
-    sorted by their smallest cell. Vectorized (a shared segment of two long routes is tens of
-    thousands of cells): the neighbours are found by sorted cell keys, the components by
-    scipy's connected_components."""
+#: a component search on a dense grid (image labelling) when the cells' bounding box has at most
+#: this many grid points per cell (or this many in all): far cheaper than a sparse graph for
+#: the compact blobs of crossings, the sparse graph stays for long diagonal bands
+_DENSE_PER_CELL, _DENSE_MIN = 16, 65536
+_EIGHT = np.ones((3, 3), dtype=bool)
+
+
+def _components(cells: np.ndarray) -> list[np.ndarray]:
+    """Connected components of grid cells (8-neighbourhood): for each, the indices of its cells
+    in ``cells`` (ascending), the components sorted by their smallest cell."""
     c = np.asarray(cells, dtype=np.int64)
+    lo = c.min(axis=0)
+    shape = c.max(axis=0) - lo + 1
+    if shape[0] * shape[1] <= max(_DENSE_MIN, _DENSE_PER_CELL * len(c)):
+        grid = np.zeros(tuple(shape), dtype=bool)
+        grid[c[:, 0] - lo[0], c[:, 1] - lo[1]] = True
+        image, _ = ndimage.label(grid, structure=_EIGHT)
+        labels = image[c[:, 0] - lo[0], c[:, 1] - lo[1]]
+    else:
+        labels = _sparse_labels(c)
+    order = np.argsort(labels, kind="stable")
+    cuts = np.flatnonzero(np.diff(labels[order])) + 1
+    comps = np.split(order, cuts)
+    width = int(c[:, 1].max()) + 1
+    keys = c[:, 0] * width + c[:, 1]
+    return sorted(comps, key=lambda g: int(keys[g].min()))
+
+
+def _sparse_labels(c: np.ndarray) -> np.ndarray:
+    """Component labels of cells by a sparse neighbour graph (the neighbours found by sorted
+    cell keys) and scipy's connected_components: for cells spread over a large box (a shared
+    segment of two long routes is tens of thousands of cells along a diagonal)."""
     width = int(c[:, 1].max()) + 3
     keys = (c[:, 0] + 1) * width + (c[:, 1] + 1)
     order = np.argsort(keys, kind="stable")
@@ -145,14 +173,9 @@ def _components(cells: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
         rows.append(np.nonzero(hit)[0])
         cols.append(order[pos[hit]])
     r, k = np.concatenate(rows), np.concatenate(cols)
-    n = len(cells)
+    n = len(c)
     adj = coo_matrix((np.ones(len(r), dtype=np.int8), (r, k)), shape=(n, n))
-    _, labels = connected_components(adj, directed=False)
-    groups: dict[int, list[int]] = {}
-    for idx, lab in enumerate(labels.tolist()):
-        groups.setdefault(lab, []).append(idx)
-    comps = [[cells[i] for i in g] for g in groups.values()]
-    return sorted(comps, key=lambda g: min(g))
+    return connected_components(adj, directed=False)[1]
 
 
 def _kind(sa: np.ndarray, sb: np.ndarray, sep: float) -> str:

@@ -12,6 +12,7 @@ An intersection's conflict zone is the disc (center, radius); the slot
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -41,8 +42,8 @@ class Route:
 
     def point_at(self, s: float) -> np.ndarray:
         cum = self.arclength
-        s = float(np.clip(s, 0.0, cum[-1]))
-        i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+        s = min(max(float(s), 0.0), float(cum[-1]))
+        i = min(max(int(np.searchsorted(cum, s, side="right")) - 1, 0), len(cum) - 2)
         frac = (s - cum[i]) / (cum[i + 1] - cum[i])
         return self.points[i] + frac * (self.points[i + 1] - self.points[i])
 
@@ -115,35 +116,29 @@ class Route:
         inner = [p for p, s in zip(self.points, cum) if s0 + 1e-6 < s < s1 - 1e-6]
         return Route(np.array([self.point_at(s0), *inner, self.point_at(s1)]))
 
-    def _distance_to(self, c: np.ndarray) -> float:
-        a, d = self.points[:-1], np.diff(self.points, axis=0)
-        f = np.clip(np.einsum("ij,ij->i", c - a, d) / np.einsum("ij,ij->i", d, d), 0.0, 1.0)
-        return float(np.min(np.linalg.norm(a + f[:, None] * d - c, axis=1)))
-
     def zone_crossing(self, center: np.ndarray, radius: float) -> tuple[float, float] | None:
         """Arc lengths (s_in, s_out) of the first entry into and exit from a disc, or None."""
         cum = self.arclength
         c = np.asarray(center, dtype=float)
-        if self._distance_to(c) > radius:  # no segment reaches the disc: no root below
+        a, d = self.points[:-1], np.diff(self.points, axis=0)
+        ac = a - c
+        # |a + f d - c|^2 = radius^2, f in [0, 1], for every segment at once; only the segments
+        # that reach the disc are walked, in order
+        qa = np.einsum("ij,ij->i", d, d)
+        qb = 2.0 * np.einsum("ij,ij->i", d, ac)
+        qc = np.einsum("ij,ij->i", ac, ac) - radius * radius
+        disc = qb * qb - 4.0 * qa * qc
+        if not np.any(disc >= 0):  # no segment's line reaches the disc: no root below
             return None
-        s_in = 0.0 if np.linalg.norm(self.points[0] - c) <= radius else None
-        for i in range(len(self.points) - 1):
-            a, b = self.points[i], self.points[i + 1]
-            d = b - a
+        s_in = 0.0 if qc[0] <= 0.0 else None
+        for i in np.flatnonzero(disc >= 0).tolist():
+            root = math.sqrt(float(disc[i]))
             seg_len = cum[i + 1] - cum[i]
-            # |a + f d - c|^2 = radius^2, f in [0, 1]
-            qa = float(np.dot(d, d))
-            qb = 2.0 * float(np.dot(d, a - c))
-            qc = float(np.dot(a - c, a - c)) - radius * radius
-            disc = qb * qb - 4 * qa * qc
-            if disc < 0:
-                continue
-            root = np.sqrt(disc)
-            for f in sorted(((-qb - root) / (2 * qa), (-qb + root) / (2 * qa))):
+            for f in sorted(((-qb[i] - root) / (2 * qa[i]), (-qb[i] + root) / (2 * qa[i]))):
                 if not 0.0 <= f <= 1.0:
                     continue
                 s = cum[i] + f * seg_len
-                inside_after = np.linalg.norm(a + min(f + 1e-6, 1.0) * d - c) < radius
+                inside_after = np.linalg.norm(a[i] + min(f + 1e-6, 1.0) * d[i] - c) < radius
                 if s_in is None and inside_after:
                     s_in = s
                 elif s_in is not None and not inside_after and s > s_in:
