@@ -109,7 +109,8 @@ from .faults import FaultFile, FaultInjector, check_targets, load_faults
 from .mavlink_relay import MavlinkRelay
 from .operator import Action, ScriptedOperator
 from .outcome import OutcomeMonitor
-from .processes import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError, free_udp_port, spawn_companion,
+from .ports import free_udp_port
+from .processes import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError, spawn_companion,
                         start_companion, stop_companions)
 from .recording import AircraftTap, Recorder, RunInfo, RunTaps
 from .run_result import (DEPLOYMENT_STEP_BUDGET_MS, FlightLogStats, aircraft_links, control_steps, deadline_misses,

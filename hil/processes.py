@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -29,14 +28,6 @@ TICK_TIMEOUT_S = 20.0  # wall: one tick of every companion
 
 class HarnessError(RuntimeError):
     """A program the harness runs failed or did not answer in time."""
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def stop_process_group(proc: subprocess.Popen, grace_s: float = 5.0) -> Optional[int]:
@@ -148,5 +139,5 @@ async def stop_companions(comps: list[CompanionProc], timeout_s: float = 20.0) -
     return codes
 
 
-__all__ = ["HarnessError", "STARTUP_TIMEOUT_S", "TICK_TIMEOUT_S", "free_udp_port", "stop_process_group",
+__all__ = ["HarnessError", "STARTUP_TIMEOUT_S", "TICK_TIMEOUT_S", "stop_process_group",
            "CompanionProc", "start_companion", "spawn_companion", "stop_companions"]

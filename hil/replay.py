@@ -77,7 +77,8 @@ from safetaxi.wire.lockstep import LockstepDriver
 from safetaxi.wire.mavlink.signing import unix_to_signing_timestamp
 
 from .actuator_port import ActuatorPort
-from .processes import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError, free_udp_port, start_companion,
+from .ports import free_udp_port
+from .processes import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError, start_companion,
                         stop_companions)
 from .recording import FORMAT, LINKS, META_RESULT, META_RUN, PPM_CHANNELS, VERSION, packet_info, read_metadata
 from .scenario_run import CompanionSetup, hil_signing_key

@@ -51,7 +51,8 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from hil.emulators.qtm_server import QtmServer
-from hil.processes import STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError, free_udp_port
+from hil.ports import free_udp_port
+from hil.processes import STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError
 from hil.rigs.companion_rig import CompanionProcess, Peer, write_config
 from hil.rosbag_source import ReplayFrame, RosbagPoses, read_rosbag_poses
 from safetaxi.constants import HIL_TICK_US, SIM_START_US, SOC_SYSTEM_ID

@@ -19,7 +19,8 @@ from safetaxi.files.results import SocCommand, SocResult
 from safetaxi.wire.lockstep import LockstepDriver
 
 from .faults import FaultInjector
-from .processes import HarnessError, free_udp_port
+from .ports import free_udp_port
+from .processes import HarnessError
 from .soc_process import SocProcess
 
 SOC_PLAN_TIMEOUT_S = 30.0  # simulation time: the real SOC must have planned by then

@@ -23,7 +23,6 @@ import asyncio
 import hashlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -43,21 +42,13 @@ from safetaxi.wire.mavlink.mission_transfer import MissionDownloader, MissionUpl
 from safetaxi.wire.mavlink.signing import SigningPolicy
 from safetaxi.wire.mavlink.url import parse_link_url
 from hil.emulators.ppm_converter import PtyPpmConverter
+from hil.ports import free_udp_port
 from hil.emulators.qtm_server import QtmServer
 
 KEY = hashlib.sha256(b"safe-taxi companion process test").digest()
 WRONG_KEY = hashlib.sha256(b"not the aircraft's key").digest()
 GEO = GeoReference(*LAB_ORIGIN, 1.0)
 IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-    finally:
-        s.close()
 
 
 def rotation(theta: float) -> tuple:

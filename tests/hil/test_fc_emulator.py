@@ -10,6 +10,7 @@ import time
 
 import pytest
 
+from hil.ports import free_udp_port
 from safetaxi.wire.mavlink.telemetry import odometry
 from safetaxi.wire.mavlink.dialect import COMP_ONBOARD_COMPUTER, mavlink
 from safetaxi.wire.mavlink.signing import SigningPolicy
@@ -280,23 +281,13 @@ def test_delay_fault_holds_packets_on_the_sim_clock_in_order():
         fc.close()
 
 
-def _free_udp_port() -> int:
-    import socket
-
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
-
-
 def test_mavsdk_connects_as_to_an_autopilot():
     pytest.importorskip("mavsdk")
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-    port = _free_udp_port()
+    port = free_udp_port()
     # an FC whose signing is not set up: what a stock GCS such as MAVSDK talks to
     fc = FlightControllerEmulator(f"udpout://127.0.0.1:{port}", system_id=SYS, key=None, arming_checks=False)
     stop = threading.Event()

@@ -5,7 +5,6 @@ import asyncio
 import hashlib
 import math
 import os
-import socket
 import time
 import tomllib
 from pathlib import Path
@@ -14,6 +13,7 @@ from typing import Any, Callable
 import numpy as np
 
 from companion.estimator import Obstacle
+from hil.ports import free_udp_port  # noqa: F401 (the tests take it from here)
 from safetaxi.wire.mavlink.telemetry import adsb_vehicle
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, GeoReference
 from safetaxi.wire.mavlink.dialect import COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER, clearance_request_command, mavlink
@@ -34,12 +34,6 @@ PASSWORDS = {"alice": "alice-operator-pw", "bob": "bob-viewer-pw"}
 
 def key_of(sysid: int) -> bytes:
     return hashlib.sha256(f"soc test key {sysid}".encode()).digest()
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def write_config(tmp: Path, *, map_line: str | None = None, extra: str = "", mavlink_extra: str = "") -> Path:
