@@ -2,12 +2,16 @@
 stopping whatever it forked with it.
 
 Each child runs in its own process group (``start_new_session=True``), so a stop or a
-kill reaches everything it started. Bounds on the wall clock here are bounds on a
+kill reaches everything it started, and is told to end (SIGTERM) when the harness process
+ends, however it ends (Linux's parent-death signal, :func:`die_with_parent`): a harness
+killed mid-run, or a campaign worker cancelled with it, leaves no companion waiting for
+ticks that never come. Bounds on the wall clock here are bounds on a
 process that must answer (start-up, a tick), never what decides a result.
 """
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import os
 import signal
 import subprocess
@@ -28,6 +32,19 @@ TICK_TIMEOUT_S = 20.0  # wall: one tick of every companion
 
 class HarnessError(RuntimeError):
     """A program the harness runs failed or did not answer in time."""
+
+
+_PR_SET_PDEATHSIG = 1  # prctl(2)
+try:  # resolved here, not in the forked child (no dynamic loading between fork and exec)
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):
+    _prctl = None
+
+
+def die_with_parent() -> None:
+    """In a child between fork and exec: SIGTERM when the parent ends (Linux; elsewhere a no-op)."""
+    if _prctl is not None:
+        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
 def stop_process_group(proc: subprocess.Popen, grace_s: float = 5.0) -> Optional[int]:
@@ -118,7 +135,8 @@ def spawn_companion(setup: CompanionSetup) -> CompanionProc:
     err = open(err_path, "ab")
     proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(d / f"{setup.aircraft.id}.toml")],
                             cwd=str(d), env=program_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=err, start_new_session=True)
+                            stderr=err, start_new_session=True,
+                            preexec_fn=die_with_parent)
     return CompanionProc(setup.aircraft.id, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
 
 
@@ -139,5 +157,5 @@ async def stop_companions(comps: list[CompanionProc], timeout_s: float = 20.0) -
     return codes
 
 
-__all__ = ["HarnessError", "STARTUP_TIMEOUT_S", "TICK_TIMEOUT_S", "stop_process_group",
+__all__ = ["HarnessError", "die_with_parent", "STARTUP_TIMEOUT_S", "TICK_TIMEOUT_S", "stop_process_group",
            "CompanionProc", "start_companion", "spawn_companion", "stop_companions"]

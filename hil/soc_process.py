@@ -36,7 +36,7 @@ from safetaxi.files.soc_config import ClockConfig, MapSource, PlanningConfig, We
 from safetaxi.files.toml_write import dumps
 from safetaxi.paths import program_env
 
-from .processes import stop_process_group
+from .processes import die_with_parent, stop_process_group
 from .scenario_run import GEO, SOC_SYSTEM_ID
 
 HIL_OPERATOR = "hil"
@@ -101,7 +101,7 @@ class SocProcess:
         env = program_env()
         self.proc = subprocess.Popen([sys.executable, "-m", "soc", str(self.config_path)], cwd=str(self.dir),
                                      env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
-                                     start_new_session=True)
+                                     start_new_session=True, preexec_fn=die_with_parent)
         end = time.monotonic() + timeout_s
         while True:  # a bounded wait for the line the SOC prints once it listens
             m = _READY.search(self._out_path.read_text(errors="replace"))
