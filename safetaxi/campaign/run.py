@@ -48,7 +48,7 @@ class Case:
 
 
 def key_of(row: dict[str, Any]) -> tuple[str, int, str, str, str | None]:
-    """A result row's case key (rows written before HIL campaigns are ``sim`` without faults)."""
+    """A result row's case key (a row without ``through`` is a simulate run without a fault file)."""
     return row["family"], row["seed"], row["method"], row.get("through", "sim"), row.get("fault_file")
 
 
