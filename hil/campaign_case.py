@@ -18,10 +18,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from safetaxi.campaign.families import document
+from safetaxi.campaign.families import scenario_text
 from safetaxi.campaign.run import Case, failing, row_of, scenario_of
 from safetaxi.files.results import RunResult
-from safetaxi.files.toml_write import dumps_toml
 
 RECORDINGS = "recordings"
 
@@ -35,8 +34,7 @@ def run_case(case: Case, out_dir: str) -> dict[str, Any]:
     sim = RunResult.from_sim(simulate(scenario_of(case.family, case.seed, case.separation), case.method))
     with tempfile.TemporaryDirectory(prefix="safetaxi-campaign-hil-") as tmp:
         scenario = Path(tmp) / f"{case.family}-{case.seed}.toml"
-        scenario.write_text(dumps_toml(document(case.family, case.seed, case.separation),
-                                       header=f"safetaxi campaign: family {case.family!r}, seed {case.seed}"))
+        scenario.write_text(scenario_text(case.family, case.seed, case.separation))
         recording = Path(tmp) / "run.mcap"
         result = run_scenario(scenario, case.method, faults=case.fault_file, record=recording,
                               record_flight_logs=False).to_json()

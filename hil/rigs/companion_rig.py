@@ -42,8 +42,8 @@ from safetaxi.wire.mavlink.mission_transfer import MissionDownloader, MissionUpl
 from safetaxi.wire.mavlink.signing import SigningPolicy
 from safetaxi.wire.mavlink.url import parse_link_url
 from hil.emulators.ppm_converter import PtyPpmConverter
-from hil.ports import free_udp_port
 from hil.emulators.qtm_server import QtmServer
+from hil.ports import free_udp_port
 
 KEY = hashlib.sha256(b"safe-taxi companion process test").digest()
 WRONG_KEY = hashlib.sha256(b"not the aircraft's key").digest()

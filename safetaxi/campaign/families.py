@@ -40,6 +40,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from safetaxi.files.toml_write import dumps_toml
+
 SPEED, LENGTH, RADIUS, D_SAFE = 0.5, 0.5, 0.25, 0.35
 ZONE_RADIUS = 1.5
 GOAL_TOLERANCE = 0.3  # m: the companion's default; an aircraft that had to swerve near its goal stops about this close
@@ -392,4 +394,9 @@ def document(family: str, seed: int, separation: str | None = None) -> dict[str,
     return doc
 
 
-__all__ = ["FAMILIES", "SEPARATIONS", "document", *FAMILIES]
+def scenario_text(family: str, seed: int, separation: str | None = None) -> str:
+    """The case's scenario as a scenario file (rerun it with ``safetaxi simulate``)."""
+    return dumps_toml(document(family, seed, separation), header=f"safetaxi campaign: family {family!r}, seed {seed}")
+
+
+__all__ = ["FAMILIES", "SEPARATIONS", "document", "scenario_text", *FAMILIES]

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from .families import document
+from .families import document, scenario_text
 
 RESULTS = "results.jsonl"
 FAILING = "failing"
@@ -110,8 +110,8 @@ def load_results(out_dir: Path) -> list[dict[str, Any]]:
 
 
 def run_campaign(todo: list[Case], out_dir: Path, pool: Any, *, runner: Callable[[Case, str], dict[str, Any]] = run_case,
-                 resume: bool = False, on_result: Callable[[dict[str, Any], list[dict[str, Any]], int], None] | None = None,
-                 scenario_text: Callable[[str, int, str | None], str] | None = None) -> list[dict[str, Any]]:
+                 resume: bool = False, on_result: Callable[[dict[str, Any], list[dict[str, Any]], int], None] | None = None
+                 ) -> list[dict[str, Any]]:
     """Run the cases not yet in ``out_dir`` (all of them unless ``resume``) on ``pool``
     (:mod:`.pools`; ``pool.slots`` cases are kept in flight); every result is appended to
     ``results.jsonl`` as it arrives, then ``on_result(row, rows so far, total)``. Returns every
@@ -141,7 +141,7 @@ def run_campaign(todo: list[Case], out_dir: Path, pool: Any, *, runner: Callable
                 sink.write(json.dumps(row) + "\n")
                 sink.flush()
                 rows.append(row)
-                if scenario_text is not None and failing(row):
+                if failing(row):
                     d = out_dir / FAILING
                     d.mkdir(exist_ok=True)
                     (d / f"{c.family}-{c.seed}.toml").write_text(scenario_text(c.family, c.seed, c.separation))

@@ -6,20 +6,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from safetaxi.campaign.families import FAMILIES, SEPARATIONS, document
+from safetaxi.campaign.families import FAMILIES, SEPARATIONS
 from safetaxi.campaign.pools import make_pool
 from safetaxi.campaign.report import LiveReport, markdown
 from safetaxi.campaign.run import FAILING, THROUGH, Progress, cases, key_of, load_results, run_campaign, run_case
 from safetaxi.core.closed_loop import METHODS
-from safetaxi.files.toml_write import dumps_toml
 
 MAX_SCENARIOS = 100_000  # per family: a bound on the work one command line can ask for
 HIL_CPUS = 2.0  # a HIL run's companions, plants and harness keep about two cores busy
-
-
-def scenario_text(family: str, seed: int, separation: str | None = None) -> str:
-    """The case's scenario as a scenario file (rerun it with ``safetaxi simulate``)."""
-    return dumps_toml(document(family, seed, separation), header=f"safetaxi campaign: family {family!r}, seed {seed}")
 
 
 def parse_list(text: str, known: tuple[str, ...] | list[str], what: str) -> list[str]:
@@ -70,8 +64,7 @@ def run(families: str, n: int, methods: str, out: Path, *, first_seed: int, work
 
     pool = make_pool(ray, workers, HIL_CPUS if through == "hil" else 1.0)
     try:
-        rows = run_campaign(todo, out, pool, runner=runner, resume=resume, on_result=on_result,
-                            scenario_text=scenario_text)
+        rows = run_campaign(todo, out, pool, runner=runner, resume=resume, on_result=on_result)
     finally:
         pool.close()
     summary = live.finish(rows)
@@ -91,4 +84,4 @@ def _checked_fault_file(path: Path) -> str:
     return str(Path(path).resolve())
 
 
-__all__ = ["run", "scenario_text", "parse_list", "MAX_SCENARIOS"]
+__all__ = ["run", "parse_list", "MAX_SCENARIOS"]

@@ -8,7 +8,7 @@ Every control step returns a command that is safe to send:
    still satisfies every D-CBF constraint and the speed limits against the
    current obstacle predictions;
 3. ``brake``: otherwise, maximum deceleration (never below standstill), steering onto the
-   reference path's heading where the aircraft is: an aircraft that brakes in a corner with
+   reference path's heading a short look-ahead on (``BRAKE_TURN_S``): an aircraft that brakes in a corner with
    its rudder centred stops off its route, pointing the wrong way, and a car-like vehicle
    cannot turn back onto the route from rest without straying from it by a turn's width.
    The safety net (:mod:`safetaxi.core.safety_net`) checks this command as any other; its

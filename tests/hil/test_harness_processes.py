@@ -2,10 +2,10 @@
 from __future__ import annotations
 
 import os
+import select
 import signal
 import subprocess
 import sys
-import time
 
 from safetaxi.paths import program_env
 
@@ -21,23 +21,14 @@ time.sleep(600)
 """
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    with open(f"/proc/{pid}/stat") as f:  # a zombie (ended, not yet reaped by init) is not alive
-        return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-
-
 def test_a_killed_harness_takes_its_children_with_it():
     parent = subprocess.Popen([sys.executable, "-c", PARENT], env=program_env(), stdout=subprocess.PIPE, text=True)
     child = int(parent.stdout.readline())
-    assert _alive(child)
-    parent.send_signal(signal.SIGKILL)
-    parent.wait(timeout=30)
-    for _ in range(200):  # the kernel signals the child at once; it takes a moment to exit
-        if not _alive(child):
-            break
-        time.sleep(0.05)
-    assert not _alive(child)
+    fd = os.pidfd_open(child)  # readable once the child has ended (it is not ours to wait for)
+    try:
+        assert select.select([fd], [], [], 0)[0] == []  # running while its parent runs
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=30)
+        assert select.select([fd], [], [], 30)[0] == [fd]  # and ended with it
+    finally:
+        os.close(fd)
