@@ -29,6 +29,13 @@ the minimum transport latency). A QTM timestamp going backwards (a new
 measurement in QTM) resets the offset (``timestamp_resets``). Without
 ``clock``, raw QTM seconds are handed over.
 
+Deferred frames (``deferred=True``, the lockstep clock): a frame is not taken
+in when its bytes arrive but at :meth:`QtmClient.take_pending`, which the
+companion calls on each TICK before its step. The clock then reads the TICK's
+time, whatever tick the frame arrived at, so the re-stamping above does not
+depend on how many ticks the harness let pass (it skips idle ones). At most
+:data:`MAX_PENDING_FRAMES` wait; beyond that the oldest go (``pending_dropped``).
+
 Malformed input. ``qtm_rt``'s own receiver raises out of ``data_received``
 on a packet type it does not know (and the connection dies), and trusts the
 size field of each header (a size of 0x7FFFFFF0 makes it wait for 2 GiB while
@@ -52,6 +59,7 @@ import asyncio
 import logging
 import math
 import xml.etree.ElementTree as ET
+from collections import deque
 from typing import Any, Callable, Optional
 import numpy as np
 
@@ -66,6 +74,8 @@ __all__ = ["MocapUrl", "MocapError", "QtmClient", "GuardedReceiver", "parse_moca
 #: the largest QTM RT packet accepted: a 6D frame of 1,000 bodies is ~80 kB, a parameters
 #: XML of a large system a few MB
 MAX_PACKET_BYTES = 16 * 2**20
+#: deferred frames kept between two takes: 1 s at QTM's highest streaming rate in the harness
+MAX_PENDING_FRAMES = 1000
 #: a connected stream with no frame for this long (the companion's clock) is wedged
 STALL_S = 2.0
 
@@ -154,6 +164,7 @@ class QtmClient:
         clock: Any = None,
         on_frame: Optional[Callable[[float, int, list], None]] = None,
         on_disconnect: Optional[Callable[[Optional[BaseException]], None]] = None,
+        deferred: bool = False,
     ) -> None:
         self.url = parse_mocap_url(url) if isinstance(url, str) else url
         if self.url.body != estimator.own_body:
@@ -182,6 +193,9 @@ class QtmClient:
         self.last_frame_number: Optional[int] = None
         self.last_qtm_time: Optional[float] = None
         self.offset: Optional[float] = None
+        self.deferred = deferred
+        self._pending: deque[Any] = deque(maxlen=MAX_PENDING_FRAMES)
+        self.pending_dropped = 0
 
     # ------------------------------------------------------------ lifecycle
     async def connect(self) -> list[str]:
@@ -300,6 +314,19 @@ class QtmClient:
         return t_qtm + self.offset
 
     def _on_packet(self, packet: Any) -> None:
+        if self.deferred:
+            if len(self._pending) == MAX_PENDING_FRAMES:
+                self.pending_dropped += 1
+            self._pending.append(packet)
+            return
+        self._take(packet)
+
+    def take_pending(self) -> None:
+        """Take in the deferred frames, oldest first (a no-op unless ``deferred``)."""
+        while self._pending:
+            self._take(self._pending.popleft())
+
+    def _take(self, packet: Any) -> None:
         try:
             self.handle_packet(packet)
         except Exception as exc:  # never let one bad packet kill the SDK's protocol

@@ -6,7 +6,8 @@ One :class:`Companion` per process. All decisions happen in :meth:`Companion.ste
 
 1. MAVLink input: every waiting message of the FC link, then of the SOC link
    (mocap samples have already reached the estimator through the ``qtm_rt``
-   client's callbacks);
+   client's callbacks; in lockstep, the frames that arrived since the last TICK
+   are taken in just before, on the TICK's time);
 2. the control step, when due (every ``controller.dt`` = 0.1 s): failsafe
    causes, taxi state, clearance request, then either the MPC command on the
    order guard's reference (checked by the core's safety net,
@@ -22,8 +23,9 @@ Clocks (``[clock] source``):
   and at least every 10 ms, and runs ``step(clock.now())``.
 * ``lockstep://HOST:PORT``: :mod:`safetaxi.wire.lockstep`. The clock moves only
   on TICKs; each TICK lets the asyncio loop deliver pending mocap bytes, runs
-  one ``step`` at the TICK's time, then answers DONE. Simulation time is on the
-  Unix time scale, so clearance times compare with it directly.
+  one ``step`` at the TICK's time, then answers DONE with :meth:`Companion.next_due`
+  (the harness skips the TICKs before it that bring no MAVLink). Simulation time
+  is on the Unix time scale, so clearance times compare with it directly.
 
 Stopping: SIGTERM / SIGINT -> the safe command is sent, a STATUSTEXT goes to
 the SOC, the links persist their signing state, the flight log is closed,
@@ -216,7 +218,8 @@ class Companion:
                                         validator=self._validate_clearance, on_accept=self._on_clearance)
         from .mocap import QtmClient
 
-        self.mocap = QtmClient(cfg.links.mocap, self.estimator, clock=self.clock, on_frame=self._on_frame)
+        self.mocap = QtmClient(cfg.links.mocap, self.estimator, clock=self.clock, on_frame=self._on_frame,
+                               deferred=self.lockstep)
         self._warm_up()
         self._started_ok = True
         self._log_text(f"companion {cfg.aircraft.id} (system {sysid}) started"
@@ -646,10 +649,11 @@ class Companion:
     def _periodic(self, now: float) -> None:
         assert self.taxi is not None
         st = self.taxi.state
-        have = self.estimator.has_state
         tel = self.cfg.telemetry
-        if have and self.fc is not None and self._due("odometry", now, 1.0 / tel.odometry_hz):
-            ok, _age = self._mocap_ok(now)
+        # the stream's grid runs from the first step, not from the first pose, so that when the
+        # pose arrives does not move it (nor, in lockstep, when the frames were taken in)
+        if self.fc is not None and self._due("odometry", now, 1.0 / tel.odometry_hz):
+            ok, _age = self._mocap_ok(now)  # False without a pose
             if ok:
                 x = self.estimator.state()
                 self._send(self.fc, odometry(int(self.unix_now(now) * 1e6), x, self.estimator.own.velocity,
@@ -672,6 +676,16 @@ class Companion:
                 self.flightlog.maybe_flush(now)
             except Exception:
                 self.events["flightlog_errors"] += 1
+
+    def next_due(self) -> float | None:
+        """The earliest clock time at which :meth:`step` has something to do if no input
+        arrives (the lockstep DONE's ``next_us``); None before the first step: now."""
+        if self._next_control is None:
+            return None
+        due = [self._next_control, *self._deadlines.values()]
+        if self.receiver is not None and self.receiver.deadline is not None:
+            due.append(self.receiver.deadline)
+        return min(due)
 
     def _due(self, stream: str, now: float, period: float) -> bool:
         """Is a periodic stream due at ``now``? Its next deadline is the previous one plus the
@@ -758,7 +772,8 @@ class Companion:
                 "mocap_longest_gap_s": est.longest_gap_s, "mocap_resets": est.own.resets,
                 "mocap_accepted": client.samples_accepted, "mocap_rejected": client.samples_rejected,
                 "mocap_callback_errors": client.callback_errors, "mocap_malformed": client.malformed_packets,
-                "mocap_framing_errors": client.framing_errors, "mocap_stalls": client.stalls}
+                "mocap_framing_errors": client.framing_errors, "mocap_stalls": client.stalls,
+                "mocap_pending_dropped": client.pending_dropped}
 
     # ============================================================ asyncio
     async def _mocap_task(self) -> None:
@@ -845,7 +860,7 @@ class Companion:
     async def _run_lockstep(self, loop: asyncio.AbstractEventLoop) -> None:
         assert self._stop is not None
         follower = LockstepFollower(self.cfg.clock.lockstep_host, self.cfg.clock.lockstep_port, self.clock,
-                                    self._on_tick)
+                                    self._on_tick, next_due=self.next_due)
         self.lockstep_port = follower.port
         task = asyncio.ensure_future(follower.run())
         stop = asyncio.ensure_future(self._stop.wait())
@@ -865,8 +880,10 @@ class Companion:
             self._start_clock(now)
         # one loop pass: the mocap bytes were in the socket before the TICK (the harness
         # writes them first, loopback delivers at once), so the pass that woke us for the
-        # TICK has run their read callback too; this pass lets qtm_rt finish its parse
+        # TICK has run their read callback too; this pass lets qtm_rt finish its parse.
+        # The frames are taken in now, on the TICK's time, however many ticks they waited.
         await asyncio.sleep(0)
+        self.mocap.take_pending()
         self.step(now)
 
     async def shutdown(self) -> None:

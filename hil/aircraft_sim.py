@@ -37,6 +37,7 @@ class AircraftSim:
     comp: Optional[CompanionProc] = None
     killed: list[CompanionProc] = field(default_factory=list)  # processes a kill fault ended
     down: bool = False  # its companion is killed and not restarted yet
+    first_tick: int = 0  # its companion's first TICK (a restart's: its control grid runs from it)
     state: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # plant truth: px, py, theta, v
 
     @property
@@ -45,14 +46,12 @@ class AircraftSim:
 
     def start_hardware(self, now: Callable[[], float], injector: FaultInjector,
                        scenario_time: Callable[[], float]) -> None:
-        """Its plant at rest at the route's start, its PPM converter and its FC emulator
-        (with the FC link's faults)."""
+        """What its companion's config points at: its PPM converter and its FC emulator (with
+        the FC link's faults); its plant rests at the route's start (:meth:`start_plant`)."""
         from hil.emulators.flight_controller import MODE_MANUAL, FlightControllerEmulator
-        from sim_models.plant import TaxiPlant
 
         aid = self.id
         self.state = initial_state(self.spec)
-        self.plant = TaxiPlant(params=dict(self.spec.plant), start_state=self.state, instance_name=aid)
         self.ppm = ActuatorPort(now)
         # a lab's Rover: SYSID_MYGCS set to its companion (the same system id)
         self.fc = FlightControllerEmulator(system_id=self.system_id, key=self.key, mode=MODE_MANUAL, armed=True,
@@ -60,12 +59,23 @@ class AircraftSim:
                                            drop=lambda d, t: injector.link_drop(aid, "fc", scenario_time()),
                                            delay=lambda d, t: injector.link_delay(aid, "fc", scenario_time()))
 
+    def start_plant(self) -> None:
+        """Its FMU plant, at rest at the route's start (loaded while its companion starts)."""
+        from sim_models.plant import TaxiPlant
+
+        self.plant = TaxiPlant(params=dict(self.spec.plant), start_state=self.state, instance_name=self.id)
+
     def soc_link_faults(self, injector: FaultInjector, scenario_time: Callable[[], float]
                         ) -> tuple[Callable[[Any, float], bool], Callable[[Any, float], float]]:
         """The SOC link's ``drop`` and ``delay`` hooks (the harness's end of the link)."""
         aid = self.id
         return (lambda d, t: injector.link_drop(aid, "soc", scenario_time()),
                 lambda d, t: injector.link_delay(aid, "soc", scenario_time()))
+
+    def sent_to_companion(self) -> int:
+        """Datagrams its FC emulator and SOC side have sent its companion so far: when this
+        grows, the companion gets the tick's TICK (:mod:`safetaxi.wire.lockstep`, idle ticks)."""
+        return self.fc.stats.sent + self.op.sent_to_companion
 
     def last_word(self) -> str:
         """What its companion last told the SOC: its taxi state and last STATUSTEXT."""

@@ -56,7 +56,9 @@ The harness owns simulation time, on the Unix scale from a fixed start
 truth at t, (2) lets the FC emulators and the SOC side process what arrived and
 send what is due at t (with the real SOC: the relays forward what the companions
 sent, the SOC ticks, the relays forward its answers), (3) sends TICK(t) to every
-companion and waits for all DONEs, (4) reads the actuator bytes the companions
+companion with something due at t or MAVLink waiting (the idle-tick rule of
+:mod:`safetaxi.wire.lockstep`: about a third of the ticks; mocap frames wait in
+the companion for its next TICK) and waits for their DONEs, (4) reads the actuator bytes the companions
 wrote (stamped t), (5) steps every plant from t to t + 10 ms with the converters'
 pulse widths (the outcome on the plant state at t, :mod:`hil.outcome`, is checked
 while the companions compute, in (3)). A camera faster than 100 Hz (``mocap_hz``,
@@ -82,9 +84,9 @@ from __future__ import annotations
 import asyncio
 import math
 import os
+import select
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -118,6 +120,7 @@ from .run_result import (DEPLOYMENT_STEP_BUDGET_MS, FlightLogStats, aircraft_lin
                          realtime_stats, rounded, solve_stats)
 from .scenario_run import (GEO, CompanionSetup, Plan, crossing_clearance, hil_signing_key, make_plan, map_bounds,
                            system_id_of)
+from .scratch import scratch_dir
 from .soc_loop import SocLoop
 from .traffic_soc import TrafficSoc
 from .wait_and_go_soc import WaitAndGoSoc
@@ -172,7 +175,8 @@ class Harness:
                  keep_dir: Optional[str | os.PathLike] = None, soc: str = "scripted",
                  auto_approve: bool = True, web_port: int = 0, soc_accounts: Optional[str | os.PathLike] = None,
                  on_console: Optional[Callable[[Any], None]] = None, mocap_hz: float = MOCAP_HZ,
-                 foxglove_port: Optional[int] = None, record_flight_logs: bool = True) -> None:
+                 foxglove_port: Optional[int] = None, record_flight_logs: bool = True,
+                 tick_all: bool = False) -> None:
         self.scenario_path = Path(scenario_path)
         self.scenario: Scenario = load_scenario(self.scenario_path)
         self.method = method
@@ -196,6 +200,11 @@ class Harness:
         self.foxglove_port = foxglove_port  # a live Foxglove WebSocket view of the run (0: any free port)
         self.live: Any = None
         self.keep_dir = Path(keep_dir) if keep_dir else None
+        #: TICK every companion at every tick, idle or not: the reference the idle-tick rule is
+        #: checked against (the same run, tests/hil/test_idle_ticks.py)
+        self.tick_all = tick_all
+        self._sent_seen: dict[str, int] = {}
+        self._peer_sockets = select.poll()  # the FC emulators' and scripted operators' sockets
         self.obstacles = obstacle_bodies(self.scenario, self.injector)
         self.epoch_k = int(round(PRELUDE_S * 1e6 / HIL_TICK_US))
         self.k = 0
@@ -256,13 +265,13 @@ class Harness:
         sc = self.scenario
         if self.keep_dir is not None:
             self.keep_dir.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix="hil-" if self.keep_dir else "safetaxi-hil-", dir=self.keep_dir))
+        self.tmp = scratch_dir("hil-" if self.keep_dir else "safetaxi-hil-", self.keep_dir)
         if self.soc_mode == "real":
             self.epoch_k = EPOCH_UNKNOWN_K
         else:
             self.plan = make_plan(sc, self.method, self.epoch_unix)  # Unresolvable: refused, before anything starts
         self.qtm = QtmServer("127.0.0.1", 0, [a.id for a in sc.aircraft] + list(self.obstacles),
-                             frequency_hz=self.mocap_hz)
+                             frequency_hz=self.mocap_hz, hold_frames=True)
         await self.qtm.start()
         for i, spec in enumerate(sc.aircraft):
             self.aircraft[spec.id] = AircraftSim(spec, system_id_of(i), hil_signing_key(sc.seed, spec.id))
@@ -275,6 +284,9 @@ class Harness:
                 self.on_console(self.soc.process)
         for a in self.aircraft.values():
             self._start_peers(a)
+        await self._start_companions()  # they start while the harness loads the plants
+        for a in self.aircraft.values():
+            a.start_plant()
         # with a person approving through the real SOC, an aircraft starts when they say so
         started = None if self.soc is None or self.auto_approve else (lambda aid: self.aircraft[aid].has_taxied())
         self.monitor = OutcomeMonitor(sc, self.aircraft, self.obstacles, operator_started=started,
@@ -283,7 +295,6 @@ class Harness:
             self._wag = WaitAndGoSoc(sc, self.plan, self.aircraft)
         elif self.plan is not None and self.plan.traffic is not None:
             self._traffic = TrafficSoc(self.plan, self.aircraft, lambda: set(self.monitor.core.arrivals))
-        await self._start_companions()
         if self.foxglove_port is not None:
             from safetaxi.wire.foxglove_live import LiveView
 
@@ -296,8 +307,9 @@ class Harness:
                                   self._scenario_time_of, self.recorder.mocap if self.recorder else None)
 
     def _start_peers(self, a: AircraftSim) -> None:
-        """The aircraft's plant, PPM converter, FC emulator and the SOC side of its link."""
+        """The aircraft's PPM converter, FC emulator and the SOC side of its link."""
         a.start_hardware(self.now, self.injector, lambda: self.t_scn)
+        self._peer_sockets.register(a.fc.fileno(), select.POLLIN)
         drop, delay = a.soc_link_faults(self.injector, lambda: self.t_scn)
         if self.soc is not None:
             a.op = MavlinkRelay(a.id, a.system_id, ("127.0.0.1", self.soc.mavlink_port), drop=drop, delay=delay)
@@ -305,6 +317,7 @@ class Harness:
         actions = tuple(Action(t, kind, i) for t, kind, i in self.injector.operator_actions(a.id))
         a.op = ScriptedOperator(a.id, a.system_id, a.key, GEO, actions=actions, time_offset=self.epoch_unix,
                                 drop=drop, delay=delay, replan=lambda: self._replan(a.id))
+        self._peer_sockets.register(a.op.fileno(), select.POLLIN)
         a.op.set_clearance(self.plan.clearances[a.id])
 
     async def _start_companions(self) -> None:
@@ -365,7 +378,7 @@ class Harness:
             self._alive()
             if time.monotonic() > end:
                 raise HarnessError(f"{self.qtm.streaming_client_count} companions stream mocap, expected {n}")
-            await asyncio.sleep(0.02)
+            await asyncio.sleep(0.005)
 
     async def _kill(self, a: AircraftSim) -> None:
         a.comp.kill()
@@ -388,6 +401,7 @@ class Harness:
                 self._restarts_done.add(i)
                 a.comp = spawn_companion(a.comp.setup)  # same config, same state dir
                 a.down = False
+                a.first_tick = self.k
                 self.lockstep.join(a.comp.addr)
                 joining = True
         return joining
@@ -419,27 +433,44 @@ class Harness:
         now = self.now()
         joining = await self._companion_faults()
         self.camera.at_tick(self.k * HIL_TICK_US, now)
+        arrived = {fd for fd, _ev in self._peer_sockets.poll(0)}  # one poll, not an empty read per peer
         for a in self.aircraft.values():
-            a.fc.step(now)
+            a.fc.step(now, a.fc.fileno() in arrived)
         if self.soc is not None:
             await self._soc_step(timeout_s)
         else:
             for a in self.aircraft.values():
-                a.op.step(now)
+                a.op.step(now, a.op.fileno() in arrived)
         if self.k >= self.epoch_k and self.k % CONTROL_TICKS == 0:
             if self._wag is not None:
                 self._wag.update(self.t_scn)
             if self._traffic is not None:
                 self._traffic.update(self.t_scn)
+        wake = self._woken()
+        if self.lockstep.targets(self.t_us, wake):
+            self.qtm.flush()  # the frames since the last TICK, for the companions ticked now
         await self.lockstep.tick(self.t_us, STARTUP_TIMEOUT_S if joining else timeout_s, on_wait=self._alive,
-                                 while_waiting=while_waiting)
+                                 while_waiting=while_waiting, wake=wake)
         if joining:
             await self._wait_streaming(self._live())
-        control_tick = self.k % CONTROL_TICKS == 0  # every companion writes one packet on its control grid
         t = self.t_scn
         for aid, a in self.aircraft.items():
-            if not a.ppm.collect(control_tick and self.k > 0 and not a.down, self.injector.ppm_unplugged(aid, t)):
+            # every companion writes one packet on its control grid, which runs from its first TICK
+            control_tick = (self.k - a.first_tick) % CONTROL_TICKS == 0 and self.k > a.first_tick
+            if not a.ppm.collect(control_tick and not a.down, self.injector.ppm_unplugged(aid, t)):
                 self.ppm_late += 1
+
+    def _woken(self) -> Optional[list[tuple[str, int]]]:
+        """The companions their peers sent MAVLink since their last TICK (every one: ``tick_all``)."""
+        if self.tick_all:
+            return None
+        woken = []
+        for a in self.aircraft.values():
+            sent = a.sent_to_companion()
+            if a.comp is not None and not a.down and sent != self._sent_seen.get(a.id):
+                self._sent_seen[a.id] = sent
+                woken.append(a.comp.addr)
+        return woken
 
     def _step_plants(self) -> None:
         """Every plant from this tick to the next with the pulse widths on the PPM outputs now;
@@ -605,7 +636,8 @@ class Harness:
             actuator_latency_ms=latency_stats([a.ppm for a in self.aircraft.values()]), ppm_late_reads=self.ppm_late,
             realtime=None if rt is None else realtime_stats(self.k, rt.lag_s, rt.control_ticks_late),
             links=LinkStats(QtmLinkStats(self.qtm.frames_published, self.qtm.frames_sent, self.qtm.frames_dropped),
-                            LockstepStats(self.lockstep.seq, self.lockstep.resends, self.lockstep.rejected),
+                            LockstepStats(self.lockstep.seq, self.lockstep.resends, self.lockstep.rejected,
+                                          self.lockstep.ticks_sent, self.lockstep.ticks_skipped),
                             {aid: aircraft_links(a.fc.summary(), views[aid].counters, a.op.telemetry, a.ppm,
                                                  total_sim_s) for aid, a in self.aircraft.items()}),
             companion_exit_codes=codes, trace_sha256=self.monitor.trace_sha256(),

@@ -64,6 +64,10 @@ class MavlinkRelay:
     def port(self) -> int:
         return int(self._up.getsockname()[1])
 
+    @property
+    def sent_to_companion(self) -> int:
+        return self.forwarded["out"]
+
     def _drain(self, sock: socket.socket) -> list[tuple[bytes, tuple[str, int]]]:
         out = []
         while True:

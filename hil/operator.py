@@ -131,6 +131,10 @@ class ScriptedOperator:
         s = self.state
         return state_name(s)
 
+    @property
+    def sent_to_companion(self) -> int:
+        return self.stats.sent
+
     def send(self, msg: Any) -> bool:
         if self._closed or not self._peer_known:
             return False
@@ -180,9 +184,15 @@ class ScriptedOperator:
             self.send(m)
 
     # ---------------------------------------------------------- the step
-    def step(self, now: float) -> None:
+    def fileno(self) -> int:
+        """Its socket (readable: a datagram waits for :meth:`step`)."""
+        return self.conn.fd
+
+    def step(self, now: float, arrived: bool = True) -> None:
+        """Process what arrived (``arrived`` False: the caller polled the socket and nothing
+        waits) and do what is due at ``now``."""
         self.now = float(now)
-        for m in self._receive():
+        for m in self._receive(arrived):
             self._handle(m)
         if self.uploader is not None:
             for m in self.uploader.poll(self.now):
@@ -196,9 +206,9 @@ class ScriptedOperator:
                                                         0, 0, mavlink.MAV_STATE_ACTIVE, 3))
         self._flush_out()  # what a link delay held until now
 
-    def _receive(self) -> list[Any]:
+    def _receive(self, arrived: bool) -> list[Any]:
         out = []
-        while not self._closed:
+        while arrived and not self._closed:
             try:
                 m = self.conn.recv_msg()
             except Exception:

@@ -45,6 +45,7 @@ def die_with_parent() -> None:
     """In a child between fork and exec: SIGTERM when the parent ends (Linux; elsewhere a no-op)."""
     if _prctl is not None:
         _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+    os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
 
 
 def stop_process_group(proc: subprocess.Popen, grace_s: float = 5.0) -> Optional[int]:

@@ -63,7 +63,6 @@ import json
 import shutil
 import socket
 import sys
-import tempfile
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -82,6 +81,7 @@ from .processes import (STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError, start_c
                         stop_companions)
 from .recording import FORMAT, LINKS, META_RESULT, META_RUN, PPM_CHANNELS, VERSION, packet_info, read_metadata
 from .scenario_run import CompanionSetup, hil_signing_key
+from .scratch import scratch_dir
 
 TOLERANCE_US = 2
 TIME_TOLERANCE_US = 10_000  # one harness tick
@@ -273,10 +273,10 @@ class _ReplayRun:
 
         self.rec = rec
         self.k = 0
-        self.tmp = Path(tempfile.mkdtemp(prefix="safetaxi-replay-", dir=keep_dir))
+        self.tmp = scratch_dir("safetaxi-replay-", keep_dir)
         self.keep = keep_dir is not None
         self.qtm = QtmServer("127.0.0.1", 0, list(rec.run["bodies"]),
-                             frequency_hz=float(rec.run.get("mocap_hz", 100.0)))
+                             frequency_hz=float(rec.run.get("mocap_hz", 100.0)), hold_frames=True)
         self.lockstep = LockstepDriver()
         self.craft: dict[str, _Aircraft] = {}
         self.shift = 0  # of the recorded signing timestamps, known once every companion started
@@ -319,16 +319,22 @@ class _ReplayRun:
                                    "streamed mocap")
             await asyncio.sleep(0.02)
 
-    def _inputs(self, pending: dict[tuple[str, str], list[tuple[int, bytes]]]) -> None:
-        """This tick's recorded mocap frames and MAVLink packets, to the companions."""
+    def _inputs(self, pending: dict[tuple[str, str], list[tuple[int, bytes]]]) -> list[tuple[str, int]]:
+        """This tick's recorded mocap frames and MAVLink packets, to the companions; the
+        companions sent MAVLink (the harness's idle-tick rule: they, and the due ones, get the TICK)."""
         for frame, ts, poses in sorted(self.rec.frames.get(self.k, ()), key=lambda f: f[0]):
             self.qtm.publish(frame, ts, poses)
+        woken = []
         for aid, a in self.craft.items():
             for link in LINKS:
                 peer, queue = a.peers[link], pending[(aid, link)]
                 peer.drain()
+                sent = peer.sent
                 while queue and queue[-1][0] == self.k:
                     peer.deliver(queue.pop()[1], self.shift)
+                if peer.sent != sent and a.comp.addr not in woken:
+                    woken.append(a.comp.addr)
+        return woken
 
     async def run(self) -> dict[str, Any]:
         """Every recorded tick; the companions' outputs and the replay's counts."""
@@ -337,9 +343,11 @@ class _ReplayRun:
         wall_start = self.wall0
         for k in range(rec.last_k + 1):
             self.k = k  # the clock of the converters' firmware (now())
-            self._inputs(pending)
+            woken = self._inputs(pending)
+            if self.lockstep.targets(rec.t0_us + k * rec.tick_us, woken):
+                self.qtm.flush()
             await self.lockstep.tick(rec.t0_us + k * rec.tick_us, STARTUP_TIMEOUT_S if k == 0 else TICK_TIMEOUT_S,
-                                     on_wait=self._alive)
+                                     on_wait=self._alive, wake=woken)
             control_tick = k % 10 == 0  # the companions' 0.1 s control grid from T0, as in the harness
             for a in self.craft.values():
                 if not a.ppm.collect(control_tick and k > 0):

@@ -42,7 +42,6 @@ import json
 import math
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -55,6 +54,7 @@ from hil.ports import free_udp_port
 from hil.processes import STARTUP_TIMEOUT_S, TICK_TIMEOUT_S, HarnessError
 from hil.rigs.companion_rig import CompanionProcess, Peer, write_config
 from hil.rosbag_source import ReplayFrame, RosbagPoses, read_rosbag_poses
+from hil.scratch import scratch_dir
 from safetaxi.constants import HIL_TICK_US, SIM_START_US, SOC_SYSTEM_ID
 from safetaxi.files.flightlog import read_messages
 from safetaxi.wire.lockstep import LockstepDriver
@@ -335,7 +335,7 @@ async def replay_recording(rec: RosbagPoses, own_body: Optional[str] = None, *, 
     if own not in rec.bodies:
         raise ValueError(f"own body {own!r} not in the recording's bodies {rec.bodies}")
     frames = rec.frames()
-    workdir = Path(tempfile.mkdtemp(prefix="safetaxi-replay-lab-", dir=keep_dir))
+    workdir = scratch_dir("safetaxi-replay-lab-", keep_dir)
     try:
         out = await _run(rec, own, frames, workdir, obstacle_radius_m)
     finally:

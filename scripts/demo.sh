@@ -10,5 +10,7 @@ cd "$(dirname "$0")/.."
 python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet -e '.[sim,hil,soc]'
+# bytecode of our own packages (an editable install compiles none): each companion starts without compiling them
+.venv/bin/python -m compileall -q safetaxi companion soc hil sim_models >/dev/null
 .venv/bin/safetaxi simulate fixtures/scenarios/paper_intersection.toml --plot out/plots
 .venv/bin/safetaxi hil run fixtures/scenarios/paper_intersection.toml --soc real --auto-approve --speed 1

@@ -16,6 +16,9 @@ python3 -m venv .venv
 .venv/bin/mavproxy.py --help >/dev/null
 .venv/bin/python -c "import mavsdk, foxglove, jsonschema"
 mkdir -p out
+# Bytecode of our own packages: an editable install compiles none, and where PYTHONDONTWRITEBYTECODE
+# is set nothing caches it, so every companion process the tests start would compile them again.
+.venv/bin/python -m compileall -q safetaxi companion soc hil sim_models >/dev/null
 # Compile the controller's generated code once, before tests start several companion
 # processes at the same moment (each would otherwise compile it on its own).
 .venv/bin/python -c "

@@ -50,9 +50,9 @@ def _without_timings(x):
     return x
 
 
-def _campaign(out: Path, *args: str) -> dict:
+def _campaign(out: Path, *args: str, families: str = "single,walkers") -> dict:
     r = subprocess.run([sys.executable, "-m", "safetaxi.cli", "campaign", "--out", str(out), "--families",
-                        "single,walkers", "--n", "2", *args], env=program_env(), capture_output=True, text=True,
+                        families, "--n", "2", *args], env=program_env(), capture_output=True, text=True,
                        timeout=600)
     assert r.returncode in (0, 1), r.stderr  # 1: a target failed on so few cases; the report says which
     return json.loads((out / "report.json").read_text())
@@ -66,6 +66,19 @@ def test_a_campaign_on_ray_gives_the_local_pools_report(ray_head, tmp_path):
     rows = {(r["family"], r["seed"], r["method"]): r for r in
             map(json.loads, (tmp_path / "ray" / "results.jsonl").read_text().splitlines())}
     assert all(r["outcome"] != "error" for r in rows.values()), [r.get("error") for r in rows.values()]
+
+
+def test_a_hil_campaign_on_ray_gives_the_local_pools_report(ray_head, tmp_path):
+    """Each case on a Ray worker runs the companions through the lockstep harness, isolated (its
+    own ports, scratch directory, processes), and compares them with ``simulate``."""
+    args = ("--through", "hil", "--methods", "safetaxi")
+    on_ray = _campaign(tmp_path / "ray", *args, "--ray", ray_head, families="single")
+    local = _campaign(tmp_path / "local", *args, "--workers", "1", families="single")
+    assert on_ray["cases"] == local["cases"] == 2
+    assert _without_timings(on_ray) == _without_timings(local)
+    rows = [json.loads(line) for line in (tmp_path / "ray" / "results.jsonl").read_text().splitlines()]
+    assert {r["through"] for r in rows} == {"hil"} and all(r["outcome"] != "error" for r in rows), rows
+    assert not any(r.get("diverged") for r in rows), rows
 
 
 def test_an_unreachable_ray_address_is_a_clear_error(tmp_path):

@@ -302,8 +302,14 @@ class FlightControllerEmulator:
     def _flush_out(self) -> None:
         self.stats.sent += send_due(self._out, self.now, self.conn.mav.send)
 
-    def receive(self) -> list[Any]:
-        while not self._closed:
+    def fileno(self) -> int:
+        """Its socket (readable: a datagram waits for :meth:`step`)."""
+        return self.conn.fd
+
+    def receive(self, arrived: bool = True) -> list[Any]:
+        """What arrived (``arrived`` False: the caller knows nothing did) and what a link delay
+        held until now."""
+        while arrived and not self._closed:
             try:
                 m = self.conn.recv_msg()
             except Exception:
@@ -329,12 +335,13 @@ class FlightControllerEmulator:
         self._deadlines[name] = nxt if nxt > self.now else self.now + period
         return True
 
-    def step(self, now: float) -> None:
-        """Process every waiting message and do what is due at ``now``."""
+    def step(self, now: float, arrived: bool = True) -> None:
+        """Process every waiting message and do what is due at ``now`` (``arrived`` False: the
+        caller polled the socket and nothing waits; reading it would find nothing)."""
         self.now = float(now)
         if self.t_boot is None:
             self.t_boot = self.now
-        for m in self.receive():
+        for m in self.receive(arrived):
             self.stats.received += 1
             self.stats.messages[m.get_type()] += 1
             if self.keep_messages:

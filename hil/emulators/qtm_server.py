@@ -46,6 +46,13 @@ QTM conventions emulated
 * a client whose TCP send buffer backs up beyond ``max_client_buffer`` bytes
   skips frames (counted in ``frames_dropped``) instead of growing memory, as QTM
   drops frames for slow TCP clients.
+
+Held frames (``hold_frames=True``, the lockstep harness and replay): a frame is
+queued per client and written at the next :meth:`QtmServer.flush` (or before
+anything else sent to that client, so the order on the wire stays). A lockstep
+client takes frames on its TICK's time whenever their bytes arrive, so flushing
+just before the TICKs changes nothing it computes, and saves a write and a
+wake-up of each client per frame.
 """
 from __future__ import annotations
 
@@ -84,6 +91,8 @@ class _Session(asyncio.Protocol):
     def __init__(self, server: "QtmServer") -> None:
         self._server = server
         self._reader = qf.PacketReader()
+        self.held: list[bytes] = []  # frames waiting for a flush (hold_frames)
+        self.held_bytes = 0
         self.transport: Optional[asyncio.Transport] = None
         self.state = _ClientState()
 
@@ -121,8 +130,24 @@ class _Session(asyncio.Protocol):
         t = self.transport
         if t is None or t.is_closing():
             return False
+        if self.held:
+            packet = b"".join(self.held) + packet
+            self.held.clear()
+            self.held_bytes = 0
         t.write(packet)
         return True
+
+    def hold(self, packet: bytes) -> bool:
+        t = self.transport
+        if t is None or t.is_closing():
+            return False
+        self.held.append(packet)
+        self.held_bytes += len(packet)
+        return True
+
+    def flush(self) -> None:
+        if self.held:
+            self.send(b"")
 
     def error(self, text: str) -> None:
         self.state.errors_sent += 1
@@ -307,6 +332,7 @@ class QtmServer:
         frequency_hz: float = 100.0,
         password: Optional[str] = None,
         max_client_buffer: int = 1 << 20,
+        hold_frames: bool = False,
     ) -> None:
         names = list(bodies)
         if len(set(names)) != len(names):
@@ -319,6 +345,7 @@ class QtmServer:
         self.frequency_hz = float(frequency_hz)
         self.password = password
         self.max_client_buffer = int(max_client_buffer)
+        self.hold_frames = hold_frames
         self.state: int = qf.Event.CONNECTED
         self._server: Optional[asyncio.base_events.Server] = None
         self._sessions: set[_Session] = set()
@@ -396,6 +423,11 @@ class QtmServer:
             await self._changed.wait_for(lambda: self.streaming_client_count >= n)
 
     # ------------------------------------------------------------ frames
+    def flush(self) -> None:
+        """Write every client's held frames (``hold_frames``)."""
+        for s in list(self._sessions):
+            s.flush()
+
     def send_event(self, event: int) -> None:
         """Set QTM's state and broadcast the event packet to every client (as QTM does)."""
         self.state = qf.Event(event)
@@ -440,13 +472,13 @@ class QtmServer:
                 continue
             if st.last_frame is not None and fn == st.last_frame:
                 continue  # already sent (e.g. as the stream's first frame)
-            if s.transport.get_write_buffer_size() > self.max_client_buffer:
+            if s.transport.get_write_buffer_size() + s.held_bytes > self.max_client_buffer:
                 self.frames_dropped += 1
                 continue
             pkt = cache.get(st.components)
             if pkt is None:
                 pkt = cache[st.components] = qf.encode_6d_frame(ts, fn, bodies, st.components)
-            if s.send(pkt):
+            if (s.hold(pkt) if self.hold_frames else s.send(pkt)):
                 st.last_frame = fn
                 s.state.frames_sent += 1
                 self.frames_sent += 1

@@ -25,12 +25,11 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from .route import Route
+
+# scipy (ndimage, sparse, spatial: ~0.25 s to import) is imported where a conflict is computed:
+# the companion imports this module through the planner's types but never computes one
 
 #: kinds of conflict, by the shape of the region
 CROSSING, SAME_DIRECTION, OPPOSITE = "crossing", "same_direction", "opposite"
@@ -89,7 +88,9 @@ class Sampled:
         self.lo, self.hi = self.p.min(axis=0), self.p.max(axis=0)
 
     @cached_property
-    def tree(self) -> cKDTree:
+    def tree(self) -> "cKDTree":  # noqa: F821 (scipy.spatial's)
+        from scipy.spatial import cKDTree
+
         return cKDTree(self.p)
 
 
@@ -144,6 +145,8 @@ def _components(cells: np.ndarray) -> list[np.ndarray]:
     if shape[0] * shape[1] <= max(_DENSE_MIN, _DENSE_PER_CELL * len(c)):
         grid = np.zeros(tuple(shape), dtype=bool)
         grid[c[:, 0] - lo[0], c[:, 1] - lo[1]] = True
+        from scipy import ndimage
+
         image, _ = ndimage.label(grid, structure=_EIGHT)
         labels = image[c[:, 0] - lo[0], c[:, 1] - lo[1]]
     else:
@@ -172,6 +175,9 @@ def _sparse_labels(c: np.ndarray) -> np.ndarray:
         hit = sorted_keys[pos] == nk
         rows.append(np.nonzero(hit)[0])
         cols.append(order[pos[hit]])
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     r, k = np.concatenate(rows), np.concatenate(cols)
     n = len(c)
     adj = coo_matrix((np.ones(len(r), dtype=np.int8), (r, k)), shape=(n, n))

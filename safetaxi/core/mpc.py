@@ -47,12 +47,24 @@ import time
 from dataclasses import dataclass, field
 from enum import Enum
 
-import daqp
 import numpy as np
-from scipy.linalg.lapack import dpotrf as _dpotrf
 
 from .model import DCBF_FIRST_STEP
 from .mpc_functions import ParamLayout, mpc_functions
+
+def _daqp():
+    # DAQP and LAPACK (scipy.linalg, ~0.25 s to import) serve this Python SQP only: a companion
+    # running the compiled one (mpc_native) starts without them
+    import daqp
+
+    return daqp
+
+
+def _dpotrf():
+    from scipy.linalg.lapack import dpotrf
+
+    return dpotrf
+
 
 SLOT_STEP = 4
 _INF = 1e30  # DAQP's infinity
@@ -375,7 +387,7 @@ class DcbfMpc(SolverBase):
                 hess = (self._JT * self._omega) @ self._JT.T + self._hess_r + self._curv
                 hess = _convexify(hess, a_mat, active, self._JT, self._gn_weights, self._hess_r)
                 sense[:] = active  # DAQP_WARM (1): start DAQP from the last active set
-                d, _, flag, info = daqp.solve(hess, grad, a_mat, upper, lower, sense, primal_tol=_QP_PRIMAL_TOL)
+                d, _, flag, info = _daqp().solve(hess, grad, a_mat, upper, lower, sense, primal_tol=_QP_PRIMAL_TOL)
                 if flag != 1:
                     status = Status.INFEASIBLE if flag == -1 else Status.ERROR
                     break
@@ -441,7 +453,7 @@ def _convexify(hess, a_mat, active, jt, gn_weights, hess_r) -> np.ndarray:
     a reduced Hessian that is not positive definite), the Gauss-Newton Hessian
     J^T diag(2 W) J + R-part, positive definite by the input-increment weights.
     """
-    _, info = _dpotrf(hess)
+    _, info = _dpotrf()(hess)
     if info == 0:
         return hess
     n = hess.shape[0]
@@ -450,7 +462,7 @@ def _convexify(hess, a_mat, active, jt, gn_weights, hess_r) -> np.ndarray:
         rows = a_mat[active[n:]]
         aug = hess + _RHO * scale * (rows.T @ rows)
         aug[np.diag_indices(n)] += _RHO * scale * active[:n]
-        _, info = _dpotrf(aug)
+        _, info = _dpotrf()(aug)
         if info == 0:
             return aug
     return (jt * gn_weights) @ jt.T + hess_r

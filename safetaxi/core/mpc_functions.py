@@ -35,10 +35,12 @@ import tempfile
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-
-import casadi as ca
+from typing import TYPE_CHECKING
 
 from .model import DCBF_FIRST_STEP, dcbf
+
+if TYPE_CHECKING:
+    import casadi as ca
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,8 @@ class ParamLayout:
 
 
 def _symbolic(layout: ParamLayout) -> tuple[ca.Function, ca.Function]:
+    import casadi as ca  # here, not at the top: a companion with its compiled solver cached never needs it
+
     n, m = layout.horizon, layout.capacity
     sl = layout.slices
     u = ca.SX.sym("u", 2 * n)
@@ -146,6 +150,8 @@ def cache_dir() -> Path:
 
 
 def _compile(functions: list[ca.Function], name: str) -> list[ca.Function] | None:
+    import casadi as ca
+
     compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if compiler is None:
         return None

@@ -26,8 +26,9 @@ versions never clash:
 
 * ``safetaxi_native_sqp-<hash>.so``: ``native/sqp.c`` (gcc -O2), one for all sizes;
 * ``safetaxi_native_fn_n<N>_m<cap>-<hash>.so``: the CasADi C of the (qp, merit)
-  functions for that horizon and capacity (gcc -O2), hash of the generated source
-  and the CasADi version.
+  functions for that horizon and capacity (gcc -O2), hash of what generates it (the
+  sources of ``mpc_functions`` and ``model``, the sizes, the CasADi version), so a
+  process that finds it built neither imports CasADi nor generates code.
 
 The SQP library gets the function pointers of the second one. The compiler is
 ``$CC`` or gcc or cc. Without one (or with ``SAFETAXI_NO_CODEGEN`` /
@@ -48,7 +49,9 @@ import tempfile
 import threading
 import time
 from functools import lru_cache
+from importlib import metadata
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -73,8 +76,10 @@ def _compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
 
 
-def _build(name: str, sources: dict[str, bytes], key: bytes, compiler: str, flags: list[str]) -> Path:
-    """Compiles sources (file name -> code) into cache_dir()/name-<hash>.so once; returns its path."""
+def _build(name: str, sources: Callable[[], dict[str, bytes]], key: bytes, compiler: str,
+           flags: list[str]) -> Path:
+    """Compiles ``sources()`` (file name -> code) into cache_dir()/name-<hash of key>.so once;
+    returns its path (``sources`` is called only to build)."""
     digest = hashlib.sha256(key + " ".join(flags).encode()).hexdigest()[:16]
     target = cache_dir() / f"{name}-{digest}.so"
     if target.exists():
@@ -82,7 +87,7 @@ def _build(name: str, sources: dict[str, bytes], key: bytes, compiler: str, flag
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         files = []
-        for fname, code in sources.items():
+        for fname, code in sources().items():
             path = Path(tmp) / fname
             path.write_bytes(code)
             files.append(str(path))
@@ -94,18 +99,32 @@ def _build(name: str, sources: dict[str, bytes], key: bytes, compiler: str, flag
     return target
 
 
-def _generated_code(horizon: int, capacity: int) -> tuple[str, bytes]:
+def _expressions_key(horizon: int, capacity: int) -> bytes:
+    """What the generated code of one (horizon, capacity) is a function of: the modules that
+    build the expressions and the CasADi version. A cached build under this key needs no
+    code generation (which alone takes about 0.2 s of a companion's start-up)."""
+    from . import model, mpc_functions
+
+    sources = b"".join(Path(m.__file__).read_bytes() for m in (mpc_functions, model))
+    return sources + f"n{horizon} m{capacity} casadi {metadata.version('casadi')}".encode()
+
+
+def _generated_code(horizon: int, capacity: int) -> bytes:
     import casadi as ca
 
     qp, merit = _symbolic(ParamLayout(horizon, capacity))
-    name = f"safetaxi_native_fn_n{horizon}_m{capacity}"
+    name = _function_library_name(horizon, capacity)
     with tempfile.TemporaryDirectory() as tmp:
         gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
         gen.add(qp)
         gen.add(merit)
         gen.generate(str(Path(tmp)) + os.sep)
         code = (Path(tmp) / f"{name}.c").read_bytes()
-    return name, code + f"\n/* casadi {ca.__version__} */\n".encode()
+    return code + f"\n/* casadi {ca.__version__} */\n".encode()
+
+
+def _function_library_name(horizon: int, capacity: int) -> str:
+    return f"safetaxi_native_fn_n{horizon}_m{capacity}"
 
 
 class _Library:
@@ -117,10 +136,11 @@ class _Library:
         if compiler is None:
             raise NativeUnavailable("no C compiler found ($CC, gcc, cc)")
         core_src = _SOURCE.read_bytes()
+        name = _function_library_name(horizon, capacity)
         with _BUILD_LOCK:
-            core_path = _build("safetaxi_native_sqp", {"sqp.c": core_src}, core_src, compiler, _CORE_FLAGS)
-            name, code = _generated_code(horizon, capacity)
-            fn_path = _build(name, {f"{name}.c": code}, code, compiler, _FN_FLAGS)
+            core_path = _build("safetaxi_native_sqp", lambda: {"sqp.c": core_src}, core_src, compiler, _CORE_FLAGS)
+            fn_path = _build(name, lambda: {f"{name}.c": _generated_code(horizon, capacity)},
+                             _expressions_key(horizon, capacity), compiler, _FN_FLAGS)
         self.core = ctypes.CDLL(str(core_path))
         self.fns = ctypes.CDLL(str(fn_path))
         n, m = horizon, capacity

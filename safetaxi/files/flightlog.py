@@ -60,6 +60,7 @@ import struct
 from typing import IO, Any, Iterator, Optional
 
 import numpy as np
+import orjson
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
@@ -180,6 +181,7 @@ TOPIC_SCHEMAS: dict[str, str] = {
 }
 #: 2001-09-09: a log time before it is not on the Unix scale
 MIN_UNIX_S = 1e9
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 
 
 def schema_of_topic(topic: str) -> str:
@@ -375,10 +377,10 @@ class FlightLog:
         if not schema:
             raise ValueError(f"topic {topic!r} has no schema (give schema=, see TOPIC_SCHEMAS)")
         ns = _ns(unix)
-        try:  # most messages are plain JSON already: the C encoder alone, no Python recursion
-            data = json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
-        except (TypeError, ValueError):  # numpy values, dataclasses, NaN/inf (-> null)
-            data = json.dumps(to_jsonable(obj), allow_nan=False, separators=(",", ":")).encode()
+        try:  # orjson writes NaN/inf as null, numpy arrays and dataclasses as to_jsonable does
+            data = orjson.dumps(obj, option=_ORJSON_OPTIONS)
+        except TypeError:  # bytes, sets, non-contiguous arrays: the general conversion first
+            data = orjson.dumps(to_jsonable(obj), option=_ORJSON_OPTIONS)
         if self._size() + len(data) > self.max_bytes and self.messages_in_file > 0:
             self.rotate()
         cid = self._channel_id(topic, schema)

@@ -205,6 +205,8 @@ class LockstepStats(_Json):
     ticks: int
     resends: int
     rejected: int
+    ticks_sent: int = 0  # TICKs to the companions (each idle companion skipped at a tick: one less)
+    ticks_skipped: int = 0
 
 
 @dataclass(frozen=True)

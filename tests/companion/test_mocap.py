@@ -256,3 +256,56 @@ def test_a_wedged_stream_is_seen_by_its_frame_clock():
             await srv.stop()
 
     run(main())
+
+
+def test_deferred_frames_are_taken_on_the_clock_of_the_take():
+    """In lockstep, frames wait in the client (``deferred``) until the companion takes them in on
+    a TICK, on that TICK's time; the harness's QTM emulator holds them (``hold_frames``) until it
+    flushes, before the TICKs. Frames taken three at a time get the sample times they would
+    get one by one: QTM time + the smallest latency seen."""
+
+    async def main():
+        srv = QtmServer("127.0.0.1", 0, ["cub1"], hold_frames=True)
+        await srv.start()
+        clock = ManualClock(100.0)
+        est = StateEstimator("cub1")
+        seen = []
+        client = QtmClient(f"qtm://127.0.0.1:{srv.port}?body=cub1", est, clock=clock, deferred=True,
+                           on_frame=lambda t, fn, samples: seen.append((fn, t)))
+        try:
+            await client.connect()
+            await client.start()
+            assert await until(lambda: srv.streaming_client_count == 1)
+            for k in range(1, 10):
+                clock.set(100.0 + 0.01 * k)  # the tick of frame k
+                srv.publish(k, k * 10_000, {"cub1": ((100.0 * k, 0.0, 0.0), yaw(0.0))})
+                if k % 3:
+                    continue  # an idle tick: no TICK, no flush
+                await asyncio.sleep(0.02)
+                assert not client._pending  # held by the server until the flush
+                srv.flush()
+                assert await until(lambda: len(client._pending) == 3)
+                assert client.frames == k - 3  # arrived, not taken in
+                client.take_pending()  # the TICK
+                assert client.frames == k and not client._pending
+            assert [fn for fn, _t in seen] == list(range(1, 10))
+            assert [t for _fn, t in seen] == pytest.approx([100.0 + 0.01 * k for k in range(1, 10)], abs=1e-9)
+            assert est.age(clock.now()) == pytest.approx(0.0, abs=1e-9)
+            assert est.state()[0] == pytest.approx(0.9, abs=1e-3)
+            assert client.pending_dropped == 0
+        finally:
+            await client.close()
+            await srv.stop()
+
+    run(main())
+
+
+def test_deferred_frames_are_bounded():
+    """A client that is never ticked keeps the newest MAX_PENDING_FRAMES and counts the rest."""
+    from companion.mocap import MAX_PENDING_FRAMES
+
+    client = QtmClient("qtm://127.0.0.1:1?body=cub1", StateEstimator("cub1"), deferred=True)
+    for k in range(MAX_PENDING_FRAMES + 25):
+        client._on_packet(k)
+    assert len(client._pending) == MAX_PENDING_FRAMES and client.pending_dropped == 25
+    assert client._pending[0] == 25

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import glob
 import os
-import tempfile
+from hil.scratch import scratch_root
 
 
 def alive(pid: int) -> bool:
@@ -38,7 +38,7 @@ def children() -> list[int]:
 
 
 def hil_tmpdirs() -> set[str]:
-    return set(glob.glob(os.path.join(tempfile.gettempdir(), "safetaxi-hil-*")))
+    return set(glob.glob(os.path.join(scratch_root(), "safetaxi-hil-*")))
 
 
 def open_endpoints() -> set[str]:

@@ -46,7 +46,9 @@ def test_a_bound_port_is_skipped(monkeypatch):
                 break
             except OSError:
                 continue
-        other = candidate + 1 if candidate + 1 <= hi else candidate - 1
+        # the next port this process does not hold already and nothing has bound (another test
+        # of this session may have either)
+        other = next(p for p in range(candidate + 1, hi + 1) if p not in ports._held and ports._bindable(p))
         picks, draw = iter([candidate, other]), ports._rng.randint
         monkeypatch.setattr(ports._rng, "randint", lambda a, b: next(picks, None) or draw(a, b))
         assert ports.free_udp_port() == other  # the bound one was passed over

@@ -97,6 +97,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Iterable, Sequence
 
 import pymap3d
@@ -219,9 +220,7 @@ class GeoReference:
             raise ValueError(f"geo-reference scale {self.scale} must be > 0")
 
     def to_geodetic(self, east: float, north: float) -> tuple[float, float]:
-        lat, lon, _h = pymap3d.enu2geodetic(east * self.scale, north * self.scale, 0.0,
-                                            self.lat0, self.lon0, self.h0)
-        return float(lat), float(lon)
+        return _to_geodetic(self, float(east), float(north))
 
     def to_enu(self, lat: float, lon: float) -> tuple[float, float]:
         # the point lies on the tangent plane (u = 0); find its height there first
@@ -229,6 +228,14 @@ class GeoReference:
         _la, _lo, h = pymap3d.enu2geodetic(e, n, 0.0, self.lat0, self.lon0, self.h0)
         e, n, _u = pymap3d.geodetic2enu(lat, lon, h, self.lat0, self.lon0, self.h0)
         return float(e) / self.scale, float(n) / self.scale
+
+
+@lru_cache(maxsize=64)
+def _to_geodetic(geo: GeoReference, east: float, north: float) -> tuple[float, float]:
+    # cached: a companion converts the same estimate for its GLOBAL_POSITION_INT and its log,
+    # and pymap3d's conversion (~0.1 ms) was a twentieth of its CPU in a HIL run
+    lat, lon, _h = pymap3d.enu2geodetic(east * geo.scale, north * geo.scale, 0.0, geo.lat0, geo.lon0, geo.h0)
+    return float(lat), float(lon)
 
 
 @dataclass(frozen=True)

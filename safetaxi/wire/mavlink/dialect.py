@@ -84,6 +84,9 @@ from dataclasses import dataclass
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
+# mavutil loads $MAVLINK_DIALECT on import, "all" when unset (50 ms more than ours, and then
+# replaced by ours below)
+os.environ.setdefault("MAVLINK_DIALECT", "ardupilotmega")
 
 from pymavlink import mavutil  # noqa: E402
 

@@ -230,6 +230,11 @@ class MissionReceiver:
     def receiving(self) -> bool:
         return self._upload is not None
 
+    @property
+    def deadline(self) -> float | None:
+        """When :meth:`poll` acts next without input (an upload's re-request), or None."""
+        return None if self._upload is None else self._upload.deadline
+
     def set_mission(self, items: Sequence[Any], payload: Any = None) -> None:
         self.mission = [retarget(it, 0, 0, seq=i, mission_type=MISSION) for i, it in enumerate(items)]
         self.accepted_payload = payload
