@@ -322,9 +322,20 @@ class QtmClient:
         self._take(packet)
 
     def take_pending(self) -> None:
-        """Take in the deferred frames, oldest first (a no-op unless ``deferred``)."""
-        while self._pending:
-            self._take(self._pending.popleft())
+        """Take in the deferred frames, oldest first (a no-op unless ``deferred``). The newest
+        one has the smallest latency of the batch: it sets the offset before any is stamped,
+        so that the older ones get their capture times too, not the time of the take."""
+        batch = list(self._pending)
+        self._pending.clear()
+        if batch and self.clock is not None:
+            stamps = [p.timestamp / 1e6 for p in batch]
+            last = self.last_qtm_time
+            if all(b > a for a, b in zip(stamps, stamps[1:])) and (last is None or stamps[0] >= last):
+                lat = float(self.clock.now()) - stamps[-1]  # (a QTM time reset inside: stamped one by one)
+                if self.offset is None or lat < self.offset:
+                    self.offset = lat
+        for packet in batch:
+            self._take(packet)
 
     def _take(self, packet: Any) -> None:
         try:
