@@ -23,9 +23,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Sequence
 
 import numpy as np
-from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -47,11 +47,11 @@ class Conflict:
     where: tuple[float, float]  # ENU point of the closest pair (for reports), m
     kind: str
 
-    @property
+    @cached_property  # asked for at every step of the resolution; the cells never change
     def a_range(self) -> tuple[float, float]:
         return float(self.cells[:, 0].min()), float(self.cells[:, 0].max())
 
-    @property
+    @cached_property
     def b_range(self) -> tuple[float, float]:
         return float(self.cells[:, 1].min()), float(self.cells[:, 1].max())
 
@@ -80,112 +80,119 @@ def samples(route: Route, step: float) -> tuple[np.ndarray, np.ndarray]:
     return s, route.points_at(s)
 
 
-class Sampled:
-    """A route sampled every ``step`` (the end included): arc lengths, points, their box, and
-    their k-d tree (built when first asked for)."""
-
-    def __init__(self, route: Route, step: float) -> None:
-        self.s, self.p = samples(route, step)
-        self.lo, self.hi = self.p.min(axis=0), self.p.max(axis=0)
-
-    @cached_property
-    def tree(self) -> cKDTree:
-        return cKDTree(self.p)
+def pair_conflicts(a: str, route_a: Route, b: str, route_b: Route, sep: float) -> list[Conflict]:
+    """Every conflict of two routes (empty when they never come within ``sep``)."""
+    return route_conflicts([(a, route_a), (b, route_b)], np.full((2, 2), float(sep)))
 
 
-def pair_conflicts(a: str, route_a: Route, b: str, route_b: Route, sep: float,
-                   cache: dict[tuple[str, float], Sampled] | None = None) -> list[Conflict]:
-    """Every conflict of two routes (empty when they never come within ``sep``). ``cache``: the
-    samples of each (aircraft, step) shared by the pairs of one coordination."""
+def route_conflicts(routes: Sequence[tuple[str, Route]], sep: np.ndarray) -> list[Conflict]:
+    """Every conflict of every pair of routes (id, route), pair (i, j) at separation
+    ``sep[i, j]`` (symmetric): the pairs in the order given (i < j), each pair's conflicts by
+    their smallest cell. The pairs of one separation are found together: all their routes'
+    samples in one k-d tree, one query for every pair closer than the separation."""
+    n = len(routes)
+    iu, ju = np.triu_indices(n, 1)
+    found: dict[tuple[int, int], list[Conflict]] = {}
+    for value in np.unique(sep[iu, ju]):
+        sel = sep[iu, ju] == value
+        found.update(_conflicts_at(routes, iu[sel], ju[sel], float(value)))
+    return [c for key in sorted(found) for c in found[key]]
+
+
+def _conflicts_at(routes: Sequence[tuple[str, Route]], first: np.ndarray, second: np.ndarray,
+                  sep: float) -> dict[tuple[int, int], list[Conflict]]:
+    """The conflicts of the route pairs (first[k], second[k]) at one separation, by pair."""
+    n = len(routes)
     step = sample_step(sep)
-
-    def sampled(who: str, route: Route) -> Sampled:
-        if cache is None:
-            return Sampled(route, step)
-        if (who, step) not in cache:
-            cache[(who, step)] = Sampled(route, step)
-        return cache[(who, step)]
-
-    A, B = sampled(a, route_a), sampled(b, route_b)
-    sa, pa, sb, pb = A.s, A.p, B.s, B.p
-    # a quick reject on the bounding boxes before the trees
-    if np.any(A.lo - sep > B.hi) or np.any(B.lo - sep > A.hi):
-        return []
-    pairs = A.tree.query_ball_tree(B.tree, sep)
-    counts = np.fromiter((len(js) for js in pairs), dtype=np.int64, count=len(pairs))
-    if not counts.sum():
-        return []
-    cells = np.column_stack([np.repeat(np.arange(len(pairs)), counts),
-                             np.fromiter((j for js in pairs for j in js), dtype=np.int64, count=int(counts.sum()))])
-    out = []
-    for idx in _components(cells):
-        ia, ib = cells[idx, 0], cells[idx, 1]
-        d = np.linalg.norm(pa[ia] - pb[ib], axis=1)
-        k = int(np.argmin(d))
-        where = 0.5 * (pa[ia[k]] + pb[ib[k]])
-        out.append(Conflict(a, b, float(sep), np.column_stack([sa[ia], sb[ib]]),
-                            (float(where[0]), float(where[1])), _kind(sa[ia], sb[ib], sep)))
+    wanted = np.zeros((n, n), dtype=bool)
+    wanted[first, second] = True
+    members = np.unique(np.concatenate([first, second]))
+    s_parts, p_parts, owner_parts = [], [], []
+    for k in members.tolist():
+        s, p = samples(routes[k][1], step)
+        s_parts.append(s)
+        p_parts.append(p)
+        owner_parts.append(np.full(len(s), k))
+    s_all, p_all, owner = np.concatenate(s_parts), np.concatenate(p_parts), np.concatenate(owner_parts)
+    start = np.zeros(n, dtype=np.int64)
+    start[members] = np.cumsum([0] + [len(x) for x in s_parts[:-1]])
+    close = cKDTree(p_all).query_pairs(sep, output_type="ndarray")
+    if not len(close):
+        return {}
+    # each pair of samples as (the route first in order, the other), kept if that pair of routes is wanted
+    swap = owner[close[:, 0]] > owner[close[:, 1]]
+    ga = np.where(swap, close[:, 1], close[:, 0])
+    gb = np.where(swap, close[:, 0], close[:, 1])
+    oa, ob = owner[ga], owner[gb]
+    keep = (oa != ob) & wanted[oa, ob]
+    ga, gb, oa, ob = ga[keep], gb[keep], oa[keep], ob[keep]
+    if not len(ga):
+        return {}
+    la, lb = ga - start[oa], gb - start[ob]
+    pair = oa * n + ob
+    # by pair, then as one pair's (s_a, s_b) grid is read: one key
+    width_a, width_b = int(la.max()) + 1, int(lb.max()) + 1
+    order = np.argsort((pair * width_a + la) * width_b + lb)
+    ga, gb, la, lb, pair = ga[order], gb[order], la[order], lb[order], pair[order]
+    # one grid of cells for all pairs, the pairs' rows far enough apart never to be neighbours
+    rank = np.unique(pair, return_inverse=True)[1]
+    labels = _labels(rank * (width_a + 2) + la, lb)
+    # the components numbered in the order of their first (smallest) cell, each one's cells in order
+    _, first, comp = np.unique(labels, return_index=True, return_inverse=True)
+    renumber = np.empty(len(first), dtype=np.int64)
+    renumber[np.argsort(first)] = np.arange(len(first))
+    comp = renumber[comp]
+    order = np.argsort(comp, kind="stable")
+    ga, gb, pair, comp = ga[order], gb[order], pair[order], comp[order]
+    starts = np.flatnonzero(np.r_[True, comp[1:] != comp[:-1]])
+    ends = np.r_[starts[1:], len(comp)]
+    dist = np.linalg.norm(p_all[ga] - p_all[gb], axis=1)
+    closest = starts + np.array([int(np.argmin(dist[i:j])) for i, j in zip(starts.tolist(), ends.tolist())],
+                                dtype=np.int64)
+    where = 0.5 * (p_all[ga[closest]] + p_all[gb[closest]])
+    cells = np.column_stack([s_all[ga], s_all[gb]])
+    out: dict[tuple[int, int], list[Conflict]] = {}
+    for k, (i0, i1) in enumerate(zip(starts.tolist(), ends.tolist())):
+        i, j = divmod(int(pair[i0]), n)
+        part = cells[i0:i1]
+        out.setdefault((i, j), []).append(Conflict(routes[i][0], routes[j][0], sep, part,
+                                                   (float(where[k, 0]), float(where[k, 1])),
+                                                   _kind(part[:, 0], part[:, 1], sep)))
     return out
 
 
-#: a component search on a dense grid (image labelling) when the cells' bounding box has at most
-#: this many grid points per cell (or this many in all): far cheaper than a sparse graph for
-#: the compact blobs of crossings, the sparse graph stays for long diagonal bands
-_DENSE_PER_CELL, _DENSE_MIN = 16, 65536
-_EIGHT = np.ones((3, 3), dtype=bool)
-
-
-def _components(cells: np.ndarray) -> list[np.ndarray]:
-    """Connected components of grid cells (8-neighbourhood): for each, the indices of its cells
-    in ``cells`` (ascending), the components sorted by their smallest cell."""
-    c = np.asarray(cells, dtype=np.int64)
-    lo = c.min(axis=0)
-    shape = c.max(axis=0) - lo + 1
-    if shape[0] * shape[1] <= max(_DENSE_MIN, _DENSE_PER_CELL * len(c)):
-        grid = np.zeros(tuple(shape), dtype=bool)
-        grid[c[:, 0] - lo[0], c[:, 1] - lo[1]] = True
-        image, _ = ndimage.label(grid, structure=_EIGHT)
-        labels = image[c[:, 0] - lo[0], c[:, 1] - lo[1]]
-    else:
-        labels = _sparse_labels(c)
-    order = np.argsort(labels, kind="stable")
-    cuts = np.flatnonzero(np.diff(labels[order])) + 1
-    comps = np.split(order, cuts)
-    width = int(c[:, 1].max()) + 1
-    keys = c[:, 0] * width + c[:, 1]
-    return sorted(comps, key=lambda g: int(keys[g].min()))
-
-
-def _sparse_labels(c: np.ndarray) -> np.ndarray:
-    """Component labels of cells by a sparse neighbour graph (the neighbours found by sorted
-    cell keys) and scipy's connected_components: for cells spread over a large box (a shared
-    segment of two long routes is tens of thousands of cells along a diagonal)."""
-    width = int(c[:, 1].max()) + 3
-    keys = (c[:, 0] + 1) * width + (c[:, 1] + 1)
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
-    rows, cols = [], []
-    for di, dj in ((0, 1), (1, -1), (1, 0), (1, 1)):  # half the 8-neighbourhood: the graph is undirected
-        nk = keys + di * width + dj
-        pos = np.searchsorted(sorted_keys, nk)
-        pos = np.minimum(pos, len(sorted_keys) - 1)
-        hit = sorted_keys[pos] == nk
-        rows.append(np.nonzero(hit)[0])
-        cols.append(order[pos[hit]])
-    r, k = np.concatenate(rows), np.concatenate(cols)
-    n = len(c)
-    adj = coo_matrix((np.ones(len(r), dtype=np.int8), (r, k)), shape=(n, n))
-    return connected_components(adj, directed=False)[1]
+def _labels(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Component labels of grid cells (8-neighbourhood), the cells sorted by (row, col). The
+    cells of a row come in runs of consecutive columns (a route's sample is close to a stretch
+    of the other's), so the graph is one of runs, far smaller than one of cells: two runs in
+    neighbouring rows are joined when their columns overlap or touch; scipy labels it."""
+    new_run = np.ones(len(rows), dtype=bool)
+    new_run[1:] = (rows[1:] != rows[:-1]) | (cols[1:] != cols[:-1] + 1)
+    run_of = np.cumsum(new_run) - 1
+    first = np.flatnonzero(new_run)
+    last = np.append(first[1:] - 1, len(rows) - 1)
+    r, c0, c1 = rows[first], cols[first], cols[last]
+    width = int(cols.max()) + 3  # columns + 1 and its neighbours stay inside a row's key range
+    start_key, end_key = r * width + c0 + 1, r * width + c1 + 1
+    # the runs of the row above each run whose columns reach [c0 - 1, c1 + 1]: a contiguous
+    # range of the runs (sorted, disjoint within a row)
+    lo = np.searchsorted(end_key, (r - 1) * width + c0, side="left")
+    hi = np.searchsorted(start_key, (r - 1) * width + c1 + 2, side="right")
+    count = np.maximum(hi - lo, 0)
+    u = np.repeat(np.arange(len(r)), count)
+    v = np.repeat(lo, count) + (np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count))
+    m = len(r)
+    adj = coo_matrix((np.ones(len(u), dtype=np.int8), (u, v)), shape=(m, m))
+    return connected_components(adj, directed=False)[1][run_of]
 
 
 def _kind(sa: np.ndarray, sb: np.ndarray, sep: float) -> str:
     """A region longer than a few separations along both routes is a shared segment; its
-    direction is the sign of the correlation of the two arc lengths."""
+    direction is the sign of the correlation of the two arc lengths (of their covariance)."""
     if np.ptp(sa) < 3.0 * sep or np.ptp(sb) < 3.0 * sep:
         return CROSSING
-    c = np.corrcoef(sa, sb)[0, 1] if np.ptp(sa) > 0 and np.ptp(sb) > 0 else 0.0
-    return SAME_DIRECTION if c > 0 else OPPOSITE
+    return SAME_DIRECTION if float(np.dot(sa - sa.mean(), sb - sb.mean())) > 0 else OPPOSITE
 
 
-__all__ = ["Conflict", "CROSSING", "SAME_DIRECTION", "OPPOSITE", "Sampled", "pair_conflicts", "sample_step",
+__all__ = ["Conflict", "CROSSING", "SAME_DIRECTION", "OPPOSITE", "pair_conflicts", "route_conflicts", "sample_step",
            "samples"]
