@@ -36,16 +36,27 @@ class Route:
         """Cumulative arc length at each waypoint (K,)."""
         return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.points, axis=0), axis=1))])
 
+    @cached_property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """The bounding box of the waypoints (x_min, y_min, x_max, y_max)."""
+        lo, hi = self.points.min(axis=0), self.points.max(axis=0)
+        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
     @property
     def length(self) -> float:
         return float(self.arclength[-1])
 
     def point_at(self, s: float) -> np.ndarray:
+        return self.points_on(np.array([float(s)]))[0]
+
+    def points_on(self, s: np.ndarray) -> np.ndarray:
+        """Positions at arc lengths s (clamped to the route) -> (len(s), 2), each on its segment
+        from the segment's start (as :meth:`point_at`; :meth:`points_at` interpolates per axis)."""
         cum = self.arclength
-        s = min(max(float(s), 0.0), float(cum[-1]))
-        i = min(max(int(np.searchsorted(cum, s, side="right")) - 1, 0), len(cum) - 2)
+        s = np.clip(np.asarray(s, dtype=float), 0.0, cum[-1])
+        i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2)
         frac = (s - cum[i]) / (cum[i + 1] - cum[i])
-        return self.points[i] + frac * (self.points[i + 1] - self.points[i])
+        return self.points[i] + frac[:, None] * (self.points[i + 1] - self.points[i])
 
     def points_at(self, s: np.ndarray) -> np.ndarray:
         """Positions at arc lengths s (clamped to the route) -> (len(s), 2)."""
@@ -118,8 +129,11 @@ class Route:
 
     def zone_crossing(self, center: np.ndarray, radius: float) -> tuple[float, float] | None:
         """Arc lengths (s_in, s_out) of the first entry into and exit from a disc, or None."""
-        cum = self.arclength
         c = np.asarray(center, dtype=float)
+        x0, y0, x1, y1 = self.bounds
+        if c[0] < x0 - radius or c[0] > x1 + radius or c[1] < y0 - radius or c[1] > y1 + radius:
+            return None  # the disc does not reach the route's box (most zones of a layout)
+        cum = self.arclength
         a, d = self.points[:-1], np.diff(self.points, axis=0)
         ac = a - c
         # |a + f d - c|^2 = radius^2, f in [0, 1], for every segment at once; only the segments
