@@ -107,12 +107,18 @@ def timing_knots(
     # give way to them. A candidate is kept when it is farther than its gap from every knot
     # kept so far: the nearest are its neighbours in the sorted list.
     own = [x for z in zones for x in (z.s_in, z.s_out, z.ramp_from) if 0.0 < x < route.length]
-    for s, gap in [(x, _SAME) for x in own] + [(x, 0.5 * spacing) for x in np.arange(spacing, route.length, spacing)]:
+    for s in own:
         k = bisect.bisect_left(accepted, s)
         near = min(abs(s - accepted[j]) for j in (k - 1, k) if 0 <= j < len(accepted))
-        if near > gap:
+        if near > _SAME:
             accepted.insert(k, s)
-    s_all = np.array(accepted)
+    # the law's knots are a spacing apart, never within half of it of each other: each is kept
+    # by its distance to the zones' knots and the ends alone
+    law = np.arange(spacing, route.length, spacing)
+    kept = np.array(accepted)
+    k = np.searchsorted(kept, law)  # 0 < k < len(kept): the ends bracket every law knot
+    near = np.minimum(np.abs(law - kept[k - 1]), np.abs(law - kept[np.minimum(k, len(kept) - 1)]))
+    s_all = np.sort(np.concatenate([kept, law[near > 0.5 * spacing]]))
     zones = sorted(zones, key=lambda z: z.s_in)
     times = _law(s_all, route.length, speed, accel, t_start, zones, v0)
     # where a delay stretches a knot interval, more knots: a polynomial through knots of very
