@@ -46,14 +46,15 @@ must hold) is :mod:`safetaxi.core.order_guard`.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from .conflict import resolve
-from .conflicts import SAME_DIRECTION, Conflict, pair_conflicts
+from .conflicts import SAME_DIRECTION, Conflict, route_conflicts
 from .reference import ZoneTiming, timing_knots
 from .route import Route, eta
 
@@ -186,7 +187,8 @@ def coordinate(agents: Sequence[Agent], intersections: Sequence[Intersection] = 
     if len(by_id) != len(agents):
         raise ValueError("agent ids must be unique")
     conflicts = _conflicts(list(agents), params)
-    orders = _intersection_orders(list(agents), intersections, params)
+    crossings = _crossings(list(agents), intersections)
+    orders = _intersection_orders(intersections, crossings, params)
     tie = np.random.default_rng(params.seed).random(len(agents))
     tie_of = {a.id: float(tie[k]) for k, a in enumerate(agents)}
     leaders, forced = [], []
@@ -199,21 +201,18 @@ def coordinate(agents: Sequence[Agent], intersections: Sequence[Intersection] = 
             leader = _default_leader(c, by_id, orders, intersections, tie_of)
         leaders.append(leader)
         forced.append(why)
-    leaders = _acyclic(conflicts, leaders, forced, by_id, params, tie_of)
-    holds = _holds(conflicts, leaders, by_id, params)
-    delays = _delays(by_id, holds, conflicts, leaders, intersections, params)
-    order = _passing_orders(by_id, intersections, orders, holds, delays)
-    return CoordinationPlan(by_id, conflicts, leaders, holds, delays, order, forced)
+    blocks = _Blocks(conflicts, by_id, params)
+    leaders = _acyclic(conflicts, leaders, forced, by_id, tie_of, blocks)
+    holds = blocks.holds(enumerate(leaders))
+    delays = _delays(by_id, holds, conflicts, intersections, crossings, params)
+    plan = CoordinationPlan(by_id, conflicts, leaders, holds, delays, {}, forced)
+    plan.passing_order = _passing_orders(plan, intersections, crossings, orders)
+    return plan
 
 
 def _conflicts(agents: list[Agent], params: CoordinationParams) -> list[Conflict]:
-    out: list[Conflict] = []
-    cache: dict = {}  # each route sampled once per step, not once per pair
-    for i, a in enumerate(agents):
-        for b in agents[i + 1:]:
-            sep = params.separation_m(a.radius, b.radius)
-            out.extend(pair_conflicts(a.id, a.route, b.id, b.route, sep, cache))
-    return out
+    sep = np.array([[params.separation_m(a.radius, b.radius) for b in agents] for a in agents])
+    return route_conflicts([(a.id, a.route) for a in agents], sep)
 
 
 def _starts_inside(c: Conflict, who: str, stop_m: float) -> bool:
@@ -270,16 +269,26 @@ def _default_leader(c: Conflict, by_id: Mapping[str, Agent], orders: Mapping[str
     return min(key, key=key.get)
 
 
-def _intersection_orders(agents: list[Agent], intersections: Sequence[Intersection],
+Crossings = list[list[tuple[Agent, tuple[float, float]]]]
+
+
+def _crossings(agents: list[Agent], intersections: Sequence[Intersection]) -> Crossings:
+    """Per intersection (in order), the agents whose route crosses its zone and where (s_in,
+    s_out), in agent order: found once for the orders, the slots and the passing orders."""
+    out: Crossings = []
+    for inter in intersections:
+        center = np.array(inter.center)
+        out.append([(a, c) for a in agents if (c := a.route.zone_crossing(center, inter.radius)) is not None])
+    return out
+
+
+def _intersection_orders(intersections: Sequence[Intersection], crossings: Crossings,
                          params: CoordinationParams) -> dict[str, list[str]]:
     """Alg. 1's passing order v* per intersection, from the ETA slots of the routes crossing it."""
     out: dict[str, list[str]] = {}
-    for inter in intersections:
+    for inter, through in zip(intersections, crossings):
         ids, t_in, t_out, prio = [], [], [], []
-        for a in agents:
-            crossing = a.route.zone_crossing(np.array(inter.center), inter.radius)
-            if crossing is None:
-                continue
+        for a, crossing in through:
             ids.append(a.id)
             t_in.append(a.start_time + float(eta(crossing[0], a.speed, a.accel, 0.0, a.v0)))
             t_out.append(a.start_time + float(eta(crossing[1], a.speed, a.accel, 0.0, a.v0)))
@@ -297,14 +306,17 @@ def _blocks(c: Conflict, leader: str, params: CoordinationParams) -> list[tuple[
     f_s, l_s = c.cells[:, fa], c.cells[:, la]
     lo = float(f_s.min())
     block = params.block_len(c.sep, c.kind == SAME_DIRECTION)
-    k = np.floor((f_s - lo) / block).astype(int)
+    k = np.floor((f_s - lo) / block).astype(np.intp)
+    entries, gates = np.full(int(k.max()) + 1, math.inf), np.full(int(k.max()) + 1, -math.inf)
+    np.minimum.at(entries, k, f_s)
+    np.maximum.at(gates, k, l_s)
     out: list[tuple[float, float]] = []
     best = -math.inf
-    for block in np.unique(k):
-        sel = k == block
-        gate = float(l_s[sel].max())
+    for entry, gate in zip(entries.tolist(), gates.tolist()):
+        if entry == math.inf:  # no cell in this block
+            continue
         if gate > best + 1e-9:
-            out.append((float(f_s[sel].min()), gate))
+            out.append((entry, gate))
             best = gate
     return out
 
@@ -312,25 +324,35 @@ def _blocks(c: Conflict, leader: str, params: CoordinationParams) -> list[tuple[
 def _conflict_holds(k: int, c: Conflict, leader: str, by_id: Mapping[str, Agent],
                     params: CoordinationParams) -> list[Hold]:
     follower = c.other(leader)
-    route = by_id[follower].route
-    out = []
-    for n, (entry, gate) in enumerate(_blocks(c, leader, params)):
-        s = max(0.0, entry - params.hold_margin_m)
-        p = route.point_at(s)
-        out.append(Hold(follower, s, leader, gate, k, (float(p[0]), float(p[1])),
-                        trail=n > 0 and c.kind == SAME_DIRECTION))
-    return out
+    blocks = _blocks(c, leader, params)
+    s = [max(0.0, entry - params.hold_margin_m) for entry, _gate in blocks]
+    where = by_id[follower].route.points_on(np.array(s)).tolist()
+    return [Hold(follower, s[n], leader, gate, k, (where[n][0], where[n][1]), trail=n > 0 and c.kind == SAME_DIRECTION)
+            for n, (_entry, gate) in enumerate(blocks)]
 
 
-def _holds(conflicts: list[Conflict], leaders: list[str], by_id: Mapping[str, Agent],
-           params: CoordinationParams) -> dict[str, list[Hold]]:
-    holds: dict[str, list[Hold]] = {a: [] for a in by_id}
-    for k, (c, leader) in enumerate(zip(conflicts, leaders)):
-        for h in _conflict_holds(k, c, leader, by_id, params):
-            holds[h.aircraft].append(h)
-    for v in holds.values():
-        v.sort(key=lambda h: (h.s, h.gate))
-    return holds
+class _Blocks:
+    """The holds of each conflict under each choice of its leader, made once: the search for a
+    deadlock-free choice and the plan ask for the same ones again and again."""
+
+    def __init__(self, conflicts: list[Conflict], by_id: Mapping[str, Agent], params: CoordinationParams) -> None:
+        self.conflicts, self.by_id, self.params = conflicts, by_id, params
+        self._made: dict[tuple[int, str], list[Hold]] = {}
+
+    def of(self, k: int, leader: str) -> list[Hold]:
+        if (k, leader) not in self._made:
+            self._made[(k, leader)] = _conflict_holds(k, self.conflicts[k], leader, self.by_id, self.params)
+        return self._made[(k, leader)]
+
+    def holds(self, assign: Iterable[tuple[int, str]]) -> dict[str, list[Hold]]:
+        """Per aircraft, by arc length, the holds of the (conflict, leader) choices."""
+        out: dict[str, list[Hold]] = {a: [] for a in self.by_id}
+        for k, leader in assign:
+            for h in self.of(k, leader):
+                out[h.aircraft].append(h)
+        for v in out.values():
+            v.sort(key=lambda h: (h.s, h.gate))
+        return out
 
 
 # ------------------------------------------------------------------ deadlock freedom
@@ -394,33 +416,30 @@ def find_cycle(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> l
     return None
 
 
+def _is_acyclic(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> bool:
+    """No deadlock: a topological order reaches every event (cheaper than :func:`find_cycle`,
+    which names the cycle when there is one)."""
+    nodes, succ = _event_graph(holds, by_id)
+    return len(_topological(nodes, succ)) == len(nodes)
+
+
 def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], by_id: Mapping[str, Agent],
-             params: CoordinationParams, tie: Mapping[str, float]) -> list[str]:
+             tie: Mapping[str, float], blocks: _Blocks) -> list[str]:
     """Leaders whose event graph is acyclic: the per-conflict choice if it is; else the nearest
     acyclic one a bounded depth-first search finds (free conflicts in order of arrival, each
     trying its own choice first; a partial choice with a cycle is abandoned, since adding holds
     never breaks a cycle); else one total order of the aircraft for every free conflict (no
     cycle can come from one: the first aircraft never waits, and so on down the order), made
     consistent with the forced ones. ``Unresolvable`` if none is."""
-    blocks: dict[tuple[int, str], list[Hold]] = {}
-
     def holds_of(assign: Mapping[int, str]) -> dict[str, list[Hold]]:
-        out: dict[str, list[Hold]] = {a: [] for a in by_id}
-        for k, lead in assign.items():
-            if (k, lead) not in blocks:
-                blocks[(k, lead)] = _conflict_holds(k, conflicts[k], lead, by_id, params)
-            for h in blocks[(k, lead)]:
-                out[h.aircraft].append(h)
-        for v in out.values():
-            v.sort(key=lambda h: (h.s, h.gate))
-        return out
+        return blocks.holds(assign.items())
 
     full = dict(enumerate(leaders))
-    first_cycle = find_cycle(holds_of(full), by_id)
-    if first_cycle is None:
+    if _is_acyclic(holds_of(full), by_id):
         return leaders
+    first_cycle = find_cycle(holds_of(full), by_id)
     fixed = {k: leaders[k] for k in range(len(conflicts)) if forced[k]}
-    if find_cycle(holds_of(fixed), by_id) is None:
+    if _is_acyclic(holds_of(fixed), by_id):
         free = sorted((k for k in range(len(conflicts)) if not forced[k]),
                       key=lambda k: min(_entry_eta(conflicts[k], w, by_id[w]) for w in (conflicts[k].a, conflicts[k].b)))
         budget = [SEARCH_BUDGET]
@@ -434,7 +453,7 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
                 if budget[0] < 0:
                     return None
                 trial = {**assign, k: lead}
-                if find_cycle(holds_of(trial), by_id) is None:
+                if _is_acyclic(holds_of(trial), by_id):
                     found = search(trial, others)
                     if found is not None:
                         return found
@@ -447,7 +466,7 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
         if rank is not None:
             ordered = [lead if forced[k] else min((c.a, c.b), key=rank.__getitem__)
                        for k, (c, lead) in enumerate(zip(conflicts, leaders))]
-            if find_cycle(holds_of(dict(enumerate(ordered))), by_id) is None:
+            if _is_acyclic(holds_of(dict(enumerate(ordered))), by_id):
                 return ordered
     else:
         first_cycle = find_cycle(holds_of(fixed), by_id)
@@ -486,7 +505,7 @@ def _total_order(conflicts: list[Conflict], forced: list[str], leaders: list[str
 
 # ------------------------------------------------------------------ timing
 def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflicts: list[Conflict],
-            leaders: list[str], intersections: Sequence[Intersection],
+            intersections: Sequence[Intersection], crossings: Crossings,
             params: CoordinationParams) -> dict[str, list[ZoneTiming]]:
     """Delays per aircraft: the least that make each aircraft reach each hold ``gap_s`` after
     its leader passes the gate (geometry), or the paper's slots.
@@ -496,13 +515,16 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
     the time at a gate depends only on the delays of the holds before it, which the order
     has already fixed."""
     if params.separation == DELTA_T_SAFE:
-        return _slot_delays(by_id, intersections, params)
+        return _slot_delays(by_id, intersections, crossings, params)
     nodes, succ = _event_graph(holds, by_id)
     gaps = [params.trail_gap_s if c.kind == SAME_DIRECTION else params.gap_s for c in conflicts]
     gates: dict[str, list[float]] = {a: [] for a in by_id}
     for hs in holds.values():
         for h in hs:
             gates[h.leader].append(h.gate)
+    for g in gates.values():
+        g.sort()
+    hold_s = {a: [h.s for h in hs] for a, hs in holds.items()}  # sorted: holds are by arc length
     delays: dict[str, list[ZoneTiming]] = {a: [] for a in by_id}
     knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}  # (aircraft, delays so far): its knots
 
@@ -518,11 +540,14 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
         who, s, kind = nodes[v]
         if kind != 0:
             continue
-        need = max(time_at(h.leader, h.gate) + gaps[h.conflict]
-                   for h in holds[who] if math.isclose(h.s, s, abs_tol=1e-12))
+        # the holds at this s (math.isclose's default tolerance, relative 1e-9, within the window)
+        window = 2e-9 * abs(s) + 1e-12
+        here = holds[who][bisect.bisect_left(hold_s[who], s - window):bisect.bisect_right(hold_s[who], s + window)]
+        need = max(time_at(h.leader, h.gate) + gaps[h.conflict] for h in here if math.isclose(h.s, s, abs_tol=1e-12))
         late = need - time_at(who, s)
         if late > 1e-3:
-            ramp_from = max((g for g in gates[who] if g < s - 1e-12), default=0.0)
+            before = bisect.bisect_left(gates[who], s - 1e-12)  # the last gate before s
+            ramp_from = gates[who][before - 1] if before else 0.0
             delays[who].append(ZoneTiming(s, s, late, ramp_from))
     return delays
 
@@ -544,20 +569,16 @@ def _topological(nodes: list, succ: list[list[tuple[int, Hold | None]]]) -> list
     return out
 
 
-def _slot_delays(by_id: Mapping[str, Agent], intersections: Sequence[Intersection],
+def _slot_delays(by_id: Mapping[str, Agent], intersections: Sequence[Intersection], crossings: Crossings,
                  params: CoordinationParams) -> dict[str, list[ZoneTiming]]:
     """The paper's eq. (timeslots): per intersection, each aircraft's zone entry at least
     ``delta_t_safe`` after the previous one's in the passing order v*; the delay is applied at
     the zone entry (incremental along the route)."""
-    agents = list(by_id.values())
     out: dict[str, list[ZoneTiming]] = {a: [] for a in by_id}
     total: dict[str, float] = {a: 0.0 for a in by_id}
-    for inter in sorted(intersections, key=lambda i: i.id):
+    for n in sorted(range(len(intersections)), key=lambda n: intersections[n].id):
         ids, s_in, t_in, t_out, prio = [], [], [], [], []
-        for a in agents:
-            crossing = a.route.zone_crossing(np.array(inter.center), inter.radius)
-            if crossing is None:
-                continue
+        for a, crossing in crossings[n]:
             ids.append(a.id)
             s_in.append(crossing[0])
             t0 = a.start_time + total[a.id]
@@ -577,19 +598,15 @@ def _slot_delays(by_id: Mapping[str, Agent], intersections: Sequence[Intersectio
     return out
 
 
-def _passing_orders(by_id: Mapping[str, Agent], intersections: Sequence[Intersection],
-                    orders: Mapping[str, list[str]], holds: Mapping[str, list[Hold]],
-                    delays: Mapping[str, list[ZoneTiming]]) -> dict[str, list[str]]:
+def _passing_orders(plan: CoordinationPlan, intersections: Sequence[Intersection], crossings: Crossings,
+                    orders: Mapping[str, list[str]]) -> dict[str, list[str]]:
     """Every aircraft of every intersection, in the order they are planned to enter it."""
-    plan = CoordinationPlan(dict(by_id), [], [], dict(holds), dict(delays), {})
     out: dict[str, list[str]] = {}
-    for inter in intersections:
+    for inter, through in zip(intersections, crossings):
         entries = []
-        for a in by_id.values():
-            crossing = a.route.zone_crossing(np.array(inter.center), inter.radius)
-            if crossing is not None:
-                entries.append((plan.time_at(a.id, crossing[0]), orders.get(inter.id, []).index(a.id)
-                                if a.id in orders.get(inter.id, []) else 0, a.id))
+        for a, crossing in through:
+            entries.append((plan.time_at(a.id, crossing[0]), orders.get(inter.id, []).index(a.id)
+                            if a.id in orders.get(inter.id, []) else 0, a.id))
         out[inter.id] = [who for _t, _k, who in sorted(entries)]
     return out
 
