@@ -9,9 +9,11 @@ through the waypoints at their times. We solve
            derivatives 1..r-1 continuous at interior waypoints
            derivatives 1..r-1 at both ends as given (default: at rest)
 
-as one equality-constrained QP through its KKT system; both axes share the
-matrix. The optimum is C^(2r-2) at interior waypoints (its Euler-Lagrange
-condition), which the tests check, but only C^(r-1) is imposed.
+as one equality-constrained QP through its KKT system, a sparse one (each constraint
+touches one or two neighbouring segments: a sparse LU solves it in about linear time, where
+a dense solve grows with the cube of the number of waypoints); both axes share the matrix.
+The optimum is C^(2r-2) at interior waypoints (its Euler-Lagrange condition), which the
+tests check, but only C^(r-1) is imposed.
 """
 from __future__ import annotations
 
@@ -19,6 +21,8 @@ from dataclasses import dataclass
 from math import factorial
 
 import numpy as np
+from scipy.sparse import csc_matrix
+from scipy.sparse.linalg import splu
 
 N_COEF = 8  # N_p
 SNAP = 4  # r
@@ -44,6 +48,7 @@ def _snap_gram(r: int = SNAP, n: int = N_COEF) -> np.ndarray:
 
 
 _G = _snap_gram()
+_G_ROW, _G_COL = np.nonzero(_G)
 _ROWS0 = [_deriv_row(d, 0.0) for d in range(N_COEF)]
 _ROWS1 = [_deriv_row(d, 1.0) for d in range(N_COEF)]
 
@@ -104,38 +109,40 @@ def min_snap(
     ed = np.zeros((nb, dim)) if end_derivatives is None else np.asarray(end_derivatives, float)
 
     nv = m * N_COEF
-    rows, rhs = [], []
-
-    def eq(parts, value):
-        r = np.zeros(nv)
-        for seg, vec in parts:
-            r[seg * N_COEF:(seg + 1) * N_COEF] += vec
-        rows.append(r)
-        rhs.append(value)
-
+    # the equality constraints, one row each: (segment, coefficient row) terms and the value
+    row_seg, row_vec, b_eq = [], [], []
+    seg = np.arange(m)
     zero = np.zeros(dim)
-    for i in range(m):
-        eq([(i, _ROWS0[0])], w[i])
-        eq([(i, _ROWS1[0])], w[i + 1])
-    for i in range(m - 1):  # continuity of derivatives 1..r-1, in physical time
-        for d in range(1, SNAP):
-            eq([(i, _ROWS1[d] / spans[i] ** d), (i + 1, -_ROWS0[d] / spans[i + 1] ** d)], zero)
-    for d in range(1, SNAP):
-        eq([(0, _ROWS0[d] / spans[0] ** d)], sd[d - 1])
-        eq([(m - 1, _ROWS1[d] / spans[-1] ** d)], ed[d - 1])
-
-    a_eq = np.array(rows)
-    b_eq = np.array(rhs)
-    hess = np.zeros((nv, nv))
-    for i, T in enumerate(spans):
-        sl = slice(i * N_COEF, (i + 1) * N_COEF)
-        hess[sl, sl] = 2.0 * _G / T ** (2 * SNAP - 1)
-    nc = len(rows)
-    kkt = np.zeros((nv + nc, nv + nc))
-    kkt[:nv, :nv] = hess
-    kkt[:nv, nv:] = a_eq.T
-    kkt[nv:, :nv] = a_eq
+    for ends, vec in ((w[:-1], _ROWS0[0]), (w[1:], _ROWS1[0])):  # through the waypoints
+        row_seg.append(seg[:, None])
+        row_vec.append(np.broadcast_to(vec, (m, 1, N_COEF)))
+        b_eq.append(ends)
+    for d in range(1, SNAP):  # continuity of derivatives 1..r-1 at interior waypoints, in physical time
+        row_seg.append(np.column_stack([seg[:-1], seg[1:]]))
+        row_vec.append(np.stack([_ROWS1[d] / spans[:-1, None] ** d, -_ROWS0[d] / spans[1:, None] ** d], axis=1))
+        b_eq.append(np.broadcast_to(zero, (m - 1, dim)))
+    for d in range(1, SNAP):  # derivatives 1..r-1 at both ends
+        row_seg += [np.array([[0]]), np.array([[m - 1]])]
+        row_vec += [(_ROWS0[d] / spans[0] ** d)[None, None], (_ROWS1[d] / spans[-1] ** d)[None, None]]
+        b_eq += [sd[d - 1][None], ed[d - 1][None]]
+    nc = sum(len(r) for r in row_seg)
+    # the KKT system [[H, A^T], [A, 0]] is sparse (a band of segments): assembled as such
+    base = (seg * N_COEF)[:, None]  # H: block diagonal
+    ii, jj = [(base + _G_ROW).ravel()], [(base + _G_COL).ravel()]
+    vv = [(2.0 * _G[_G_ROW, _G_COL] / spans[:, None] ** (2 * SNAP - 1)).ravel()]
+    first = 0
+    for segs, vecs in zip(row_seg, row_vec):
+        rows = first + np.arange(len(segs))
+        cols = segs[:, :, None] * N_COEF + np.arange(N_COEF)
+        vals = np.broadcast_to(vecs, cols.shape)
+        r_all = np.broadcast_to(rows[:, None, None], cols.shape)
+        nz = vals != 0.0
+        ii += [nv + r_all[nz], cols[nz]]
+        jj += [cols[nz], nv + r_all[nz]]
+        vv += [vals[nz], vals[nz]]
+        first += len(segs)
+    kkt = csc_matrix((np.concatenate(vv), (np.concatenate(ii), np.concatenate(jj))), shape=(nv + nc, nv + nc))
     rhs_full = np.zeros((nv + nc, dim))
-    rhs_full[nv:] = b_eq
-    sol = np.linalg.solve(kkt, rhs_full)
+    rhs_full[nv:] = np.concatenate(b_eq)
+    sol = splu(kkt).solve(rhs_full)
     return PiecewisePolynomial(t.copy(), sol[:nv].reshape(m, N_COEF, dim))
