@@ -82,3 +82,21 @@ def test_rejects_bad_input():
         min_snap(np.zeros((1, 2)), np.zeros(1))
     with pytest.raises(ValueError):
         min_snap(np.zeros((3, 2)), np.array([0.0, 1.0, 1.0]))
+
+
+def test_sparse_and_dense_solves_agree(monkeypatch):
+    """Long routes are solved with a sparse LU, short ones dense (module text): the same
+    trajectory either way."""
+    import safetaxi.core.minsnap as ms
+
+    rng = np.random.default_rng(3)
+    for m in (5, ms.DENSE_MAX_SEGMENTS + 8):
+        w = np.cumsum(rng.uniform(0.2, 1.0, (m + 1, 2)), axis=0)
+        t = np.cumsum(np.r_[0.0, rng.uniform(0.5, 2.0, m)])
+        monkeypatch.setattr(ms, "DENSE_MAX_SEGMENTS", 0)
+        sparse = ms.min_snap(w, t)
+        monkeypatch.setattr(ms, "DENSE_MAX_SEGMENTS", 10_000)
+        dense = ms.min_snap(w, t)
+        scale = np.abs(dense.coef).max()
+        assert np.abs(sparse.coef - dense.coef).max() <= 1e-9 * scale
+        assert np.allclose(sparse.evaluate(t), w, atol=1e-9)
