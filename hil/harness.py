@@ -333,11 +333,8 @@ class Harness:
         self.lockstep.members = [a.comp.addr for a in self.aircraft.values()]
 
     def _recorder_taps(self) -> RunTaps:
-        real_soc = self.soc is not None
-        aircraft = {aid: AircraftTap(fc_conn=a.fc.conn, soc_conn=None if real_soc else a.op.conn,
-                                     soc_relay=a.op if real_soc else None,
-                                     plant_state=lambda a=a: a.state, pulse_us=lambda a=a: a.ppm.last_output,
-                                     ppm_packets=a.ppm.parser_packets,
+        aircraft = {aid: AircraftTap(fc_conn=a.fc.conn, soc_link=a.op, plant_state=lambda a=a: a.state,
+                                     pulse_us=lambda a=a: a.ppm.last_output, ppm_packets=a.ppm.parser_packets,
                                      log_dir=lambda a=a: a.comp.log_dir if a.comp is not None else None)
                     for aid, a in self.aircraft.items()}
         sc = self.scenario

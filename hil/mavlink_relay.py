@@ -24,6 +24,7 @@ from collections import Counter
 from typing import Any, Callable, Optional
 
 from safetaxi.wire.mavlink.dialect import mavlink, state_name
+from safetaxi.wire.mavlink.header import peek
 
 from .emulators.delay_line import DelayLine
 
@@ -112,16 +113,15 @@ class MavlinkRelay:
 
     def _observe(self, data: bytes, t: float) -> None:
         # Only the state and the STATUSTEXTs are read; everything else is counted from its
-        # MAVLink 2 header (msgid: bytes 7..9, sender: byte 5), not decoded: the harness's
-        # Python parsing of every telemetry packet is time the whole lockstep run waits for.
-        if len(data) >= 10 and data[0] == mavlink.PROTOCOL_MARKER_V2:
-            msgid = data[7] | data[8] << 8 | data[9] << 16
-            if msgid not in _READ:
-                cls = mavlink.mavlink_map.get(msgid)
-                if cls is not None and data[5] == self.system_id:
-                    self.received[cls.msgname] += 1
-                    self.telemetry[cls.msgname] += 1
-                return
+        # MAVLink 2 header, not decoded: the harness's Python parsing of every telemetry
+        # packet is time the whole lockstep run waits for.
+        head = peek(data)
+        if head is not None and head[2] not in _READ:
+            cls = mavlink.mavlink_map.get(head[2])
+            if cls is not None and head[0] == self.system_id:
+                self.received[cls.msgname] += 1
+                self.telemetry[cls.msgname] += 1
+            return
         try:
             msgs = self._parser.parse_buffer(data) or []
         except Exception:  # robust parsing: a bad datagram is the SOC's to reject, not ours

@@ -32,21 +32,42 @@ It records what it saw: the aircraft's taxi state (NAMED_VALUE_FLOAT
 """
 from __future__ import annotations
 
+import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Iterator, Optional
 
 from safetaxi.constants import SOC_SYSTEM_ID
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, GeoReference, TaxiClearance
 from safetaxi.wire.mavlink.dialect import (CMD_CLEARANCE_REQUEST, COMP_MISSIONPLANNER, COMP_ONBOARD_COMPUTER,
                                        abort_command, clearance_ack, hold_command, mavlink, release_command,
                                        resume_command, state_name)
+from safetaxi.wire.mavlink.header import peek
 from safetaxi.wire.mavlink.mission_transfer import MissionUploader
 from safetaxi.wire.mavlink.signing import SigningPolicy
 from safetaxi.wire.mavlink.url import parse_link_url
 
 from .emulators.delay_line import DelayLine, send_due
 
+
+
+_MAX_DATAGRAM = 65535
+#: the companion's telemetry the operator counts but does not read (message id -> name)
+_COUNTED = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "GLOBAL_POSITION_INT",
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "LOCAL_POSITION_NED",
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: "ATTITUDE", mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE: "ADSB_VEHICLE"}
+
+
+class _Counted:
+    """A counted packet (its type, from its header) on its way through the link's delay."""
+
+    __slots__ = ("name",)
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def get_type(self) -> str:
+        return self.name
 
 
 @dataclass(frozen=True)
@@ -112,6 +133,9 @@ class ScriptedOperator:
         self._next_hb: Optional[float] = None
         self._closed = False
         self._peer_known = False
+        #: ``tap(direction, datagram)`` sees what the companion sent (before a fault drops it) and
+        #: what went to it, as :class:`hil.mavlink_relay.MavlinkRelay`'s does (the recorder)
+        self.tap: Optional[Callable[[str, bytes], None]] = None
 
     # ---------------------------------------------------------- helpers
     @property
@@ -135,6 +159,11 @@ class ScriptedOperator:
     def sent_to_companion(self) -> int:
         return self.stats.sent
 
+    def _write(self, msg: Any) -> None:
+        self.conn.mav.send(msg)
+        if self.tap is not None:
+            self.tap("out", bytes(msg.get_msgbuf()))
+
     def send(self, msg: Any) -> bool:
         if self._closed or not self._peer_known:
             return False
@@ -146,7 +175,7 @@ class ScriptedOperator:
         return True
 
     def _flush_out(self) -> None:
-        self.stats.sent += send_due(self._out, self.now, self.conn.mav.send)
+        self.stats.sent += send_due(self._out, self.now, self._write)
 
     def _note(self, text: str) -> None:
         self.log.append((round(self.t, 3), text))
@@ -206,23 +235,46 @@ class ScriptedOperator:
                                                         0, 0, mavlink.MAV_STATE_ACTIVE, 3))
         self._flush_out()  # what a link delay held until now
 
+    def _datagrams(self) -> Iterator[bytes]:
+        """What the companion sent, datagram by datagram, learning its address as pymavlink's
+        ``udpin`` does (the replies go there)."""
+        conn = self.conn
+        while not self._closed:
+            try:
+                data, addr = conn.port.recvfrom(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionRefusedError:  # an ICMP error from an earlier send: the next one is data
+                continue
+            conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+            if self.tap is not None:
+                self.tap("in", data)
+            yield data
+
     def _receive(self, arrived: bool) -> list[Any]:
         out = []
-        while arrived and not self._closed:
-            try:
-                m = self.conn.recv_msg()
-            except Exception:
+        for data in self._datagrams() if arrived else ():
+            head = peek(data)
+            if head is not None and (head[1] != COMP_ONBOARD_COMPUTER or head[2] in _COUNTED):
+                # not decoded: the autopilot's packets the companion routes here (the SOC side
+                # deals with the companion) and telemetry only counted; Python's decoding of
+                # every one was a tenth of the lockstep run. The drop draws are as for a decoded one.
+                if self.drop is not None and self.drop("in", self.now):
+                    self.stats.dropped_in += 1
+                elif head[:2] == (self.system_id, COMP_ONBOARD_COMPUTER):
+                    self._in.push(self.now, self.delay("in", self.now) if self.delay else 0.0,
+                                  _Counted(_COUNTED[head[2]]))
                 continue
-            if m is None:
-                break
-            if m.get_type() == "BAD_DATA":
-                continue
-            if self.drop is not None and self.drop("in", self.now):
-                self.stats.dropped_in += 1
-                continue
-            if m.get_srcSystem() != self.system_id or m.get_srcComponent() != COMP_ONBOARD_COMPUTER:
-                continue  # the SOC deals with the companion (its autopilot's routed packets aside)
-            self._in.push(self.now, self.delay("in", self.now) if self.delay else 0.0, m)
+            for m in self.conn.mav.parse_buffer(data) or []:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                if self.drop is not None and self.drop("in", self.now):
+                    self.stats.dropped_in += 1
+                    continue
+                if m.get_srcSystem() != self.system_id or m.get_srcComponent() != COMP_ONBOARD_COMPUTER:
+                    continue  # the SOC deals with the companion (its autopilot's routed packets aside)
+                self._in.push(self.now, self.delay("in", self.now) if self.delay else 0.0, m)
         out.extend(self._in.pop_due(self.now))
         if out:
             self._peer_known = True

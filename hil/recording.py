@@ -196,9 +196,10 @@ class _LinkTap:
         self.rec.mavlink(self.aircraft, self.link, "from_companion", bytes(msg.get_msgbuf()), msg)
 
 
-class _RelayTap:
-    """The same for the real SOC's link: the raw datagrams the harness's
-    :class:`hil.mavlink_relay.MavlinkRelay` forwards, parsed here."""
+class _DatagramTap:
+    """The same for the SOC link: the raw datagrams the harness's end of it (the scripted
+    operator, or the :class:`hil.mavlink_relay.MavlinkRelay` to the real SOC) receives and
+    sends, parsed here."""
 
     def __init__(self, rec: "Recorder", aircraft: str, relay: Any) -> None:
         self.rec, self.aircraft = rec, aircraft
@@ -245,8 +246,7 @@ class AircraftTap:
     plant and its PPM converter."""
 
     fc_conn: Any  # the FC emulator's pymavlink connection
-    soc_conn: Any  # the scripted SOC's pymavlink connection, or None ...
-    soc_relay: Any  # ... and the relay to the real SOC instead (its ``tap`` is set)
+    soc_link: Any  # the SOC side of its link, the scripted operator or the relay to the real SOC (its ``tap`` is set)
     plant_state: Callable[[], Sequence[float]]  # the plant truth now: px, py, theta, v
     pulse_us: Callable[[], Sequence[int]]  # the converter's output that drove the plant
     ppm_packets: Sequence[tuple[float, tuple[int, ...], bool]]  # every packet read so far (grows)
@@ -304,8 +304,7 @@ class Recorder:
         self.link_taps: list[Any] = []
         for aid, a in taps.aircraft.items():
             self.link_taps.append(_LinkTap(self, aid, "fc", a.fc_conn))
-            self.link_taps.append(_RelayTap(self, aid, a.soc_relay) if a.soc_relay is not None
-                                  else _LinkTap(self, aid, "soc", a.soc_conn))
+            self.link_taps.append(_DatagramTap(self, aid, a.soc_link))
 
     # ------------------------------------------------------------ low level
     def _schema_id(self, name: str, encoding: str, data: bytes) -> int:
