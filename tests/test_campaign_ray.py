@@ -1,5 +1,6 @@
 """``safetaxi campaign --ray ADDRESS``: a local Ray head on loopback with two workers runs the
-same cases as the local process pool and gives the same report (timings aside)."""
+same cases as the local process pool and gives the same report (timings aside), whether it is
+named by its GCS address, found with ``auto`` or reached through Ray Client (``ray://``)."""
 from __future__ import annotations
 
 import json
@@ -8,6 +9,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -25,18 +27,31 @@ def _free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
+@dataclass(frozen=True)
+class Head:
+    gcs: str  # HOST:PORT
+    client: str  # ray://HOST:PORT
+    temp_dir: Path
+
+    def client_server_logs(self) -> str:
+        """The tails of the Ray Client servers' error logs (why a ``ray://`` connection failed)."""
+        return "\n".join(f"{f.name}: {f.read_text(errors='replace')[-2000:]}"
+                         for f in sorted(self.temp_dir.glob("session_latest/logs/ray_client_server*.err")))
+
+
+@pytest.fixture(scope="module")
 def ray_head():
     ray = str(Path(sys.executable).with_name("ray"))
     tmp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths must fit in 107 bytes
-    port = _free_tcp_port()
+    port, client_port = _free_tcp_port(), _free_tcp_port()
     start = subprocess.run(
         [ray, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}", "--num-cpus=2",
-         "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={tmp}", "--object-store-memory=100000000"],
+         f"--ray-client-server-port={client_port}", "--include-dashboard=false", "--disable-usage-stats",
+         f"--temp-dir={tmp}", "--object-store-memory=100000000"],
         env=program_env(), capture_output=True, text=True, timeout=180)
     assert start.returncode == 0, start.stdout + start.stderr
     try:
-        yield f"127.0.0.1:{port}"
+        yield Head(f"127.0.0.1:{port}", f"ray://127.0.0.1:{client_port}", Path(tmp))
     finally:
         subprocess.run([ray, "stop", "--force"], env=program_env(), capture_output=True, timeout=120)
         shutil.rmtree(tmp, ignore_errors=True)
@@ -50,16 +65,17 @@ def _without_timings(x):
     return x
 
 
-def _campaign(out: Path, *args: str, families: str = "single,walkers") -> dict:
+def _campaign(out: Path, *args: str, families: str = "single,walkers", n: int = 2,
+              env: dict[str, str] | None = None, head: Head | None = None) -> dict:
     r = subprocess.run([sys.executable, "-m", "safetaxi.cli", "campaign", "--out", str(out), "--families",
-                        families, "--n", "2", *args], env=program_env(), capture_output=True, text=True,
-                       timeout=600)
-    assert r.returncode in (0, 1), r.stderr  # 1: a target failed on so few cases; the report says which
+                        families, "--n", str(n), *args], env={**program_env(), **(env or {})},
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode in (0, 1), r.stderr + (head.client_server_logs() if head else "")  # 1: a target failed on so few cases; the report says which
     return json.loads((out / "report.json").read_text())
 
 
 def test_a_campaign_on_ray_gives_the_local_pools_report(ray_head, tmp_path):
-    on_ray = _campaign(tmp_path / "ray", "--ray", ray_head)
+    on_ray = _campaign(tmp_path / "ray", "--ray", ray_head.gcs)
     local = _campaign(tmp_path / "local", "--workers", "2")
     assert on_ray["cases"] == local["cases"] == 8
     assert _without_timings(on_ray) == _without_timings(local)
@@ -72,13 +88,24 @@ def test_a_hil_campaign_on_ray_gives_the_local_pools_report(ray_head, tmp_path):
     """Each case on a Ray worker runs the companions through the lockstep harness, isolated (its
     own ports, scratch directory, processes), and compares them with ``simulate``."""
     args = ("--through", "hil", "--methods", "safetaxi")
-    on_ray = _campaign(tmp_path / "ray", *args, "--ray", ray_head, families="single")
+    on_ray = _campaign(tmp_path / "ray", *args, "--ray", ray_head.gcs, families="single")
     local = _campaign(tmp_path / "local", *args, "--workers", "1", families="single")
     assert on_ray["cases"] == local["cases"] == 2
     assert _without_timings(on_ray) == _without_timings(local)
     rows = [json.loads(line) for line in (tmp_path / "ray" / "results.jsonl").read_text().splitlines()]
     assert {r["through"] for r in rows} == {"hil"} and all(r["outcome"] != "error" for r in rows), rows
     assert not any(r.get("diverged") for r in rows), rows
+
+
+@pytest.mark.parametrize("how", ["auto", "client"])
+def test_a_cluster_found_with_auto_or_reached_by_ray_client_runs_the_same_cases(ray_head, tmp_path, how):
+    """``auto`` finds the cluster RAY_ADDRESS names (as on a cluster's own node); ``ray://`` goes
+    through the head's Ray Client server, as from outside a KubeRay cluster."""
+    address, env = ("auto", {"RAY_ADDRESS": ray_head.gcs}) if how == "auto" else (ray_head.client, None)
+    on_ray = _campaign(tmp_path / "ray", "--ray", address, families="single", n=1, env=env, head=ray_head)
+    local = _campaign(tmp_path / "local", "--workers", "1", families="single", n=1)
+    assert on_ray["cases"] == local["cases"] == 2
+    assert _without_timings(on_ray) == _without_timings(local)
 
 
 def test_an_unreachable_ray_address_is_a_clear_error(tmp_path):
