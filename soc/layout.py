@@ -23,7 +23,7 @@ import numpy as np
 
 from safetaxi.constants import COORD_MAX_M as COORD_M
 from safetaxi.constants import MAX_AIRCRAFT
-from safetaxi.core.airfield import HOLDING, STAND, TAXI_KINDS
+from safetaxi.core.airfield import HOLDING, ROUTE_KINDS, STAND
 from safetaxi.core.route import Route
 from safetaxi.core.taxi_routing import TaxiRoute
 from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
@@ -165,8 +165,8 @@ def load_map(kind: str, path: str | Path) -> AirfieldMap:
 def _layout_map(sc: Scenario, source: str) -> AirfieldMap:
     af = sc.airfield
     assert af is not None
-    taxi = tuple(Taxiway(w.ref or f"feature {w.feature}", w.points) for w in af.ways if w.kind in TAXI_KINDS)
-    runways = tuple(Taxiway(w.ref or f"feature {w.feature}", w.points) for w in af.ways if w.kind not in TAXI_KINDS)
+    taxi = tuple(Taxiway(w.ref or f"feature {w.feature}", w.points) for w in af.ways if w.kind in ROUTE_KINDS)
+    runways = tuple(Taxiway(w.ref or f"feature {w.feature}", w.points) for w in af.ways if w.kind not in ROUTE_KINDS)
     holds = tuple((s.ref, s.position) for s in af.spots if s.kind == HOLDING)
     stands = tuple((s.ref, s.position) for s in af.spots if s.kind == STAND)
     margin = 2.0 * max(w.width for w in af.ways)

@@ -8,6 +8,8 @@ Clearance queue, per aircraft (``ClearanceEntry.status``)::
         requested / uploading / pending --Deny--> denied
         any --Abort--> aborted;  upload refused / timed out --> failed
         pending / uploading, re-planned with a newer batch --> superseded
+        approved (or failed, in the traffic), rerouted by an operator --> superseded, and
+            a new entry: uploading (the aircraft held) --MISSION_ACK ok--> pending (resumed)
 
 Clearance requests (COMMAND_LONG ARM_AUTHORIZATION_REQUEST) are answered:
 ``IN_PROGRESS`` while the entry waits for planning, upload or the operator;
@@ -36,6 +38,16 @@ a new approval -- the SOC's policy approves amendments (they keep every
 order), audited as a ``plan`` row and a ``decision`` of ``auto``. A release
 goes out only for a clearance of the plan in force; an aircraft whose
 amendment is still on its way waits at its holds meanwhile.
+
+Reroute (an operator's, on a layout): an aircraft not in the traffic, or whose
+clearance is requested or pending, gets the new route and is planned along it
+with the next batch. A cleared one (in the traffic: approved, or a rerouted
+clearance that failed to go up) is re-planned at once on the route from where
+it comes to rest, the others keeping theirs (amended as after a re-plan); it is
+held, its new clearance uploaded, resumed once that is in (it does not move: it
+holds a clearance not approved, and asks) and approved as a new clearance is.
+Refused (nothing changed): no route, no safe order, not connected, an upload
+under way. A failed upload leaves it held; its resume is refused.
 """
 from __future__ import annotations
 
@@ -44,6 +56,8 @@ import math
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
+
+import numpy as np
 
 from safetaxi.core.coordination import Unresolvable
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, ClearanceError
@@ -63,7 +77,7 @@ from .refusals import CounterWatch, RefusalLog
 log = logging.getLogger("soc")
 
 ACTIVE = ("requested", "uploading", "pending", "approved")
-STATE_READY, STATE_CLEARED, STATE_ARRIVED = 1, 2, 5
+STATE_READY, STATE_CLEARED, STATE_HOLDING, STATE_ARRIVED = 1, 2, 4, 5
 # An aircraft asks for approval as soon as the upload completes, before its telemetry says
 # "cleared": a request this soon after the upload, while it still reports "ready", is that ask.
 TELEMETRY_LAG_S = 1.0
@@ -100,6 +114,7 @@ class ClearanceEntry:
     start: tuple[float, float] | None = None  # ENU m: it asked from here, along its route (e.g. a restart)
     amending: bool = False  # an amendment of its clearance is being uploaded
     amend_after: float = 0.0  # monotonic s: no new amendment before (after a failed one)
+    rerouted_by: str = ""  # the operator whose reroute of a cleared aircraft made it (held until it is in)
 
     def to_json(self) -> dict[str, Any]:
         c = self.planned.clearance if self.planned else None
@@ -217,7 +232,9 @@ class SocCore:
             self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_IN_PROGRESS)
             return
         elif cur is not None and cur.status == "approved":
-            just_uploaded = tr.state == STATE_READY and cur.uploaded_at is not None \
+            # its telemetry still says ready (a first clearance) or holding (a reroute's: held
+            # until the clearance was in, resumed then)
+            just_uploaded = tr.state in (STATE_READY, STATE_HOLDING) and cur.uploaded_at is not None \
                 and now - cur.uploaded_at <= TELEMETRY_LAG_S
             if (tr.state == STATE_CLEARED or just_uploaded) and cur.decided_at is not None \
                     and wall - cur.decided_at < self.cfg.planning.validity_s:
@@ -434,6 +451,11 @@ class SocCore:
             if ok:
                 e.status, e.uploaded_at = "pending", self.mono()
                 self._take(e)
+                if e.rerouted_by:  # held for the reroute: resumed, it asks for the approval
+                    sent = self.fleet.resume(e.aircraft)  # (not approved yet, so it does not move)
+                    self.audit.append("command", operator=AUTO_OPERATOR, aircraft=e.aircraft, details={
+                        "command": "resume", "clearance_id": cid, "sent": sent,
+                        "why": f"the clearance of {e.rerouted_by}'s reroute is in: it asks for its approval"})
                 if self.cfg.planning.auto_approve:
                     try:
                         self.command(AUTO_OPERATOR, e.aircraft, "approve")
@@ -484,6 +506,10 @@ class SocCore:
             else:
                 self._close(e, "denied")
         else:
+            if what == "resume" and e is not None and e.rerouted_by and e.status == "failed":
+                # it holds the clearance it had, which the traffic no longer plans it on
+                raise CommandError(409, f"{aircraft}'s rerouted clearance did not go up ({e.error}): it stays held; "
+                                        "reroute it again or abort it")
             ok = {"hold": self.fleet.hold, "resume": self.fleet.resume, "abort": self.fleet.abort}[what](aircraft)
             if what == "abort" and e is not None and e.status in ACTIVE:
                 self._close(e, "aborted", f"aborted by {operator}")
@@ -506,9 +532,10 @@ class SocCore:
 
     def reroute(self, operator: str, aircraft: str, to: str) -> dict[str, Any]:
         """An operator's reroute (already authorised): the route on the layout from where the
-        aircraft stands to ``to`` (a stand or holding position) becomes its route; a clearance
-        not yet approved is superseded and planned again along it; a taxiing aircraft keeps its
-        clearance (hold it and abort it first). Audited; ``CommandError`` if it cannot be done."""
+        aircraft stands to ``to`` (a stand or holding position) becomes its route. A clearance
+        not yet approved is superseded and planned again along it in the next batch; a cleared
+        aircraft (approved, taxiing) is re-planned along it at once (:meth:`_reroute_cleared`).
+        Audited, refusals too; ``CommandError`` if it cannot be done (nothing changes then)."""
         from safetaxi.core.taxi_routing import NoRoute, RouteRequest, find_route
         from safetaxi.core.taxiway_graph import TaxiwayGraph
 
@@ -519,15 +546,22 @@ class SocCore:
         if af is None:
             raise CommandError(409, "the map is no airport layout: nothing to route on")
         e = self.entries.get(aircraft)
-        if e is not None and e.status in ("uploading", "approved"):
-            raise CommandError(409, f"{aircraft}'s clearance is {e.status}: hold and abort it first, then reroute")
+        if e is not None and e.status == "uploading":
+            raise self._refuse_reroute(operator, aircraft, to, f"{aircraft}'s clearance is being uploaded: reroute "
+                                                                "once it is in")
         if self._graph is None:
             self._graph = TaxiwayGraph(af)
-        start = tuple(tr.position[:2]) if tr.position is not None else self.planner.specs[aircraft].waypoints[0]
+        cleared = e is not None and e.status not in ("requested", "pending") and self.planner.in_traffic(aircraft)
+        if cleared and e.planned is not None and tr.position is not None:
+            start = self._stop_point(e, tr)
+        else:
+            start = tuple(tr.position[:2]) if tr.position is not None else self.planner.specs[aircraft].waypoints[0]
         try:
             r = find_route(self._graph, RouteRequest(aircraft, (float(start[0]), float(start[1])), to))
         except NoRoute as exc:
-            raise CommandError(409, str(exc)) from None
+            raise self._refuse_reroute(operator, aircraft, to, str(exc)) from None
+        if cleared:
+            return self._reroute_cleared(operator, tr, e, r, to, start)
         wall, now = self.wall(), self.mono()
         superseded = e is not None and e.status in ("requested", "pending")
         if superseded:
@@ -545,6 +579,70 @@ class SocCore:
             self._new_entry(tr, wall, now)  # planned again along the new route in the next batch
         self.version += 1
         return {"ok": True, "aircraft": aircraft, "command": "reroute", "to": to, "via": list(r.taxiways)}
+
+    def _stop_point(self, e: ClearanceEntry, tr: AircraftTrack) -> tuple[float, float]:
+        """Where a cleared aircraft comes to rest when held now (ENU m): its point on the route
+        it is cleared along, v^2 / (2 a) further on (a: the planner's braking, m/s^2)."""
+        route = e.planned.route
+        s = float(route.project(np.asarray(tr.position[:2], float)))
+        v = max(float(tr.speed or 0.0), 0.0)
+        p = route.point_at(min(s + v * v / (2.0 * self.map.scenario.planner.accel), route.length))
+        return float(p[0]), float(p[1])
+
+    def _destination(self, r: Any) -> str | None:
+        """The stand or holding position a route on the layout ends at."""
+        g = self._graph
+        return next((ref for ref, n in g.spot_node.items() if math.dist(g.pos[n], r.points[-1]) < 1e-3), None)
+
+    def _refuse_reroute(self, operator: str, aircraft: str, to: str, why: str) -> CommandError:
+        self.audit.append("command", operator=operator, aircraft=aircraft, details={
+            "command": "reroute", "to": to, "refused": why})
+        return CommandError(409, why)
+
+    def _reroute_cleared(self, operator: str, tr: AircraftTrack, e: ClearanceEntry, r: Any, to: str,
+                         start: tuple[float, float]) -> dict[str, Any]:
+        """The reroute of an aircraft in the traffic (module text): the traffic re-planned with
+        its new route (the others keep theirs, re-timed, amended as after any re-plan), the
+        aircraft held, the new clearance uploaded (a new one, not an amendment: the route
+        changed) and, once in, approved as a new clearance is ([planning] auto_approve or the
+        operator). No safe order: refused, the clearance in force stays."""
+        if tr.link.address is None:  # nothing could be held or uploaded: nothing is changed
+            raise self._refuse_reroute(operator, tr.id, to, f"{tr.id} is not connected: the clearance in force stays")
+        wall, now = self.wall(), self.mono()
+        old = e.planned.clearance.clearance_id if e.planned is not None else None
+        was = self.taxi_routes.get(tr.id)
+        old_route = {"clearance_id": old, "status": e.status, "to": self._destination(was) if was is not None else None,
+                     "via": list(was.taxiways) if was is not None else None}
+        try:
+            pc = self.planner.reroute(tr.id, r.points, epoch=wall, speeds=self._speeds(),
+                                      clearance_id=self._next_clearance_id % (MAX_CLEARANCE_ID + 1))
+        except Unresolvable as exc:
+            raise self._refuse_reroute(operator, tr.id, to, f"no safe order of passing along the new route: "
+                                       f"{exc.reason}; the clearance in force stays") from None
+        except ValueError as exc:
+            raise self._refuse_reroute(operator, tr.id, to, str(exc)) from None
+        self._next_clearance_id += 1
+        self.last_plan = self.planner.last
+        self.audit.append("command", operator=operator, aircraft=tr.id, details={
+            "command": "reroute", "to": to, "via": list(r.taxiways), "length_m": round(r.length, 2),
+            "from_position": [round(float(c), 3) for c in start], "superseded": True, "old": old_route,
+            "new": {"clearance_id": pc.clearance.clearance_id, "to": to, "via": list(r.taxiways)}})
+        e.status, e.error = "superseded", f"rerouted by {operator}"  # it stays in the traffic: no _close
+        new = ClearanceEntry(tr.id, tr.system_id, wall, planned=pc, batch_epoch=pc.epoch, start=start,
+                             rerouted_by=operator)
+        self.entries[tr.id] = new
+        self.history.append(new)
+        self.taxi_routes[tr.id] = r
+        self.monitor.set_route(r)
+        self._audit_plan(new, pc, reason="reroute", operator=operator)
+        sent = self.fleet.hold(tr.id)  # stopped before its new clearance goes up, until it is in
+        self.audit.append("command", operator=operator, aircraft=tr.id, details={
+            "command": "hold", "system_id": tr.system_id, "sent": sent,
+            "why": "reroute: held until the new clearance is in"})
+        self._upload(new, now)  # a failed upload leaves it held (and holding the clearance it had)
+        self.version += 1
+        return {"ok": True, "aircraft": tr.id, "command": "reroute", "to": to, "via": list(r.taxiways),
+                "clearance_id": pc.clearance.clearance_id, "replaces": old}
 
     def hold_all(self, operator: str) -> dict[str, Any]:
         sent = {}

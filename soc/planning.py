@@ -142,6 +142,36 @@ class TrafficPlanner:
             raise ValueError(f"{aircraft} is planned in the traffic: its clearance must end first")
         self.specs[aircraft] = dataclasses.replace(self.specs[aircraft], waypoints=tuple(map(tuple, waypoints)))
 
+    def in_traffic(self, aircraft: str) -> bool:
+        """Whether the aircraft is planned for (it holds or awaits a clearance of the traffic)."""
+        return self.traffic is not None and aircraft in self.traffic.members and aircraft not in self.done
+
+    def reroute(self, aircraft: str, waypoints: Sequence[tuple[float, float]], *, epoch: float,
+                clearance_id: int, speeds: Mapping[str, float]) -> PlannedClearance:
+        """A new route for an aircraft in the traffic (an operator's reroute of a cleared
+        aircraft; ``waypoints`` start where it stops): it starts ``start_delay_s`` after
+        ``epoch`` from rest (it is held meanwhile) and is planned again as a newcomer, so the
+        others keep their routes and orders and go first at its new conflicts, re-timed as a
+        re-plan re-times them. Its clearance (a new one: the route changed); the others'
+        are amended from the new plan. :class:`Unresolvable` when no safe order exists, and
+        ``ValueError`` for a route too short: nothing changes then."""
+        assert self.traffic is not None and self.in_traffic(aircraft)
+        spec = self.specs[aircraft]
+        corners = [(float(e), float(n)) for e, n in waypoints]
+        route = route_through(corners, spec.length, self.scenario.controller.phi_max)
+        if route.length <= self.scenario.goal_tolerance:
+            raise ValueError(f"{aircraft} is at that destination already: nothing to clear")
+        epoch = round(float(epoch), 3)
+        member = Member(aircraft, route, spec.priority, spec.speed, self.scenario.planner.accel, spec.radius,
+                        self.t(epoch) + self.start_delay_s)
+        self.traffic.replace(member, self.t(epoch), {**speeds, aircraft: 0.0}, self.done)
+        self.specs[aircraft] = dataclasses.replace(spec, waypoints=tuple(corners))
+        self.corners[aircraft] = corners
+        pc = self.clearance(aircraft, clearance_id, epoch)
+        self.last = PlanResult(self.base, {**(self.last.clearances if self.last else {}), aircraft: pc},
+                               self.schedules())
+        return pc
+
     def rest_of_route(self, aircraft: str, position: Sequence[float]) -> list[tuple[float, float]]:
         """The map's route from where an aircraft stands (ENU m; e.g. restarted mid-route): its
         point on the route, then the corners still ahead. ``ValueError`` when less than the goal

@@ -16,7 +16,8 @@ def summary(s: LayoutSummary, graph: TaxiwayGraph) -> str:
         f"layout {af.name!r}: origin {af.origin[0]:.6f} deg N, {af.origin[1]:.6f} deg E, {af.origin[2]:.1f} m "
         f"(WGS-84); scale {af.scale:g} (ENU m per m on the ground)",
         f"  {kinds.count('taxiway')} taxiways, {kinds.count('taxilane')} taxilanes, {kinds.count('runway')} runways, "
-        f"{len(af.aprons)} aprons; {sum(s.kind == STAND for s in af.spots)} stands, "
+        f"{len(af.aprons)} aprons; {sum(s.kind == STAND for s in af.spots)} stands "
+        f"({kinds.count(STAND)} mapped as a lead-in line), "
         f"{sum(s.kind == HOLDING for s in af.spots)} holding positions; {len(graph.junctions)} junctions; "
         f"{s.skipped} features skipped",
     ]

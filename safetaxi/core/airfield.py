@@ -15,13 +15,17 @@ LINE_KINDS = TAXI_KINDS + ("runway",)
 #: the aeroway values of the points: where an aircraft waits for its slot, where it parks
 HOLDING, STAND = "holding_position", "parking_position"
 SPOT_KINDS = (HOLDING, STAND)
+#: the lines routes follow: taxiways, taxilanes and the lead-in lines of stands mapped as a way
+#: (a :class:`Way` of kind ``STAND``, from a taxiway to where the aircraft stops: its last point,
+#: which is also the stand's :class:`Spot`)
+ROUTE_KINDS = TAXI_KINDS + (STAND,)
 
 
 @dataclass(frozen=True)
 class Way:
-    """A taxiway, taxilane or runway centreline."""
+    """A taxiway, taxilane or runway centreline, or a stand's lead-in line (kind ``STAND``)."""
 
-    kind: str  # one of LINE_KINDS
+    kind: str  # one of LINE_KINDS, or STAND
     ref: str  # its name ("A", "09/27"); "" when the file gives none
     points: tuple[tuple[float, float], ...]  # ENU, m
     width: float  # m
@@ -62,4 +66,5 @@ class Airfield:
         return next((s for s in self.spots if s.ref == ref), None)
 
 
-__all__ = ["Way", "Spot", "Area", "Airfield", "TAXI_KINDS", "LINE_KINDS", "HOLDING", "STAND", "SPOT_KINDS"]
+__all__ = ["Way", "Spot", "Area", "Airfield", "TAXI_KINDS", "LINE_KINDS", "HOLDING", "STAND", "SPOT_KINDS",
+           "ROUTE_KINDS"]

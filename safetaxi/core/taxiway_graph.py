@@ -1,9 +1,11 @@
 """The taxiway graph of an airfield: where aircraft may taxi, in which direction, and where
 their routes meet.
 
-Nodes are the points where taxiways (``aeroway=taxiway|taxilane``) share a vertex, their ends,
-and the holding and parking positions (each snapped onto the nearest taxiway centreline);
-edges are the centreline pieces between them, one per direction allowed (``oneway``). A node
+Nodes are the points where taxiways (``aeroway=taxiway|taxilane``, and the lead-in lines of
+stands mapped as a way) share a vertex, their ends, and the holding and parking positions (each
+snapped onto the nearest taxiway centreline; a stand with a lead-in line: that line's last
+point); edges are the centreline pieces between them, one per direction allowed (``oneway``),
+so a route to or from such a stand runs along its lead-in line. A node
 with three or more neighbours is a **junction**; each junction becomes a conflict zone
 (:meth:`TaxiwayGraph.zones`). Runways are not taxied on: a taxiway may end on one (that is
 not a dangling end), but no route runs along one.
@@ -12,7 +14,8 @@ The checks an airfield must pass before it is used (:func:`layout_problems`): tw
 cross only at a shared vertex (as OpenStreetMap requires of ways that meet), no taxiway
 crosses itself, every taxiway end meets another taxiway, a runway, a stand or a holding
 position (else it is a dangling end), every holding and parking position lies on a taxiway
-(within its half-width) and has a name of its own. Frame ENU, metres, radians.
+(within its half-width) and has a name of its own; a lead-in line starts on a taxiway (a
+shared vertex) and its stop end (the stand) meets no other line. Frame ENU, metres, radians.
 """
 from __future__ import annotations
 
@@ -24,7 +27,7 @@ import networkx as nx
 import numpy as np
 import shapely
 
-from .airfield import TAXI_KINDS, Airfield, Spot, Way
+from .airfield import ROUTE_KINDS, STAND, Airfield, Spot, Way
 from .coordination import Intersection
 
 SNAP_M = 1e-3  # vertices closer than this are one node (OpenStreetMap ways meet at a shared node)
@@ -51,6 +54,8 @@ def _fmt(p) -> str:
 
 
 def _name(w: Way) -> str:
+    if w.kind == STAND:
+        return f"the lead-in line of stand {w.ref!r}"
     return f"{w.kind} {w.ref!r}" if w.ref else f"an unnamed {w.kind}"
 
 
@@ -78,8 +83,13 @@ def _project(p: np.ndarray, pts: np.ndarray) -> tuple[int, float, np.ndarray, fl
 def _snap_spots(af: Airfield, taxi: list[Way], arrays: list[np.ndarray]) -> tuple[dict[int, _Snap], list[LayoutProblem]]:
     snaps: dict[int, _Snap] = {}
     problems = []
+    lead_in = {w.feature: k for k, w in enumerate(taxi) if w.kind == STAND}
     for i, s in enumerate(af.spots):
         p = np.asarray(s.position, dtype=float)
+        if s.feature in lead_in:  # a stand mapped as a way: the stop end of its own line
+            k = lead_in[s.feature]
+            snaps[i] = _Snap(k, len(arrays[k]) - 2, 1.0, arrays[k][-1], 0.0)
+            continue
         best: _Snap | None = None
         for w, pts in enumerate(arrays):
             seg, t, q, dist = _project(p, pts)
@@ -139,8 +149,8 @@ class TaxiwayGraph:
 
     # ------------------------------------------------------------------ construction
     def _build(self, af: Airfield) -> list[LayoutProblem]:
-        taxi = [w for w in af.ways if w.kind in TAXI_KINDS]
-        runways = [w for w in af.ways if w.kind not in TAXI_KINDS]
+        taxi = [w for w in af.ways if w.kind in ROUTE_KINDS]
+        runways = [w for w in af.ways if w.kind not in ROUTE_KINDS]
         if not taxi:
             return [LayoutProblem(None, "the layout has no taxiway or taxilane (aeroway=taxiway|taxilane)")]
         problems = list(_geometry_problems(taxi))
@@ -173,6 +183,7 @@ class TaxiwayGraph:
             for k in {_key(p) for p in out}:
                 count[k] = count.get(k, 0) + 1
         spot_keys = {_key(sn.point): i for i, sn in snaps.items()}
+        problems += self._stop_ends(taxi, count)
         self.graph = g = nx.DiGraph()
         self._node_of: dict[tuple[int, int], int] = {}
         self.spot_node: dict[str, int] = {}
@@ -222,12 +233,27 @@ class TaxiwayGraph:
         if way.oneway <= 0:
             self.graph.add_edge(v, u, points=pts[::-1].copy(), **attrs)
 
+    @staticmethod
+    def _stop_ends(taxi: list[Way], count: dict[tuple[int, int], int]) -> Iterator[LayoutProblem]:
+        """A lead-in line's stop end is the stand: no other line may meet it there (a line drawn
+        the wrong way round, from the stand to the taxiway, ends on the taxiway)."""
+        for w in taxi:
+            if w.kind == STAND and count[_key(w.points[-1])] > 1:
+                yield LayoutProblem(w.feature, (
+                    f"{_name(w)} ends at {_fmt(w.points[-1])} on another line; its last position is the stand "
+                    "(where the nose wheel stops): draw the way from the taxiway to the stand"))
+
     def _dangling(self, taxi: list[Way], runways: list[Way], spot_keys: set) -> Iterator[LayoutProblem]:
         rw = [shapely.LineString(w.points).buffer(w.width / 2.0) for w in runways]
         for w in taxi:
             for end in (w.points[0], w.points[-1]):
                 n = self._node_of[_key(end)]
                 if len(self.neighbours(n)) > 1 or _key(end) in spot_keys or w.points[0] == w.points[-1]:
+                    continue
+                if w.kind == STAND:  # a lead-in starts on a taxiway, never on a runway
+                    yield LayoutProblem(w.feature, (
+                        f"{_name(w)} starts at {_fmt(end)} on no taxiway: a parking_position way runs from a "
+                        "taxiway (sharing a vertex with it) to where the nose wheel stops"))
                     continue
                 if any(r.intersects(shapely.Point(end)) for r in rw):
                     continue

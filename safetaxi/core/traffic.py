@@ -219,6 +219,24 @@ class Traffic:
                 del self.members[m.id], self.progress[m.id]
             raise
 
+    def replace(self, member: Member, t: float, speeds: Mapping[str, float], arrived: set[str]) -> None:
+        """A new route for an aircraft in the traffic (an operator's reroute): it is planned again
+        as a newcomer on ``member`` (everyone from now; the orders in force among the others
+        stay, at its new conflicts the others go first). :class:`Unresolvable` if that leaves no
+        safe plan: then nothing changes (it keeps the flight plan it has)."""
+        if member.id not in self.members:
+            raise ValueError(f"{member.id} is not in the traffic")
+        saved = (dict(self.members), dict(self.progress), dict(self.flight_plans), dict(self.acting),
+                 dict(self.plan.agents))
+        self.withdraw(member.id)
+        try:
+            self.admit([member], t, speeds, arrived)
+        except Unresolvable:
+            self.members, self.progress, self.flight_plans, self.acting, agents = saved
+            self.plan.agents.clear()
+            self.plan.agents.update(agents)
+            raise
+
     def withdraw(self, aircraft: str) -> None:
         """An aircraft leaves the traffic (it asks afresh from where it stands: :meth:`admit` it
         again); the holds of others on it go with the next plan."""

@@ -8,6 +8,9 @@ from OpenStreetMap (overpass turbo, osmtogeojson) or drawn in QGIS:
 * ``aeroway=taxiway|taxilane|runway`` on a LineString (or MultiLineString): ``ref`` (name),
   ``width`` (m, a number or text such as ``"23"`` / ``"23 m"``), ``oneway`` (``yes``/``-1``/``no``);
 * ``aeroway=holding_position|parking_position`` on a Point, with a ``ref``;
+* ``aeroway=parking_position`` on a LineString (OpenStreetMap's stand mapped as a way): its
+  lead-in line, drawn from a taxiway to where the nose wheel stops, so its *last* position is
+  the stand; the line joins the taxiway graph (``width``, ``oneway`` as on a taxiway);
 * ``aeroway=apron`` on a Polygon (drawn only).
 
 Coordinates are WGS-84 longitude, latitude (RFC 7946), converted with pymap3d to ENU about
@@ -31,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from safetaxi.constants import COORD_MAX_M
-from safetaxi.core.airfield import LINE_KINDS, SPOT_KINDS, Airfield, Area, Spot, Way
+from safetaxi.core.airfield import LINE_KINDS, SPOT_KINDS, STAND, Airfield, Area, Spot, Way
 from safetaxi.core.taxiway_graph import layout_problems
 
 from .toml_schema import FormatError, identifier
@@ -42,8 +45,8 @@ MAX_VERTICES = 200_000  # of the whole file
 MAX_EXTENT_M = 50_000.0  # of any point from the origin, on the ground (before the scale)
 SCALE_RANGE = (1e-4, 1.0)
 WIDTH_RANGE_M = (0.5, 200.0)  # on the ground
-#: the widths (m, on the ground) of a way without a ``width`` tag
-DEFAULT_WIDTH_M = {"taxiway": 15.0, "taxilane": 10.0, "runway": 30.0}
+#: the widths (m, on the ground) of a way without a ``width`` tag (a stand's lead-in: a taxilane's)
+DEFAULT_WIDTH_M = {"taxiway": 15.0, "taxilane": 10.0, "runway": 30.0, STAND: 10.0}
 #: aeroway values OpenStreetMap documents that a layout does not use (skipped)
 SKIPPED = ("aerodrome", "gate", "hangar", "terminal", "windsock", "navigationaid", "helipad", "heliport",
            "stopway", "tower", "control_tower", "highway_strip", "jet_bridge", "spaceport", "papi", "beacon",
@@ -51,7 +54,7 @@ SKIPPED = ("aerodrome", "gate", "hangar", "terminal", "windsock", "navigationaid
 ONEWAY = {"yes": 1, "true": 1, "1": 1, "-1": -1, "reverse": -1, "no": 0, "false": 0, "0": 0}
 _KINDS = LINE_KINDS + SPOT_KINDS + ("apron",)
 _GEOMETRY = {**{k: ("LineString", "MultiLineString") for k in LINE_KINDS},
-             **{k: ("Point",) for k in SPOT_KINDS}, "apron": ("Polygon",)}
+             **{k: ("Point",) for k in SPOT_KINDS}, STAND: ("Point", "LineString"), "apron": ("Polygon",)}
 
 
 class LayoutFileError(FormatError):
@@ -204,7 +207,7 @@ def parse_layout(doc: dict[str, Any], source: str = "<layout>", *, check: bool =
     name = r.text(doc.get("name", Path(source).stem or "layout"), "name")
     origin, scale = _settings(r, doc)
     # pass 1: the tags and the raw geometry (lat, lon)
-    raw: list[tuple[int, str, dict[str, Any], list[np.ndarray]]] = []
+    raw: list[tuple[int, str, str, dict[str, Any], list[np.ndarray]]] = []
     skipped = 0
     for i, f in enumerate(feats):
         key = f"features[{i}]"
@@ -241,7 +244,7 @@ def parse_layout(doc: dict[str, Any], source: str = "<layout>", *, check: bool =
             if not isinstance(c, list) or not c:
                 raise r.fail(ck, "must be a non-empty list of rings")
             parts = [r.positions(c[0], ck + "[0]", 4)]  # the outer ring; holes are not drawn
-        raw.append((i, kind, props, parts))
+        raw.append((i, kind, gtype, props, parts))
     if not raw:
         raise r.fail("features", "no aeroway feature a layout uses (taxiway, taxilane, runway, holding_position, "
                                  "parking_position, apron)")
@@ -250,27 +253,17 @@ def parse_layout(doc: dict[str, Any], source: str = "<layout>", *, check: bool =
         lo, hi = allpts.min(axis=0), allpts.max(axis=0)
         origin = (float((lo[0] + hi[0]) / 2), float((lo[1] + hi[1]) / 2), 0.0)
     ways, spots, aprons = [], [], []
-    for i, kind, props, parts in raw:
+    for i, kind, gtype, props, parts in raw:
         key = f"features[{i}]"
         ref = r.text(props["ref"], key + ".properties.ref") if props.get("ref") not in (None, "") else ""
         enu = [_to_enu(r, p, origin, scale, key) for p in parts]
-        if kind in LINE_KINDS:
-            width = _width(r, props["width"], key + ".properties.width") if "width" in props else DEFAULT_WIDTH_M[kind]
-            ow = props.get("oneway", "no")
-            ow_key = str(ow).strip().lower() if isinstance(ow, (str, int)) and not isinstance(ow, bool) else \
-                {True: "yes", False: "no"}.get(ow)
-            if ow_key not in ONEWAY:
-                raise r.fail(key + ".properties.oneway", f"oneway {ow!r:.40}: yes, -1 or no (OpenStreetMap)")
-            for k, pts in enumerate(enu):
-                keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
-                pts = pts[keep]
-                if len(pts) < 2:
-                    raise r.fail(key + ".geometry.coordinates", f"aeroway={kind} {ref!r}: all its positions are one point")
-                ways.append(Way(kind, ref, tuple((float(x), float(y)) for x, y in pts), width * scale,
-                                ONEWAY[ow_key], i))
+        if kind in SPOT_KINDS and not ref:
+            raise r.fail(key + ".properties.ref", f"aeroway={kind} needs a ref (its name, to route to)")
+        if kind in LINE_KINDS or gtype == "LineString":
+            ways += _ways(r, kind, ref, props, enu, scale, i)
+            if kind == STAND:  # a lead-in line: the stand is where it ends (OpenStreetMap: the nose wheel)
+                spots.append(Spot(kind, ref, ways[-1].points[-1], i))
         elif kind in SPOT_KINDS:
-            if not ref:
-                raise r.fail(key + ".properties.ref", f"aeroway={kind} needs a ref (its name, to route to)")
             spots.append(Spot(kind, ref, (float(enu[0][0][0]), float(enu[0][0][1])), i))
         else:
             aprons.append(Area(ref, tuple((float(x), float(y)) for x, y in enu[0]), i))
@@ -281,6 +274,27 @@ def parse_layout(doc: dict[str, Any], source: str = "<layout>", *, check: bool =
             raise LayoutFileError(source, [(None if p.feature is None else f"features[{p.feature}]", p.problem)
                                            for p in problems])
     return LayoutSummary(af, skipped)
+
+
+def _ways(r: _Reader, kind: str, ref: str, props: dict[str, Any], enu: list[np.ndarray], scale: float,
+          feature: int) -> list[Way]:
+    """The lines of a feature (ENU m, repeated positions dropped) with its width and oneway."""
+    key = f"features[{feature}]"
+    width = _width(r, props["width"], key + ".properties.width") if "width" in props else DEFAULT_WIDTH_M[kind]
+    ow = props.get("oneway", "no")
+    ow_key = str(ow).strip().lower() if isinstance(ow, (str, int)) and not isinstance(ow, bool) else \
+        {True: "yes", False: "no"}.get(ow)
+    if ow_key not in ONEWAY:
+        raise r.fail(key + ".properties.oneway", f"oneway {ow!r:.40}: yes, -1 or no (OpenStreetMap)")
+    out = []
+    for pts in enu:
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-6])
+        pts = pts[keep]
+        if len(pts) < 2:
+            raise r.fail(key + ".geometry.coordinates", f"aeroway={kind} {ref!r}: all its positions are one point")
+        out.append(Way(kind, ref, tuple((float(x), float(y)) for x, y in pts), width * scale, ONEWAY[ow_key],
+                       feature))
+    return out
 
 
 def _to_enu(r: _Reader, latlon: np.ndarray, origin: tuple[float, float, float], scale: float, key: str) -> np.ndarray:

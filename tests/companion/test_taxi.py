@@ -238,3 +238,30 @@ def test_an_amendment_on_the_route_keeps_the_approval_and_takes_its_holds():
     off = TaxiClearance(1, 7, EPOCH, (Waypoint(1.0, 0.5, 4.0), Waypoint(4.0, 3.0, 21.0)), amends=6)
     with pytest.raises(ValueError, match="waypoint 0 is 0.50 m off the route held"):
         amended_route(m.plan, off, clock_offset=0.0, progress=1.0)
+
+
+def test_a_reroute_holds_replaces_the_clearance_and_goes_only_after_its_approval():
+    """The SOC's reroute of a taxiing aircraft (soc/operations.py): HOLD, the new clearance, then
+    RESUME once it is in; the aircraft stays stopped until it asks and the approval comes."""
+    m = machine(now=0.0)
+    ready(m, EPOCH)
+    assert m.request_due(EPOCH)
+    m.on_clearance(plan(), EPOCH + 0.2)
+    m.on_clearance_ack(ACCEPTED, 60, EPOCH + 1.0)
+    m.update(EPOCH + 2.0, mocap_ok=True)
+    assert m.moving
+    assert m.on_command(TaxiCommand.HOLD, EPOCH + 2.1)[0] == ACCEPTED and not m.moving
+    rerouted = (Waypoint(2.0, 0, 2.0), Waypoint(2.0, -3.0, 12.0))
+    m.on_clearance(plan(cid=9, wps=rerouted), EPOCH + 2.5)
+    m.update(EPOCH + 3.0, mocap_ok=True)
+    assert m.state is TaxiState.HOLDING and not m.request_due(EPOCH + 3.0)  # held: it does not ask
+    m.on_clearance_ack(ACCEPTED, 60, EPOCH + 3.1)  # an approval it did not ask for (auto-approval) is ignored
+    m.update(EPOCH + 3.2, mocap_ok=True)
+    assert not m.moving
+    assert m.on_command(TaxiCommand.RESUME, EPOCH + 3.5)[0] == ACCEPTED
+    m.update(EPOCH + 4.0, mocap_ok=True)
+    assert m.state is TaxiState.CLEARED and not m.moving  # the new clearance is not approved yet
+    assert m.request_due(EPOCH + 4.0)
+    m.on_clearance_ack(ACCEPTED, 60, EPOCH + 4.2)
+    m.update(EPOCH + 4.3, mocap_ok=True)
+    assert m.moving and m.plan.clearance.clearance_id == 9

@@ -138,7 +138,6 @@ def test_reroute_supersedes_a_pending_clearance(tmp_path):
 
 async def _reroute_pending(tmp_path):
     from soc.app import Soc
-    from soc.operations import CommandError
     from tests.soc.helpers import wait_for
 
     soc = Soc(_config(tmp_path))
@@ -167,13 +166,7 @@ async def _reroute_pending(tmp_path):
         assert np.allclose(again.route.points[-1], (-240.0, -160.0), atol=1e-3)
         rows = [r for r in soc.core.audit.rows(kind="command") if r.details.get("command") == "reroute"]
         assert rows and rows[-1].operator == "alice" and rows[-1].details["superseded"] is True
-        # approved: the clearance stays; the operator must hold and abort it first
-        soc.core.command("alice", "N172D", "approve")
-        try:
-            soc.core.reroute("alice", "N172D", "6")
-            raise AssertionError("a reroute of an approved clearance went through")
-        except CommandError as exc:
-            assert exc.status == 409 and "abort" in str(exc)
+        # (a reroute of an approved clearance: tests/layout/test_soc_reroute.py)
     finally:
         for p in peers.values():
             p.close()

@@ -81,6 +81,7 @@ class FakeCompanion:
         self.receiver = MissionReceiver(own_system=sysid, own_component=COMP_ONBOARD_COMPUTER,
                                         validator=self._validate, on_accept=self._accept)
         self.got: list[Any] = []
+        self.accepted: list[tuple[int, Any]] = []  # (index into ``got`` when it came in, clearance)
         self.state = 1
 
     def _validate(self, items: list[Any]) -> Any:
@@ -88,6 +89,7 @@ class FakeCompanion:
 
     def _accept(self, items: list[Any], payload: Any) -> None:
         self.clearance = payload
+        self.accepted.append((len(self.got), payload))
         self.state = 2
 
     def send(self, msg: Any) -> None:
@@ -121,9 +123,9 @@ class FakeCompanion:
             if m.get_type() == "BAD_DATA":
                 continue
             new.append(m)
+            self.got.append(m)
             for out in self.receiver.handle(m, time.monotonic()):
                 self.send(out)
-        self.got.extend(new)
         return new
 
     def of(self, mtype: str) -> list[Any]:

@@ -1,0 +1,200 @@
+"""An operator reroutes a cleared, taxiing aircraft through the SOC's web API (login + CSRF):
+the SOC re-plans the traffic with the new route, holds the aircraft, uploads the new clearance
+over the mission protocol to a signed MAVLink peer, resumes it once the clearance is in so it
+asks for the approval, and the other cleared aircraft get their clearances amended (re-timed,
+same route). A reroute with no route is refused (409) and leaves the clearance in force. Every
+step is in the audit trail."""
+from __future__ import annotations
+
+import asyncio
+
+import aiohttp
+import numpy as np
+
+from safetaxi.core.taxi_routing import RouteRequest, find_route
+from safetaxi.wire.mavlink.dialect import CMD_CLEARANCE_REQUEST, CMD_PAUSE_CONTINUE, mavlink
+from tests.layout.test_console_layout import AIRCRAFT, _config
+from tests.soc.helpers import PASSWORDS, FakeCompanion, wait_for
+
+
+def _off(p, pts) -> float:
+    """Distance (m) of ``p`` from the polyline ``pts`` (ENU)."""
+    pts = np.asarray(pts, float)
+    a, b = pts[:-1], pts[1:]
+    d = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-12), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[:, None] * d - p, axis=1)))
+
+
+def _pause(peer: FakeCompanion, param1: float) -> list[int]:
+    """Indices (into ``peer.got``) of the DO_PAUSE_CONTINUE commands it got with ``param1``."""
+    return [k for k, m in enumerate(peer.got) if m.get_type() == "COMMAND_LONG" and m.command == CMD_PAUSE_CONTINUE
+            and m.param1 == param1]
+
+
+def test_reroute_of_a_taxiing_aircraft(tmp_path):
+    asyncio.run(_reroute_taxiing(tmp_path))
+
+
+async def _reroute_taxiing(tmp_path):
+    from soc.app import Soc
+
+    soc = Soc(_config(tmp_path))
+    await soc.start()
+    core = soc.core
+    peers = {a: FakeCompanion(soc.mavlink_port, s) for a, s in AIRCRAFT.items()}
+    routes = core.map.to_json()["routes"]
+    base = soc.web_url
+    try:
+        def pump() -> None:
+            for p in peers.values():
+                p.pump()
+
+        for a, p in peers.items():
+            p.telemetry(*routes[a][0])
+        assert await wait_for(lambda: all(t.position is not None for t in core.fleet.tracks.values()), 5, pump)
+        # N172D (stand 10 to stand 6) and N172C (stand 5 to the A3 hold) are cleared and approved
+        for a in ("N172D", "N172C"):
+            peers[a].request()
+        assert await wait_for(lambda: all(core.entries.get(a) is not None and core.entries[a].status == "pending"
+                                          for a in ("N172D", "N172C")), 20, pump)
+        async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as op:
+            async with op.post(base + "api/login", json={"username": "alice", "password": PASSWORDS["alice"]}) as r:
+                assert r.status == 200
+                op.headers["X-CSRF-Token"] = (await r.json())["csrf"]
+            for a in ("N172D", "N172C"):
+                async with op.post(base + f"api/aircraft/{a}/approve", json={}) as r:
+                    assert r.status == 200, await r.text()
+            first = core.entries["N172D"]
+            old_id = first.planned.clearance.clearance_id
+            # N172D taxis: 40 m along its route, reporting taxiing
+            d = peers["N172D"]
+            along = first.planned.route.point_at(40.0)
+            d.state = 3
+            d.telemetry(float(along[0]), float(along[1]))
+            assert await wait_for(lambda: np.hypot(*(np.asarray(core.fleet.by_id["N172D"].position) - along)) < 0.05,
+                                  5, pump)
+
+            # a destination with no route: 409, the clearance in force stays, nothing sent
+            holds_before = len(_pause(d, 0))
+            async with op.post(base + "api/aircraft/N172D/reroute", json={"to": "X9"}) as r:
+                assert r.status == 409
+                assert "no stand or holding position named 'X9'" in (await r.json())["error"]
+            assert core.entries["N172D"] is first and first.status == "approved"
+            assert core.entries["N172D"].planned.clearance.clearance_id == old_id
+            assert core.taxi_routes["N172D"].points[-1] == core.map.scenario.airfield.spot("6").position
+            pump()
+            assert len(_pause(d, 0)) == holds_before
+
+            c_before = core.entries["N172C"].planned.clearance
+            # the reroute: from where it is to stand 1
+            async with op.post(base + "api/aircraft/N172D/reroute", json={"to": "1"}) as r:
+                assert r.status == 200, await r.text()
+                out = await r.json()
+            new_id = out["clearance_id"]
+            assert out["replaces"] == old_id and new_id != old_id and out["via"][-1] == "L"
+            assert first.status == "superseded" and "alice" in first.error
+            assert await wait_for(lambda: any(c.clearance_id == new_id for _, c in d.accepted), 10, pump)
+            at, new = next((k, c) for k, c in d.accepted if c.clearance_id == new_id)
+            # held before the new clearance went up, resumed (to ask for its approval) once it was in
+            holds = _pause(d, 0)
+            first_count = next(k for k, m in enumerate(d.got) if k >= holds[-1] and m.get_type() == "MISSION_COUNT")
+            assert holds and holds[-1] < first_count < at
+            assert await wait_for(lambda: any(k >= at for k in _pause(d, 1)), 5, pump)
+            # the new mission: a new clearance (not an amendment) along the route found from where
+            # it stands to stand 1's stop point
+            expected = find_route(core._graph, RouteRequest("N172D", (float(along[0]), float(along[1])), "1"))
+            wps = np.array([[w.east, w.north] for w in new.waypoints])
+            assert new.amends is None
+            assert np.linalg.norm(wps[0] - along) < 0.05
+            assert np.linalg.norm(wps[-1] - np.asarray(core.map.scenario.airfield.spot("1").position)) < 0.05
+            assert max(_off(p, expected.points) for p in wps) < 1.0
+            old_goal = np.asarray(first.planned.route.points[-1])
+            assert np.linalg.norm(wps[-1] - old_goal) > 50.0  # somewhere else than stand 6
+            e = core.entries["N172D"]
+            assert e is not first and e.status == "pending" and e.rerouted_by == "alice"
+            # approved as a new clearance is: by the operator
+            async with op.post(base + "api/aircraft/N172D/approve", json={}) as r:
+                assert r.status == 200, await r.text()
+            assert e.status == "approved"
+            # N172C keeps its route: its clearance is amended (re-timed) from the new plan
+            c_id = c_before.clearance_id
+            assert await wait_for(lambda: any(c.amends is not None for k, c in peers["N172C"].accepted
+                                              if c.clearance_id != c_id), 10, pump)
+            amended = next(c for _, c in peers["N172C"].accepted if c.amends is not None)
+            assert np.allclose([amended.waypoints[-1].east, amended.waypoints[-1].north],
+                               [c_before.waypoints[-1].east, c_before.waypoints[-1].north], atol=0.05)  # the same goal
+
+        # the audit trail: who rerouted, the old and the new route, the plan, hold, upload, resume,
+        # approval; and the refused reroute
+        rows = [r for r in core.audit.rows() if r.aircraft == "N172D"]
+        rr = [r for r in rows if r.kind == "command" and r.details.get("command") == "reroute"]
+        assert rr[0].operator == "alice" and "X9" in rr[0].details["refused"]
+        done = rr[-1].details
+        assert rr[-1].operator == "alice" and done["old"]["clearance_id"] == old_id and done["old"]["to"] == "6"
+        assert done["new"] == {"clearance_id": new_id, "to": "1", "via": out["via"]}
+        assert done["old"]["via"] != done["new"]["via"]
+        plan = [r for r in rows if r.kind == "plan" and r.details["clearance_id"] == new_id]
+        assert plan and plan[0].details["reason"] == "reroute" and plan[0].details["operator"] == "alice"
+        hold = [r for r in rows if r.kind == "command" and r.details.get("command") == "hold"]
+        assert hold and hold[-1].operator == "alice" and hold[-1].details["sent"] is True
+        up = [r for r in rows if r.kind == "upload" and r.details["clearance_id"] == new_id]
+        assert up and up[0].details["ok"] is True
+        resume = [r for r in rows if r.kind == "command" and r.details.get("command") == "resume"]
+        assert resume and resume[-1].details["clearance_id"] == new_id
+        dec = [r for r in rows if r.kind == "decision" and r.details.get("clearance_id") == new_id]
+        assert dec and dec[0].operator == "alice"
+        order = [r.id for r in (rr[-1], plan[0], hold[-1], up[0], resume[-1], dec[0])]
+        assert order == sorted(order)
+        assert any(m.command == CMD_CLEARANCE_REQUEST and m.result == mavlink.MAV_RESULT_ACCEPTED
+                   for m in d.of("COMMAND_ACK"))
+    finally:
+        for p in peers.values():
+            p.close()
+        await soc.stop()
+
+
+def test_a_reroute_whose_upload_fails_leaves_the_aircraft_held(tmp_path):
+    asyncio.run(_upload_refused(tmp_path))
+
+
+async def _upload_refused(tmp_path):
+    from soc.app import Soc
+    from soc.operations import CommandError
+
+    soc = Soc(_config(tmp_path))
+    await soc.start()
+    core = soc.core
+    peers = {a: FakeCompanion(soc.mavlink_port, s) for a, s in AIRCRAFT.items() if a == "N172D"}
+    d = peers["N172D"]
+    try:
+        def pump() -> None:
+            d.pump()
+
+        d.telemetry(*core.map.to_json()["routes"]["N172D"][0])
+        assert await wait_for(lambda: core.fleet.by_id["N172D"].position is not None, 5, pump)
+        d.request()
+        assert await wait_for(lambda: core.entries.get("N172D") is not None
+                              and core.entries["N172D"].status == "pending", 20, pump)
+        core.command("alice", "N172D", "approve")
+        first = core.entries["N172D"]
+        d.receiver.validator = lambda items: (_ for _ in ()).throw(ValueError("refused by the test"))
+        out = core.reroute("alice", "N172D", "1")
+        e = core.entries["N172D"]
+        assert await wait_for(lambda: e.status == "failed", 10, pump)
+        # held, never resumed, its resume refused; the clearance it holds is the first one
+        assert _pause(d, 0) and not _pause(d, 1)
+        assert d.clearance.clearance_id == first.planned.clearance.clearance_id
+        try:
+            core.command("alice", "N172D", "resume")
+            raise AssertionError("a resume after a failed reroute upload went out")
+        except CommandError as exc:
+            assert exc.status == 409 and "stays held" in str(exc)
+        pump()
+        assert not _pause(d, 1)
+        up = [r for r in core.audit.rows(kind="upload") if r.details["clearance_id"] == out["clearance_id"]]
+        assert up and up[0].details["ok"] is False
+        assert any(r.details.get("kind") == "upload_failed" for r in core.audit.rows(kind="alert"))
+    finally:
+        d.close()
+        await soc.stop()
