@@ -120,13 +120,15 @@ class AirfieldMap:
         }
 
 
-def next_holding_position(route: TaxiRoute, position: tuple[float, ...]) -> str | None:
+def next_holding_position(route: TaxiRoute, position: tuple[float, ...], passed_m: float = 0.0) -> str | None:
     """The first holding position on a cleared route ahead of ``position`` (ENU m; projected
-    onto the route), None past the last."""
+    onto the route), None past the last. One the aircraft stands at or has passed by at most
+    ``passed_m`` still counts: an aircraft the planner holds there stops about on it, and the
+    console names where it waits (the SOC passes its stop-bar overrun tolerance)."""
     if not route.holding_positions:
         return None
     s = Route(np.asarray(route.points, float)).project(np.asarray(position[:2], float))
-    return next((h for h, at in route.holding_positions if at > s + 1e-6), None)
+    return next((h for h, at in route.holding_positions if at > s - passed_m + 1e-6), None)
 
 
 def _bounds_of(points: list[tuple[float, float]], margin: float = 2.0) -> MapBounds:

@@ -502,7 +502,8 @@ class SocCore:
             return None
         return {"taxiways": list(r.taxiways), "to": r.holding_positions[-1][0] if r.holding_positions and
                 abs(r.holding_positions[-1][1] - r.length) < 1e-6 else None,
-                "next_hold": next_holding_position(r, tr.position) if tr.position else None}
+                "next_hold": next_holding_position(r, tr.position, self.cfg.alerts.route_tolerance_m)
+                if tr.position else None}
 
     def reroute(self, operator: str, aircraft: str, to: str) -> dict[str, Any]:
         """An operator's reroute (already authorised): the route on the layout from where the
@@ -533,7 +534,7 @@ class SocCore:
         if superseded:
             self._close(e, "superseded", f"rerouted by {operator}")
         try:
-            self.planner.set_route(aircraft, r.points)
+            self.planner.set_route(aircraft, r.points, r.holding_points())
         except ValueError as exc:
             raise CommandError(409, str(exc)) from None
         self.taxi_routes[aircraft] = r

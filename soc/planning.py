@@ -41,7 +41,7 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 from safetaxi.core.coordination import Unresolvable
-from safetaxi.core.planner import coordination_params, intersections_of, route_through
+from safetaxi.core.planner import coordination_params, holding_arcs, intersections_of, route_through
 from safetaxi.core.route import Route, eta
 from safetaxi.core.scenario import Scenario
 from safetaxi.core.traffic import Member, Traffic, Update
@@ -135,12 +135,14 @@ class TrafficPlanner:
         assert self.base is not None
         return unix - self.base
 
-    def set_route(self, aircraft: str, waypoints: Sequence[tuple[float, float]]) -> None:
-        """A new route for an aircraft not in the traffic (a reroute): it is planned along it when
-        it next asks."""
+    def set_route(self, aircraft: str, waypoints: Sequence[tuple[float, float]],
+                  holding_positions: Sequence[tuple[float, float]] = ()) -> None:
+        """A new route for an aircraft not in the traffic (a reroute), with the holding positions
+        on it (ENU m): it is planned along it when it next asks."""
         if self.traffic is not None and aircraft in self.traffic.members and aircraft not in self.done:
             raise ValueError(f"{aircraft} is planned in the traffic: its clearance must end first")
-        self.specs[aircraft] = dataclasses.replace(self.specs[aircraft], waypoints=tuple(map(tuple, waypoints)))
+        self.specs[aircraft] = dataclasses.replace(self.specs[aircraft], waypoints=tuple(map(tuple, waypoints)),
+                                                   holding_positions=tuple(map(tuple, holding_positions)))
 
     def rest_of_route(self, aircraft: str, position: Sequence[float]) -> list[tuple[float, float]]:
         """The map's route from where an aircraft stands (ENU m; e.g. restarted mid-route): its
@@ -155,11 +157,17 @@ class TrafficPlanner:
 
     def _member(self, aircraft: str, t_start: float, start: Sequence[float] | None) -> Member:
         spec = self.specs[aircraft]
+        phi = self.scenario.controller.phi_max
         corners = [tuple(map(float, w)) for w in spec.waypoints] if start is None else self.rest_of_route(aircraft, start)
         self.corners[aircraft] = corners
-        route = route_through(corners, spec.length, self.scenario.controller.phi_max)
+        route = route_through(corners, spec.length, phi)
+        holding = spec.holding_positions
+        if start is not None and holding:  # those still ahead of where it asked from
+            whole = route_through(spec.waypoints, spec.length, phi)
+            s0 = float(whole.project(np.asarray(start, float)))
+            holding = tuple(p for p in holding if whole.project(np.asarray(p, float)) > s0)
         return Member(aircraft, route, spec.priority, spec.speed, self.scenario.planner.accel, spec.radius,
-                      t_start + (spec.start_time if start is None else 0.0))
+                      t_start + (spec.start_time if start is None else 0.0), holding_arcs(route, holding))
 
     def plan(self, aircraft: Iterable[str], *, epoch: float, first_clearance_id: int,
              starts: Mapping[str, Sequence[float]] | None = None, speeds: Mapping[str, float] | None = None

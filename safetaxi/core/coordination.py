@@ -22,6 +22,16 @@ The model
   opposite directions the first gate is at the far end (one direction at a time). While it
   holds, the follower is outside every block the leader has not passed, and the leader only
   moves forward, so the two are never within their separation.
+* Holding positions (``Agent.holding``, arc lengths on the aircraft's route; a scenario on a
+  layout gives the layout's holding positions on the route found): the first hold of a
+  conflict moves back to the last holding position at most ``hold_reach_sep`` separations
+  short of it, as a tower's "hold short" clearance, when the aircraft can still stop there
+  (its speed ``v0``) and none of its own conflicts (padded by their sampling step) lies from
+  there to the hold. It waits for the same gate; waiting there it is outside every conflict
+  of its own (so no one comes within its separation while it waits, however long), and no
+  event of its route lies between the two places, so its events keep their order along the
+  route; the event graph and the timing below are built with the moved holds. Without one
+  within reach the hold stays where it was.
 * Who leads: at a conflict inside a declared intersection, the paper's passing order v*
   (Alg. 1 on the ETA slots); elsewhere the higher priority, then the earlier arrival at the
   conflict, then the scenario seed's draw. Some choices are forced: an aircraft that starts
@@ -54,7 +64,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from .conflict import resolve
-from .conflicts import SAME_DIRECTION, Conflict, route_conflicts
+from .conflicts import SAME_DIRECTION, Conflict, route_conflicts, sample_step
 from .reference import ZoneTiming, timing_knots
 from .route import Route, eta
 
@@ -76,6 +86,7 @@ class Agent:
     radius: float  # m
     start_time: float = 0.0  # s: when it may start (re-planning: now)
     v0: float = 0.0  # m/s: its speed there (re-planning a moving aircraft)
+    holding: tuple[float, ...] = ()  # m: arc lengths of the holding positions on its route, ascending
 
 
 @dataclass(frozen=True)
@@ -92,6 +103,7 @@ class CoordinationParams:
     block_m: float = 0.5  # m, block length along a follower's route (crossings, head-on segments)
     trail_block_m: float = 0.25  # m, the same along a segment shared in the same direction (in-trail)
     hold_margin_m: float = 0.05  # m, a follower holds this far short of a block
+    hold_reach_sep: float = 2.0  # separations: a holding position at most this far short of that is where it holds
     hold_decel: float = 0.7  # m/s^2, the deceleration of a stop at a hold (the order guard's)
     react_s: float = 0.2  # s travelled before that stop begins (the guard's trigger margin)
     gap_s: float = 1.0  # s, a follower is planned to reach its hold this long after the gate
@@ -322,13 +334,32 @@ def _blocks(c: Conflict, leader: str, params: CoordinationParams) -> list[tuple[
 
 
 def _conflict_holds(k: int, c: Conflict, leader: str, by_id: Mapping[str, Agent],
-                    params: CoordinationParams) -> list[Hold]:
+                    params: CoordinationParams, busy: Sequence[tuple[float, float, int]]) -> list[Hold]:
     follower = c.other(leader)
     blocks = _blocks(c, leader, params)
     s = [max(0.0, entry - params.hold_margin_m) for entry, _gate in blocks]
+    # the later blocks' holds lie inside the conflict itself: only the first may move back
+    s[0] = _holding_spot(by_id[follower], s[0], params.hold_reach_sep * c.sep, k, busy, params)
     where = by_id[follower].route.points_on(np.array(s)).tolist()
     return [Hold(follower, s[n], leader, gate, k, (where[n][0], where[n][1]), trail=n > 0 and c.kind == SAME_DIRECTION)
             for n, (_entry, gate) in enumerate(blocks)]
+
+
+def _holding_spot(agent: Agent, s: float, reach: float, k: int, busy: Sequence[tuple[float, float, int]],
+                  params: CoordinationParams) -> float:
+    """Where ``agent`` holds for conflict ``k`` whose hold is due at ``s``: the last of its
+    holding positions at most ``reach`` (m) short of ``s``, if it can still stop there (its
+    stopping distance at its speed ``v0``) and none of its other conflicts (``busy``: (lo, hi,
+    conflict) of each, padded by the conflict's sampling step) lies from there to ``s``; else
+    ``s``. Waiting there it is outside every conflict of its own, and no event of its route lies
+    between there and ``s``: its events keep the order along the route they have with ``s``."""
+    stopping = agent.v0 * agent.v0 / (2.0 * params.hold_decel) + agent.v0 * params.react_s
+    p = next((p for p in reversed(agent.holding) if p <= s + 1e-9), None)
+    if p is None or p < s - reach - 1e-9 or p < stopping:
+        return s
+    if any(lo <= s and hi >= p for lo, hi, other in busy if other != k):
+        return s  # (an earlier holding position would have that conflict in between too)
+    return p
 
 
 class _Blocks:
@@ -338,10 +369,20 @@ class _Blocks:
     def __init__(self, conflicts: list[Conflict], by_id: Mapping[str, Agent], params: CoordinationParams) -> None:
         self.conflicts, self.by_id, self.params = conflicts, by_id, params
         self._made: dict[tuple[int, str], list[Hold]] = {}
+        # per aircraft with holding positions: the stretches of its route in its conflicts
+        self._busy: dict[str, list[tuple[float, float, int]]] = {a: [] for a, x in by_id.items() if x.holding}
+        for k, c in enumerate(conflicts):
+            pad = max(sample_step(c.sep), params.hold_margin_m)
+            for who in (c.a, c.b):
+                if who in self._busy:
+                    lo, hi = c.range_of(who)
+                    self._busy[who].append((lo - pad, hi + pad, k))
 
     def of(self, k: int, leader: str) -> list[Hold]:
         if (k, leader) not in self._made:
-            self._made[(k, leader)] = _conflict_holds(k, self.conflicts[k], leader, self.by_id, self.params)
+            c = self.conflicts[k]
+            self._made[(k, leader)] = _conflict_holds(k, c, leader, self.by_id, self.params,
+                                                      self._busy.get(c.other(leader), ()))
         return self._made[(k, leader)]
 
     def holds(self, assign: Iterable[tuple[int, str]]) -> dict[str, list[Hold]]:

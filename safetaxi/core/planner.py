@@ -107,16 +107,26 @@ def eta_references(scenario: Scenario, plans: list[IntersectionPlan]) -> dict[st
 def coordination_params(scenario: Scenario) -> CoordinationParams:
     p = scenario.planner
     return CoordinationParams(d_safe=scenario.controller.d_safe, margin_m=p.margin_m, gap_s=p.gap_s,
-                              trail_gap_s=p.trail_gap_s, separation=p.separation, delta_t_safe=p.delta_t_safe,
-                              seed=scenario.seed)
+                              trail_gap_s=p.trail_gap_s, hold_reach_sep=p.hold_reach_sep, separation=p.separation,
+                              delta_t_safe=p.delta_t_safe, seed=scenario.seed)
 
 
 def intersections_of(scenario: Scenario) -> list[CoordIntersection]:
     return [CoordIntersection(i.id, tuple(i.center), i.radius) for i in scenario.intersections]
 
 
+def holding_arcs(route: Route, positions) -> tuple[float, ...]:
+    """Arc lengths along ``route`` (m, ascending) of holding positions on it (ENU m): where the
+    coordination may make the aircraft wait (:attr:`safetaxi.core.coordination.Agent.holding`)."""
+    return tuple(sorted(float(route.project(np.asarray(p, float))) for p in positions))
+
+
 def members_of(scenario: Scenario) -> list[Member]:
     """Every aircraft of a scenario as the traffic plans it: its whole route, from its start."""
     phi = scenario.controller.phi_max
-    return [Member(s.id, route_of(s, phi), s.priority, s.speed, scenario.planner.accel, s.radius, s.start_time)
-            for s in scenario.aircraft]
+    out = []
+    for s in scenario.aircraft:
+        route = route_of(s, phi)
+        out.append(Member(s.id, route, s.priority, s.speed, scenario.planner.accel, s.radius, s.start_time,
+                          holding_arcs(route, s.holding_positions)))
+    return out

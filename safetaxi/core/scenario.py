@@ -40,6 +40,10 @@ class AircraftSpec:
         **_POINT, "min_len": 2, "max_len": 10_000, "doc": "the route, [[east, north], ...]; no point twice in a row"})
     start_time: float = field(default=0.0, metadata={"ge": 0, "le": 86_400, "unit": "s",
                                                      "doc": "when it starts, scenario time"})
+    holding_positions: tuple[tuple[float, float], ...] = field(default=(), metadata={
+        **_POINT, "max_len": 1000,
+        "doc": "holding positions on the route, [[east, north], ...]: where it waits when it gives way at a conflict "
+               "at most planner.hold_reach_sep beyond one"})
     plant: dict[str, float] = field(default_factory=dict, metadata={
         "ge": -1e6, "le": 1e6, "max_len": 100, "doc": "plant-model parameter overrides (HIL), name = value"})
 
@@ -68,6 +72,10 @@ class PlannerParams:
         "ge": 0, "le": 600, "unit": "s", "doc": "a follower is planned at its hold this long after its leader passed the gate"})
     trail_gap_s: float = field(default=CoordinationParams.trail_gap_s, metadata={
         "ge": 0, "le": 600, "unit": "s", "doc": "the same for a follower in-trail (same direction on a shared segment)"})
+    hold_reach_sep: float = field(default=CoordinationParams.hold_reach_sep, metadata={
+        "ge": 0, "le": 100, "unit": "separations", "doc": (
+            "an aircraft that gives way waits at the last holding position on its route at most this many separations "
+            "short of the conflict (none of its conflicts in between); else just short of the conflict")})
     replan_tolerance_s: float = field(default=1.5, metadata={
         "gt": 0, "le": 3600, "unit": "s", "doc": "this far behind or ahead of its plan makes the planner re-plan"})
     replan_interval_s: float = field(default=2.0, metadata={

@@ -54,6 +54,13 @@ class TaxiRoute:
     holding_positions: tuple[tuple[str, float], ...]  # (name, arc length along the route, m) of each passed or reached
     length: float  # m
 
+    def holding_points(self) -> list[tuple[float, float]]:
+        """Where those holding positions are (ENU m): the route's points at their arc lengths."""
+        pts = np.asarray(self.points, float)
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        return [(float(np.interp(s, cum, pts[:, 0])), float(np.interp(s, cum, pts[:, 1])))
+                for _name, s in self.holding_positions]
+
 
 def _path_points(g: TaxiwayGraph, nodes: list[int], head: np.ndarray | None) -> np.ndarray:
     parts = [] if head is None else [head]

@@ -48,6 +48,7 @@ class Member:
     accel: float  # m/s^2
     radius: float  # m
     start_time: float = 0.0  # s
+    holding: tuple[float, ...] = ()  # m: arc lengths of the holding positions on its route, ascending
 
 
 @dataclass(frozen=True)
@@ -104,7 +105,8 @@ class Traffic:
         self.instant = instant
         self.acting: dict[str, FlightPlan] = {}
         self._versions: dict[int, dict[str, FlightPlan]] = {}
-        agents = [Agent(m.id, m.route, m.priority, m.speed, m.accel, m.radius, m.start_time) for m in members]
+        agents = [Agent(m.id, m.route, m.priority, m.speed, m.accel, m.radius, m.start_time, holding=m.holding)
+                  for m in members]
         self._install(coordinate(agents, self.intersections, params), {a: 0.0 for a in self.members})
 
     # ------------------------------------------------------------------ the plan in force
@@ -235,10 +237,16 @@ class Traffic:
             if a in arrived or m.route.length - s < 0.05:
                 continue
             agents.append(Agent(a, m.route.between(s, m.route.length) if s > 0.0 else m.route, m.priority, m.speed,
-                                m.accel, m.radius, max(t, m.start_time), max(float(speeds.get(a, 0.0)), 0.0)))
+                                m.accel, m.radius, max(t, m.start_time), max(float(speeds.get(a, 0.0)), 0.0),
+                                self._holding_ahead(m, s)))
             offsets[a] = s
         plan = coordinate(agents, self.intersections, self.params, keep=self._in_force(offsets, set(new)))
         self._install(plan, offsets)
+
+    def _holding_ahead(self, m: Member, s: float) -> tuple[float, ...]:
+        """``m``'s holding positions from its progress ``s`` on (arc lengths from there); one it
+        has stopped just past (within the hold margin) is where it stands."""
+        return tuple(max(0.0, h - s) for h in m.holding if h >= s - self.params.hold_margin_m)
 
     def _in_force(self, offsets: Mapping[str, float], new: set[str]):
         """The leader of each conflict of the plan in force, found again in the re-plan's

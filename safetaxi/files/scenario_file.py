@@ -83,6 +83,21 @@ def route_problems(a: Any) -> Iterator[tuple[str, str]]:
     for k in range(1, len(a.waypoints)):
         if math.dist(a.waypoints[k], a.waypoints[k - 1]) < 1e-6:
             yield f"waypoints[{k}]", "repeats the previous waypoint"
+    for k, p in enumerate(a.holding_positions):
+        off = _off_polyline(p, a.waypoints)
+        if off > a.radius:
+            yield f"holding_positions[{k}]", f"is {off:.3f} m off the route, more than the aircraft's radius {a.radius}"
+
+
+def _off_polyline(p: tuple[float, float], points: tuple[tuple[float, float], ...]) -> float:
+    """How far ``p`` is from the polyline through ``points`` (m)."""
+    best = math.inf
+    for (ax, ay), (bx, by) in zip(points[:-1], points[1:]):
+        dx, dy = bx - ax, by - ay
+        ll = dx * dx + dy * dy
+        f = min(1.0, max(0.0, ((p[0] - ax) * dx + (p[1] - ay) * dy) / ll)) if ll > 0 else 0.0
+        best = min(best, math.hypot(ax + f * dx - p[0], ay + f * dy - p[1]))
+    return best
 
 
 def traffic_problems(params: MpcParams, aircraft: tuple[AircraftSpec, ...], obstacles: tuple[ObstacleSpec, ...],

@@ -5,8 +5,9 @@ junctions on the routes -> the scenario's conflict zones.
 path is relative to the scenario file), ``[scenario] routing`` the mode
 (:mod:`safetaxi.core.taxi_routing`). An ``[[aircraft]]`` then gives ``from`` (a stand or holding
 position's name, or ``[east, north]`` on a taxiway) and ``to`` (a name) instead of
-``waypoints``; the route found becomes its waypoints. Without ``[[intersection]]`` tables the
-junctions the routes pass become the intersections, each sized by
+``waypoints``; the route found becomes its waypoints, and the layout's holding positions on it
+its ``holding_positions`` (where the planner may make it wait). Without ``[[intersection]]``
+tables the junctions the routes pass become the intersections, each sized by
 :meth:`~safetaxi.core.taxiway_graph.TaxiwayGraph.zone_radius` for the largest aircraft.
 The document is expanded here, before the scenario schema reads it, so that every check of a
 scenario file applies to the routes found as to routes written by hand.
@@ -74,8 +75,10 @@ def expand_layout(data: Mapping[str, Any], source: str, base: Path
         if not isinstance(a, dict) or ("from" not in a and "to" not in a):
             continue
         key = f"aircraft[{i}]"
-        if "waypoints" in a:
-            raise FormatError(source, key + ".waypoints", "give either waypoints or from / to, not both")
+        for k in ("waypoints", "holding_positions"):
+            if k in a:
+                raise FormatError(source, f"{key}.{k}", f"give either {k} or from / to, not both (the route found "
+                                                        "has its own)")
         for k in ("from", "to"):
             if k not in a:
                 raise FormatError(source, f"{key}.{k}", "missing: an aircraft on a layout needs from and to")
@@ -105,6 +108,8 @@ def expand_layout(data: Mapping[str, Any], source: str, base: Path
                     f"{req.aircraft} ({span:g} m across) does not fit on taxiway {e['ref']!r} of its route "
                     f"({e['width']:g} m wide in ENU)"))
         a["waypoints"] = [list(p) for p in r.points]
+        if r.holding_positions:
+            a["holding_positions"] = [list(p) for p in r.holding_points()]
     if "intersection" not in doc and routes:
         radius = max(_number(a.get("radius"), 0.0) for _, a in routed)
         ctl = doc.get("controller") if isinstance(doc.get("controller"), dict) else {}

@@ -3,6 +3,7 @@ simulate, campaign and hil run share; and the command line's layout check / show
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import tomllib
@@ -16,7 +17,7 @@ from safetaxi.files.scenario_file import FormatError, load_scenario, parse_scena
 from safetaxi.files.toml_write import dumps_toml
 from safetaxi.paths import FIXTURES
 
-from .helpers import collection, cross, write
+from .helpers import collection, cross, line, point, write
 
 SCENARIOS = FIXTURES / "scenarios"
 LAB = tomllib.loads((SCENARIOS / "lab_floor.toml").read_text())
@@ -135,3 +136,97 @@ def test_campaign_runs_scenarios_on_the_layout(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
     assert [row["family"] for row in rows] == ["lab_floor", "lab_floor"]
     assert all(row["outcome"] == "completed" for row in rows), rows
+
+
+# ------------------------------------------------------------------ holding positions as where to wait
+def _hold_short_layout(tmp_path):
+    """A lab-floor cross (1/20 scale, ENU m): W -> E and S -> N through one junction, stands at
+    the four ends, a holding position on W 2.2 m short of the junction."""
+    s = 0.05
+    feats = [line("taxiway", [(-5.0, 0.0), (0.0, 0.0)], s, ref="W", width="20"),
+             line("taxiway", [(0.0, 0.0), (5.0, 0.0)], s, ref="E", width="20"),
+             line("taxiway", [(0.0, -5.0), (0.0, 0.0)], s, ref="S", width="20"),
+             line("taxiway", [(0.0, 0.0), (0.0, 5.0)], s, ref="N", width="20"),
+             *(point("parking_position", p, s, ref=n) for n, p in
+               (("SW", (-5.0, 0.0)), ("SE", (5.0, 0.0)), ("SS", (0.0, -5.0)), ("SN", (0.0, 5.0)))),
+             point("holding_position", (-2.2, 0.0), s, ref="HW")]
+    layout = write(tmp_path, collection(feats, scale=s))
+    ac = {"speed": 0.5, "length": 0.5, "radius": 0.25}
+    return {"scenario": {"name": "hold_short", "layout": str(layout), "dt": 0.1, "max_time": 60.0,
+                         "deadlock_time": 20.0},
+            "controller": {"d_safe": 0.35, "v_max": 1.0},
+            "aircraft": [{"id": "a", "priority": 2, "from": "SW", "to": "SE", **ac},
+                         {"id": "b", "priority": 1, "from": "SS", "to": "SN", **ac}]}
+
+
+def test_the_layout_holding_positions_are_where_an_aircraft_gives_way(tmp_path):
+    from safetaxi.core.coordination import coordinate
+    from safetaxi.core.planner import coordination_params, intersections_of, members_of
+    from safetaxi.core.traffic import Traffic
+    from safetaxi.files.scenario_file import self_contained_text
+    from soc.layout import next_holding_position
+
+    doc = _hold_short_layout(tmp_path)
+    sc = parse_scenario(doc, str(tmp_path / "s.toml"))
+    a = next(x for x in sc.aircraft if x.id == "a")
+    assert len(a.holding_positions) == 1 and a.holding_positions[0] == pytest.approx((-2.2, 0.0), abs=1e-4)
+    # the file written without the layout (a recording's) keeps them
+    (tmp_path / "s.toml").write_text(dumps_toml(doc))
+    again = parse_scenario(tomllib.loads(self_contained_text(tmp_path / "s.toml")), "again")
+    assert again.aircraft == sc.aircraft
+    traffic = Traffic(members_of(sc), intersections_of(sc), coordination_params(sc), dt=sc.dt,
+                      replan_tolerance_s=sc.planner.replan_tolerance_s, replan_interval_s=sc.planner.replan_interval_s)
+    (hold, *_later) = traffic.flight_plans["a"].holds
+    assert hold.leader == "b" and hold.where == pytest.approx((-2.2, 0.0), abs=1e-3)
+    # the console names it as a's next holding point while a waits there (a little short or past)
+    route = next(r for r in sc.taxi_routes if r.aircraft == "a")
+    for dx in (-0.03, 0.0, 0.03):
+        assert next_holding_position(route, (-2.2 + dx, 0.0), passed_m=0.1) == "HW"
+    assert next_holding_position(route, (-2.0, 0.0), passed_m=0.1) is None  # past it: none ahead
+    # without the setting's reach it holds just short of the junction, as without holding positions
+    near = parse_scenario({**doc, "planner": {"hold_reach_sep": 0.0}}, str(tmp_path / "s.toml"))
+    plain = coordinate([dataclasses.replace(m, holding=()) for m in _agents(near)], intersections_of(near),
+                       coordination_params(near))
+    assert coordinate(_agents(near), intersections_of(near), coordination_params(near)).holds == plain.holds
+    # and closed loop: a is not past HW before b is past the gate, and both arrive with no incident
+    res = simulate(sc, "safetaxi")
+    assert res.outcome == "completed" and min(res.min_clearance) > sc.controller.d_safe - 0.25
+    gate_north = float(traffic.members["b"].route.point_at(hold.gate)[1])
+    ta, tb = res.traces["a"], res.traces["b"]
+    b_north = dict(zip(tb.t, (float(x[1]) for x in tb.x)))
+    past = [t for t, x in zip(ta.t, ta.x) if x[0] > -2.2 + 0.05]
+    assert past and b_north[past[0]] > gate_north
+
+
+def _agents(sc):
+    from safetaxi.core.coordination import Agent
+    from safetaxi.core.planner import members_of
+
+    return [Agent(m.id, m.route, m.priority, m.speed, m.accel, m.radius, m.start_time, holding=m.holding)
+            for m in members_of(sc)]
+
+
+def test_holding_positions_off_the_route_are_refused():
+    doc = {"scenario": {"name": "x"}, "controller": {"d_safe": 0.35, "v_max": 1.0},
+           "aircraft": [{"id": "a", "priority": 1, "speed": 0.5, "length": 0.5, "radius": 0.25,
+                         "waypoints": [[0.0, 0.0], [4.0, 0.0]], "holding_positions": [[2.0, 0.5]]}]}
+    with pytest.raises(FormatError, match=r"aircraft\[0\]\.holding_positions\[0\].*off the route"):
+        parse_scenario(doc)
+    doc["aircraft"][0]["holding_positions"] = [[2.0, 0.1]]
+    assert parse_scenario(doc).aircraft[0].holding_positions == ((2.0, 0.1),)
+
+
+@pytest.mark.parametrize("start,at_hw", [(None, True), ((-3.0, 0.0), True), ((-1.9, 0.0), False)])
+def test_the_soc_clears_a_hold_at_the_holding_position_still_ahead(tmp_path, start, at_hw):
+    from soc.planning import TrafficPlanner
+
+    sc = parse_scenario(_hold_short_layout(tmp_path), str(tmp_path / "s.toml"))
+    planner = TrafficPlanner(sc, {"a": 1, "b": 2}, start_delay_s=0.0)
+    # both as far from the junction (b, of priority, goes first), a somewhere along its route
+    starts = {"a": start, "b": (0.0, start[0])} if start else None
+    res = planner.plan(["a", "b"], epoch=1_000.0, first_clearance_id=1, starts=starts)
+    first = min(res.clearances["a"].clearance.holds, key=lambda h: h.index)
+    assert first.leader == 2
+    assert (math.dist((first.east, first.north), (-2.2, 0.0)) < 0.01) == at_hw
+    if not at_hw:  # passed: just short of the junction, as without one
+        assert first.east > -1.1
