@@ -616,6 +616,7 @@ class SocCore:
                      "via": list(was.taxiways) if was is not None else None}
         try:
             pc = self.planner.reroute(tr.id, r.points, epoch=wall, speeds=self._speeds(),
+                                      holding_positions=r.holding_points(),
                                       clearance_id=self._next_clearance_id % (MAX_CLEARANCE_ID + 1))
         except Unresolvable as exc:
             raise self._refuse_reroute(operator, tr.id, to, f"no safe order of passing along the new route: "

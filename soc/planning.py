@@ -149,9 +149,10 @@ class TrafficPlanner:
         return self.traffic is not None and aircraft in self.traffic.members and aircraft not in self.done
 
     def reroute(self, aircraft: str, waypoints: Sequence[tuple[float, float]], *, epoch: float,
-                clearance_id: int, speeds: Mapping[str, float]) -> PlannedClearance:
+                clearance_id: int, speeds: Mapping[str, float],
+                holding_positions: Sequence[tuple[float, float]] = ()) -> PlannedClearance:
         """A new route for an aircraft in the traffic (an operator's reroute of a cleared
-        aircraft; ``waypoints`` start where it stops): it starts ``start_delay_s`` after
+        aircraft; ``waypoints`` start where it stops; the holding positions on it, ENU m): it starts ``start_delay_s`` after
         ``epoch`` from rest (it is held meanwhile) and is planned again as a newcomer, so the
         others keep their routes and orders and go first at its new conflicts, re-timed as a
         re-plan re-times them. Its clearance (a new one: the route changed); the others'
@@ -165,9 +166,10 @@ class TrafficPlanner:
             raise ValueError(f"{aircraft} is at that destination already: nothing to clear")
         epoch = round(float(epoch), 3)
         member = Member(aircraft, route, spec.priority, spec.speed, self.scenario.planner.accel, spec.radius,
-                        self.t(epoch) + self.start_delay_s)
+                        self.t(epoch) + self.start_delay_s, holding_arcs(route, holding_positions))
         self.traffic.replace(member, self.t(epoch), {**speeds, aircraft: 0.0}, self.done)
-        self.specs[aircraft] = dataclasses.replace(spec, waypoints=tuple(corners))
+        self.specs[aircraft] = dataclasses.replace(spec, waypoints=tuple(corners),
+                                                   holding_positions=tuple(map(tuple, holding_positions)))
         self.corners[aircraft] = corners
         pc = self.clearance(aircraft, clearance_id, epoch)
         self.last = PlanResult(self.base, {**(self.last.clearances if self.last else {}), aircraft: pc},
