@@ -279,7 +279,7 @@ class Harness:
             self.soc = await SocLoop.start(self.tmp / "soc", self.scenario_path,
                                            [(aid, a.system_id, a.key) for aid, a in self.aircraft.items()],
                                            self.injector, auto_approve=self.auto_approve, web_port=self.web_port,
-                                           accounts=self.soc_accounts)
+                                           accounts=self.soc_accounts, paced=self.rt_factor is not None)
             if self.on_console is not None:
                 self.on_console(self.soc.process)
         for a in self.aircraft.values():
@@ -329,7 +329,7 @@ class Harness:
             d.mkdir()
             setup = CompanionSetup(a.spec, a.system_id, a.fc.port, a.op.port, self.qtm.port, a.ppm.device,
                                    free_udp_port(), d, d / "signing.key", extra_obstacles=extra)
-            a.comp = start_companion(self.scenario, setup, a.key)
+            a.comp = start_companion(self.scenario, setup, a.key, paced=self.rt_factor is not None)
         self.lockstep.members = [a.comp.addr for a in self.aircraft.values()]
 
     def _recorder_taps(self) -> RunTaps:
@@ -396,7 +396,7 @@ class Harness:
                 self.injector.hit(i)
             elif i in self._kills_done and i not in self._restarts_done and t >= f.t1 - 1e-9:
                 self._restarts_done.add(i)
-                a.comp = spawn_companion(a.comp.setup)  # same config, same state dir
+                a.comp = spawn_companion(a.comp.setup, paced=self.rt_factor is not None)  # same config, state dir
                 a.down = False
                 a.first_tick = self.k
                 self.lockstep.join(a.comp.addr)

@@ -45,6 +45,14 @@ def die_with_parent() -> None:
     """In a child between fork and exec: SIGTERM when the parent ends (Linux; elsewhere a no-op)."""
     if _prctl is not None:
         _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+
+
+def die_with_parent_batch() -> None:
+    """:func:`die_with_parent`, scheduled as ``SCHED_BATCH``: for an unpaced lockstep run, where
+    a child woken by each write of a tick would otherwise preempt the harness before it has
+    sent the rest of the tick. Never for a paced run: there the wall clock is the deadline, and
+    a batch process woken gives the CPU no priority over a busy neighbour."""
+    die_with_parent()
     os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
 
 
@@ -117,18 +125,19 @@ class CompanionProc:
             pass
 
 
-def start_companion(scenario: Scenario, setup: CompanionSetup, key: bytes) -> CompanionProc:
-    """``python -m companion`` with the harness's generated config, in its own process group.
+def start_companion(scenario: Scenario, setup: CompanionSetup, key: bytes, *, paced: bool = False) -> CompanionProc:
+    """``python -m companion`` with the harness's generated config, in its own process group
+    (``paced``: the run keeps to the wall clock, see :func:`die_with_parent_batch`).
 
     Writes the key file and the config into ``setup.dir`` (the process's
     working directory: its signing state and flight log end up there)."""
     setup.key_file.write_text(key.hex() + "\n")
     os.chmod(setup.key_file, 0o600)
     (setup.dir / f"{setup.aircraft.id}.toml").write_text(companion_config(scenario, setup))
-    return spawn_companion(setup)
+    return spawn_companion(setup, paced=paced)
 
 
-def spawn_companion(setup: CompanionSetup) -> CompanionProc:
+def spawn_companion(setup: CompanionSetup, *, paced: bool = False) -> CompanionProc:
     """``python -m companion`` with the config already in ``setup.dir`` (a restart: the same
     config and state dir; stderr appended, so a restart's output follows the killed process's)."""
     d = setup.dir
@@ -137,7 +146,7 @@ def spawn_companion(setup: CompanionSetup) -> CompanionProc:
     proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(d / f"{setup.aircraft.id}.toml")],
                             cwd=str(d), env=program_env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=err, start_new_session=True,
-                            preexec_fn=die_with_parent)
+                            preexec_fn=die_with_parent if paced else die_with_parent_batch)
     return CompanionProc(setup.aircraft.id, setup, proc, err_path, err, ("127.0.0.1", setup.lockstep_port))
 
 
@@ -158,5 +167,5 @@ async def stop_companions(comps: list[CompanionProc], timeout_s: float = 20.0) -
     return codes
 
 
-__all__ = ["HarnessError", "die_with_parent", "STARTUP_TIMEOUT_S", "TICK_TIMEOUT_S", "stop_process_group",
+__all__ = ["HarnessError", "die_with_parent", "die_with_parent_batch", "STARTUP_TIMEOUT_S", "TICK_TIMEOUT_S", "stop_process_group",
            "CompanionProc", "start_companion", "spawn_companion", "stop_companions"]

@@ -44,8 +44,9 @@ class SocLoop:
     @classmethod
     async def start(cls, run_dir: Path, scenario_path: Path, aircraft: Iterable[tuple[str, int, bytes]],
                     injector: FaultInjector, *, auto_approve: bool, web_port: int = 0,
-                    accounts: Optional[Path] = None) -> SocLoop:
-        """The SOC process for ``aircraft`` (id, system id, signing key), started."""
+                    accounts: Optional[Path] = None, paced: bool = False) -> SocLoop:
+        """The SOC process for ``aircraft`` (id, system id, signing key), started (``paced``: the
+        run keeps to the wall clock)."""
         run_dir.mkdir()
         members = []
         for aid, system_id, key in aircraft:  # the SOC's own copy of each aircraft's key, as deployed
@@ -55,7 +56,7 @@ class SocLoop:
             members.append((aid, system_id, key_file))
         port = free_udp_port()
         soc = SocProcess(run_dir, scenario_path, members, lockstep_port=port, auto_approve=auto_approve,
-                         web_port=web_port, accounts_file=accounts)
+                         web_port=web_port, accounts_file=accounts, paced=paced)
         await soc.start()
         lockstep = LockstepDriver([("127.0.0.1", port)])
         await lockstep.open()

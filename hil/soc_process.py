@@ -36,7 +36,7 @@ from safetaxi.files.soc_config import ClockConfig, MapSource, PlanningConfig, We
 from safetaxi.files.toml_write import dumps
 from safetaxi.paths import program_env
 
-from .processes import die_with_parent, stop_process_group
+from .processes import die_with_parent, die_with_parent_batch, stop_process_group
 from .scenario_run import GEO, SOC_SYSTEM_ID
 
 HIL_OPERATOR = "hil"
@@ -54,8 +54,9 @@ class SocProcess:
     HIL_OPERATOR = HIL_OPERATOR
     def __init__(self, run_dir: Path, scenario_path: Path, aircraft: list[tuple[str, int, Path]], *,
                  lockstep_port: int, auto_approve: bool, web_host: str = "127.0.0.1", web_port: int = 0,
-                 accounts_file: Optional[Path] = None) -> None:
+                 accounts_file: Optional[Path] = None, paced: bool = False) -> None:
         self.dir = Path(run_dir)
+        self.paced = paced  # the run keeps to the wall clock (hil.processes.die_with_parent_batch)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.scenario_path = Path(scenario_path).resolve()
         self.aircraft = aircraft
@@ -101,7 +102,8 @@ class SocProcess:
         env = program_env()
         self.proc = subprocess.Popen([sys.executable, "-m", "soc", str(self.config_path)], cwd=str(self.dir),
                                      env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
-                                     start_new_session=True, preexec_fn=die_with_parent)
+                                     start_new_session=True,
+                                     preexec_fn=die_with_parent if self.paced else die_with_parent_batch)
         end = time.monotonic() + timeout_s
         while True:  # a bounded wait for the line the SOC prints once it listens
             m = _READY.search(self._out_path.read_text(errors="replace"))

@@ -32,3 +32,17 @@ def test_a_killed_harness_takes_its_children_with_it():
         assert select.select([fd], [], [], 30)[0] == [fd]  # and ended with it
     finally:
         os.close(fd)
+
+
+def test_lockstep_children_are_batch_scheduled_and_paced_ones_are_not():
+    """An unpaced lockstep run's children are ``SCHED_BATCH``; a run paced to the wall clock keeps
+    them ``SCHED_OTHER``, so a child woken for its deadline preempts a busy neighbour."""
+    from hil.processes import die_with_parent, die_with_parent_batch
+
+    for preexec, policy in ((die_with_parent_batch, os.SCHED_BATCH), (die_with_parent, os.SCHED_OTHER)):
+        child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(600)"], preexec_fn=preexec)
+        try:
+            assert os.sched_getscheduler(child.pid) == policy
+        finally:
+            child.kill()
+            child.wait(timeout=30)
