@@ -127,17 +127,18 @@ def _conflicts_at(routes: Sequence[tuple[str, Route]], first: np.ndarray, second
     gb = np.where(swap, close[:, 0], close[:, 1])
     oa, ob = owner[ga], owner[gb]
     keep = (oa != ob) & wanted[oa, ob]
-    ga, gb, oa, ob = ga[keep], gb[keep], oa[keep], ob[keep]
-    if not len(ga):
+    if not keep.any():
         return {}
     la, lb = ga - start[oa], gb - start[ob]
-    pair = oa * n + ob
-    # by pair, then as one pair's (s_a, s_b) grid is read: one key
+    # by pair, then as one pair's (s_a, s_b) grid is read: one key (unique per pair of samples),
+    # sorted, and the samples read back from it
     width_a, width_b = int(la.max()) + 1, int(lb.max()) + 1
-    order = np.argsort((pair * width_a + la) * width_b + lb)
-    ga, gb, la, lb, pair = ga[order], gb[order], la[order], lb[order], pair[order]
+    key = np.sort((((oa * n + ob) * width_a + la) * width_b + lb)[keep])
+    pair, rest = np.divmod(key, width_a * width_b)
+    la, lb = np.divmod(rest, width_b)
+    ga, gb = start[pair // n] + la, start[pair % n] + lb
     # one grid of cells for all pairs, the pairs' rows far enough apart never to be neighbours
-    rank = np.unique(pair, return_inverse=True)[1]
+    rank = np.cumsum(np.r_[0, pair[1:] != pair[:-1]])  # (pair is sorted) its index among the pairs
     labels = _labels(rank * (width_a + 2) + la, lb)
     # the components numbered in the order of their first (smallest) cell, each one's cells in order
     _, first, comp = np.unique(labels, return_index=True, return_inverse=True)
@@ -148,7 +149,9 @@ def _conflicts_at(routes: Sequence[tuple[str, Route]], first: np.ndarray, second
     ga, gb, pair, comp = ga[order], gb[order], pair[order], comp[order]
     starts = np.flatnonzero(np.r_[True, comp[1:] != comp[:-1]])
     ends = np.r_[starts[1:], len(comp)]
-    dist = np.linalg.norm(p_all[ga] - p_all[gb], axis=1)
+    x, y = np.ascontiguousarray(p_all[:, 0]), np.ascontiguousarray(p_all[:, 1])
+    dx, dy = x[ga] - x[gb], y[ga] - y[gb]
+    dist = np.sqrt(dx * dx + dy * dy)  # np.linalg.norm's sum, without its strided reduce
     closest = starts + np.array([int(np.argmin(dist[i:j])) for i, j in zip(starts.tolist(), ends.tolist())],
                                 dtype=np.int64)
     where = 0.5 * (p_all[ga[closest]] + p_all[gb[closest]])

@@ -216,7 +216,7 @@ def coordinate(agents: Sequence[Agent], intersections: Sequence[Intersection] = 
     blocks = _Blocks(conflicts, by_id, params)
     leaders = _acyclic(conflicts, leaders, forced, by_id, tie_of, blocks)
     holds = blocks.holds(enumerate(leaders))
-    delays = _delays(by_id, holds, conflicts, intersections, crossings, params)
+    delays = _delays(by_id, holds, conflicts, intersections, crossings, params, blocks)
     plan = CoordinationPlan(by_id, conflicts, leaders, holds, delays, {}, forced)
     plan.passing_order = _passing_orders(plan, intersections, crossings, orders)
     return plan
@@ -288,9 +288,16 @@ def _crossings(agents: list[Agent], intersections: Sequence[Intersection]) -> Cr
     """Per intersection (in order), the agents whose route crosses its zone and where (s_in,
     s_out), in agent order: found once for the orders, the slots and the passing orders."""
     out: Crossings = []
+    if not agents:
+        return [[] for _ in intersections]
+    box = np.array([a.route.bounds for a in agents])  # (x_min, y_min, x_max, y_max) per agent
     for inter in intersections:
         center = np.array(inter.center)
-        out.append([(a, c) for a in agents if (c := a.route.zone_crossing(center, inter.radius)) is not None])
+        # the zone_crossing's own box reject for every agent at once: most zones reach few routes
+        near = np.flatnonzero((center[0] >= box[:, 0] - inter.radius) & (center[0] <= box[:, 2] + inter.radius)
+                              & (center[1] >= box[:, 1] - inter.radius) & (center[1] <= box[:, 3] + inter.radius))
+        out.append([(agents[k], c) for k in near.tolist()
+                    if (c := agents[k].route.zone_crossing(center, inter.radius)) is not None])
     return out
 
 
@@ -364,7 +371,9 @@ def _holding_spot(agent: Agent, s: float, reach: float, k: int, busy: Sequence[t
 
 class _Blocks:
     """The holds of each conflict under each choice of its leader, made once: the search for a
-    deadlock-free choice and the plan ask for the same ones again and again."""
+    deadlock-free choice and the plan ask for the same ones again and again. The holds of the
+    last choice asked for and the event graph of the last holds are kept too: the plan's own
+    choice is the one the search checked last, and the timing walks the same graph."""
 
     def __init__(self, conflicts: list[Conflict], by_id: Mapping[str, Agent], params: CoordinationParams) -> None:
         self.conflicts, self.by_id, self.params = conflicts, by_id, params
@@ -377,6 +386,8 @@ class _Blocks:
                 if who in self._busy:
                     lo, hi = c.range_of(who)
                     self._busy[who].append((lo - pad, hi + pad, k))
+        self._last: tuple[tuple[tuple[int, str], ...], dict[str, list[Hold]]] | None = None
+        self._graph: tuple[dict[str, list[Hold]], tuple] | None = None
 
     def of(self, k: int, leader: str) -> list[Hold]:
         if (k, leader) not in self._made:
@@ -387,13 +398,25 @@ class _Blocks:
 
     def holds(self, assign: Iterable[tuple[int, str]]) -> dict[str, list[Hold]]:
         """Per aircraft, by arc length, the holds of the (conflict, leader) choices."""
+        key = tuple(assign)
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
         out: dict[str, list[Hold]] = {a: [] for a in self.by_id}
-        for k, leader in assign:
+        for k, leader in key:
             for h in self.of(k, leader):
                 out[h.aircraft].append(h)
         for v in out.values():
             v.sort(key=lambda h: (h.s, h.gate))
+        self._last = (key, out)
         return out
+
+    def ordered(self, holds: dict[str, list[Hold]]) -> tuple[list[tuple[str, float, int]], list, list[int]]:
+        """The event graph of ``holds`` (nodes, successors) and its topological order (every
+        node when it is acyclic)."""
+        if self._graph is None or self._graph[0] is not holds:
+            nodes, succ = _event_graph(holds, self.by_id)
+            self._graph = (holds, (nodes, succ, _topological(nodes, succ)))
+        return self._graph[1]
 
 
 # ------------------------------------------------------------------ deadlock freedom
@@ -457,11 +480,11 @@ def find_cycle(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> l
     return None
 
 
-def _is_acyclic(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> bool:
+def _is_acyclic(holds: dict[str, list[Hold]], blocks: _Blocks) -> bool:
     """No deadlock: a topological order reaches every event (cheaper than :func:`find_cycle`,
     which names the cycle when there is one)."""
-    nodes, succ = _event_graph(holds, by_id)
-    return len(_topological(nodes, succ)) == len(nodes)
+    nodes, _succ, order = blocks.ordered(holds)
+    return len(order) == len(nodes)
 
 
 def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], by_id: Mapping[str, Agent],
@@ -476,11 +499,11 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
         return blocks.holds(assign.items())
 
     full = dict(enumerate(leaders))
-    if _is_acyclic(holds_of(full), by_id):
+    if _is_acyclic(holds_of(full), blocks):
         return leaders
     first_cycle = find_cycle(holds_of(full), by_id)
     fixed = {k: leaders[k] for k in range(len(conflicts)) if forced[k]}
-    if _is_acyclic(holds_of(fixed), by_id):
+    if _is_acyclic(holds_of(fixed), blocks):
         free = sorted((k for k in range(len(conflicts)) if not forced[k]),
                       key=lambda k: min(_entry_eta(conflicts[k], w, by_id[w]) for w in (conflicts[k].a, conflicts[k].b)))
         budget = [SEARCH_BUDGET]
@@ -494,7 +517,7 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
                 if budget[0] < 0:
                     return None
                 trial = {**assign, k: lead}
-                if _is_acyclic(holds_of(trial), by_id):
+                if _is_acyclic(holds_of(trial), blocks):
                     found = search(trial, others)
                     if found is not None:
                         return found
@@ -507,7 +530,7 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
         if rank is not None:
             ordered = [lead if forced[k] else min((c.a, c.b), key=rank.__getitem__)
                        for k, (c, lead) in enumerate(zip(conflicts, leaders))]
-            if _is_acyclic(holds_of(dict(enumerate(ordered))), by_id):
+            if _is_acyclic(holds_of(dict(enumerate(ordered))), blocks):
                 return ordered
     else:
         first_cycle = find_cycle(holds_of(fixed), by_id)
@@ -547,7 +570,7 @@ def _total_order(conflicts: list[Conflict], forced: list[str], leaders: list[str
 # ------------------------------------------------------------------ timing
 def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflicts: list[Conflict],
             intersections: Sequence[Intersection], crossings: Crossings,
-            params: CoordinationParams) -> dict[str, list[ZoneTiming]]:
+            params: CoordinationParams, blocks: _Blocks) -> dict[str, list[ZoneTiming]]:
     """Delays per aircraft: the least that make each aircraft reach each hold ``gap_s`` after
     its leader passes the gate (geometry), or the paper's slots.
 
@@ -557,7 +580,7 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
     has already fixed."""
     if params.separation == DELTA_T_SAFE:
         return _slot_delays(by_id, intersections, crossings, params)
-    nodes, succ = _event_graph(holds, by_id)
+    nodes, _succ, order = blocks.ordered(holds)
     gaps = [params.trail_gap_s if c.kind == SAME_DIRECTION else params.gap_s for c in conflicts]
     gates: dict[str, list[float]] = {a: [] for a in by_id}
     for hs in holds.values():
@@ -577,7 +600,7 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
                                       sorted(delays[who], key=lambda z: z.s_in), a.v0)
         return float(np.interp(s, *knots[key]))
 
-    for v in _topological(nodes, succ):
+    for v in order:
         who, s, kind = nodes[v]
         if kind != 0:
             continue

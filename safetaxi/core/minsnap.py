@@ -9,13 +9,12 @@ through the waypoints at their times. We solve
            derivatives 1..r-1 continuous at interior waypoints
            derivatives 1..r-1 at both ends as given (default: at rest)
 
-as one equality-constrained QP through its KKT system; both axes share the matrix. The
-system is sparse (each constraint touches one or two neighbouring segments): above
-:data:`DENSE_MAX_SEGMENTS` segments a sparse LU solves it in about linear time, where a
-dense solve grows with the cube of the number of waypoints (40 segments: 1.1 against 6.9
-ms). Up to it numpy's dense solve (24 segments: 2.4 ms, the sparse one 0.9 ms) keeps scipy
-out of a companion, whose own routes are that short: importing scipy.sparse costs it
-~0.2 s of CPU.
+in its reduced form: a segment's 8 coefficients are fixed by its 8 end conditions (position
+and derivatives 1..r-1 at both ends), so every constraint holds by construction when the
+unknowns are the derivatives 1..r-1 at the interior waypoints, and the snap is a quadratic
+in them. Both axes share its matrix, of 3 (M - 1) unknowns instead of the KKT system's
+~13 M (40 segments: 0.3 ms against 0.9 ms for a sparse LU of the KKT system, 7 ms for a
+dense one), solved dense by numpy (no scipy: a companion re-times its own references).
 The optimum is C^(2r-2) at interior waypoints (its Euler-Lagrange condition), which the
 tests check, but only C^(r-1) is imposed.
 """
@@ -28,7 +27,6 @@ import numpy as np
 
 N_COEF = 8  # N_p
 SNAP = 4  # r
-DENSE_MAX_SEGMENTS = 32
 
 
 def _deriv_row(order: int, tau: float, n: int = N_COEF) -> np.ndarray:
@@ -54,6 +52,12 @@ _G = _snap_gram()
 _G_ROW, _G_COL = np.nonzero(_G)
 _ROWS0 = [_deriv_row(d, 0.0) for d in range(N_COEF)]
 _ROWS1 = [_deriv_row(d, 1.0) for d in range(N_COEF)]
+#: the coefficients of a segment from its end conditions in normalised time (position and
+#: derivatives 1..r-1 at tau = 0, then at tau = 1), and the snap as a quadratic in those (its
+#: entries are integers, exact in floating point: rounded from the exact product)
+_FROM_ENDS = np.linalg.inv(np.array([*_ROWS0[:SNAP], *_ROWS1[:SNAP]]))
+_END_SNAP = np.round(_FROM_ENDS.T @ _G @ _FROM_ENDS)
+_END_ORDER = np.tile(np.arange(SNAP), 2)  # the derivative order of each end condition
 
 
 @dataclass(frozen=True)
@@ -111,50 +115,30 @@ def min_snap(
     sd = np.zeros((nb, dim)) if start_derivatives is None else np.asarray(start_derivatives, float)
     ed = np.zeros((nb, dim)) if end_derivatives is None else np.asarray(end_derivatives, float)
 
-    nv = m * N_COEF
-    # the equality constraints, one row each: (segment, coefficient row) terms and the value
-    row_seg, row_vec, b_eq = [], [], []
-    seg = np.arange(m)
-    zero = np.zeros(dim)
-    for ends, vec in ((w[:-1], _ROWS0[0]), (w[1:], _ROWS1[0])):  # through the waypoints
-        row_seg.append(seg[:, None])
-        row_vec.append(np.broadcast_to(vec, (m, 1, N_COEF)))
-        b_eq.append(ends)
-    for d in range(1, SNAP):  # continuity of derivatives 1..r-1 at interior waypoints, in physical time
-        row_seg.append(np.column_stack([seg[:-1], seg[1:]]))
-        row_vec.append(np.stack([_ROWS1[d] / spans[:-1, None] ** d, -_ROWS0[d] / spans[1:, None] ** d], axis=1))
-        b_eq.append(np.broadcast_to(zero, (m - 1, dim)))
-    for d in range(1, SNAP):  # derivatives 1..r-1 at both ends
-        row_seg += [np.array([[0]]), np.array([[m - 1]])]
-        row_vec += [(_ROWS0[d] / spans[0] ** d)[None, None], (_ROWS1[d] / spans[-1] ** d)[None, None]]
-        b_eq += [sd[d - 1][None], ed[d - 1][None]]
-    nc = sum(len(r) for r in row_seg)
-    # the KKT system [[H, A^T], [A, 0]] is sparse (a band of segments): assembled as such
-    base = (seg * N_COEF)[:, None]  # H: block diagonal
-    ii, jj = [(base + _G_ROW).ravel()], [(base + _G_COL).ravel()]
-    vv = [(2.0 * _G[_G_ROW, _G_COL] / spans[:, None] ** (2 * SNAP - 1)).ravel()]
-    first = 0
-    for segs, vecs in zip(row_seg, row_vec):
-        rows = first + np.arange(len(segs))
-        cols = segs[:, :, None] * N_COEF + np.arange(N_COEF)
-        vals = np.broadcast_to(vecs, cols.shape)
-        r_all = np.broadcast_to(rows[:, None, None], cols.shape)
-        nz = vals != 0.0
-        ii += [nv + r_all[nz], cols[nz]]
-        jj += [cols[nz], nv + r_all[nz]]
-        vv += [vals[nz], vals[nz]]
-        first += len(segs)
-    size = nv + nc
-    entries = (np.concatenate(vv), (np.concatenate(ii), np.concatenate(jj)))
-    rhs_full = np.zeros((nv + nc, dim))
-    rhs_full[nv:] = np.concatenate(b_eq)
-    if m <= DENSE_MAX_SEGMENTS:
-        kkt = np.zeros((size, size))
-        np.add.at(kkt, entries[1], entries[0])
-        sol = np.linalg.solve(kkt, rhs_full)
-    else:
-        from scipy.sparse import csc_matrix
-        from scipy.sparse.linalg import splu
-
-        sol = splu(csc_matrix(entries, shape=(size, size))).solve(rhs_full)
-    return PiecewisePolynomial(t.copy(), sol[:nv].reshape(m, N_COEF, dim))
+    # per segment, the end conditions in normalised time are T^order x those in physical time
+    scale = spans[:, None] ** _END_ORDER  # (m, 2 SNAP)
+    cost = _END_SNAP * (scale[:, :, None] * scale[:, None, :]) / spans[:, None, None] ** (2 * SNAP - 1)
+    # every waypoint's position and derivatives 1..r-1, SNAP values per waypoint; segment i's
+    # end conditions are values SNAP i .. SNAP i + 2 SNAP - 1
+    n = SNAP * (m + 1)
+    ends = np.zeros((n, dim))
+    ends[0::SNAP] = w
+    ends[1:SNAP] = sd
+    ends[n - nb:] = ed
+    idx = SNAP * np.arange(m)[:, None] + np.arange(2 * SNAP)
+    # the snap of all segments in the waypoint values: overlapping blocks, waypoint i's values
+    # shared by segments i - 1 and i (added in that order)
+    quad = np.zeros((m + 1, SNAP, m + 1, SNAP))
+    at, nxt = np.arange(m), np.arange(1, m + 1)
+    quad[at, :, at, :] = cost[:, :SNAP, :SNAP]
+    quad[nxt, :, nxt, :] += cost[:, SNAP:, SNAP:]
+    quad[at, :, nxt, :] = cost[:, :SNAP, SNAP:]
+    quad[nxt, :, at, :] = cost[:, SNAP:, :SNAP]
+    quad = quad.reshape(n, n)
+    is_free = np.zeros(n, dtype=bool)
+    is_free[SNAP:n - SNAP] = True
+    is_free[SNAP:n - SNAP:SNAP] = False  # the interior derivatives; positions and ends are given
+    if m > 1:
+        ends[is_free] = np.linalg.solve(quad[np.ix_(is_free, is_free)], -quad[np.ix_(is_free, ~is_free)] @ ends[~is_free])
+    coef = np.einsum("kj,mjd->mkd", _FROM_ENDS, ends[idx] * scale[:, :, None])
+    return PiecewisePolynomial(t.copy(), coef)

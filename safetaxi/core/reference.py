@@ -125,10 +125,16 @@ def timing_knots(
     # different durations rings (runs ahead of the law, then back)
     long = np.flatnonzero(np.diff(times) > KNOT_MAX_DT)
     if len(long):
-        extra_s = [np.linspace(s_all[k], s_all[k + 1], int(np.ceil((times[k + 1] - times[k]) / KNOT_MAX_DT)) + 1)[1:-1]
-                   for k in long]
-        s_all = np.sort(np.concatenate([s_all, *extra_s]))
-        times = _law(s_all, route.length, speed, accel, t_start, zones, v0)
+        # each long interval cut into ceil(duration / KNOT_MAX_DT) equal parts (as np.linspace
+        # spaces them, all at once); the law is pointwise, so only the new knots are timed
+        parts = np.ceil((times[long + 1] - times[long]) / KNOT_MAX_DT).astype(np.intp)
+        inner = parts - 1
+        j = np.arange(int(inner.sum())) - np.repeat(np.cumsum(inner) - inner, inner) + 1
+        step = (s_all[long + 1] - s_all[long]) / parts
+        extra = j * np.repeat(step, inner) + np.repeat(s_all[long], inner)
+        order = np.argsort(np.concatenate([s_all, extra]), kind="stable")
+        s_all = np.concatenate([s_all, extra])[order]
+        times = np.concatenate([times, _law(extra, route.length, speed, accel, t_start, zones, v0)])[order]
     return s_all, times
 
 
@@ -136,8 +142,8 @@ def _law(s: np.ndarray, length: float, speed: float, accel: float, t_start: floa
          zones: list[ZoneTiming], v0: float) -> np.ndarray:
     """The timing law at arc lengths ``s``: the ETA, braking at ``accel`` to rest at the goal,
     plus the zones' delays."""
-    times = eta(s, speed, accel, t_start, v0)
-    t_goal = float(eta(length, speed, accel, t_start, v0)) + speed / (2 * accel)
+    both = eta(np.append(s, length), speed, accel, t_start, v0)  # pointwise: at s and at the goal at once
+    times, t_goal = both[:-1], float(both[-1]) + speed / (2 * accel)
     stop = speed * speed / (2 * accel)
     braking = s > length - stop
     times[braking] = t_goal - np.sqrt(2.0 * np.maximum(length - s[braking], 0.0) / accel)

@@ -110,11 +110,15 @@ class Route:
             normal = np.sign(turn) * np.array([-u1[1], u1[0]])
             centre = start + r * normal
             n_arc = max(2, int(np.ceil(r * abs(turn) / step)))
-            for f in np.linspace(0.0, 1.0, n_arc + 1):
-                ang = f * turn
-                rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
-                out.append(centre + rot @ (start - centre))
+            ang = np.linspace(0.0, 1.0, n_arc + 1) * turn
+            cos, sin = np.cos(ang), np.sin(ang)
+            rot = np.stack([np.stack([cos, -sin], axis=-1), np.stack([sin, cos], axis=-1)], axis=1)  # (n, 2, 2)
+            out.extend(centre + rot @ (start - centre))
         out.append(pts[-1])
+        arr = np.array(out)
+        gaps = np.diff(arr, axis=0)
+        if np.all(np.sqrt(gaps[:, 0] * gaps[:, 0] + gaps[:, 1] * gaps[:, 1]) > 2e-6):
+            return Route(arr)  # no point repeats the one before it (well clear of the test below)
         cleaned = [out[0]]
         for p in out[1:]:
             if np.linalg.norm(p - cleaned[-1]) > 1e-6:
@@ -145,7 +149,12 @@ class Route:
         if not np.any(disc >= 0):  # no segment's line reaches the disc: no root below
             return None
         s_in = 0.0 if qc[0] <= 0.0 else None
-        for i in np.flatnonzero(disc >= 0).tolist():
+        # the segments with a root on the segment itself (f in [0, 1], as computed below): only
+        # they can enter or leave the disc
+        root = np.sqrt(np.maximum(disc, 0.0))
+        f_lo, f_hi = (-qb - root) / (2 * qa), (-qb + root) / (2 * qa)
+        on = (disc >= 0) & (((f_lo >= 0.0) & (f_lo <= 1.0)) | ((f_hi >= 0.0) & (f_hi <= 1.0)))
+        for i in np.flatnonzero(on).tolist():
             root = math.sqrt(float(disc[i]))
             seg_len = cum[i + 1] - cum[i]
             for f in sorted(((-qb[i] - root) / (2 * qa[i]), (-qb[i] + root) / (2 * qa[i]))):

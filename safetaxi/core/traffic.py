@@ -26,6 +26,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
+import numpy as np
+
 from .coordination import Agent, CoordinationParams, CoordinationPlan, Intersection, Unresolvable, coordinate
 from .order_guard import Coordinator, GuardHold
 from .reference import Reference, route_reference
@@ -118,8 +120,9 @@ class Traffic:
             off = offsets[a]
             s_k, t_k = plan.knots(a)
             ref = route_reference(agent.route, s_k, t_k, self.dt, v0=agent.v0, s0=off)
-            hs = tuple(PlannedHold(k, off + h.s, plan.time_at(a, h.s), h.leader, offsets[h.leader] + h.gate, h.where,
-                                   h.trail) for k, h in enumerate(plan.holds[a]))
+            t_plan = np.interp([h.s for h in plan.holds[a]], s_k, t_k).tolist()  # as plan.time_at, at once
+            hs = tuple(PlannedHold(k, off + h.s, t_plan[k], h.leader, offsets[h.leader] + h.gate, h.where, h.trail)
+                       for k, h in enumerate(plan.holds[a]))
             self.flight_plans[a] = FlightPlan(a, self.version, off, ref, hs)
         self._versions[self.version] = dict(self.flight_plans)
         for v in [v for v in self._versions if v <= self.version - KEEP_VERSIONS]:
@@ -270,17 +273,16 @@ class Traffic:
         """The leader of each conflict of the plan in force, found again in the re-plan's
         conflicts by the pair and overlapping arc-length ranges: those orders stay; at a
         conflict with a newcomer, the other one leads."""
-        old = []
+        old: dict[frozenset[str], list[tuple[dict[str, tuple[float, float]], str]]] = {}  # by pair, in plan order
         for c, lead in zip(self.plan.conflicts, self.plan.leaders):
             ranges = {w: (self.offsets[w] + c.range_of(w)[0], self.offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
-            old.append((frozenset((c.a, c.b)), ranges, lead))
+            old.setdefault(frozenset((c.a, c.b)), []).append((ranges, lead))
 
         def keep(c) -> str | None:
             if (c.a in new) != (c.b in new):
                 return c.b if c.a in new else c.a
-            for pair, ranges, lead in old:
-                if pair != frozenset((c.a, c.b)):
-                    continue
+            pair = frozenset((c.a, c.b))
+            for ranges, lead in old.get(pair, ()):
                 now = {w: (offsets[w] + c.range_of(w)[0], offsets[w] + c.range_of(w)[1]) for w in (c.a, c.b)}
                 if all(now[w][0] <= ranges[w][1] + 1e-6 and ranges[w][0] <= now[w][1] + 1e-6 for w in pair):
                     return lead

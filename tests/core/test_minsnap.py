@@ -84,19 +84,25 @@ def test_rejects_bad_input():
         min_snap(np.zeros((3, 2)), np.array([0.0, 1.0, 1.0]))
 
 
-def test_sparse_and_dense_solves_agree(monkeypatch):
-    """Long routes are solved with a sparse LU, short ones dense (module text): the same
-    trajectory either way."""
-    import safetaxi.core.minsnap as ms
+def test_reduced_solve_matches_the_kkt_system():
+    """The reduced solve (module text) gives the optimum of the full equality-constrained QP,
+    solved here through its KKT system (the constraints built by evaluating basis polynomials),
+    on short and long routes."""
+    from safetaxi.core.minsnap import _G
 
     rng = np.random.default_rng(3)
-    for m in (5, ms.DENSE_MAX_SEGMENTS + 8):
-        w = np.cumsum(rng.uniform(0.2, 1.0, (m + 1, 2)), axis=0)
+    for m in (1, 5, 40):
+        w = np.cumsum(rng.uniform(0.2, 1.0, m + 1))
         t = np.cumsum(np.r_[0.0, rng.uniform(0.5, 2.0, m)])
-        monkeypatch.setattr(ms, "DENSE_MAX_SEGMENTS", 0)
-        sparse = ms.min_snap(w, t)
-        monkeypatch.setattr(ms, "DENSE_MAX_SEGMENTS", 10_000)
-        dense = ms.min_snap(w, t)
-        scale = np.abs(dense.coef).max()
-        assert np.abs(sparse.coef - dense.coef).max() <= 1e-9 * scale
-        assert np.allclose(sparse.evaluate(t), w, atol=1e-9)
+        a = _linear_functionals(t)
+        b = np.concatenate([np.column_stack([w[:-1], w[1:]]).ravel(), np.zeros(a.shape[0] - 2 * m)])
+        h = np.zeros((m * N_COEF, m * N_COEF))
+        for i, span in enumerate(np.diff(t)):
+            h[i * N_COEF:(i + 1) * N_COEF, i * N_COEF:(i + 1) * N_COEF] = 2.0 * _G / span ** (2 * SNAP - 1)
+        kkt = np.block([[h, a.T], [a, np.zeros((len(a), len(a)))]])
+        full = np.linalg.solve(kkt, np.concatenate([np.zeros(m * N_COEF), b]))[:m * N_COEF]
+        p = min_snap(w[:, None], t)
+        expected = PiecewisePolynomial(t, full.reshape(m, N_COEF, 1))
+        tt = np.linspace(t[0], t[-1], 400)
+        np.testing.assert_allclose(p.evaluate(tt), expected.evaluate(tt), atol=1e-9 * np.abs(w).max())
+        assert p.snap_cost() <= expected.snap_cost() * (1 + 1e-9)

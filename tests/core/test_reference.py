@@ -42,3 +42,29 @@ def test_eta_is_continuous_and_monotone():
     t = eta(s, 0.5, 0.5)
     assert np.all(np.diff(t) > 0)
     assert abs(eta(0.25, 0.5, 0.5) - 1.0) < 1e-12  # end of the ramp: v / a
+
+
+def test_long_knot_intervals_are_cut_evenly_and_timed_by_the_law():
+    """Where delays stretch the timing, every knot interval is at most KNOT_MAX_DT long, the
+    intervals the law alone left too long are cut into equal parts, and every knot is timed by
+    the law itself (its times are pointwise: a knot added later is timed as one there first)."""
+    from safetaxi.core.reference import KNOT_MAX_DT, ZoneTiming, _law, timing_knots
+
+    route = Route(np.array([[0.0, 0.0], [12.0, 0.0], [12.0, 9.0]]))
+    zones = [ZoneTiming(4.0, 5.0, 6.5, 1.0), ZoneTiming(13.0, 14.0, 3.2, 5.0), ZoneTiming(18.0, 18.5, 0.4, 14.0)]
+    s, t = timing_knots(route, 0.5, 0.5, 2.0, zones, 0.3)
+    assert np.all(np.diff(s) > 0) and s[0] == 0.0 and s[-1] == route.length
+    assert np.diff(t).max() <= KNOT_MAX_DT + 1e-9
+    assert np.diff(t).max() > 0.5 * KNOT_MAX_DT  # the case does stretch intervals
+    np.testing.assert_array_equal(t, _law(s, route.length, 0.5, 0.5, 2.0, zones, 0.3))
+    for z in zones:  # the zones' own knots are kept
+        assert np.min(np.abs(s - z.s_in)) == 0.0
+    # the knots the cutting added (neither the law's every 0.5 m nor a zone's) split the interval
+    # of the others they lie in into equal steps along s
+    own = {x for z in zones for x in (z.s_in, z.s_out, z.ramp_from)}
+    base = np.array([x for x in s if abs(x / 0.5 - round(x / 0.5)) < 1e-9 or x in own or x == route.length])
+    added = np.setdiff1d(s, base)
+    assert len(added) >= 3
+    for k in np.unique(np.searchsorted(base, added)):
+        cut = np.concatenate([[base[k - 1]], added[(added > base[k - 1]) & (added < base[k])], [base[k]]])
+        np.testing.assert_allclose(np.diff(cut), np.diff(cut)[0], rtol=0, atol=1e-12)
