@@ -152,17 +152,21 @@ def _conflicts_at(routes: Sequence[tuple[str, Route]], first: np.ndarray, second
     x, y = np.ascontiguousarray(p_all[:, 0]), np.ascontiguousarray(p_all[:, 1])
     dx, dy = x[ga] - x[gb], y[ga] - y[gb]
     dist = np.sqrt(dx * dx + dy * dy)  # np.linalg.norm's sum, without its strided reduce
-    closest = starts + np.array([int(np.argmin(dist[i:j])) for i, j in zip(starts.tolist(), ends.tolist())],
-                                dtype=np.int64)
-    where = 0.5 * (p_all[ga[closest]] + p_all[gb[closest]])
+    # each component's closest pair: the first of its cells at its least distance
+    at_least = np.flatnonzero(dist == np.minimum.reduceat(dist, starts)[comp])
+    closest = at_least[np.searchsorted(at_least, starts)]
+    where = (0.5 * (p_all[ga[closest]] + p_all[gb[closest]])).tolist()
     cells = np.column_stack([s_all[ga], s_all[gb]])
+    # a region short along either route is a crossing (_kind), told for all at once
+    sa, sb = cells[:, 0], cells[:, 1]
+    short = ((np.maximum.reduceat(sa, starts) - np.minimum.reduceat(sa, starts) < 3.0 * sep)
+             | (np.maximum.reduceat(sb, starts) - np.minimum.reduceat(sb, starts) < 3.0 * sep)).tolist()
     out: dict[tuple[int, int], list[Conflict]] = {}
     for k, (i0, i1) in enumerate(zip(starts.tolist(), ends.tolist())):
         i, j = divmod(int(pair[i0]), n)
         part = cells[i0:i1]
-        out.setdefault((i, j), []).append(Conflict(routes[i][0], routes[j][0], sep, part,
-                                                   (float(where[k, 0]), float(where[k, 1])),
-                                                   _kind(part[:, 0], part[:, 1], sep)))
+        kind = CROSSING if short[k] else _kind(part[:, 0], part[:, 1], sep)
+        out.setdefault((i, j), []).append(Conflict(routes[i][0], routes[j][0], sep, part, tuple(where[k]), kind))
     return out
 
 

@@ -319,37 +319,74 @@ def _intersection_orders(intersections: Sequence[Intersection], crossings: Cross
 
 
 # ------------------------------------------------------------------ holds and gates
-def _blocks(c: Conflict, leader: str, params: CoordinationParams) -> list[tuple[float, float]]:
-    """(follower's block entry, leader's gate) pairs along the follower's route, gates increasing."""
-    fa, la = c.axis(c.other(leader)), c.axis(leader)
-    f_s, l_s = c.cells[:, fa], c.cells[:, la]
-    lo = float(f_s.min())
-    block = params.block_len(c.sep, c.kind == SAME_DIRECTION)
-    k = np.floor((f_s - lo) / block).astype(np.intp)
-    entries, gates = np.full(int(k.max()) + 1, math.inf), np.full(int(k.max()) + 1, -math.inf)
-    np.minimum.at(entries, k, f_s)
-    np.maximum.at(gates, k, l_s)
-    out: list[tuple[float, float]] = []
-    best = -math.inf
-    for entry, gate in zip(entries.tolist(), gates.tolist()):
-        if entry == math.inf:  # no cell in this block
-            continue
-        if gate > best + 1e-9:
-            out.append((entry, gate))
-            best = gate
+def _blocks(wanted: Sequence[tuple[int, str]], conflicts: list[Conflict],
+            params: CoordinationParams) -> list[list[tuple[float, float]]]:
+    """Per (conflict, leader): (follower's block entry, leader's gate) pairs along the follower's
+    route, gates increasing. A block is ``block_len`` of the follower's route from the
+    conflict's first cell; its entry is its first cell, its gate the farthest the leader's route
+    reaches in it. Every conflict's blocks are found in one pass over all their cells."""
+    cs = [conflicts[k] for k, _leader in wanted]
+    cells = np.concatenate([c.cells for c in cs])
+    size = [len(c.cells) for c in cs]
+    group = np.repeat(np.arange(len(wanted)), size)
+    first = np.cumsum([0] + size[:-1])
+    follows_b = np.array([leader == c.a for c, (_k, leader) in zip(cs, wanted)])[group]  # the follower's axis is 1
+    f_s = np.where(follows_b, cells[:, 1], cells[:, 0])
+    l_s = np.where(follows_b, cells[:, 0], cells[:, 1])
+    length = np.array([params.block_len(c.sep, c.kind == SAME_DIRECTION) for c in cs])
+    k = np.floor((f_s - np.minimum.reduceat(f_s, first)[group]) / length[group]).astype(np.intp)
+    count = np.maximum.reduceat(k, first) + 1  # blocks per conflict (some may hold no cell)
+    base = np.cumsum(np.r_[0, count[:-1]])
+    at = base[group] + k
+    entries, gates = np.full(int(count.sum()), math.inf), np.full(int(count.sum()), -math.inf)
+    np.minimum.at(entries, at, f_s)
+    np.maximum.at(gates, at, l_s)
+    entries_l, gates_l = entries.tolist(), gates.tolist()
+    out: list[list[tuple[float, float]]] = []
+    for b0, n in zip(base.tolist(), count.tolist()):
+        pairs: list[tuple[float, float]] = []
+        best = -math.inf
+        for entry, gate in zip(entries_l[b0:b0 + n], gates_l[b0:b0 + n]):
+            if entry == math.inf:  # no cell in this block
+                continue
+            if gate > best + 1e-9:
+                pairs.append((entry, gate))
+                best = gate
+        out.append(pairs)
     return out
 
 
-def _conflict_holds(k: int, c: Conflict, leader: str, by_id: Mapping[str, Agent],
-                    params: CoordinationParams, busy: Sequence[tuple[float, float, int]]) -> list[Hold]:
-    follower = c.other(leader)
-    blocks = _blocks(c, leader, params)
-    s = [max(0.0, entry - params.hold_margin_m) for entry, _gate in blocks]
-    # the later blocks' holds lie inside the conflict itself: only the first may move back
-    s[0] = _holding_spot(by_id[follower], s[0], params.hold_reach_sep * c.sep, k, busy, params)
-    where = by_id[follower].route.points_on(np.array(s)).tolist()
-    return [Hold(follower, s[n], leader, gate, k, (where[n][0], where[n][1]), trail=n > 0 and c.kind == SAME_DIRECTION)
-            for n, (_entry, gate) in enumerate(blocks)]
+def _conflict_holds(wanted: Sequence[tuple[int, str]], conflicts: list[Conflict], by_id: Mapping[str, Agent],
+                    params: CoordinationParams,
+                    busy: Mapping[str, Sequence[tuple[float, float, int]]]) -> dict[tuple[int, str], list[Hold]]:
+    """The holds of each (conflict, leader), their points found along each follower's route at
+    once; ``busy``: per follower with holding positions, the stretches of its conflicts
+    (:func:`_holding_spot`)."""
+    blocks = dict(zip(wanted, _blocks(wanted, conflicts, params)))
+    s = {key: [max(0.0, entry - params.hold_margin_m) for entry, _gate in b] for key, b in blocks.items()}
+    for k, leader in wanted:
+        # the later blocks' holds lie inside the conflict itself: only the first may move back
+        c = conflicts[k]
+        follower = c.other(leader)
+        s[(k, leader)][0] = _holding_spot(by_id[follower], s[(k, leader)][0], params.hold_reach_sep * c.sep, k,
+                                          busy.get(follower, ()), params)
+    where: dict[tuple[int, str], list] = {}
+    by_follower: dict[str, list[tuple[int, str]]] = {}
+    for k, leader in wanted:
+        by_follower.setdefault(conflicts[k].other(leader), []).append((k, leader))
+    for follower, keys in by_follower.items():
+        points = by_id[follower].route.points_on(np.array([x for key in keys for x in s[key]])).tolist()
+        at = 0
+        for key in keys:
+            where[key] = points[at:at + len(s[key])]
+            at += len(s[key])
+    out = {}
+    for k, leader in wanted:
+        c, key = conflicts[k], (k, leader)
+        follower, trail = c.other(leader), c.kind == SAME_DIRECTION
+        out[key] = [Hold(follower, s[key][n], leader, gate, k, (where[key][n][0], where[key][n][1]), trail=n > 0 and trail)
+                    for n, (_entry, gate) in enumerate(blocks[key])]
+    return out
 
 
 def _holding_spot(agent: Agent, s: float, reach: float, k: int, busy: Sequence[tuple[float, float, int]],
@@ -389,21 +426,17 @@ class _Blocks:
         self._last: tuple[tuple[tuple[int, str], ...], dict[str, list[Hold]]] | None = None
         self._graph: tuple[dict[str, list[Hold]], tuple] | None = None
 
-    def of(self, k: int, leader: str) -> list[Hold]:
-        if (k, leader) not in self._made:
-            c = self.conflicts[k]
-            self._made[(k, leader)] = _conflict_holds(k, c, leader, self.by_id, self.params,
-                                                      self._busy.get(c.other(leader), ()))
-        return self._made[(k, leader)]
-
     def holds(self, assign: Iterable[tuple[int, str]]) -> dict[str, list[Hold]]:
         """Per aircraft, by arc length, the holds of the (conflict, leader) choices."""
         key = tuple(assign)
         if self._last is not None and self._last[0] == key:
             return self._last[1]
+        missing = [x for x in dict.fromkeys(key) if x not in self._made]
+        if missing:
+            self._made.update(_conflict_holds(missing, self.conflicts, self.by_id, self.params, self._busy))
         out: dict[str, list[Hold]] = {a: [] for a in self.by_id}
         for k, leader in key:
-            for h in self.of(k, leader):
+            for h in self._made[(k, leader)]:
                 out[h.aircraft].append(h)
         for v in out.values():
             v.sort(key=lambda h: (h.s, h.gate))

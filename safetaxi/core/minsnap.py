@@ -139,6 +139,8 @@ def min_snap(
     is_free[SNAP:n - SNAP] = True
     is_free[SNAP:n - SNAP:SNAP] = False  # the interior derivatives; positions and ends are given
     if m > 1:
-        ends[is_free] = np.linalg.solve(quad[np.ix_(is_free, is_free)], -quad[np.ix_(is_free, ~is_free)] @ ends[~is_free])
+        free, given = np.flatnonzero(is_free), np.flatnonzero(~is_free)
+        rows = quad[free]  # (rows, then columns: cheaper than one np.ix_ gather)
+        ends[free] = np.linalg.solve(rows[:, free], -rows[:, given] @ ends[given])
     coef = np.einsum("kj,mjd->mkd", _FROM_ENDS, ends[idx] * scale[:, :, None])
     return PiecewisePolynomial(t.copy(), coef)
