@@ -216,8 +216,14 @@ def coordinate(agents: Sequence[Agent], intersections: Sequence[Intersection] = 
     blocks = _Blocks(conflicts, by_id, params)
     leaders = _acyclic(conflicts, leaders, forced, by_id, tie_of, blocks)
     holds = blocks.holds(enumerate(leaders))
-    delays = _delays(by_id, holds, conflicts, intersections, crossings, params, blocks)
+    knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+    delays = _delays(by_id, holds, conflicts, intersections, crossings, params, blocks, knots)
     plan = CoordinationPlan(by_id, conflicts, leaders, holds, delays, {}, forced)
+    for a, zs in delays.items():
+        # the timing already made the knots of an aircraft's final delays when it asked for its
+        # time after its last one: the plan's own (the same call: its delays are in route order)
+        if (a, len(zs)) in knots and all(x.s_in <= y.s_in for x, y in zip(zs, zs[1:])):
+            plan._knots[a] = knots[(a, len(zs))]
     plan.passing_order = _passing_orders(plan, intersections, crossings, orders)
     return plan
 
@@ -603,14 +609,16 @@ def _total_order(conflicts: list[Conflict], forced: list[str], leaders: list[str
 # ------------------------------------------------------------------ timing
 def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflicts: list[Conflict],
             intersections: Sequence[Intersection], crossings: Crossings,
-            params: CoordinationParams, blocks: _Blocks) -> dict[str, list[ZoneTiming]]:
+            params: CoordinationParams, blocks: _Blocks,
+            knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]) -> dict[str, list[ZoneTiming]]:
     """Delays per aircraft: the least that make each aircraft reach each hold ``gap_s`` after
     its leader passes the gate (geometry), or the paper's slots.
 
     One pass over the event graph in topological order is exact: a delay slows the reference
     down only after the aircraft's last gate before that hold (``ZoneTiming.ramp_from``), so
     the time at a gate depends only on the delays of the holds before it, which the order
-    has already fixed."""
+    has already fixed. ``knots``: filled with the timing knots made, by (aircraft, number of its
+    delays then)."""
     if params.separation == DELTA_T_SAFE:
         return _slot_delays(by_id, intersections, crossings, params)
     nodes, _succ, order = blocks.ordered(holds)
@@ -623,7 +631,6 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
         g.sort()
     hold_s = {a: [h.s for h in hs] for a, hs in holds.items()}  # sorted: holds are by arc length
     delays: dict[str, list[ZoneTiming]] = {a: [] for a in by_id}
-    knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}  # (aircraft, delays so far): its knots
 
     def time_at(who: str, s: float) -> float:
         key = (who, len(delays[who]))  # an aircraft's delays only grow: their count names them
