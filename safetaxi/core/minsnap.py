@@ -13,8 +13,9 @@ in its reduced form: a segment's 8 coefficients are fixed by its 8 end condition
 and derivatives 1..r-1 at both ends), so every constraint holds by construction when the
 unknowns are the derivatives 1..r-1 at the interior waypoints, and the snap is a quadratic
 in them. Both axes share its matrix, of 3 (M - 1) unknowns instead of the KKT system's
-~13 M (40 segments: 0.3 ms against 0.9 ms for a sparse LU of the KKT system, 7 ms for a
-dense one), solved dense by numpy (no scipy: a companion re-times its own references).
+~13 M, solved dense by numpy (24 segments: 0.08 ms against 1.8 ms for the KKT system dense;
+40: 0.4 ms against 0.8 ms for its sparse LU), without scipy (a companion re-times its own
+references).
 The optimum is C^(2r-2) at interior waypoints (its Euler-Lagrange condition), which the
 tests check, but only C^(r-1) is imposed.
 """
@@ -49,7 +50,6 @@ def _snap_gram(r: int = SNAP, n: int = N_COEF) -> np.ndarray:
 
 
 _G = _snap_gram()
-_G_ROW, _G_COL = np.nonzero(_G)
 _ROWS0 = [_deriv_row(d, 0.0) for d in range(N_COEF)]
 _ROWS1 = [_deriv_row(d, 1.0) for d in range(N_COEF)]
 #: the coefficients of a segment from its end conditions in normalised time (position and
