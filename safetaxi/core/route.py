@@ -174,9 +174,14 @@ class Route:
 def eta(s: float | np.ndarray, speed: float, accel: float, t0: float = 0.0, v0: float = 0.0) -> np.ndarray:
     """ETA at arc length s, starting at speed ``v0`` (0: from rest; see module doc), accelerating
     at ``accel`` up to the operating ``speed``."""
-    s = np.asarray(s, dtype=float)
     v0 = min(max(float(v0), 0.0), speed)
     s_acc = (speed * speed - v0 * v0) / (2 * accel)
+    if isinstance(s, (float, int)):  # one arc length (the planner asks for thousands): the same
+        # IEEE operations in plain floats, without numpy's per-call cost
+        if s >= s_acc:
+            return np.float64(t0 + ((speed - v0) / accel + (s - s_acc) / speed))
+        return np.float64(t0 + (math.sqrt(v0 * v0 + 2 * accel * max(s, 0.0)) - v0) / accel)
+    s = np.asarray(s, dtype=float)
     cruise = (speed - v0) / accel + (s - s_acc) / speed
     ramp = (np.sqrt(v0 * v0 + 2 * accel * np.maximum(s, 0.0)) - v0) / accel
     return t0 + np.where(s >= s_acc, cruise, ramp)

@@ -44,3 +44,17 @@ def test_rounded_corners_are_arcs_without_repeated_points():
     arc = r.points[(r.points[:, 0] >= 3.8 - 1e-9) & (r.points[:, 1] <= 1.2 + 1e-9) & (r.points[:, 0] <= 5.0)]
     np.testing.assert_allclose(np.linalg.norm(arc - [3.8, 1.2], axis=1), 1.2, atol=1e-9)
     assert len(arc) >= 3
+
+
+def test_eta_of_one_arc_length_is_the_arrays_value():
+    """One arc length (plain float arithmetic) gives bit for bit the value of an array of them,
+    from rest and from a speed, before and after the aircraft reaches its operating speed."""
+    from safetaxi.core.route import eta
+
+    rng = np.random.default_rng(11)
+    s = np.r_[rng.uniform(-0.5, 40.0, 400), 0.0, 0.25, 3.0]
+    for speed, accel, t0, v0 in ((0.5, 0.5, 0.0, 0.0), (0.5, 0.5, 3.0, 0.3), (8.0, 1.2, 12.5, 9.0), (2.0, 0.4, -1.0, -0.2)):
+        many = eta(s, speed, accel, t0, v0)
+        one = np.array([eta(float(x), speed, accel, t0, v0) for x in s])
+        np.testing.assert_array_equal(one, many)
+        assert isinstance(eta(1.0, speed, accel, t0, v0), np.float64)
