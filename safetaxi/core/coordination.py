@@ -216,8 +216,14 @@ def coordinate(agents: Sequence[Agent], intersections: Sequence[Intersection] = 
     blocks = _Blocks(conflicts, by_id, params)
     leaders = _acyclic(conflicts, leaders, forced, by_id, tie_of, blocks)
     holds = blocks.holds(enumerate(leaders))
-    delays = _delays(by_id, holds, conflicts, intersections, crossings, params)
+    knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+    delays = _delays(by_id, holds, conflicts, intersections, crossings, params, blocks, knots)
     plan = CoordinationPlan(by_id, conflicts, leaders, holds, delays, {}, forced)
+    for a, zs in delays.items():
+        # the timing already made the knots of an aircraft's final delays when it asked for its
+        # time after its last one: the plan's own (the same call: its delays are in route order)
+        if (a, len(zs)) in knots and all(x.s_in <= y.s_in for x, y in zip(zs, zs[1:])):
+            plan._knots[a] = knots[(a, len(zs))]
     plan.passing_order = _passing_orders(plan, intersections, crossings, orders)
     return plan
 
@@ -288,9 +294,16 @@ def _crossings(agents: list[Agent], intersections: Sequence[Intersection]) -> Cr
     """Per intersection (in order), the agents whose route crosses its zone and where (s_in,
     s_out), in agent order: found once for the orders, the slots and the passing orders."""
     out: Crossings = []
+    if not agents:
+        return [[] for _ in intersections]
+    box = np.array([a.route.bounds for a in agents])  # (x_min, y_min, x_max, y_max) per agent
     for inter in intersections:
         center = np.array(inter.center)
-        out.append([(a, c) for a in agents if (c := a.route.zone_crossing(center, inter.radius)) is not None])
+        # the zone_crossing's own box reject for every agent at once: most zones reach few routes
+        near = np.flatnonzero((center[0] >= box[:, 0] - inter.radius) & (center[0] <= box[:, 2] + inter.radius)
+                              & (center[1] >= box[:, 1] - inter.radius) & (center[1] <= box[:, 3] + inter.radius))
+        out.append([(agents[k], c) for k in near.tolist()
+                    if (c := agents[k].route.zone_crossing(center, inter.radius)) is not None])
     return out
 
 
@@ -312,37 +325,74 @@ def _intersection_orders(intersections: Sequence[Intersection], crossings: Cross
 
 
 # ------------------------------------------------------------------ holds and gates
-def _blocks(c: Conflict, leader: str, params: CoordinationParams) -> list[tuple[float, float]]:
-    """(follower's block entry, leader's gate) pairs along the follower's route, gates increasing."""
-    fa, la = c.axis(c.other(leader)), c.axis(leader)
-    f_s, l_s = c.cells[:, fa], c.cells[:, la]
-    lo = float(f_s.min())
-    block = params.block_len(c.sep, c.kind == SAME_DIRECTION)
-    k = np.floor((f_s - lo) / block).astype(np.intp)
-    entries, gates = np.full(int(k.max()) + 1, math.inf), np.full(int(k.max()) + 1, -math.inf)
-    np.minimum.at(entries, k, f_s)
-    np.maximum.at(gates, k, l_s)
-    out: list[tuple[float, float]] = []
-    best = -math.inf
-    for entry, gate in zip(entries.tolist(), gates.tolist()):
-        if entry == math.inf:  # no cell in this block
-            continue
-        if gate > best + 1e-9:
-            out.append((entry, gate))
-            best = gate
+def _blocks(wanted: Sequence[tuple[int, str]], conflicts: list[Conflict],
+            params: CoordinationParams) -> list[list[tuple[float, float]]]:
+    """Per (conflict, leader): (follower's block entry, leader's gate) pairs along the follower's
+    route, gates increasing. A block is ``block_len`` of the follower's route from the
+    conflict's first cell; its entry is its first cell, its gate the farthest the leader's route
+    reaches in it. Every conflict's blocks are found in one pass over all their cells."""
+    cs = [conflicts[k] for k, _leader in wanted]
+    cells = np.concatenate([c.cells for c in cs])
+    size = [len(c.cells) for c in cs]
+    group = np.repeat(np.arange(len(wanted)), size)
+    first = np.cumsum([0] + size[:-1])
+    follows_b = np.array([leader == c.a for c, (_k, leader) in zip(cs, wanted)])[group]  # the follower's axis is 1
+    f_s = np.where(follows_b, cells[:, 1], cells[:, 0])
+    l_s = np.where(follows_b, cells[:, 0], cells[:, 1])
+    length = np.array([params.block_len(c.sep, c.kind == SAME_DIRECTION) for c in cs])
+    k = np.floor((f_s - np.minimum.reduceat(f_s, first)[group]) / length[group]).astype(np.intp)
+    count = np.maximum.reduceat(k, first) + 1  # blocks per conflict (some may hold no cell)
+    base = np.cumsum(np.r_[0, count[:-1]])
+    at = base[group] + k
+    entries, gates = np.full(int(count.sum()), math.inf), np.full(int(count.sum()), -math.inf)
+    np.minimum.at(entries, at, f_s)
+    np.maximum.at(gates, at, l_s)
+    entries_l, gates_l = entries.tolist(), gates.tolist()
+    out: list[list[tuple[float, float]]] = []
+    for b0, n in zip(base.tolist(), count.tolist()):
+        pairs: list[tuple[float, float]] = []
+        best = -math.inf
+        for entry, gate in zip(entries_l[b0:b0 + n], gates_l[b0:b0 + n]):
+            if entry == math.inf:  # no cell in this block
+                continue
+            if gate > best + 1e-9:
+                pairs.append((entry, gate))
+                best = gate
+        out.append(pairs)
     return out
 
 
-def _conflict_holds(k: int, c: Conflict, leader: str, by_id: Mapping[str, Agent],
-                    params: CoordinationParams, busy: Sequence[tuple[float, float, int]]) -> list[Hold]:
-    follower = c.other(leader)
-    blocks = _blocks(c, leader, params)
-    s = [max(0.0, entry - params.hold_margin_m) for entry, _gate in blocks]
-    # the later blocks' holds lie inside the conflict itself: only the first may move back
-    s[0] = _holding_spot(by_id[follower], s[0], params.hold_reach_sep * c.sep, k, busy, params)
-    where = by_id[follower].route.points_on(np.array(s)).tolist()
-    return [Hold(follower, s[n], leader, gate, k, (where[n][0], where[n][1]), trail=n > 0 and c.kind == SAME_DIRECTION)
-            for n, (_entry, gate) in enumerate(blocks)]
+def _conflict_holds(wanted: Sequence[tuple[int, str]], conflicts: list[Conflict], by_id: Mapping[str, Agent],
+                    params: CoordinationParams,
+                    busy: Mapping[str, Sequence[tuple[float, float, int]]]) -> dict[tuple[int, str], list[Hold]]:
+    """The holds of each (conflict, leader), their points found along each follower's route at
+    once; ``busy``: per follower with holding positions, the stretches of its conflicts
+    (:func:`_holding_spot`)."""
+    blocks = dict(zip(wanted, _blocks(wanted, conflicts, params)))
+    s = {key: [max(0.0, entry - params.hold_margin_m) for entry, _gate in b] for key, b in blocks.items()}
+    for k, leader in wanted:
+        # the later blocks' holds lie inside the conflict itself: only the first may move back
+        c = conflicts[k]
+        follower = c.other(leader)
+        s[(k, leader)][0] = _holding_spot(by_id[follower], s[(k, leader)][0], params.hold_reach_sep * c.sep, k,
+                                          busy.get(follower, ()), params)
+    where: dict[tuple[int, str], list] = {}
+    by_follower: dict[str, list[tuple[int, str]]] = {}
+    for k, leader in wanted:
+        by_follower.setdefault(conflicts[k].other(leader), []).append((k, leader))
+    for follower, keys in by_follower.items():
+        points = by_id[follower].route.points_on(np.array([x for key in keys for x in s[key]])).tolist()
+        at = 0
+        for key in keys:
+            where[key] = points[at:at + len(s[key])]
+            at += len(s[key])
+    out = {}
+    for k, leader in wanted:
+        c, key = conflicts[k], (k, leader)
+        follower, trail = c.other(leader), c.kind == SAME_DIRECTION
+        out[key] = [Hold(follower, s[key][n], leader, gate, k, (where[key][n][0], where[key][n][1]), trail=n > 0 and trail)
+                    for n, (_entry, gate) in enumerate(blocks[key])]
+    return out
 
 
 def _holding_spot(agent: Agent, s: float, reach: float, k: int, busy: Sequence[tuple[float, float, int]],
@@ -364,7 +414,9 @@ def _holding_spot(agent: Agent, s: float, reach: float, k: int, busy: Sequence[t
 
 class _Blocks:
     """The holds of each conflict under each choice of its leader, made once: the search for a
-    deadlock-free choice and the plan ask for the same ones again and again."""
+    deadlock-free choice and the plan ask for the same ones again and again. The holds of the
+    last choice asked for and the event graph of the last holds are kept too: the plan's own
+    choice is the one the search checked last, and the timing walks the same graph."""
 
     def __init__(self, conflicts: list[Conflict], by_id: Mapping[str, Agent], params: CoordinationParams) -> None:
         self.conflicts, self.by_id, self.params = conflicts, by_id, params
@@ -377,23 +429,33 @@ class _Blocks:
                 if who in self._busy:
                     lo, hi = c.range_of(who)
                     self._busy[who].append((lo - pad, hi + pad, k))
-
-    def of(self, k: int, leader: str) -> list[Hold]:
-        if (k, leader) not in self._made:
-            c = self.conflicts[k]
-            self._made[(k, leader)] = _conflict_holds(k, c, leader, self.by_id, self.params,
-                                                      self._busy.get(c.other(leader), ()))
-        return self._made[(k, leader)]
+        self._last: tuple[tuple[tuple[int, str], ...], dict[str, list[Hold]]] | None = None
+        self._graph: tuple[dict[str, list[Hold]], tuple] | None = None
 
     def holds(self, assign: Iterable[tuple[int, str]]) -> dict[str, list[Hold]]:
         """Per aircraft, by arc length, the holds of the (conflict, leader) choices."""
+        key = tuple(assign)
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        missing = [x for x in dict.fromkeys(key) if x not in self._made]
+        if missing:
+            self._made.update(_conflict_holds(missing, self.conflicts, self.by_id, self.params, self._busy))
         out: dict[str, list[Hold]] = {a: [] for a in self.by_id}
-        for k, leader in assign:
-            for h in self.of(k, leader):
+        for k, leader in key:
+            for h in self._made[(k, leader)]:
                 out[h.aircraft].append(h)
         for v in out.values():
             v.sort(key=lambda h: (h.s, h.gate))
+        self._last = (key, out)
         return out
+
+    def ordered(self, holds: dict[str, list[Hold]]) -> tuple[list[tuple[str, float, int]], list, list[int]]:
+        """The event graph of ``holds`` (nodes, successors) and its topological order (every
+        node when it is acyclic)."""
+        if self._graph is None or self._graph[0] is not holds:
+            nodes, succ = _event_graph(holds, self.by_id)
+            self._graph = (holds, (nodes, succ, _topological(nodes, succ)))
+        return self._graph[1]
 
 
 # ------------------------------------------------------------------ deadlock freedom
@@ -457,11 +519,11 @@ def find_cycle(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> l
     return None
 
 
-def _is_acyclic(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> bool:
+def _is_acyclic(holds: dict[str, list[Hold]], blocks: _Blocks) -> bool:
     """No deadlock: a topological order reaches every event (cheaper than :func:`find_cycle`,
     which names the cycle when there is one)."""
-    nodes, succ = _event_graph(holds, by_id)
-    return len(_topological(nodes, succ)) == len(nodes)
+    nodes, _succ, order = blocks.ordered(holds)
+    return len(order) == len(nodes)
 
 
 def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], by_id: Mapping[str, Agent],
@@ -476,11 +538,11 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
         return blocks.holds(assign.items())
 
     full = dict(enumerate(leaders))
-    if _is_acyclic(holds_of(full), by_id):
+    if _is_acyclic(holds_of(full), blocks):
         return leaders
     first_cycle = find_cycle(holds_of(full), by_id)
     fixed = {k: leaders[k] for k in range(len(conflicts)) if forced[k]}
-    if _is_acyclic(holds_of(fixed), by_id):
+    if _is_acyclic(holds_of(fixed), blocks):
         free = sorted((k for k in range(len(conflicts)) if not forced[k]),
                       key=lambda k: min(_entry_eta(conflicts[k], w, by_id[w]) for w in (conflicts[k].a, conflicts[k].b)))
         budget = [SEARCH_BUDGET]
@@ -494,7 +556,7 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
                 if budget[0] < 0:
                     return None
                 trial = {**assign, k: lead}
-                if _is_acyclic(holds_of(trial), by_id):
+                if _is_acyclic(holds_of(trial), blocks):
                     found = search(trial, others)
                     if found is not None:
                         return found
@@ -507,7 +569,7 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
         if rank is not None:
             ordered = [lead if forced[k] else min((c.a, c.b), key=rank.__getitem__)
                        for k, (c, lead) in enumerate(zip(conflicts, leaders))]
-            if _is_acyclic(holds_of(dict(enumerate(ordered))), by_id):
+            if _is_acyclic(holds_of(dict(enumerate(ordered))), blocks):
                 return ordered
     else:
         first_cycle = find_cycle(holds_of(fixed), by_id)
@@ -547,17 +609,19 @@ def _total_order(conflicts: list[Conflict], forced: list[str], leaders: list[str
 # ------------------------------------------------------------------ timing
 def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflicts: list[Conflict],
             intersections: Sequence[Intersection], crossings: Crossings,
-            params: CoordinationParams) -> dict[str, list[ZoneTiming]]:
+            params: CoordinationParams, blocks: _Blocks,
+            knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]) -> dict[str, list[ZoneTiming]]:
     """Delays per aircraft: the least that make each aircraft reach each hold ``gap_s`` after
     its leader passes the gate (geometry), or the paper's slots.
 
     One pass over the event graph in topological order is exact: a delay slows the reference
     down only after the aircraft's last gate before that hold (``ZoneTiming.ramp_from``), so
     the time at a gate depends only on the delays of the holds before it, which the order
-    has already fixed."""
+    has already fixed. ``knots``: filled with the timing knots made, by (aircraft, number of its
+    delays then)."""
     if params.separation == DELTA_T_SAFE:
         return _slot_delays(by_id, intersections, crossings, params)
-    nodes, succ = _event_graph(holds, by_id)
+    nodes, _succ, order = blocks.ordered(holds)
     gaps = [params.trail_gap_s if c.kind == SAME_DIRECTION else params.gap_s for c in conflicts]
     gates: dict[str, list[float]] = {a: [] for a in by_id}
     for hs in holds.values():
@@ -567,7 +631,6 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
         g.sort()
     hold_s = {a: [h.s for h in hs] for a, hs in holds.items()}  # sorted: holds are by arc length
     delays: dict[str, list[ZoneTiming]] = {a: [] for a in by_id}
-    knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}  # (aircraft, delays so far): its knots
 
     def time_at(who: str, s: float) -> float:
         key = (who, len(delays[who]))  # an aircraft's delays only grow: their count names them
@@ -577,7 +640,7 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
                                       sorted(delays[who], key=lambda z: z.s_in), a.v0)
         return float(np.interp(s, *knots[key]))
 
-    for v in _topological(nodes, succ):
+    for v in order:
         who, s, kind = nodes[v]
         if kind != 0:
             continue
