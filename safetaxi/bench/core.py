@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from safetaxi.core.closed_loop import METHODS, simulate
+from safetaxi.core.closed_loop import METHODS, PARKED, simulate
 from safetaxi.core.conflict import resolve
 from safetaxi.core.minsnap import min_snap
 from safetaxi.files.scenario_file import load_scenario
@@ -57,7 +57,8 @@ def run() -> dict:
         t0 = time.perf_counter()
         r = simulate(sc, m)
         wall = time.perf_counter() - t0
-        sources = [s for tr in r.traces.values() for s in tr.source]
+        # a parked aircraft's steps are no solves (it stays braked at its goal)
+        sources = [s for tr in r.traces.values() for s in tr.source if s != PARKED]
         ms = np.array(r.solve_ms)
         methods[m] = {
             "outcome": r.outcome,

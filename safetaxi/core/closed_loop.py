@@ -43,6 +43,7 @@ from .traffic import Traffic
 from .wait_and_go import WaitAndGo
 
 METHODS = ("safetaxi", "wait-and-go", "naive")
+PARKED = "parked"  # a trace's command source once the aircraft is parked at its goal (no solve)
 
 
 @dataclass
@@ -237,7 +238,7 @@ def simulate(scenario: Scenario, method: str, progress: Callable[[float], None] 
             tr = traces[i]
             if i in arrived:  # parked at its goal: brakes, stays a body the others keep clear of
                 u[i] = nets[i].brake(x[i])
-                tr.source.append("parked")
+                tr.source.append(PARKED)
                 tr.xref.append(x[i].copy())
                 continue
             obstacles, radii, bodies = [], [], []
