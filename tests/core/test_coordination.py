@@ -11,7 +11,8 @@ from safetaxi.core.conflicts import CROSSING, OPPOSITE, SAME_DIRECTION, pair_con
 from safetaxi.core.coordination import (Agent, CoordinationParams, Hold, Intersection, Unresolvable,
                                         coordinate, find_cycle)
 from safetaxi.core.planner import route_through
-from safetaxi.core.reference import route_reference
+
+from .plan_checks import assert_references_apart
 
 PHI = math.pi / 6
 PARAMS = CoordinationParams()
@@ -131,11 +132,4 @@ def test_planned_references_keep_every_pair_apart(agents):
         plan = coordinate(agents, [Intersection("X", (0.0, 0.0), 1.5)])
     except Unresolvable:
         return
-    refs = {a.id: route_reference(a.route, *plan.knots(a.id), 0.1) for a in agents}
-    t_end = max(r.t_end for r in refs.values())
-    for t in np.arange(0.0, t_end + 0.1, 0.1):
-        pos = {k: r.window(t, 0)[0, :2] for k, r in refs.items()}
-        ids = sorted(pos)
-        for i, a in enumerate(ids):
-            for b in ids[i + 1:]:
-                assert np.linalg.norm(pos[a] - pos[b]) >= 0.25 + PARAMS.d_safe - 1e-3, (t, a, b)
+    assert_references_apart(plan, agents, 0.25 + PARAMS.d_safe)

@@ -4,15 +4,15 @@ of the conflict as without one; deadlock freedom and separation kept either way.
 import dataclasses
 import math
 
-import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safetaxi.core.coordination import Agent, CoordinationParams, Intersection, Unresolvable, coordinate, find_cycle
 from safetaxi.core.planner import holding_arcs, route_through
-from safetaxi.core.reference import route_reference
 from safetaxi.core.traffic import Member, Traffic
+
+from .plan_checks import assert_references_apart
 
 PHI = math.pi / 6
 PARAMS = CoordinationParams()
@@ -143,11 +143,4 @@ def test_holds_at_holding_positions_stay_live_and_apart(agents):
                     if who in (c.a, c.b) and h.s != s0:
                         lo, hi = c.range_of(who)
                         assert not (lo <= h.s <= hi)
-    refs = {a.id: route_reference(a.route, *plan.knots(a.id), 0.1) for a in agents}
-    t_end = max(r.t_end for r in refs.values())
-    for t in np.arange(0.0, t_end + 0.1, 0.1):
-        pos = {k: r.window(t, 0)[0, :2] for k, r in refs.items()}
-        ids = sorted(pos)
-        for i, a in enumerate(ids):
-            for b in ids[i + 1:]:
-                assert np.linalg.norm(pos[a] - pos[b]) >= 0.25 + PARAMS.d_safe - 1e-3, (t, a, b)
+    assert_references_apart(plan, agents, 0.25 + PARAMS.d_safe)
