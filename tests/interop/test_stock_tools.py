@@ -152,9 +152,11 @@ def _mavsdk_view(port: int, timeout_s: float = 60.0) -> dict:
             out["system_id"] = await s.get_system_id()
             from mavsdk.autopilot import Autopilot
 
-            out["autopilot"] = Autopilot(int(await s.autopilot_type())).name
             t = TelemetryAsync(s)
             out["flight_mode"] = (await asyncio.wait_for(first(t.subscribe_flight_mode()), 20)).name
+            # read after the flight mode, which comes from the autopilot's HEARTBEAT: MAVSDK can find
+            # the component from other messages first, and reports GENERIC until it has seen one
+            out["autopilot"] = Autopilot(int(await s.autopilot_type())).name
             out["armed"] = await asyncio.wait_for(first(t.subscribe_armed()), 20)
             h = await asyncio.wait_for(first(t.subscribe_health()), 20)
             out["health"] = {k: getattr(h, k) for k in ("is_gyrometer_calibration_ok", "is_accelerometer_calibration_ok",
