@@ -8,10 +8,12 @@ from typing import Any, Callable
 import pytest
 
 from safetaxi.wire.mavlink import dialect
-from safetaxi.wire.mavlink.clearance import ClearanceCodec, ClearanceError, GeoReference, MapBounds
+from safetaxi.wire.mavlink.clearance import (
+    ClearanceCodec, ClearanceError, ClearanceHold, GeoReference, IntersectionSlot, MapBounds, Waypoint,
+)
 from safetaxi.wire.mavlink.dialect import mavlink
 from safetaxi.wire.mavlink.mission_transfer import (
-    MissionDownloader, MissionReceiver, MissionUploader, TransferState,
+    REQUEST_WINDOW, MissionDownloader, MissionReceiver, MissionUploader, TransferState,
 )
 
 from .helpers import Wire
@@ -149,6 +151,83 @@ def test_item_out_of_order_triggers_immediate_re_request():
     assert out[0].seq == 0 and rx.re_requests == 1
 
 
+def in_trail_clearance(n: int = 80, holds: int = 94):
+    """A follower's clearance along a shared segment: a hold every block (0.25 m), each with
+    its waypoint -- the size of chain-0's a3 (258 items)."""
+    wps = tuple(Waypoint(-7.0 + 0.2 * i, 0.0, 1.0 + 0.4 * i) for i in range(n))
+    hs = tuple(ClearanceHold(j, -7.0 + 0.15 * j, 0.0, 1.0 + 0.3 * j, 1) for j in range(holds))
+    return clearance(waypoints=wps, slots=(IntersectionSlot(1, 5.0, 9.0), IntersectionSlot(2, 20.0, 30.0)),
+                     holds=hs, amends=None)
+
+
+def delayed_upload(receiver: MissionReceiver, items, delay_s: float, lose=lambda d, m: False,
+                   dt: float = 0.01, t_max: float = 200.0):
+    """An upload over a link delaying every message ``delay_s`` each way (FIFO), the two
+    parties polled every ``dt``; ``lose(direction, msg)`` loses a message. Returns the
+    uploader and the time it finished."""
+    up = MissionUploader(items, target_system=AC_IDS[0], target_component=AC_IDS[1], timeout=1.0)
+    wire, t = Wire(), 0.0
+    flight: list[tuple[float, str, Any]] = [(delay_s, "s->c", m) for m in up.start(0.0)]
+    while t < t_max:
+        t = round(t + dt, 6)
+        due, flight = [f for f in flight if f[0] <= t + 1e-9], [f for f in flight if f[0] > t + 1e-9]
+        out: list[tuple[str, Any]] = []
+        for _at, direction, m in due:
+            src, dst, back = (SOC_IDS, receiver, "c->s") if direction == "s->c" else (AC_IDS, up, "s->c")
+            rx = wire.carry(src, m)
+            if not lose(direction, rx):
+                out += [(back, r) for r in dst.handle(rx, t)]
+        out += [("s->c", m) for m in up.poll(t)] + [("c->s", m) for m in receiver.poll(t)]
+        flight += [(t + delay_s, d, m) for d, m in out]
+        if up.state in (TransferState.DONE, TransferState.FAILED) and not receiver.receiving and not flight:
+            return up, t
+    raise AssertionError(f"upload not finished after {t_max} s: {up.state}")
+
+
+def test_a_long_clearance_over_a_slow_link_takes_round_trips_of_a_window_not_of_an_item():
+    items = CODEC.encode(in_trail_clearance(), now=NOW)
+    assert len(items) == 258
+    rx = make_receiver()
+    up, t = delayed_upload(rx, items, 0.2)
+    assert up.done and rx.uploads_accepted == 1 and rx.re_requests == 0
+    assert rx.accepted_payload == CODEC.decode(CODEC.encode(in_trail_clearance(), now=NOW), now=NOW)
+    # one item per 0.4 s round trip would be 103 s; a window of REQUEST_WINDOW makes it
+    # ceil(258 / 16) = 17 round trips and the COUNT's
+    rounds = math.ceil(len(items) / REQUEST_WINDOW) + 1
+    assert t <= rounds * 0.4 + 0.2, t
+    assert up.items_sent == len(items)  # every item asked for once
+
+
+def test_items_lost_inside_a_window_are_re_requested_and_the_rest_kept():
+    items = CODEC.encode(in_trail_clearance(), now=NOW)
+    lost = {5, 6, 40, 41, 42, 257}
+    seen: set[int] = set()
+
+    def lose(direction, msg):
+        if direction == "s->c" and msg.get_type() == "MISSION_ITEM_INT" and msg.seq in lost - seen:
+            seen.add(msg.seq)
+            return True
+        return False
+
+    rx = make_receiver()
+    up, t = delayed_upload(rx, items, 0.2, lose)
+    assert seen == lost
+    assert up.done and rx.uploads_accepted == 1
+    assert [m.seq for m in rx.mission] == list(range(len(items)))
+    assert [fields(a) for a in rx.mission] == [fields(Wire().carry(SOC_IDS, i)) for i in items]
+    assert t < 15.0, t
+
+
+def test_a_window_of_one_is_the_one_item_per_round_trip_protocol():
+    items = CODEC.encode(in_trail_clearance(n=10, holds=10), now=NOW)
+    rx = make_receiver(window=1)
+    up, t = delayed_upload(rx, items, 0.2)
+    assert up.done and rx.uploads_accepted == 1
+    assert t >= 0.4 * len(items)
+    with pytest.raises(ValueError, match="window"):
+        make_receiver(window=0)
+
+
 def test_invalid_clearance_is_nacked_and_previous_mission_kept():
     rx = make_receiver()
     upload(rx)
@@ -178,8 +257,9 @@ def test_receiver_times_out_a_silent_uploader():
     rx = make_receiver(max_retries=2)
     wire = Wire()
     rx.handle(wire.carry(SOC_IDS, mavlink.MAVLink_mission_count_message(2, 191, 5)), 0.0)
-    assert [m.seq for m in rx.poll(0.5)] == [0]
-    assert [m.seq for m in rx.poll(1.0)] == [0]
+    # every item requested and not received is requested again (the window's requests may all be lost)
+    assert [m.seq for m in rx.poll(0.5)] == [0, 1, 2, 3, 4]
+    assert [m.seq for m in rx.poll(1.0)] == [0, 1, 2, 3, 4]
     out = rx.poll(1.5)
     assert out[0].get_type() == "MISSION_ACK" and out[0].type == mavlink.MAV_MISSION_OPERATION_CANCELLED
     assert not rx.receiving and "timed out waiting for item 0 of 5" in rx.last_error

@@ -13,8 +13,12 @@ writes with ``conn.mav.send(msg)``. Timeouts are checked only in ``poll(now)``.
   ``max_retries`` timeouts in a row, sending ``MISSION_ACK`` with
   ``MAV_MISSION_OPERATION_CANCELLED``.
 * :class:`MissionReceiver` -- the receiving side (the companion):
-  on ``MISSION_COUNT`` it requests each item with ``MISSION_REQUEST_INT``,
-  re-requests on timeout or when an item arrives out of order, validates the
+  on ``MISSION_COUNT`` it requests the items with ``MISSION_REQUEST_INT``, up to
+  ``window`` of them outstanding at once (one per round trip would make a
+  clearance of a few hundred items take minutes over a link of a few hundred ms;
+  the sender answers each request as it comes, as the protocol has it), keeps
+  items that arrive ahead of a lost one, re-requests the missing ones on timeout
+  or when a later item shows one lost, validates the
   complete mission with a caller-supplied function and replies ``MISSION_ACK``
   (``ACCEPTED`` or the error). It also serves downloads of the stored mission
   (``MISSION_REQUEST_LIST`` -> ``MISSION_COUNT``, ``MISSION_REQUEST_INT`` ->
@@ -30,13 +34,15 @@ answered with ``MISSION_ITEM_INT`` too (ArduPilot and PX4 accept that).
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 from .dialect import mavlink
 
 MISSION = mavlink.MAV_MISSION_TYPE_MISSION
 ACCEPTED = mavlink.MAV_MISSION_ACCEPTED
+#: items a receiver has requested and not yet received, at most
+REQUEST_WINDOW = 16
 
 
 def result_name(result: int | None) -> str:
@@ -189,9 +195,12 @@ class _Upload:
     peer: tuple[int, int]
     count: int
     items: list[Any]
-    expected: int
+    expected: int  # the first item not yet received
     deadline: float
     retries: int = 0
+    requested: int = 0  # items 0..requested-1 have been requested
+    ahead: dict[int, Any] = field(default_factory=dict)  # received after a missing one, by seq
+    gap_requested: int = -1  # the missing item last re-requested because a later one came
 
 
 class MissionReceiver:
@@ -209,7 +218,11 @@ class MissionReceiver:
     def __init__(self, *, own_system: int, own_component: int,
                  validator: Callable[[list[Any]], Any] | None = None,
                  on_accept: Callable[[list[Any], Any], None] | None = None,
-                 timeout: float = 1.0, max_retries: int = 5, max_items: int = 1000) -> None:
+                 timeout: float = 1.0, max_retries: int = 5, max_items: int = 1000,
+                 window: int = REQUEST_WINDOW) -> None:
+        if window < 1:
+            raise ValueError("window must be >= 1")
+        self.window = int(window)
         self.own = (int(own_system), int(own_component))
         self.validator = validator
         self.on_accept = on_accept
@@ -239,8 +252,19 @@ class MissionReceiver:
         self.mission = [retarget(it, 0, 0, seq=i, mission_type=MISSION) for i, it in enumerate(items)]
         self.accepted_payload = payload
 
-    def _request(self, up: _Upload) -> Any:
-        return mavlink.MAVLink_mission_request_int_message(*up.peer, up.expected, MISSION)
+    def _request(self, up: _Upload, seq: int) -> Any:
+        return mavlink.MAVLink_mission_request_int_message(*up.peer, seq, MISSION)
+
+    def _top_up(self, up: _Upload) -> list[Any]:
+        """Requests for the items after the last requested, up to ``window`` ahead of the first missing."""
+        end = min(up.expected + self.window, up.count)
+        out = [self._request(up, seq) for seq in range(up.requested, end)]
+        up.requested = max(up.requested, end)
+        return out
+
+    def _missing(self, up: _Upload) -> list[Any]:
+        """Requests again for every item requested and not received."""
+        return [self._request(up, seq) for seq in range(up.expected, up.requested) if seq not in up.ahead]
 
     def handle(self, msg: Any, now: float) -> list[Any]:
         if msg is None:
@@ -292,7 +316,7 @@ class MissionReceiver:
         self._last_ack = None
         if count == 0:
             return self._finish(now)
-        return [self._request(self._upload)]
+        return self._top_up(self._upload)
 
     def _on_item(self, msg: Any, peer: tuple[int, int], now: float) -> list[Any]:
         up = self._upload
@@ -302,19 +326,27 @@ class MissionReceiver:
             if up is None and last is not None and last[0] == peer and seq == last[1]:
                 return [_ack(*peer, last[2], MISSION)]  # our final ACK was lost: repeat it
             return []
-        if seq < up.expected:
-            return []  # duplicate of an item we already have
+        if seq < up.expected or seq >= up.count or seq in up.ahead:
+            return []  # a duplicate of an item we already have, or none of this mission
+        up.deadline = now + self.timeout
+        up.retries = 0
         if seq > up.expected:
+            # ahead of the first missing one: kept; the missing one was lost (the link keeps the
+            # order), so it is requested again, once per gap (the timeout covers that one's loss)
+            up.ahead[seq] = msg
+            if up.gap_requested == up.expected:
+                return []
+            up.gap_requested = up.expected
             self.re_requests += 1
-            up.deadline = now + self.timeout
-            return [self._request(up)]  # out of order: the expected item was lost
+            return [self._request(up, up.expected)]
         up.items.append(msg)
         up.expected += 1
-        up.retries = 0
-        up.deadline = now + self.timeout
+        while up.expected in up.ahead:
+            up.items.append(up.ahead.pop(up.expected))
+            up.expected += 1
         if up.expected == up.count:
             return self._finish(now)
-        return [self._request(up)]
+        return self._top_up(up)
 
     def _finish(self, now: float) -> list[Any]:
         up = self._upload
@@ -351,8 +383,9 @@ class MissionReceiver:
             self.uploads_rejected += 1
             return [_ack(*up.peer, mavlink.MAV_MISSION_OPERATION_CANCELLED, MISSION)]
         up.deadline = now + self.timeout
-        self.re_requests += 1
-        return [self._request(up)]
+        again = self._missing(up)
+        self.re_requests += len(again)
+        return again
 
 
 # ============================================================== downloader
@@ -434,5 +467,5 @@ class MissionDownloader:
 
 __all__ = [
     "TransferState", "MissionUploader", "MissionReceiver", "MissionDownloader", "retarget",
-    "result_name",
+    "result_name", "REQUEST_WINDOW",
 ]
