@@ -253,6 +253,33 @@ def test_uploader_gives_up_after_retries_without_wall_time():
     assert out[0].get_type() == "MISSION_ACK" and out[0].type == mavlink.MAV_MISSION_OPERATION_CANCELLED
 
 
+def test_an_ack_of_the_replaced_upload_is_not_taken_for_the_new_one():
+    """The receiver rejected an upload just before the one replacing it arrived: that ACK, before
+    any request of the new upload, must not fail it (MISSION_ACK does not say which upload)."""
+    rx = make_receiver()
+    items = CODEC.encode(clearance(), now=NOW)
+    up = MissionUploader(items, target_system=AC_IDS[0], target_component=AC_IDS[1], timeout=0.5)
+    net = Net(up, SOC_IDS, rx, AC_IDS)
+    stale = net.wire.carry(AC_IDS, mavlink.MAVLink_mission_ack_message(*SOC_IDS, mavlink.MAV_MISSION_INVALID))
+    first = up.start(net.t)
+    assert up.handle(stale, net.t) == [] and up.acks_ignored == 1 and not up.failed
+    net.run(first, until=lambda: up.state in (TransferState.DONE, TransferState.FAILED) and not rx.receiving)
+    assert up.done and rx.uploads_accepted == 1
+    assert rx.accepted_payload == CODEC.decode(items, now=NOW)
+
+
+def test_a_refused_count_fails_the_upload_with_the_receivers_answer():
+    """A receiver that refuses the count answers each COUNT at once: the answer to the retry is
+    taken (one timeout later), not a timeout after every retry."""
+    rx = make_receiver(max_items=3)
+    items = CODEC.encode(clearance(), now=NOW)
+    up = MissionUploader(items, target_system=AC_IDS[0], target_component=AC_IDS[1], timeout=0.5)
+    net = Net(up, SOC_IDS, rx, AC_IDS)
+    net.run(up.start(net.t), until=lambda: up.state in (TransferState.DONE, TransferState.FAILED))
+    assert up.failed and up.result not in (None, mavlink.MAV_MISSION_ACCEPTED), up.error
+    assert up.acks_ignored == 1 and up.retries == 1 and net.t < 1.0
+
+
 def test_receiver_times_out_a_silent_uploader():
     rx = make_receiver(max_retries=2)
     wire = Wire()

@@ -11,7 +11,11 @@ writes with ``conn.mav.send(msg)``. Timeouts are checked only in ``poll(now)``.
   ``MISSION_COUNT`` (no request seen yet) or the last item sent (it may have
   been lost together with the request for the next); it fails after
   ``max_retries`` timeouts in a row, sending ``MISSION_ACK`` with
-  ``MAV_MISSION_OPERATION_CANCELLED``.
+  ``MAV_MISSION_OPERATION_CANCELLED``. A ``MISSION_ACK`` before any request,
+  to the first ``MISSION_COUNT``, is not taken: it may answer the upload this
+  one replaced (the receiver validated and answered that one just before our
+  count arrived); a receiver that refuses the count refuses it again after the
+  retry, and that answer is taken.
 * :class:`MissionReceiver` -- the receiving side (the companion):
   on ``MISSION_COUNT`` it requests the items with ``MISSION_REQUEST_INT``, up to
   ``window`` of them outstanding at once (one per round trip would make a
@@ -118,6 +122,7 @@ class MissionUploader:
         self._deadline = 0.0
         self._last_sent: int | None = None  # seq of the last item sent
         self._requested: set[int] = set()
+        self.acks_ignored = 0  # ACKs that came before any request, to the first COUNT
 
     @property
     def done(self) -> bool:
@@ -162,6 +167,12 @@ class MissionUploader:
             return [self.items[seq]]
         if mtype == "MISSION_ACK":
             if int(msg.mission_type) != self.mission_type:
+                return []
+            if self._last_sent is None and self.retries == 0 and self.items:
+                # nothing requested yet, on the first COUNT: the ACK may answer the upload this one
+                # replaced (MISSION_ACK does not say which; on a link that keeps the order it was
+                # sent before our COUNT arrived); a refusal of ours comes again after the retry
+                self.acks_ignored += 1
                 return []
             if int(msg.type) == ACCEPTED:
                 if len(self._requested) < len(self.items):
