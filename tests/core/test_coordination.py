@@ -12,7 +12,7 @@ from safetaxi.core.coordination import (Agent, CoordinationParams, Hold, Interse
                                         coordinate, find_cycle)
 from safetaxi.core.planner import route_through
 
-from .plan_checks import assert_references_apart
+from .plan_checks import assert_references_apart, crossing_corners
 
 PHI = math.pi / 6
 PARAMS = CoordinationParams()
@@ -109,18 +109,8 @@ def test_paper_passing_order_inside_an_intersection():
 @st.composite
 def crossings(draw):
     """2-5 aircraft through one point from different directions at random starts."""
-    n = draw(st.integers(2, 5))
-    angles = draw(st.lists(st.integers(0, 11), min_size=2 * n, max_size=2 * n, unique=True))
-    out = []
-    for k in range(n):
-        a_in, a_out = angles[2 * k] * math.pi / 6, angles[2 * k + 1] * math.pi / 6
-        if min((angles[2 * k] - angles[2 * k + 1]) % 12, (angles[2 * k + 1] - angles[2 * k]) % 12) < 2:
-            a_out = a_in + math.pi  # too sharp a turn: straight through
-        r = draw(st.floats(4.0, 5.5))
-        out.append(agent(f"a{k}", [(r * math.cos(a_in), r * math.sin(a_in)), (0, 0),
-                                   (3.2 * math.cos(a_out), 3.2 * math.sin(a_out))],
-                         draw(st.integers(1, 3)), draw(st.floats(0.0, 3.0))))
-    return out
+    return [agent(f"a{k}", pts, draw(st.integers(1, 3)), draw(st.floats(0.0, 3.0)))
+            for k, pts in enumerate(draw(crossing_corners()))]
 
 
 @settings(max_examples=25, deadline=None)

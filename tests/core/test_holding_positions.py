@@ -12,7 +12,7 @@ from safetaxi.core.coordination import Agent, CoordinationParams, Intersection, 
 from safetaxi.core.planner import holding_arcs, route_through
 from safetaxi.core.traffic import Member, Traffic
 
-from .plan_checks import assert_references_apart
+from .plan_checks import assert_references_apart, crossing_corners
 
 PHI = math.pi / 6
 PARAMS = CoordinationParams()
@@ -105,15 +105,8 @@ def test_a_replan_keeps_the_holding_position_on_the_whole_route():
 def crossings_with_holding(draw):
     """2-5 aircraft through one point from different directions, each with 0-3 holding positions
     on its route."""
-    n = draw(st.integers(2, 5))
-    angles = draw(st.lists(st.integers(0, 11), min_size=2 * n, max_size=2 * n, unique=True))
     out = []
-    for k in range(n):
-        a_in, a_out = angles[2 * k] * math.pi / 6, angles[2 * k + 1] * math.pi / 6
-        if min((angles[2 * k] - angles[2 * k + 1]) % 12, (angles[2 * k + 1] - angles[2 * k]) % 12) < 2:
-            a_out = a_in + math.pi
-        r = draw(st.floats(4.0, 5.5))
-        pts = [(r * math.cos(a_in), r * math.sin(a_in)), (0, 0), (3.2 * math.cos(a_out), 3.2 * math.sin(a_out))]
+    for k, pts in enumerate(draw(crossing_corners())):
         along = draw(st.lists(st.floats(0.0, 0.95), max_size=3))
         hps = [(pts[0][0] * (1 - f), pts[0][1] * (1 - f)) for f in along]
         out.append(agent(f"a{k}", pts, draw(st.integers(1, 3)), hps, draw(st.floats(0.0, 3.0))))
