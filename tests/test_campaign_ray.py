@@ -4,6 +4,7 @@ named by its GCS address, found with ``auto`` or reached through Ray Client (``r
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import socket
 import subprocess
@@ -34,24 +35,47 @@ class Head:
     temp_dir: Path
 
     def client_server_logs(self) -> str:
-        """The tails of the Ray Client servers' error logs (why a ``ray://`` connection failed)."""
-        return "\n".join(f"{f.name}: {f.read_text(errors='replace')[-2000:]}"
-                         for f in sorted(self.temp_dir.glob("session_latest/logs/ray_client_server*.err")))
+        """The Ray Client servers' logs (why a ``ray://`` connection failed)."""
+        return "\n".join(f"{f.name}: {f.read_text(errors='replace')[-6000:]}"
+                         for f in sorted(self.temp_dir.glob("session_latest/logs/ray_client_server*")))
+
+    def fail_next_client_server(self) -> None:
+        """The next server the head starts for a Ray Client connection exits at once."""
+        (self.temp_dir / FAIL_NEXT).touch()
+
+
+FAIL_NEXT = "fail-next-client-server"
+# on the head's PYTHONPATH: a per-connection Ray Client server ("specific-server") exits before it
+# serves when the test has armed it (the file exists; taking the file disarms it)
+SITECUSTOMIZE = f"""
+import os
+if b"specific-server" in open("/proc/self/cmdline", "rb").read():
+    try:
+        os.unlink(os.path.join(os.environ["SAFETAXI_TEST_RAY_DIR"], {FAIL_NEXT!r}))
+    except FileNotFoundError:
+        pass
+    else:
+        os._exit(1)
+"""
 
 
 @pytest.fixture(scope="module")
 def ray_head():
     ray = str(Path(sys.executable).with_name("ray"))
-    tmp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths must fit in 107 bytes
+    tmp = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))  # short: Ray's socket paths must fit in 107 bytes
+    (tmp / "site").mkdir()
+    (tmp / "site" / "sitecustomize.py").write_text(SITECUSTOMIZE)
+    env = program_env()
+    env.update(PYTHONPATH=f"{tmp / 'site'}{os.pathsep}{env['PYTHONPATH']}", SAFETAXI_TEST_RAY_DIR=str(tmp))
     port, client_port = _free_tcp_port(), _free_tcp_port()
     start = subprocess.run(
         [ray, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}", "--num-cpus=2",
          f"--ray-client-server-port={client_port}", "--include-dashboard=false", "--disable-usage-stats",
          f"--temp-dir={tmp}", "--object-store-memory=100000000"],
-        env=program_env(), capture_output=True, text=True, timeout=180)
+        env=env, capture_output=True, text=True, timeout=180)
     assert start.returncode == 0, start.stdout + start.stderr
     try:
-        yield Head(f"127.0.0.1:{port}", f"ray://127.0.0.1:{client_port}", Path(tmp))
+        yield Head(f"127.0.0.1:{port}", f"ray://127.0.0.1:{client_port}", tmp)
     finally:
         subprocess.run([ray, "stop", "--force"], env=program_env(), capture_output=True, timeout=120)
         shutil.rmtree(tmp, ignore_errors=True)
@@ -106,6 +130,21 @@ def test_a_cluster_found_with_auto_or_reached_by_ray_client_runs_the_same_cases(
     local = _campaign(tmp_path / "local", "--workers", "1", families="single", n=1)
     assert on_ray["cases"] == local["cases"] == 2
     assert _without_timings(on_ray) == _without_timings(local)
+
+
+def test_a_ray_client_connection_the_head_fails_is_tried_again(ray_head, tmp_path):
+    """The head's server for the first connection dies before it serves (as one did in CI, with
+    no log): the campaign connects again and runs the cases."""
+    ray_head.fail_next_client_server()
+    out = tmp_path / "ray"
+    r = subprocess.run([sys.executable, "-m", "safetaxi.cli", "campaign", "--out", str(out), "--families", "single",
+                        "--n", "1", "--ray", ray_head.client], env=program_env(), capture_output=True, text=True,
+                       timeout=600)
+    assert not (ray_head.temp_dir / FAIL_NEXT).exists(), "the head started no server to fail"
+    assert r.returncode in (0, 1), r.stderr + ray_head.client_server_logs()
+    assert "failed connection 1 of 3" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and all(row["outcome"] != "error" for row in rows), rows
 
 
 def test_an_unreachable_ray_address_is_a_clear_error(tmp_path):

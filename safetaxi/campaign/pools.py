@@ -8,6 +8,10 @@ once) and ``submit(fn, *args) -> concurrent.futures.Future``, closed with ``clos
   ``[cluster]`` extra. Every node needs the same ``safetaxi`` install (README, "On a Ray
   cluster").
 
+A Ray Client head starts a server process for each connection; when that process fails to start
+the head answers ``ConnectionAbortedError`` and a new connection gets a new one, so the pool tries
+``CLIENT_ATTEMPTS`` times before it gives up (any other failure is final at once).
+
 The runner and the cases are the same on either pool, so are the rows: a case's result
 depends on its family, seed, method and fault file only.
 """
@@ -15,8 +19,11 @@ from __future__ import annotations
 
 import os
 import socket
+import sys
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any, Callable
+
+CLIENT_ATTEMPTS = 3
 
 
 class LocalPool:
@@ -39,10 +46,17 @@ class RayPool:
             raise ValueError("--ray needs Ray: pip install 'safetaxi[cluster]'") from exc
         self._ray = ray
         _reachable(address)
-        try:
-            ray.init(address=address, logging_level="ERROR", log_to_driver=False)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise ValueError(f"--ray {address}: no Ray cluster there ({type(exc).__name__}: {exc})") from exc
+        for attempt in range(1, CLIENT_ATTEMPTS + 1):
+            try:
+                ray.init(address=address, logging_level="ERROR", log_to_driver=False)
+                break
+            except ConnectionAbortedError as exc:
+                if attempt == CLIENT_ATTEMPTS:
+                    raise ValueError(f"--ray {address}: the head failed {attempt} connections ({exc})") from exc
+                print(f"--ray {address}: the head failed connection {attempt} of {CLIENT_ATTEMPTS} "
+                      f"({str(exc).splitlines()[0]}), trying again", file=sys.stderr, flush=True)
+            except (ConnectionError, RuntimeError, ValueError) as exc:
+                raise ValueError(f"--ray {address}: no Ray cluster there ({type(exc).__name__}: {exc})") from exc
         self.cpus_per_case = float(cpus_per_case)
         cpus = float(ray.cluster_resources().get("CPU", 1.0))
         self.slots = max(1, int(cpus // self.cpus_per_case))

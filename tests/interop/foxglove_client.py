@@ -66,7 +66,10 @@ async def watch(url: str, until: Callable[[Received], bool], timeout_s: float = 
                             sid = len(subs) + 1
                             subs[sid] = ch["id"]
                             new.append({"id": sid, "channelId": ch["id"]})
-                        await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": new}))
+                        try:
+                            await ws.send_str(json.dumps({"op": "subscribe", "subscriptions": new}))
+                        except ConnectionResetError:  # the server is closing
+                            break
                 elif msg.type == aiohttp.WSMsgType.BINARY:
                     data = bytes(msg.data)
                     if data[0] == OP_MESSAGE_DATA:

@@ -62,32 +62,42 @@ def test_live_view_speaks_the_foxglove_websocket_protocol():
     assert got.messages[0][1] == t0["sec"] * 10**9 + t0["nsec"]  # log time = the message's own time
 
 
-def test_the_harness_serves_its_run_live(tmp_path):
-    from hil.harness import run_scenario
-    from tests.hil.test_replay import SCENARIO
-
-    scenario = tmp_path / "short.toml"
-    # long enough (in real time) for the client to connect and subscribe on a loaded machine
-    # before the run ends and the server closes
-    scenario.write_text(SCENARIO.read_text().replace("max_time = 60.0", "max_time = 8.0"))
+def test_the_harness_serves_its_run_live():
+    """The paper scenario in real time with a live view; the run is stopped (as by Ctrl-C) once the
+    client has seen every topic, so a slow client cannot outlast it."""
     import socket
+
+    from hil.harness import Harness
+    from tests.hil.test_replay import SCENARIO
 
     with socket.socket() as s:  # a free TCP port for the server
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    result: dict = {}
-    th = threading.Thread(target=lambda: result.setdefault("r", run_scenario(scenario, foxglove_port=port,
-                                                                                speed=1.0)), daemon=True)
+    loop = asyncio.new_event_loop()
+    run = loop.create_task(Harness(SCENARIO, "safetaxi", 1.0, None, None, foxglove_port=port).run())
+    ended: dict = {}
+
+    def harness() -> None:
+        try:
+            ended["result"] = loop.run_until_complete(run)
+        except asyncio.CancelledError:
+            ended["cancelled"] = True
+        finally:
+            loop.close()
+
+    th = threading.Thread(target=harness, daemon=True)
     th.start()
     want = {"/scene", "/plant/tf", "/mocap/tf", "/mocap/qtm", "/plant/nv1", "/mavlink/nv1/fc/from_companion"}
     try:
         got = asyncio.run(watch(f"ws://127.0.0.1:{port}", lambda g: want <= g.topics() and any(
             e["id"] == "aircraft/nv4" for u in g.of("/scene") for e in u["entities"]), timeout_s=90, connect_timeout_s=90))
     finally:
+        loop.call_soon_threadsafe(run.cancel)
         th.join(120)
-    assert want <= got.topics(), got.topics()
+    assert not th.is_alive()
+    assert want <= got.topics(), (got.topics(), ended)
     _validate(got)
-    assert result["r"].outcome in ("timeout", "completed")
+    assert ended == {"cancelled": True}, ended  # stopped by the test, not ended on its own
 
 
 def test_the_soc_serves_its_picture_live(tmp_path):
