@@ -405,9 +405,10 @@ class Harness:
 
     def _replan(self, aid: str) -> Any:
         """The SOC's re-clearance of an aircraft that lost its clearance: SAFE-TAXI's traffic
-        re-plans everyone (:meth:`TrafficSoc.reclear`); otherwise the rest of its route from
-        where it stands (as mocap sees it), starting REPLAN_LEAD_S from now, without a slot
-        (the aircraft's D-CBF separates it from the others)."""
+        times it again, with the aircraft its new timing pushes back (:meth:`TrafficSoc.reclear`);
+        otherwise the rest of its route from where it stands (as mocap sees it), starting
+        REPLAN_LEAD_S from now, without a slot (the aircraft's D-CBF separates it from the
+        others)."""
         if self._traffic is not None:
             return self._traffic.reclear(aid, self.t_scn)
         a = self.aircraft[aid]

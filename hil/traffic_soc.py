@@ -31,7 +31,8 @@ class TrafficSoc:
         self.aircraft = aircraft
         self.arrived = arrived
         self._next_resend = 0.0
-        self.version_of = {(aid, c.clearance_id): self.traffic.version for aid, c in plan.clearances.items()}
+        self.version_of = {(aid, c.clearance_id): self.traffic.flight_plans[aid].version
+                           for aid, c in plan.clearances.items()}
         self.on_board: dict[str, int] = {}  # aircraft -> the id of the clearance it acts on
 
     def update(self, t: float) -> None:
@@ -65,16 +66,17 @@ class TrafficSoc:
 
     def reclear(self, aid: str, t: float) -> Any:
         """A new clearance for an aircraft that lost its own (a restarted companion keeps
-        nothing): everyone re-planned from now (the others then amended), this one cleared anew
-        from where it stands (the operator uploads it and approves it on request)."""
+        nothing): it is timed again from where it stands, with the aircraft its new timing
+        pushes back (those then amended), and cleared anew (the operator uploads it and
+        approves it on request)."""
         speeds = {x: float(a.state[3]) for x, a in self.aircraft.items()}
         self.on_board.pop(aid, None)
-        self.traffic.replan(t, speeds, self.arrived())
+        self.traffic.replan(t, speeds, self.arrived(), {aid})
         return self._clearance(aid)
 
     def _clearance(self, aid: str, amends: int | None = None) -> Any:
         cid = self.aircraft[aid].op.clearance.clearance_id + 1
-        self.version_of[(aid, cid)] = self.traffic.version
+        self.version_of[(aid, cid)] = self.traffic.flight_plans[aid].version
         return flight_plan_clearance(self.plan, aid, cid, amends=amends)
 
     def _amend(self, aid: str) -> None:

@@ -359,8 +359,11 @@ class SocCore:
         waiting = {a for a, e in self.entries.items() if e.status != "approved"}
         up = self.planner.observe(wall, positions, self._speeds(), waiting)
         if up.replanned:
-            self.audit.append("system", details={"event": "replan", "version": self.planner.traffic.version,
-                                                 "lateness_s": {a: round(v, 2) for a, v in up.lateness.items()}})
+            traffic = self.planner.traffic
+            self.audit.append("system", details={
+                "event": "replan", "version": traffic.version,
+                "lateness_s": {a: round(v, 2) for a, v in up.lateness.items()},
+                "retimed": sorted(a for a, fp in traffic.flight_plans.items() if fp.version == traffic.version)})
             self.last_plan = self.planner.last
             self.version += 1
         for a, indices in up.releases.items():
@@ -374,10 +377,10 @@ class SocCore:
             for a in list(self.planner.traffic.flight_plans):
                 for k in self.planner.traffic.released_ahead(a):
                     self._release(a, k)
-        version = self.planner.traffic.version
+        plans = self.planner.traffic.flight_plans  # a re-plan's amendments: the flight plans it changed
         for e in self.entries.values():
-            if e.status in ("pending", "approved") and e.planned is not None and e.planned.version != version \
-                    and not e.amending and now >= e.amend_after and e.aircraft in self.planner.traffic.flight_plans:
+            if e.status in ("pending", "approved") and e.planned is not None and e.aircraft in plans \
+                    and e.planned.version != plans[e.aircraft].version and not e.amending and now >= e.amend_after:
                 self._amend(e, now, wall)
 
     def _take(self, e: ClearanceEntry) -> None:

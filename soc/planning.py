@@ -263,7 +263,8 @@ class TrafficPlanner:
     def observe(self, unix: float, positions: Mapping[str, Sequence[float]], speeds: Mapping[str, float],
                 waiting: set[str]) -> Update:
         """The traffic at Unix time ``unix``: holds released now, and whether it re-planned
-        (then every clearance of it is to be amended); ``waiting``: aircraft not approved yet."""
+        (then each clearance whose flight plan it changed is to be amended); ``waiting``: aircraft
+        not approved yet."""
         assert self.traffic is not None
         known = {a: p for a, p in positions.items() if a in self.traffic.members and p is not None}
         up = self.traffic.observe(self.t(unix), known, speeds, self.done, waiting)

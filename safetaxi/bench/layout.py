@@ -15,10 +15,11 @@ that every place is used once; the one from the stand follows the other out and 
   conflict ordered, holds, deadlock freedom, timing), the junctions as its intersections;
 * **re-plan after a delay**: the traffic (:class:`~safetaxi.core.traffic.Traffic`) of that
   plan, observed 3 s in with every aircraft where its plan has it but one (``a2``, a late
-  approval: still at its stand, 3 s behind): the re-plan that lateness triggers (every aircraft
-  planned again from where it is, every order kept), timed alone. (Later in the run, two
-  aircraft following each other out of a spur closer than their separation make the re-plan
-  refuse -- ``Unresolvable``, the plan in force stays -- in a few milliseconds: not a re-plan.)
+  approval: still at its stand, 3 s behind): the observation whose lateness triggers the
+  re-plan (the late one and the aircraft downstream of it re-timed from where they are, every
+  hold kept: :func:`~safetaxi.core.coordination.retime`), timed whole; ``retimed`` counts the
+  aircraft whose flight plan it changed. Then the same with each aircraft the late one in turn
+  (``replan_each_ms``; one that is still on its plan 3 s in, at a hold, does not re-plan).
 """
 from __future__ import annotations
 
@@ -83,6 +84,24 @@ def _stats(samples: list[float]) -> dict[str, float]:
     return {"median_ms": float(np.median(a)), "max_ms": float(a.max()), "repeats": len(samples)}
 
 
+def _replan_after_delay(members: list[Member], zones, params: CoordinationParams, late_one: str,
+                        t: float = 3.0, delay: float = 3.0) -> tuple[float, bool, int]:
+    """The traffic observed ``t`` in, every aircraft where its plan has it but ``late_one``
+    (``delay`` behind, at rest): how long that observation (and the re-plan it triggers) took,
+    ms; whether it re-planned; how many aircraft it re-timed."""
+    traffic = Traffic(members, zones, params, dt=0.1, replan_tolerance_s=1.5, replan_interval_s=2.0)
+    positions, speeds = {}, {}
+    for a in traffic.plan.agents:
+        s_k, t_k = traffic.plan.knots(a)
+        s = float(np.interp(t - (delay if a == late_one else 0.0), t_k, s_k))
+        positions[a] = traffic.members[a].route.point_at(s)
+        speeds[a] = 0.0 if a == late_one else SPEED
+    t0 = time.perf_counter()
+    up = traffic.observe(t, positions, speeds, set())
+    ms = (time.perf_counter() - t0) * 1e3
+    return ms, up.replanned, sum(fp.version == traffic.version for fp in traffic.flight_plans.values())
+
+
 def run(repeats: int = 3) -> dict[str, Any]:
     af = grid_layout()
     graph = TaxiwayGraph(af)
@@ -104,27 +123,24 @@ def run(repeats: int = 3) -> dict[str, Any]:
         total_ms.append((t2 - t0) * 1e3)
     assert plan is not None
     members = [Member(a.id, a.route, a.priority, a.speed, a.accel, a.radius) for a in agents]
-    late_one, t, delay = reqs[1].aircraft, 3.0, 3.0
-    replanned = 0
+    late_one = reqs[1].aircraft
+    replanned, retimed = 0, []
     for _ in range(repeats + 1):
-        traffic = Traffic(members, zones, params, dt=0.1, replan_tolerance_s=1.5, replan_interval_s=2.0)
-        positions, speeds = {}, {}
-        for a in traffic.plan.agents:
-            s_k, t_k = traffic.plan.knots(a)
-            s = float(np.interp(t - (delay if a == late_one else 0.0), t_k, s_k))
-            positions[a] = traffic.members[a].route.point_at(s)
-            speeds[a] = 0.0 if a == late_one else SPEED
-        t0 = time.perf_counter()
-        up = traffic.observe(t, positions, speeds, set())  # the lateness triggers the re-plan
-        replan_ms.append((time.perf_counter() - t0) * 1e3)
-        replanned += up.replanned
+        ms, done, n = _replan_after_delay(members, zones, params, late_one)
+        replan_ms.append(ms)
+        replanned += done
+        retimed.append(n)
+    each = [_replan_after_delay(members, zones, params, r.aircraft) for r in reqs]
     drop = slice(1, None)
     out = {
         "layout": {"junctions": len(graph.junctions), "aircraft": len(reqs), "conflicts": len(plan.conflicts),
                    "holds": sum(len(h) for h in plan.holds.values())},
         "route_ms": _stats(route_ms[drop]), "resolve_ms": _stats(resolve_ms[drop]),
         "route_and_resolve_ms": _stats(total_ms[drop]), "replan_ms": _stats(replan_ms[drop]),
-        "replans_done": f"{replanned}/{repeats + 1}",
+        "replans_done": f"{replanned}/{repeats + 1}", "retimed": max(retimed),
+        "replan_each_ms": _stats([ms for ms, _d, _n in each]),
+        "retimed_each": {"median": float(np.median([n for _ms, _d, n in each])), "max": max(n for _ms, _d, n in each)},
+        "replans_done_each": f"{sum(d for _ms, d, _n in each)}/{len(each)}",
     }
     out["ok"] = (out["route_and_resolve_ms"]["median_ms"] <= TARGET_RESOLVE_MS
                  and out["replan_ms"]["median_ms"] <= TARGET_REPLAN_MS and replanned == repeats + 1)
@@ -138,6 +154,11 @@ def run(repeats: int = 3) -> dict[str, Any]:
         v = out[key]
         tgt = f"  (target <= {target:g} ms: {'ok' if v['median_ms'] <= target else 'MISSED'})" if target else ""
         lines.append(f"{label:<26} {v['median_ms']:9.2f} ms / {v['max_ms']:9.2f} ms{tgt}")
-    lines.append(f"re-plans that found a plan: {out['replans_done']}")
+    lines.append(f"re-plans that found a plan: {out['replans_done']}, "
+                 f"aircraft re-timed: {out['retimed']} of {len(reqs)}")
+    e = out["replan_each_ms"]
+    lines.append(f"{'re-plan, each one late':<26} {e['median_ms']:9.2f} ms / {e['max_ms']:9.2f} ms  (each aircraft in "
+                 f"turn; re-timed {out['retimed_each']['median']:g} median / {out['retimed_each']['max']} max; "
+                 f"found a plan {out['replans_done_each']})")
     out["text"] = "\n".join(lines)
     return out

@@ -158,9 +158,10 @@ class _SafeTaxi:
 
     def step(self, t: float, x: dict[str, np.ndarray], arrived: set[str]) -> tuple[dict[str, Reference], dict[str, str]]:
         up = self.traffic.observe(t, {a: x[a][:2] for a in x}, {a: float(x[a][3]) for a in x}, arrived)
-        if up.replanned:  # each aircraft takes the re-plan's holds and re-times (one left out keeps its own)
+        if up.replanned:  # each aircraft re-timed takes the re-plan's holds and re-times (the others keep theirs)
             for a, fp in self.traffic.flight_plans.items():
-                self.guards[a].retime(t, self.traffic.progress[a], float(x[a][3]), [h.guard_hold for h in fp.holds])
+                if fp.version == self.traffic.version:
+                    self.guards[a].retime(t, self.traffic.progress[a], float(x[a][3]), [h.guard_hold for h in fp.holds])
         for a, ks in up.releases.items():
             for k in ks:
                 self.guards[a].release(k)

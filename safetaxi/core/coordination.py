@@ -70,6 +70,9 @@ from .route import Route, eta
 
 GEOMETRY, DELTA_T_SAFE = "geometry", "delta_t_safe"
 SEARCH_BUDGET = 4000  # orientations tried by the deadlock-free search before giving up
+#: a re-timing that pushes aircraft back this many hops on, or more than this share of them,
+#: re-times every aircraft at once (each hop re-times every aircraft pushed so far again)
+RETIME_HOPS, RETIME_ALL_SHARE = 3, 0.25
 SEPARATION_MODES = (GEOMETRY, DELTA_T_SAFE)
 
 
@@ -166,6 +169,8 @@ class CoordinationPlan:
     delays: dict[str, list[ZoneTiming]]  # per aircraft: the delay added at each of its holds
     passing_order: dict[str, list[str]]  # per intersection: the planned order of every aircraft through it
     forced: list[str] = field(default_factory=list)  # why a conflict's leader was forced, per conflict ("" = chosen)
+    crossings: list = field(default_factory=list, repr=False, compare=False)  # per intersection: (agent, (s_in, s_out))
+    orders: dict[str, list[str]] = field(default_factory=dict, repr=False, compare=False)  # Alg. 1's v*
     _knots: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False, compare=False)
 
     def zones(self, who: str) -> list[ZoneTiming]:
@@ -217,8 +222,11 @@ def coordinate(agents: Sequence[Agent], intersections: Sequence[Intersection] = 
     leaders = _acyclic(conflicts, leaders, forced, by_id, tie_of, blocks)
     holds = blocks.holds(enumerate(leaders))
     knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
-    delays = _delays(by_id, holds, conflicts, intersections, crossings, params, blocks, knots)
-    plan = CoordinationPlan(by_id, conflicts, leaders, holds, delays, {}, forced)
+    if params.separation == DELTA_T_SAFE:
+        delays = _slot_delays(by_id, intersections, crossings, params)
+    else:
+        delays = _delays(by_id, holds, conflicts, params, blocks.ordered(holds), knots)
+    plan = CoordinationPlan(by_id, conflicts, leaders, holds, delays, {}, forced, crossings, orders)
     for a, zs in delays.items():
         # the timing already made the knots of an aircraft's final delays when it asked for its
         # time after its last one: the plan's own (the same call: its delays are in route order)
@@ -608,21 +616,19 @@ def _total_order(conflicts: list[Conflict], forced: list[str], leaders: list[str
 
 # ------------------------------------------------------------------ timing
 def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflicts: list[Conflict],
-            intersections: Sequence[Intersection], crossings: Crossings,
-            params: CoordinationParams, blocks: _Blocks,
+            params: CoordinationParams, ordered: tuple,
             knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]) -> dict[str, list[ZoneTiming]]:
-    """Delays per aircraft: the least that make each aircraft reach each hold ``gap_s`` after
-    its leader passes the gate (geometry), or the paper's slots.
+    """Delays per aircraft (separation "geometry"): the least that make each aircraft reach each
+    hold ``gap_s`` after its leader passes the gate.
 
-    One pass over the event graph in topological order is exact: a delay slows the reference
-    down only after the aircraft's last gate before that hold (``ZoneTiming.ramp_from``), so
-    the time at a gate depends only on the delays of the holds before it, which the order
-    has already fixed. ``knots``: filled with the timing knots made, by (aircraft, number of its
-    delays then)."""
-    if params.separation == DELTA_T_SAFE:
-        return _slot_delays(by_id, intersections, crossings, params)
-    nodes, _succ, order = blocks.ordered(holds)
-    gaps = [params.trail_gap_s if c.kind == SAME_DIRECTION else params.gap_s for c in conflicts]
+    One pass over the event graph (``ordered``: nodes, successors, topological order) is exact:
+    a delay slows the reference down only after the aircraft's last gate before that hold
+    (``ZoneTiming.ramp_from``), so the time at a gate depends only on the delays of the holds
+    before it, which the order has already fixed. ``knots``: filled with the timing knots made,
+    by (aircraft, number of its delays then); given ones are taken as they are (a leader whose
+    timing stays)."""
+    nodes, _succ, order = ordered
+    gaps = [_gap(c, params) for c in conflicts]
     gates: dict[str, list[float]] = {a: [] for a in by_id}
     for hs in holds.values():
         for h in hs:
@@ -702,6 +708,131 @@ def _slot_delays(by_id: Mapping[str, Agent], intersections: Sequence[Intersectio
     return out
 
 
+# ------------------------------------------------------------------ re-timing
+def retime(plan: CoordinationPlan, late: Iterable[str], going: Iterable[str], at: Mapping[str, tuple[float, float]],
+           t: float, intersections: Sequence[Intersection],
+           params: CoordinationParams) -> tuple[CoordinationPlan, set[str]]:
+    """``plan`` with the ``late`` aircraft, and every aircraft their new timing pushes back, timed
+    again from now (``t``); every other aircraft keeps its timing. ``going``: the aircraft that
+    may be re-timed (not arrived; ``late`` among them); ``at``: each aircraft's arc length on its
+    route of ``plan`` and its speed (m, m/s).
+
+    Every conflict, leader, hold and gate stays (only holds a re-timed aircraft has passed are
+    dropped), so the event graph is the plan's, acyclic, and the holds keep the aircraft apart
+    as they did. An aircraft is pushed back when it would now reach a hold ahead of it less than
+    the gap after a re-timed leader passes the gate (one not passed yet); it is re-timed too, and
+    so on, until no one is: then every hold ahead is reached at least the gap after its gate, as
+    :func:`coordinate` plans it. A re-timed aircraft's route starts where it stands (arc lengths
+    from there, as a new plan's); the new plan's ``agents``, ``conflicts``, ``holds`` and
+    ``delays`` are in those arc lengths. Its delays are found as :func:`coordinate` finds them,
+    its leaders' times at their gates from their own timing, kept or new. Separation "geometry"
+    only. The new plan and the aircraft re-timed."""
+    if params.separation != GEOMETRY:
+        raise ValueError("re-timing keeps the geometry's holds: separation must be \"geometry\"")
+    going = set(going)
+    waits_on: dict[str, list[Hold]] = {}  # per leader: the holds ahead waiting on a gate of it ahead
+    for a in going:
+        for h in plan.holds[a]:
+            if at[h.leader][0] < h.gate - 1e-6 and h.s >= at[a][0] - params.hold_margin_m - 1e-9:
+                waits_on.setdefault(h.leader, []).append(h)
+    moved, hops = set(late) & going, 0
+    while True:
+        timed = _retimed(plan, moved, at, t, params)
+        pushed = {h.aircraft for a in moved for h in waits_on.get(a, ()) if h.aircraft not in moved
+                  and timed.time_at(a, h.gate) + _gap(plan.conflicts[h.conflict], params)
+                  > plan.time_at(h.aircraft, h.s) + 1e-3}
+        if not pushed:
+            break
+        hops += 1
+        if hops >= RETIME_HOPS or len(moved | pushed) > RETIME_ALL_SHARE * len(going):
+            moved = going  # pushing on hop by hop would cost more than one pass over all
+        else:
+            moved |= pushed
+    out = CoordinationPlan(timed.agents, timed.conflicts, plan.leaders, timed.holds,
+                           {**plan.delays, **timed.delays}, {}, plan.forced, timed.crossings, plan.orders)
+    out._knots = {**{a: k for a, k in plan._knots.items() if a not in moved}, **timed.knots}
+    out.passing_order = _passing_orders(out, intersections, timed.crossings, plan.orders)
+    return out, moved
+
+
+@dataclass
+class _Retimed:
+    """The parts of a re-timed plan (:func:`retime`) for one set of re-timed aircraft."""
+
+    agents: dict[str, Agent]
+    conflicts: list[Conflict]
+    holds: dict[str, list[Hold]]
+    delays: dict[str, list[ZoneTiming]]  # the re-timed aircraft's
+    knots: dict[str, tuple[np.ndarray, np.ndarray]]  # the re-timed aircraft's
+    crossings: Crossings
+    shift: dict[str, float]
+
+    def time_at(self, who: str, gate: float) -> float:
+        """When re-timed ``who`` reaches ``gate`` (arc length on its route of the plan in force)."""
+        return float(np.interp(gate - self.shift[who], *self.knots[who]))
+
+
+def _retimed(plan: CoordinationPlan, moved: set[str], at: Mapping[str, tuple[float, float]], t: float,
+             params: CoordinationParams) -> _Retimed:
+    shift = {a: at[a][0] for a in moved}
+    agents = dict(plan.agents)
+    for a in moved:
+        x, cut = plan.agents[a], shift[a]
+        agents[a] = Agent(a, x.route.between(cut, x.route.length) if cut > 0.0 else x.route, x.priority, x.speed,
+                          x.accel, x.radius, max(t, x.start_time), max(at[a][1], 0.0),
+                          tuple(max(0.0, h - cut) for h in x.holding if h >= cut - params.hold_margin_m))
+    holds: dict[str, list[Hold]] = {}
+    timing: dict[str, list[Hold]] = {}  # the holds a re-timed aircraft is timed at: their gates not passed
+    for a, hs in plan.holds.items():
+        if a in moved:
+            # a hold it stopped a touch past (within the margin) is where it stands
+            here = agents[a].route.point_at(0.0)
+            ahead = [h for h in hs if h.s - shift[a] >= -params.hold_margin_m - 1e-9]
+            holds[a] = [_shifted(h, shift, (float(here[0]), float(here[1]))) for h in ahead]
+            timing[a] = [x for h, x in zip(ahead, holds[a]) if at[h.leader][0] < h.gate - 1e-6]
+        else:
+            holds[a] = [_shifted(h, shift) if h.leader in moved else h for h in hs]
+    conflicts = [c if c.a not in moved and c.b not in moved else
+                 Conflict(c.a, c.b, c.sep, c.cells - np.array([shift.get(c.a, 0.0), shift.get(c.b, 0.0)]), c.where,
+                          c.kind) for c in plan.conflicts]
+    # the leaders that keep their timing: their times at their gates, from the plan's knots
+    by_id = {a: agents[a] for a in moved}
+    knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
+    for hs in timing.values():
+        for h in hs:
+            if h.leader not in moved and h.leader not in by_id:
+                by_id[h.leader] = agents[h.leader]
+                knots[(h.leader, 0)] = plan.knots(h.leader)
+    delays = _delays(by_id, timing, conflicts, params, _ordered(timing, by_id), knots)
+    final = {}
+    for a in moved:
+        final[a] = knots.get((a, len(delays[a])))
+        if final[a] is None:  # (the timing asked for no time of it after its last delay)
+            x = agents[a]
+            final[a] = timing_knots(x.route, x.speed, x.accel, x.start_time, sorted(delays[a], key=lambda z: z.s_in),
+                                    x.v0)
+    crossings = [[(agents[x.id], (max(0.0, c[0] - shift[x.id]), c[1] - shift[x.id])) if x.id in moved else (x, c)
+                  for x, c in through if x.id not in moved or c[1] > shift[x.id]] for through in plan.crossings]
+    return _Retimed(agents, conflicts, holds, {a: delays[a] for a in moved}, final, crossings, shift)
+
+
+def _gap(c: Conflict, params: CoordinationParams) -> float:
+    return params.trail_gap_s if c.kind == SAME_DIRECTION else params.gap_s
+
+
+def _shifted(h: Hold, shift: Mapping[str, float], here: tuple[float, float] | None = None) -> Hold:
+    """``h`` in the arc lengths of re-timed routes (``shift``: where each one now starts); one its
+    aircraft is past is at its start (``here``, ENU m)."""
+    s = h.s - shift.get(h.aircraft, 0.0)
+    return Hold(h.aircraft, max(0.0, s), h.leader, h.gate - shift.get(h.leader, 0.0), h.conflict,
+                h.where if s >= 0.0 or here is None else here, h.trail)
+
+
+def _ordered(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> tuple:
+    nodes, succ = _event_graph(holds, by_id)
+    return nodes, succ, _topological(nodes, succ)
+
+
 def _passing_orders(plan: CoordinationPlan, intersections: Sequence[Intersection], crossings: Crossings,
                     orders: Mapping[str, list[str]]) -> dict[str, list[str]]:
     """Every aircraft of every intersection, in the order they are planned to enter it."""
@@ -716,4 +847,4 @@ def _passing_orders(plan: CoordinationPlan, intersections: Sequence[Intersection
 
 
 __all__ = ["Agent", "Intersection", "CoordinationParams", "CoordinationPlan", "Hold", "Unresolvable",
-           "coordinate", "find_cycle", "GEOMETRY", "DELTA_T_SAFE", "SEPARATION_MODES"]
+           "coordinate", "retime", "find_cycle", "GEOMETRY", "DELTA_T_SAFE", "SEPARATION_MODES"]

@@ -13,12 +13,16 @@ late (a slow link) is never left waiting at a hold of a plan it does not know.
 
 Re-plans (:meth:`Traffic.observe`): when some started aircraft is more than
 ``replan_tolerance_s`` behind or ahead of its plan (a cart made it give way, a hold, a late
-approval, a slow plant), at most once every ``replan_interval_s``, every aircraft not arrived
-is planned again from its progress and speed. A re-plan re-times; it keeps who goes first at
-every conflict: the aircraft take a new plan one by one (a new clearance each, over a radio
-link), and while some still act on the old one, only a plan with the same orders keeps the
-two consistent (one that swapped an order would let both of a pair go, or neither). A re-plan
-that finds no safe timing leaves the plan in force (its holds keep the order).
+approval, a slow plant), at most once every ``replan_interval_s``, those aircraft and every
+aircraft their new timing pushes back are timed again from their progress and speed
+(:func:`~safetaxi.core.coordination.retime`); the others keep their flight plans (and their
+version: only the re-timed ones get an amendment). A re-plan keeps every hold and gate, so who
+goes first at every conflict: the aircraft take a new plan one by one (a new clearance each,
+over a radio link), and while some still act on the old one, only a plan with the same orders
+keeps the two consistent (one that swapped an order would let both of a pair go, or neither).
+With the paper's slots (separation "delta_t_safe") a re-plan is a whole coordination from
+where every aircraft stands, the orders kept; one that finds no safe timing leaves the plan in
+force (its holds keep the order). Newcomers and reroutes are always a whole coordination.
 """
 from __future__ import annotations
 
@@ -28,7 +32,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .coordination import Agent, CoordinationParams, CoordinationPlan, Intersection, Unresolvable, coordinate
+from .coordination import (GEOMETRY, Agent, CoordinationParams, CoordinationPlan, Intersection, Unresolvable,
+                           coordinate, retime)
 from .order_guard import Coordinator, GuardHold
 from .reference import Reference, route_reference
 from .route import Route
@@ -106,17 +111,24 @@ class Traffic:
         self.progress = {a: 0.0 for a in self.members}
         self.instant = instant
         self.acting: dict[str, FlightPlan] = {}
+        self.flight_plans: dict[str, FlightPlan] = {}
         self._versions: dict[int, dict[str, FlightPlan]] = {}
         agents = [Agent(m.id, m.route, m.priority, m.speed, m.accel, m.radius, m.start_time, holding=m.holding)
                   for m in members]
         self._install(coordinate(agents, self.intersections, params), {a: 0.0 for a in self.members})
 
     # ------------------------------------------------------------------ the plan in force
-    def _install(self, plan: CoordinationPlan, offsets: dict[str, float]) -> None:
+    def _install(self, plan: CoordinationPlan, offsets: dict[str, float], changed: set[str] | None = None) -> None:
+        """``plan`` in force; the flight plans of the aircraft not ``changed`` (None: all are)
+        stay as they are, version included."""
         self.plan, self.offsets = plan, offsets
         self.version += 1
-        self.flight_plans: dict[str, FlightPlan] = {}
+        kept = self.flight_plans if changed is not None else {}
+        self.flight_plans = {}
         for a, agent in plan.agents.items():
+            if a in kept and a not in changed:
+                self.flight_plans[a] = kept[a]
+                continue
             off = offsets[a]
             s_k, t_k = plan.knots(a)
             ref = route_reference(agent.route, s_k, t_k, self.dt, v0=agent.v0, s0=off)
@@ -125,7 +137,8 @@ class Traffic:
                        for k, h in enumerate(plan.holds[a]))
             self.flight_plans[a] = FlightPlan(a, self.version, off, ref, hs)
         self._versions[self.version] = dict(self.flight_plans)
-        for v in [v for v in self._versions if v <= self.version - KEEP_VERSIONS]:
+        in_force = {fp.version for fp in self.flight_plans.values()}
+        for v in [v for v in self._versions if v <= self.version - KEEP_VERSIONS and v not in in_force]:
             del self._versions[v]
         if self.instant:
             self.acting.update(self.flight_plans)
@@ -189,22 +202,33 @@ class Traffic:
                 waiting: set[str]) -> dict[str, float] | None:
         """The lateness that made it re-plan, None when it did not."""
         late = self.lateness(t, arrived, waiting)
-        if not late or max(abs(v) for v in late.values()) <= self.replan_tolerance_s:
+        off = {a for a, v in late.items() if abs(v) > self.replan_tolerance_s}
+        if not off or t - self.last_replan < self.replan_interval_s:
             return None
-        if t - self.last_replan < self.replan_interval_s:
-            return None
-        return late if self.replan(t, speeds, arrived) else None
+        return late if self.replan(t, speeds, arrived, off) else None
 
-    def replan(self, t: float, speeds: Mapping[str, float], arrived: set[str]) -> bool:
-        """Plan every aircraft not arrived again now, from its progress and speed, keeping every
-        order (module text); False (the plan in force stays) if no timing is safe."""
+    def replan(self, t: float, speeds: Mapping[str, float], arrived: set[str], who: set[str] | None = None) -> bool:
+        """Time ``who`` (None: every aircraft not arrived) and the aircraft their new timing
+        pushes back again now, from their progress and speed, keeping every order (module text);
+        False (the plan in force stays) if no timing is safe."""
         self.last_replan = t
         try:
-            self._plan_again(t, speeds, arrived, ())
+            if self.params.separation == GEOMETRY:
+                self._retime(t, speeds, arrived, who)
+            else:
+                self._plan_again(t, speeds, arrived, ())
         except Unresolvable:
             return False  # the plan in force keeps the order with its holds
         self.replans += 1
         return True
+
+    def _retime(self, t: float, speeds: Mapping[str, float], arrived: set[str], who: set[str] | None) -> None:
+        at = {a: (self.progress[a] - self.offsets[a], float(speeds.get(a, 0.0))) for a in self.plan.agents}
+        going = [a for a in self.plan.agents
+                 if a not in arrived and self.members[a].route.length - self.progress[a] >= 0.05]
+        late = going if who is None else [a for a in going if a in who]
+        plan, moved = retime(self.plan, late, going, at, t, self.intersections, self.params)
+        self._install(plan, {**self.offsets, **{a: self.progress[a] for a in moved}}, moved)
 
     def admit(self, members: Sequence[Member], t: float, speeds: Mapping[str, float], arrived: set[str]) -> None:
         """New aircraft join: everyone is planned again from now; the orders in force stay and
