@@ -2,8 +2,8 @@
 the SOC re-plans the traffic with the new route, holds the aircraft, uploads the new clearance
 over the mission protocol to a signed MAVLink peer, resumes it once the clearance is in so it
 asks for the approval, and the other cleared aircraft get their clearances amended (re-timed,
-same route). A reroute with no route is refused (409) and leaves the clearance in force. Every
-step is in the audit trail."""
+same route). A reroute with no route, or with no safe order of passing, is refused (409) and
+leaves the clearance in force. Every step is in the audit trail."""
 from __future__ import annotations
 
 import asyncio
@@ -197,4 +197,70 @@ async def _upload_refused(tmp_path):
         assert any(r.details.get("kind") == "upload_failed" for r in core.audit.rows(kind="alert"))
     finally:
         d.close()
+        await soc.stop()
+
+
+def test_a_reroute_with_no_safe_order_is_refused_and_changes_nothing(tmp_path):
+    asyncio.run(_no_safe_order(tmp_path))
+
+
+async def _no_safe_order(tmp_path):
+    """N172D, cleared and standing on N172B's route, rerouted to N172B's stand (9): each would
+    start within their separation of the other's route, so neither can hold short. Refused with
+    the reason, the clearance in force and the traffic as they were, no HOLD sent; audited."""
+    from soc.app import Soc
+    from soc.operations import CommandError
+
+    soc = Soc(_config(tmp_path))
+    await soc.start()
+    core = soc.core
+    peers = {a: FakeCompanion(soc.mavlink_port, s) for a, s in AIRCRAFT.items() if a in ("N172B", "N172D")}
+    routes = core.map.to_json()["routes"]
+    try:
+        def pump() -> None:
+            for p in peers.values():
+                p.pump()
+
+        for a, p in peers.items():
+            p.telemetry(*routes[a][0])
+        assert await wait_for(lambda: all(core.fleet.by_id[a].position is not None for a in peers), 5, pump)
+        for a, p in peers.items():
+            p.request()
+        assert await wait_for(lambda: all(core.entries.get(a) is not None and core.entries[a].status == "pending"
+                                          for a in peers), 20, pump)
+        for a in peers:
+            core.command("alice", a, "approve")
+        first = core.entries["N172D"]
+        b_route = core.entries["N172B"].planned.route
+        d_route = first.planned.route
+        # N172D stops where its route runs along N172B's, well clear of N172B's stand
+        s = next(s for s in np.arange(20.0, d_route.length - 20.0, 1.0)
+                 if _off(d_route.point_at(s), b_route.points) < 0.5
+                 and np.linalg.norm(d_route.point_at(s) - b_route.points[0]) > 30.0)
+        here = d_route.point_at(float(s))
+        peers["N172D"].state = 3
+        peers["N172D"].telemetry(float(here[0]), float(here[1]))
+        assert await wait_for(lambda: np.hypot(*(np.asarray(core.fleet.by_id["N172D"].position) - here)) < 0.05,
+                              5, pump)
+        before = (dict(core.planner.traffic.flight_plans), core.planner.traffic.version,
+                  core.taxi_routes["N172D"].points)
+        holds_before = len(_pause(peers["N172D"], 0))
+        try:
+            core.reroute("alice", "N172D", "9")
+            raise AssertionError("a reroute with no safe order was accepted")
+        except CommandError as exc:
+            assert exc.status == 409 and "no safe order of passing" in str(exc), exc
+            assert "N172D" in str(exc) and "the clearance in force stays" in str(exc)
+        traffic = core.planner.traffic
+        assert (dict(traffic.flight_plans), traffic.version) == before[:2]
+        assert core.taxi_routes["N172D"].points == before[2]
+        assert core.entries["N172D"] is first and first.status == "approved"
+        pump()
+        assert len(_pause(peers["N172D"], 0)) == holds_before  # not held
+        refused = [r for r in core.audit.rows(kind="command") if r.aircraft == "N172D"
+                   and r.details.get("command") == "reroute"]
+        assert refused and refused[-1].operator == "alice" and "no safe order" in refused[-1].details["refused"]
+    finally:
+        for p in peers.values():
+            p.close()
         await soc.stop()
