@@ -616,8 +616,8 @@ def _total_order(conflicts: list[Conflict], forced: list[str], leaders: list[str
 
 # ------------------------------------------------------------------ timing
 def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflicts: list[Conflict],
-            params: CoordinationParams, ordered: tuple,
-            knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]]) -> dict[str, list[ZoneTiming]]:
+            params: CoordinationParams, ordered: tuple, knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]],
+            also_gates: Iterable[Hold] = ()) -> dict[str, list[ZoneTiming]]:
     """Delays per aircraft (separation "geometry"): the least that make each aircraft reach each
     hold ``gap_s`` after its leader passes the gate.
 
@@ -626,13 +626,13 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
     (``ZoneTiming.ramp_from``), so the time at a gate depends only on the delays of the holds
     before it, which the order has already fixed. ``knots``: filled with the timing knots made,
     by (aircraft, number of its delays then); given ones are taken as they are (a leader whose
-    timing stays)."""
+    timing stays). ``also_gates``: holds not timed here whose gates the aircraft timed must still
+    pass undelayed (their followers keep their timing)."""
     nodes, _succ, order = ordered
     gaps = [_gap(c, params) for c in conflicts]
     gates: dict[str, list[float]] = {a: [] for a in by_id}
-    for hs in holds.values():
-        for h in hs:
-            gates[h.leader].append(h.gate)
+    for h in [h for hs in holds.values() for h in hs] + [h for h in also_gates if h.leader in gates]:
+        gates[h.leader].append(h.gate)
     for g in gates.values():
         g.sort()
     hold_s = {a: [h.s for h in hs] for a, hs in holds.items()}  # sorted: holds are by arc length
@@ -803,7 +803,9 @@ def _retimed(plan: CoordinationPlan, moved: set[str], at: Mapping[str, tuple[flo
             if h.leader not in moved and h.leader not in by_id:
                 by_id[h.leader] = agents[h.leader]
                 knots[(h.leader, 0)] = plan.knots(h.leader)
-    delays = _delays(by_id, timing, conflicts, params, _ordered(timing, by_id), knots)
+    # the gates ahead of a re-timed aircraft whose followers keep their timing
+    kept = [h for a, hs in holds.items() if a not in moved for h in hs if h.leader in moved and h.gate > 1e-6]
+    delays = _delays(by_id, timing, conflicts, params, _ordered(timing, by_id), knots, kept)
     final = {}
     for a in moved:
         final[a] = knots.get((a, len(delays[a])))
