@@ -32,6 +32,22 @@ def _pause(peer: FakeCompanion, param1: float) -> list[int]:
             and m.param1 == param1]
 
 
+def _pump(peers: dict[str, FakeCompanion]):
+    """Reads what the SOC sent each stand-in."""
+    def pump() -> None:
+        for p in peers.values():
+            p.pump()
+    return pump
+
+
+async def _seen_at_their_starts(core, peers: dict[str, FakeCompanion], pump) -> None:
+    """Each stand-in reports from its route's first point until the SOC tracks it there."""
+    routes = core.map.to_json()["routes"]
+    for a, p in peers.items():
+        p.telemetry(*routes[a][0])
+    assert await wait_for(lambda: all(core.fleet.by_id[a].position is not None for a in peers), 5, pump)
+
+
 def test_reroute_of_a_taxiing_aircraft(tmp_path):
     asyncio.run(_reroute_taxiing(tmp_path))
 
@@ -43,16 +59,10 @@ async def _reroute_taxiing(tmp_path):
     await soc.start()
     core = soc.core
     peers = {a: FakeCompanion(soc.mavlink_port, s) for a, s in AIRCRAFT.items()}
-    routes = core.map.to_json()["routes"]
+    pump = _pump(peers)
     base = soc.web_url
     try:
-        def pump() -> None:
-            for p in peers.values():
-                p.pump()
-
-        for a, p in peers.items():
-            p.telemetry(*routes[a][0])
-        assert await wait_for(lambda: all(t.position is not None for t in core.fleet.tracks.values()), 5, pump)
+        await _seen_at_their_starts(core, peers, pump)
         # N172D (stand 10 to stand 6) and N172C (stand 5 to the A3 hold) are cleared and approved
         for a in ("N172D", "N172C"):
             peers[a].request()
@@ -215,15 +225,9 @@ async def _no_safe_order(tmp_path):
     await soc.start()
     core = soc.core
     peers = {a: FakeCompanion(soc.mavlink_port, s) for a, s in AIRCRAFT.items() if a in ("N172B", "N172D")}
-    routes = core.map.to_json()["routes"]
+    pump = _pump(peers)
     try:
-        def pump() -> None:
-            for p in peers.values():
-                p.pump()
-
-        for a, p in peers.items():
-            p.telemetry(*routes[a][0])
-        assert await wait_for(lambda: all(core.fleet.by_id[a].position is not None for a in peers), 5, pump)
+        await _seen_at_their_starts(core, peers, pump)
         for a, p in peers.items():
             p.request()
         assert await wait_for(lambda: all(core.entries.get(a) is not None and core.entries[a].status == "pending"
