@@ -16,10 +16,10 @@ that every place is used once; the one from the stand follows the other out and 
 * **re-plan after a delay**: the traffic (:class:`~safetaxi.core.traffic.Traffic`) of that
   plan, observed 3 s in with every aircraft where its plan has it but one (``a2``, a late
   approval: still at its stand, 3 s behind): the observation whose lateness triggers the
-  re-plan (the late one and the aircraft downstream of it re-timed from where they are, every
-  hold kept: :func:`~safetaxi.core.coordination.retime`), timed whole; ``retimed`` counts the
-  aircraft whose flight plan it changed. Then the same with each aircraft the late one in turn
-  (``replan_each_ms``; one that is still on its plan 3 s in, at a hold, does not re-plan).
+  re-plan (the late one and the aircraft its new timing pushes back re-timed from where they
+  are, every hold kept: :func:`~safetaxi.core.coordination.retime`), timed whole; ``retimed``
+  counts the aircraft whose flight plan it changed. Then the same with each aircraft the late
+  one in turn (``replan_each_ms``).
 """
 from __future__ import annotations
 
@@ -139,7 +139,8 @@ def run(repeats: int = 3) -> dict[str, Any]:
         "route_and_resolve_ms": _stats(total_ms[drop]), "replan_ms": _stats(replan_ms[drop]),
         "replans_done": f"{replanned}/{repeats + 1}", "retimed": max(retimed),
         "replan_each_ms": _stats([ms for ms, _d, _n in each]),
-        "retimed_each": {"median": float(np.median([n for _ms, _d, n in each])), "max": max(n for _ms, _d, n in each)},
+        "retimed_each": {"median": float(np.median([n for _ms, _d, n in each])),
+                         "max": max(n for _ms, _d, n in each)},
         "replans_done_each": f"{sum(d for _ms, d, _n in each)}/{len(each)}",
     }
     out["ok"] = (out["route_and_resolve_ms"]["median_ms"] <= TARGET_RESOLVE_MS
