@@ -1,0 +1,78 @@
+"""A re-plan amends only the clearances whose flight plan it changed: the SOC on its injected
+clocks, four signed companion stand-ins over real UDP taking their uploads with the real mission
+receiver; the last aircraft through the intersection falls behind (it stays at its start), the
+others report where their plans have them."""
+from __future__ import annotations
+
+import asyncio
+
+from soc.operations import SocCore
+
+from .helpers import AIRCRAFT, FakeCompanion, load, wait_for
+from .test_tracked import Clock
+
+
+def test_a_replan_amends_only_the_aircraft_it_re_timed(tmp_path):
+    asyncio.run(_replan(tmp_path))
+
+
+async def _replan(tmp_path):
+    mono, wall = Clock(1000.0), Clock(1_790_000_000.0)
+    core = SocCore(load(tmp_path), mono=mono, wall=wall)
+    await core.endpoint.open()
+    peers = {a: FakeCompanion(core.endpoint.port, s) for a, s in AIRCRAFT.items()}
+    routes = core.map.to_json()["routes"]
+
+    def step(dt: float) -> None:
+        mono.t += dt
+        wall.t += dt
+        core.tick()
+        for p in peers.values():
+            p.pump()
+
+    def replans() -> list:
+        return [r for r in core.audit.rows(kind="system") if r.details.get("event") == "replan"]
+
+    try:
+        for a, p in peers.items():
+            p.telemetry(*routes[a][0])
+        assert await wait_for(lambda: all(core.fleet.by_id[a].position is not None for a in peers), 5,
+                              lambda: step(0.0))
+        for p in peers.values():
+            p.request()
+        assert await wait_for(lambda: all(core.entries.get(a) is not None and core.entries[a].status == "pending"
+                                          for a in peers), 20, lambda: step(0.02))
+        for a in peers:
+            core.command("alice", a, "approve")
+        traffic = core.planner.traffic
+        (order,) = [o for o in traffic.plan.passing_order.values() if len(o) == len(peers)]
+        late = order[-1]  # the last one through: no one waits on it
+        uploads = {a: len(p.accepted) for a, p in peers.items()}
+        versions = {a: fp.version for a, fp in traffic.flight_plans.items()}
+        for _ in range(300):  # 30 s on the SOC's clocks, at the traffic's period
+            step(0.1)
+            t = core.planner.t(wall.t)
+            for a, p in peers.items():
+                if a == late:
+                    p.telemetry(*routes[a][0])
+                else:
+                    s, _v, _a = traffic.flight_plans[a].reference.progress(t)
+                    p.telemetry(*traffic.members[a].route.point_at(s))
+            await asyncio.sleep(0.002)  # the SOC's endpoint takes them in
+            if replans():
+                break
+        (replan,) = replans()[:1]
+        assert replan.details["lateness_s"][late] > 1.0 and replan.details["retimed"] == [late], replan.details
+        # its amendment goes up; the others keep the flight plans and clearances they have
+        assert await wait_for(lambda: len(peers[late].accepted) > uploads[late], 10, lambda: step(0.02))
+        amended = peers[late].accepted[-1][1]
+        assert amended.amends is not None
+        for a in peers:
+            if a != late:
+                assert len(peers[a].accepted) == uploads[a], a
+                assert traffic.flight_plans[a].version == versions[a], a
+        assert traffic.flight_plans[late].version == traffic.version > versions[late]
+    finally:
+        for p in peers.values():
+            p.close()
+        core.close()
