@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -730,12 +730,18 @@ def retime(plan: CoordinationPlan, late: Iterable[str], going: Iterable[str], at
     if params.separation != GEOMETRY:
         raise ValueError("re-timing keeps the geometry's holds: separation must be \"geometry\"")
     going = set(going)
+    # the holds on an aircraft that left the plan (no longer an agent) go with this re-timing,
+    # and their followers are re-timed without them
+    gone = {a for a, hs in plan.holds.items() if a in plan.agents and any(h.leader not in plan.agents for h in hs)}
+    if gone:
+        plan = replace(plan, holds={a: [h for h in hs if h.leader in plan.agents] for a, hs in plan.holds.items()
+                                    if a in plan.agents})
     waits_on: dict[str, list[Hold]] = {}  # per leader: the holds ahead waiting on a gate of it ahead
     for a in going:
         for h in plan.holds[a]:
             if at[h.leader][0] < h.gate - 1e-6 and h.s >= at[a][0] - params.hold_margin_m - 1e-9:
                 waits_on.setdefault(h.leader, []).append(h)
-    moved, hops = set(late) & going, 0
+    moved, hops = (set(late) | gone) & going, 0
     while True:
         timed = _retimed(plan, moved, at, t, params)
         pushed = {h.aircraft for a in moved for h in waits_on.get(a, ()) if h.aircraft not in moved

@@ -170,3 +170,23 @@ def test_a_flight_plan_kept_through_many_re_plans_can_still_be_taken():
     assert traffic.flight_plans[leader] is kept and traffic.version > kept.version + KEEP_VERSIONS
     traffic.take(leader, kept.version)
     assert traffic.acting[leader] is kept
+
+
+def test_the_holds_on_an_aircraft_that_left_the_traffic_go_with_the_next_re_plan():
+    """An aircraft withdrawn (it asked anew and its new plan was refused) is no leader any more:
+    the next re-plan re-times its followers without their holds on it."""
+    traffic = _traffic([[(-4, 0), (0, 0), (4, 0)], [(0, -5.5), (0, 0), (0, 3.2)]], [1, 2])
+    (leader,) = {h.leader for hs in traffic.plan.holds.values() for h in hs}
+    follower = "a1" if leader == "a0" else "a0"
+    speeds = _on_plan(traffic, 1.0)
+    traffic.withdraw(leader)
+    assert traffic.replan(1.0, speeds, set(), {follower})
+    fp = traffic.flight_plans[follower]
+    assert set(traffic.flight_plans) == {follower} and fp.version == traffic.version and fp.holds == ()
+    assert traffic.plan.holds[follower] == [] and leader not in traffic.plan.holds
+    # and one that waits on no one late: the same
+    traffic = _traffic([[(-4, 0), (0, 0), (4, 0)], [(0, -5.5), (0, 0), (0, 3.2)]], [1, 2])
+    speeds = _on_plan(traffic, 1.0)
+    traffic.withdraw(leader)
+    assert traffic.replan(1.0, speeds, set(), set())
+    assert traffic.flight_plans[follower].holds == ()
