@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import asyncio
 
+import numpy as np
+
 from soc.operations import SocCore
 
 from .helpers import AIRCRAFT, FakeCompanion, load, wait_for
@@ -50,15 +52,19 @@ async def _replan(tmp_path):
         uploads = {a: len(p.accepted) for a, p in peers.items()}
         versions = {a: fp.version for a, fp in traffic.flight_plans.items()}
         for _ in range(300):  # 30 s on the SOC's clocks, at the traffic's period
-            step(0.1)
-            t = core.planner.t(wall.t)
+            t = core.planner.t(wall.t + 0.1)
+            sent = {}
             for a, p in peers.items():
                 if a == late:
-                    p.telemetry(*routes[a][0])
+                    sent[a] = np.asarray(routes[a][0], float)
                 else:
                     s, _v, _a = traffic.flight_plans[a].reference.progress(t)
-                    p.telemetry(*traffic.members[a].route.point_at(s))
-            await asyncio.sleep(0.002)  # the SOC's endpoint takes them in
+                    sent[a] = traffic.members[a].route.point_at(s)
+                p.telemetry(*sent[a])
+            # the SOC has taken them in before its clocks move on
+            assert await wait_for(lambda: all(np.hypot(*(np.asarray(core.fleet.by_id[a].position) - sent[a])) < 0.02
+                                              for a in peers), 5, lambda: step(0.0))
+            step(0.1)
             if replans():
                 break
         (replan,) = replans()[:1]
