@@ -210,11 +210,12 @@ class Traffic:
     def replan(self, t: float, speeds: Mapping[str, float], arrived: set[str], who: set[str] | None = None) -> bool:
         """Time ``who`` (None: every aircraft not arrived) and the aircraft their new timing
         pushes back again now, from their progress and speed, keeping every order (module text);
-        False (the plan in force stays) if no timing is safe."""
+        False (the plan in force stays) if no timing is safe or none of them is still going."""
         self.last_replan = t
         try:
             if self.params.separation == GEOMETRY:
-                self._retime(t, speeds, arrived, who)
+                if not self._retime(t, speeds, arrived, who):
+                    return False
             else:
                 self._plan_again(t, speeds, arrived, ())
         except Unresolvable:
@@ -222,13 +223,16 @@ class Traffic:
         self.replans += 1
         return True
 
-    def _retime(self, t: float, speeds: Mapping[str, float], arrived: set[str], who: set[str] | None) -> None:
+    def _retime(self, t: float, speeds: Mapping[str, float], arrived: set[str], who: set[str] | None) -> bool:
         at = {a: (self.progress[a] - self.offsets[a], float(speeds.get(a, 0.0))) for a in self.plan.agents}
         going = [a for a in self.plan.agents
                  if a not in arrived and self.members[a].route.length - self.progress[a] >= 0.05]
         late = going if who is None else [a for a in going if a in who]
         plan, moved = retime(self.plan, late, going, at, t, self.intersections, self.params)
+        if not moved:
+            return False
         self._install(plan, {**self.offsets, **{a: self.progress[a] for a in moved}}, moved)
+        return True
 
     def admit(self, members: Sequence[Member], t: float, speeds: Mapping[str, float], arrived: set[str]) -> None:
         """New aircraft join: everyone is planned again from now; the orders in force stay and

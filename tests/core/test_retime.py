@@ -190,3 +190,11 @@ def test_the_holds_on_an_aircraft_that_left_the_traffic_go_with_the_next_re_plan
     traffic.withdraw(leader)
     assert traffic.replan(1.0, speeds, set(), set())
     assert traffic.flight_plans[follower].holds == ()
+
+
+def test_a_re_plan_with_no_one_still_going_keeps_the_plan_in_force():
+    traffic = _traffic([[(-4, 0), (0, 0), (4, 0)], [(0, -5.5), (0, 0), (0, 3.2)]], [1, 2])
+    speeds = _on_plan(traffic, 1.0)
+    plan, version = traffic.plan, traffic.version
+    assert not traffic.replan(1.0, speeds, {"a0"}, {"a0"})  # the one asked for has arrived
+    assert traffic.plan is plan and traffic.version == version and traffic.replans == 0
