@@ -461,8 +461,7 @@ class _Blocks:
         """The event graph of ``holds`` (nodes, successors) and its topological order (every
         node when it is acyclic)."""
         if self._graph is None or self._graph[0] is not holds:
-            nodes, succ = _event_graph(holds, self.by_id)
-            self._graph = (holds, (nodes, succ, _topological(nodes, succ)))
+            self._graph = (holds, _ordered(holds, self.by_id))
         return self._graph[1]
 
 
@@ -736,14 +735,16 @@ def retime(plan: CoordinationPlan, late: Iterable[str], going: Iterable[str], at
     if gone:
         plan = replace(plan, holds={a: [h for h in hs if h.leader in plan.agents] for a, hs in plan.holds.items()
                                     if a in plan.agents})
-    waits_on: dict[str, list[Hold]] = {}  # per leader: the holds ahead waiting on a gate of it ahead
-    for a in going:
-        for h in plan.holds[a]:
-            if at[h.leader][0] < h.gate - 1e-6 and h.s >= at[a][0] - params.hold_margin_m - 1e-9:
-                waits_on.setdefault(h.leader, []).append(h)
+    on: dict[str, list[Hold]] = {}  # per leader, the holds waiting on its gates
+    for hs in plan.holds.values():
+        for h in hs:
+            on.setdefault(h.leader, []).append(h)
+    # per leader: the holds ahead of a going aircraft, waiting on a gate of it ahead
+    waits_on = {leader: [h for h in hs if h.aircraft in going and at[leader][0] < h.gate - 1e-6
+                         and h.s >= at[h.aircraft][0] - params.hold_margin_m - 1e-9] for leader, hs in on.items()}
     moved, hops = (set(late) | gone) & going, 0
     while True:
-        timed = _retimed(plan, moved, at, t, params)
+        timed = _timing(plan, moved, on, at, t, params)
         pushed = {h.aircraft for a in moved for h in waits_on.get(a, ()) if h.aircraft not in moved
                   and timed.time_at(a, h.gate) + _gap(plan.conflicts[h.conflict], params)
                   > plan.time_at(h.aircraft, h.s) + 1e-3}
@@ -754,23 +755,31 @@ def retime(plan: CoordinationPlan, late: Iterable[str], going: Iterable[str], at
             moved = going  # pushing on hop by hop would cost more than one pass over all
         else:
             moved |= pushed
-    out = CoordinationPlan(timed.agents, timed.conflicts, plan.leaders, timed.holds,
-                           {**plan.delays, **timed.delays}, {}, plan.forced, timed.crossings, plan.orders)
+    shift = timed.shift
+    agents = {**plan.agents, **timed.agents}
+    holds = {a: timed.holds[a] if a in moved else [_shifted(h, shift) if h.leader in moved else h for h in hs]
+             for a, hs in plan.holds.items()}
+    conflicts = [c if c.a not in moved and c.b not in moved else
+                 Conflict(c.a, c.b, c.sep, c.cells - np.array([shift.get(c.a, 0.0), shift.get(c.b, 0.0)]), c.where,
+                          c.kind) for c in plan.conflicts]
+    crossings = [[(agents[x.id], (max(0.0, c[0] - shift[x.id]), c[1] - shift[x.id])) if x.id in moved else (x, c)
+                  for x, c in through if x.id not in moved or c[1] > shift[x.id]] for through in plan.crossings]
+    out = CoordinationPlan(agents, conflicts, plan.leaders, holds, {**plan.delays, **timed.delays}, {}, plan.forced,
+                           crossings, plan.orders)
     out._knots = {**{a: k for a, k in plan._knots.items() if a not in moved}, **timed.knots}
-    out.passing_order = _passing_orders(out, intersections, timed.crossings, plan.orders)
+    out.passing_order = _passing_orders(out, intersections, crossings, plan.orders)
     return out, moved
 
 
 @dataclass
-class _Retimed:
-    """The parts of a re-timed plan (:func:`retime`) for one set of re-timed aircraft."""
+class _Timing:
+    """The new timing of the aircraft re-timed (:func:`retime`), in their routes from where they
+    stand (``shift``: where that is on the plan's route)."""
 
     agents: dict[str, Agent]
-    conflicts: list[Conflict]
-    holds: dict[str, list[Hold]]
-    delays: dict[str, list[ZoneTiming]]  # the re-timed aircraft's
-    knots: dict[str, tuple[np.ndarray, np.ndarray]]  # the re-timed aircraft's
-    crossings: Crossings
+    holds: dict[str, list[Hold]]  # the holds ahead of each
+    delays: dict[str, list[ZoneTiming]]
+    knots: dict[str, tuple[np.ndarray, np.ndarray]]
     shift: dict[str, float]
 
     def time_at(self, who: str, gate: float) -> float:
@@ -778,50 +787,43 @@ class _Retimed:
         return float(np.interp(gate - self.shift[who], *self.knots[who]))
 
 
-def _retimed(plan: CoordinationPlan, moved: set[str], at: Mapping[str, tuple[float, float]], t: float,
-             params: CoordinationParams) -> _Retimed:
-    shift = {a: at[a][0] for a in moved}
-    agents = dict(plan.agents)
-    for a in moved:
+def _timing(plan: CoordinationPlan, moved: set[str], on: Mapping[str, list[Hold]],
+            at: Mapping[str, tuple[float, float]], t: float, params: CoordinationParams) -> _Timing:
+    """The ``moved`` aircraft timed again from where they stand; ``on``: per leader, the holds
+    waiting on its gates."""
+    order = moved
+    shift = {a: at[a][0] for a in order}
+    agents, holds, timing = {}, {}, {}  # timing: the holds it is timed at, their gates not passed
+    for a in order:
         x, cut = plan.agents[a], shift[a]
         agents[a] = Agent(a, x.route.between(cut, x.route.length) if cut > 0.0 else x.route, x.priority, x.speed,
                           x.accel, x.radius, max(t, x.start_time), max(at[a][1], 0.0),
                           tuple(max(0.0, h - cut) for h in x.holding if h >= cut - params.hold_margin_m))
-    holds: dict[str, list[Hold]] = {}
-    timing: dict[str, list[Hold]] = {}  # the holds a re-timed aircraft is timed at: their gates not passed
-    for a, hs in plan.holds.items():
-        if a in moved:
-            # a hold it stopped a touch past (within the margin) is where it stands
-            here = agents[a].route.point_at(0.0)
-            ahead = [h for h in hs if h.s - shift[a] >= -params.hold_margin_m - 1e-9]
-            holds[a] = [_shifted(h, shift, (float(here[0]), float(here[1]))) for h in ahead]
-            timing[a] = [x for h, x in zip(ahead, holds[a]) if at[h.leader][0] < h.gate - 1e-6]
-        else:
-            holds[a] = [_shifted(h, shift) if h.leader in moved else h for h in hs]
-    conflicts = [c if c.a not in moved and c.b not in moved else
-                 Conflict(c.a, c.b, c.sep, c.cells - np.array([shift.get(c.a, 0.0), shift.get(c.b, 0.0)]), c.where,
-                          c.kind) for c in plan.conflicts]
+        # a hold it stopped a touch past (within the margin) is where it stands
+        here = agents[a].route.point_at(0.0)
+        ahead = [h for h in plan.holds[a] if h.s - cut >= -params.hold_margin_m - 1e-9]
+        holds[a] = [_shifted(h, shift, (float(here[0]), float(here[1]))) for h in ahead]
+        timing[a] = [x for h, x in zip(ahead, holds[a]) if at[h.leader][0] < h.gate - 1e-6]
     # the leaders that keep their timing: their times at their gates, from the plan's knots
-    by_id = {a: agents[a] for a in moved}
+    by_id = dict(agents)
     knots: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
     for hs in timing.values():
         for h in hs:
-            if h.leader not in moved and h.leader not in by_id:
-                by_id[h.leader] = agents[h.leader]
+            if h.leader not in by_id:
+                by_id[h.leader] = plan.agents[h.leader]
                 knots[(h.leader, 0)] = plan.knots(h.leader)
     # the gates ahead of a re-timed aircraft whose followers keep their timing
-    kept = [h for a, hs in holds.items() if a not in moved for h in hs if h.leader in moved and h.gate > 1e-6]
-    delays = _delays(by_id, timing, conflicts, params, _ordered(timing, by_id), knots, kept)
+    kept = [x for a in order for h in on.get(a, ()) if h.aircraft not in moved
+            for x in (_shifted(h, shift),) if x.gate > 1e-6]
+    delays = _delays(by_id, timing, plan.conflicts, params, _ordered(timing, by_id), knots, kept)
     final = {}
-    for a in moved:
+    for a in order:
         final[a] = knots.get((a, len(delays[a])))
         if final[a] is None:  # (the timing asked for no time of it after its last delay)
             x = agents[a]
             final[a] = timing_knots(x.route, x.speed, x.accel, x.start_time, sorted(delays[a], key=lambda z: z.s_in),
                                     x.v0)
-    crossings = [[(agents[x.id], (max(0.0, c[0] - shift[x.id]), c[1] - shift[x.id])) if x.id in moved else (x, c)
-                  for x, c in through if x.id not in moved or c[1] > shift[x.id]] for through in plan.crossings]
-    return _Retimed(agents, conflicts, holds, {a: delays[a] for a in moved}, final, crossings, shift)
+    return _Timing(agents, holds, {a: delays[a] for a in order}, final, shift)
 
 
 def _gap(c: Conflict, params: CoordinationParams) -> float:
@@ -837,6 +839,8 @@ def _shifted(h: Hold, shift: Mapping[str, float], here: tuple[float, float] | No
 
 
 def _ordered(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> tuple:
+    """The event graph of ``holds`` (nodes, successors) and its topological order (every node
+    when it is acyclic)."""
     nodes, succ = _event_graph(holds, by_id)
     return nodes, succ, _topological(nodes, succ)
 
