@@ -791,7 +791,7 @@ def _timing(plan: CoordinationPlan, moved: set[str], on: Mapping[str, list[Hold]
             at: Mapping[str, tuple[float, float]], t: float, params: CoordinationParams) -> _Timing:
     """The ``moved`` aircraft timed again from where they stand; ``on``: per leader, the holds
     waiting on its gates."""
-    order = moved
+    order = [a for a in plan.agents if a in moved]  # the plan's order, not the set's (it varies with the hash seed)
     shift = {a: at[a][0] for a in order}
     agents, holds, timing = {}, {}, {}  # timing: the holds it is timed at, their gates not passed
     for a in order:

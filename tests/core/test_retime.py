@@ -198,3 +198,44 @@ def test_a_re_plan_with_no_one_still_going_keeps_the_plan_in_force():
     plan, version = traffic.plan, traffic.version
     assert not traffic.replan(1.0, speeds, {"a0"}, {"a0"})  # the one asked for has arrived
     assert traffic.plan is plan and traffic.version == version and traffic.replans == 0
+
+
+_DIGEST = """
+import hashlib, sys
+import numpy as np
+from safetaxi.campaign.run import scenario_of
+from safetaxi.core.planner import coordination_params, intersections_of, members_of
+from safetaxi.core.traffic import Traffic
+out = hashlib.sha256()
+for seed in range(16):
+    sc = scenario_of("intrail", seed, None)
+    members = members_of(sc)
+    for late in [m.id for m in members][:3]:
+        tr = Traffic(members, intersections_of(sc), coordination_params(sc), dt=sc.dt, replan_tolerance_s=1.5,
+                     replan_interval_s=2.0)
+        for t in (4.0, 8.0):
+            positions, speeds = {}, {}
+            for a in tr.plan.agents:
+                s_k, t_k = tr.plan.knots(a)
+                s = float(np.interp(t - (4.0 if a == late else 0.0), t_k, s_k))
+                positions[a] = tr.members[a].route.point_at(tr.offsets[a] + s)
+                speeds[a] = 0.0 if a == late else float(tr.members[a].speed)
+            tr.observe(t, positions, speeds, set())
+            for a in tr.plan.agents:
+                out.update(a.encode() + np.concatenate(tr.plan.knots(a)).tobytes())
+print(out.hexdigest())
+"""
+
+
+def test_a_re_plan_does_not_depend_on_the_hash_seed():
+    """The re-timed aircraft are timed in the plan's order: a set's order of ids changes with
+    Python's hash seed (between the workers of a campaign's pool, a Ray cluster's nodes)."""
+    import subprocess
+    import sys
+
+    from safetaxi.paths import program_env
+
+    digests = {subprocess.run([sys.executable, "-c", _DIGEST], env={**program_env(), "PYTHONHASHSEED": str(seed)},
+                              capture_output=True, text=True, check=True, timeout=300).stdout.strip()
+               for seed in (1, 2, 3, 4)}
+    assert len(digests) == 1, digests
