@@ -8,10 +8,10 @@ import asyncio
 
 import numpy as np
 
+from safetaxi.clock import ManualClock
 from soc.operations import SocCore
 
 from .helpers import AIRCRAFT, FakeCompanion, load, wait_for
-from .test_tracked import Clock
 
 
 def test_a_replan_amends_only_the_aircraft_it_re_timed(tmp_path):
@@ -19,15 +19,15 @@ def test_a_replan_amends_only_the_aircraft_it_re_timed(tmp_path):
 
 
 async def _replan(tmp_path):
-    mono, wall = Clock(1000.0), Clock(1_790_000_000.0)
-    core = SocCore(load(tmp_path), mono=mono, wall=wall)
+    mono, wall = ManualClock(1000.0), ManualClock(1_790_000_000.0)
+    core = SocCore(load(tmp_path), mono=mono.now, wall=wall.now)
     await core.endpoint.open()
     peers = {a: FakeCompanion(core.endpoint.port, s) for a, s in AIRCRAFT.items()}
     routes = core.map.to_json()["routes"]
 
     def step(dt: float) -> None:
-        mono.t += dt
-        wall.t += dt
+        mono.advance(dt)
+        wall.advance(dt)
         core.tick()
         for p in peers.values():
             p.pump()
@@ -52,7 +52,7 @@ async def _replan(tmp_path):
         uploads = {a: len(p.accepted) for a, p in peers.items()}
         versions = {a: fp.version for a, fp in traffic.flight_plans.items()}
         for _ in range(300):  # 30 s on the SOC's clocks, at the traffic's period
-            t = core.planner.t(wall.t + 0.1)
+            t = core.planner.t(wall.now() + 0.1)
             sent = {}
             for a, p in peers.items():
                 if a == late:
