@@ -9,7 +9,9 @@ Clearance queue, per aircraft (``ClearanceEntry.status``)::
         any --Abort--> aborted;  upload refused / timed out --> failed
         pending / uploading, re-planned with a newer batch --> superseded
         approved (or failed, in the traffic), rerouted by an operator --> superseded, and
-            a new entry: uploading (the aircraft held) --MISSION_ACK ok--> pending (resumed)
+            a new entry: stopping (the aircraft held) --at rest, re-planned from there-->
+            uploading --MISSION_ACK ok--> pending (resumed)
+        stopping --not at rest in time, or no route / safe order from there--> failed
 
 Clearance requests (COMMAND_LONG ARM_AUTHORIZATION_REQUEST) are answered:
 ``IN_PROGRESS`` while the entry waits for planning, upload or the operator;
@@ -43,11 +45,17 @@ Reroute (an operator's, on a layout): an aircraft not in the traffic, or whose
 clearance is requested or pending, gets the new route and is planned along it
 with the next batch. A cleared one (in the traffic: approved, or a rerouted
 clearance that failed to go up) is re-planned at once on the route from where
-it comes to rest, the others keeping theirs (amended as after a re-plan); it is
-held, its new clearance uploaded, resumed once that is in (it does not move: it
-holds a clearance not approved, and asks) and approved as a new clearance is.
-Refused (nothing changed): no route, no safe order, not connected, an upload
-under way. A failed upload leaves it held; its resume is refused.
+it is expected to come to rest, the others keeping theirs (amended as after a
+re-plan), and held. Once its telemetry says it is holding and at rest (what it
+would still roll, v^2 / 2a, under a tenth of the goal tolerance), it is planned
+again along the route from where it stands: where it stopped, not where it was
+expected to (a harder or softer stop, a HOLD that came late). That clearance
+is uploaded, and it is resumed once that is in (it does not move: it holds a
+clearance not approved, and asks) and approved as a new clearance is. The HOLD
+goes out again every ``RELEASE_RESEND_S`` until then. Refused (nothing
+changed): no route, no safe order, not connected, an upload under way. Not at
+rest within ``v / a + REST_MARGIN_S``, no route or no safe order from where it
+stopped, or a failed upload: it stays held, its resume refused.
 """
 from __future__ import annotations
 
@@ -76,7 +84,7 @@ from .refusals import CounterWatch, RefusalLog
 
 log = logging.getLogger("soc")
 
-ACTIVE = ("requested", "uploading", "pending", "approved")
+ACTIVE = ("requested", "stopping", "uploading", "pending", "approved")
 STATE_READY, STATE_CLEARED, STATE_HOLDING, STATE_ARRIVED = 1, 2, 4, 5
 # An aircraft asks for approval as soon as the upload completes, before its telemetry says
 # "cleared": a request this soon after the upload, while it still reports "ready", is that ask.
@@ -86,6 +94,8 @@ AUTO_OPERATOR = "auto"  # the operator name of ``[planning] auto_approve`` decis
 TRAFFIC_PERIOD_S = 0.1  # the traffic watches the aircraft this often (their control period)
 RELEASE_RESEND_S = 1.0  # a release not yet acted on (the aircraft not past its hold) goes out again
 AMEND_RETRY_S = 2.0  # a failed amendment upload is tried again after this
+REST_ROLL_SHARE = 0.1  # at rest: it would roll less than this share of the goal tolerance
+REST_MARGIN_S = 5.0  # a rerouted aircraft is at rest within v / a + this of its hold, or its reroute fails
 #: an aircraft with a value refused this recently has its position distrusted: no planning,
 #: and the ``implausible`` alert stays raised
 IMPLAUSIBLE_HOLD_S = 5.0
@@ -115,6 +125,10 @@ class ClearanceEntry:
     amending: bool = False  # an amendment of its clearance is being uploaded
     amend_after: float = 0.0  # monotonic s: no new amendment before (after a failed one)
     rerouted_by: str = ""  # the operator whose reroute of a cleared aircraft made it (held until it is in)
+    reroute_to: str = ""  # that reroute's destination (a stand or holding position)
+    held_at: float = 0.0  # monotonic s: the reroute's HOLD went out
+    rest_by: float = 0.0  # monotonic s: at rest by then, or the reroute fails
+    hold_again_at: float = 0.0  # monotonic s: its HOLD goes out again (a lost one), until at rest
 
     def to_json(self) -> dict[str, Any]:
         c = self.planned.clearance if self.planned else None
@@ -227,7 +241,7 @@ class SocCore:
                 self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_DENIED,
                                           reason=mavlink.MAV_ARM_AUTH_DENIED_REASON_GENERIC)
                 return
-        elif cur is not None and cur.status in ("requested", "uploading", "pending"):
+        elif cur is not None and cur.status in ("requested", "stopping", "uploading", "pending"):
             cur.repeats += 1
             self.fleet.answer_request(tr.id, mavlink.MAV_RESULT_IN_PROGRESS)
             return
@@ -354,6 +368,7 @@ class SocCore:
         """Releases, re-plans and amendments (module text)."""
         if self.planner.traffic is None:
             return
+        self._come_to_rest(now, wall)
         positions = {tr.id: tr.position for tr in self.fleet.tracks.values()
                      if tr.position is not None and not self._position_distrusted(tr, now)}
         waiting = {a for a, e in self.entries.items() if e.status != "approved"}
@@ -509,6 +524,9 @@ class SocCore:
             else:
                 self._close(e, "denied")
         else:
+            if what == "resume" and e is not None and e.rerouted_by and e.status in ("stopping", "uploading"):
+                # resumed, it would go on along the route it is no longer planned on
+                raise CommandError(409, f"{aircraft} is held for its reroute until the new clearance is in")
             if what == "resume" and e is not None and e.rerouted_by and e.status == "failed":
                 # it holds the clearance it had, which the traffic no longer plans it on
                 raise CommandError(409, f"{aircraft}'s rerouted clearance did not go up ({e.error}): it stays held; "
@@ -550,9 +568,10 @@ class SocCore:
         if af is None:
             raise CommandError(409, "the map is no airport layout: nothing to route on")
         e = self.entries.get(aircraft)
-        if e is not None and e.status == "uploading":
-            raise self._refuse_reroute(operator, aircraft, to, f"{aircraft}'s clearance is being uploaded: reroute "
-                                                                "once it is in")
+        if e is not None and e.status in ("stopping", "uploading"):
+            raise self._refuse_reroute(operator, aircraft, to, f"{aircraft}'s clearance is being "
+                                       + ("uploaded" if e.status == "uploading" else "planned as it comes to rest")
+                                       + ": reroute once it is in")
         if self._graph is None:
             self._graph = TaxiwayGraph(af)
         cleared = e is not None and e.status not in ("requested", "pending") and self.planner.in_traffic(aircraft)
@@ -606,10 +625,9 @@ class SocCore:
     def _reroute_cleared(self, operator: str, tr: AircraftTrack, e: ClearanceEntry, r: Any, to: str,
                          start: tuple[float, float]) -> dict[str, Any]:
         """The reroute of an aircraft in the traffic (module text): the traffic re-planned with
-        its new route (the others keep theirs, re-timed, amended as after any re-plan), the
-        aircraft held, the new clearance uploaded (a new one, not an amendment: the route
-        changed) and, once in, approved as a new clearance is ([planning] auto_approve or the
-        operator). No safe order: refused, the clearance in force stays."""
+        its new route from where it is expected to stop (the others keep theirs, re-timed,
+        amended as after any re-plan) and the aircraft held; its clearance is planned once it is
+        at rest (:meth:`_come_to_rest`). No safe order: refused, the clearance in force stays."""
         if tr.link.address is None:  # nothing could be held or uploaded: nothing is changed
             raise self._refuse_reroute(operator, tr.id, to, f"{tr.id} is not connected: the clearance in force stays")
         wall, now = self.wall(), self.mono()
@@ -618,23 +636,22 @@ class SocCore:
         old_route = {"clearance_id": old, "status": e.status, "to": self._destination(was) if was is not None else None,
                      "via": list(was.taxiways) if was is not None else None}
         try:
-            pc = self.planner.reroute(tr.id, r.points, epoch=wall, speeds=self._speeds(),
-                                      holding_positions=r.holding_points(),
-                                      clearance_id=self._next_clearance_id % (MAX_CLEARANCE_ID + 1))
+            pc = self._plan_reroute(tr.id, r, wall)
         except Unresolvable as exc:
             raise self._refuse_reroute(operator, tr.id, to, f"no safe order of passing along the new route: "
                                        f"{exc.reason}; the clearance in force stays") from None
         except ValueError as exc:
             raise self._refuse_reroute(operator, tr.id, to, str(exc)) from None
-        self._next_clearance_id += 1
-        self.last_plan = self.planner.last
         self.audit.append("command", operator=operator, aircraft=tr.id, details={
             "command": "reroute", "to": to, "via": list(r.taxiways), "length_m": round(r.length, 2),
             "from_position": [round(float(c), 3) for c in start], "superseded": True, "old": old_route,
-            "new": {"clearance_id": pc.clearance.clearance_id, "to": to, "via": list(r.taxiways)}})
+            "new": {"to": to, "via": list(r.taxiways)}})
         e.status, e.error = "superseded", f"rerouted by {operator}"  # it stays in the traffic: no _close
-        new = ClearanceEntry(tr.id, tr.system_id, wall, planned=pc, batch_epoch=pc.epoch, start=start,
-                             rerouted_by=operator)
+        v = max(float(tr.speed or 0.0), 0.0)
+        new = ClearanceEntry(tr.id, tr.system_id, wall, status="stopping", planned=pc, batch_epoch=pc.epoch,
+                             start=start, rerouted_by=operator, reroute_to=to, held_at=now,
+                             hold_again_at=now + RELEASE_RESEND_S,
+                             rest_by=now + v / self.map.scenario.planner.accel + REST_MARGIN_S)
         self.entries[tr.id] = new
         self.history.append(new)
         self.taxi_routes[tr.id] = r
@@ -644,10 +661,58 @@ class SocCore:
         self.audit.append("command", operator=operator, aircraft=tr.id, details={
             "command": "hold", "system_id": tr.system_id, "sent": sent,
             "why": "reroute: held until the new clearance is in"})
-        self._upload(new, now)  # a failed upload leaves it held (and holding the clearance it had)
         self.version += 1
         return {"ok": True, "aircraft": tr.id, "command": "reroute", "to": to, "via": list(r.taxiways),
-                "clearance_id": pc.clearance.clearance_id, "replaces": old}
+                "status": new.status, "replaces": old}
+
+    def _plan_reroute(self, aircraft: str, r: Any, wall: float) -> PlannedClearance:
+        """The traffic re-planned with ``aircraft`` on the layout route ``r`` (from its first
+        point, at rest there): its new clearance. ``Unresolvable`` / ``ValueError`` as
+        :meth:`TrafficPlanner.reroute` (nothing changes then)."""
+        pc = self.planner.reroute(aircraft, r.points, epoch=wall, speeds=self._speeds(),
+                                  holding_positions=r.holding_points(),
+                                  clearance_id=self._next_clearance_id % (MAX_CLEARANCE_ID + 1))
+        self._next_clearance_id += 1
+        self.last_plan = self.planner.last
+        return pc
+
+    def _come_to_rest(self, now: float, wall: float) -> None:
+        """Rerouted aircraft coming to rest (module text): at rest, planned from where they
+        stand and uploaded; the HOLD sent again meanwhile; not at rest in time: failed."""
+        from safetaxi.core.taxi_routing import NoRoute, RouteRequest, find_route
+
+        sc = self.map.scenario
+        for e in [e for e in self.entries.values() if e.status == "stopping"]:
+            tr = self.fleet.by_id[e.aircraft]
+            fresh = tr.last_position_at is not None and tr.last_position_at > e.held_at and tr.position is not None
+            if fresh and tr.state == STATE_HOLDING and tr.speed is not None \
+                    and tr.speed ** 2 / (2.0 * sc.planner.accel) <= REST_ROLL_SHARE * sc.goal_tolerance:
+                start = (float(tr.position[0]), float(tr.position[1]))
+                try:
+                    r = find_route(self._graph, RouteRequest(e.aircraft, start, e.reroute_to))
+                    pc = self._plan_reroute(e.aircraft, r, wall)
+                except (NoRoute, Unresolvable, ValueError) as exc:
+                    self._reroute_failed(e, f"no reroute to {e.reroute_to} from where it stopped: "
+                                            f"{exc.reason if isinstance(exc, Unresolvable) else exc}")
+                    continue
+                expected, e.planned, e.batch_epoch, e.start = e.start, pc, pc.epoch, start
+                self.taxi_routes[e.aircraft] = r
+                self.monitor.set_route(r)
+                self._audit_plan(e, pc, reason="reroute: at rest", operator=e.rerouted_by,
+                                 from_position=[round(c, 3) for c in start],
+                                 off_expected_m=round(math.dist(start, expected), 3) if expected else None)
+                self._upload(e, now)
+                self.version += 1
+            elif now >= e.rest_by:
+                self._reroute_failed(e, f"not at rest {e.rest_by - e.held_at:.1f} s after its hold")
+            elif now >= e.hold_again_at and tr.state != STATE_HOLDING:  # that HOLD lost
+                e.hold_again_at = now + RELEASE_RESEND_S
+                self.fleet.hold(e.aircraft)
+
+    def _reroute_failed(self, e: ClearanceEntry, why: str) -> None:
+        e.status, e.error = "failed", why
+        self.audit.append("alert", aircraft=e.aircraft, details={"kind": "reroute_failed", "error": why})
+        self.version += 1
 
     def hold_all(self, operator: str) -> dict[str, Any]:
         sent = {}

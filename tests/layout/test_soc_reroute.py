@@ -1,8 +1,8 @@
 """An operator reroutes a cleared, taxiing aircraft through the SOC's web API (login + CSRF):
-the SOC re-plans the traffic with the new route, holds the aircraft, uploads the new clearance
-over the mission protocol to a signed MAVLink peer, resumes it once the clearance is in so it
-asks for the approval, and the other cleared aircraft get their clearances amended (re-timed,
-same route). A reroute with no route, or with no safe order of passing, is refused (409) and
+the SOC re-plans the traffic with the new route, holds the aircraft, plans it again from where
+it comes to rest, uploads that clearance over the mission protocol to a signed MAVLink peer,
+resumes it once the clearance is in so it asks for the approval, and the other cleared aircraft
+get their clearances amended (re-timed, same route). A reroute with no route, or with no safe order of passing, is refused (409) and
 leaves the clearance in force. Every step is in the audit trail."""
 from __future__ import annotations
 
@@ -77,11 +77,11 @@ async def _reroute_taxiing(tmp_path):
                     assert r.status == 200, await r.text()
             first = core.entries["N172D"]
             old_id = first.planned.clearance.clearance_id
-            # N172D taxis: 40 m along its route, reporting taxiing
+            # N172D taxis: 40 m along its route at 3 m/s, reporting taxiing
             d = peers["N172D"]
             along = first.planned.route.point_at(40.0)
             d.state = 3
-            d.telemetry(float(along[0]), float(along[1]))
+            d.telemetry(float(along[0]), float(along[1]), speed=3.0)
             assert await wait_for(lambda: np.hypot(*(np.asarray(core.fleet.by_id["N172D"].position) - along)) < 0.05,
                                   5, pump)
 
@@ -98,12 +98,27 @@ async def _reroute_taxiing(tmp_path):
 
             c_before = core.entries["N172C"].planned.clearance
             # the reroute: from where it is to stand 1
+            sent_before = len(d.got)
             async with op.post(base + "api/aircraft/N172D/reroute", json={"to": "1"}) as r:
                 assert r.status == 200, await r.text()
                 out = await r.json()
-            new_id = out["clearance_id"]
-            assert out["replaces"] == old_id and new_id != old_id and out["via"][-1] == "L"
+            assert out["replaces"] == old_id and out["status"] == "stopping" and out["via"][-1] == "L"
             assert first.status == "superseded" and "alice" in first.error
+            # planned from where it would stop braking at the planner's acceleration, and held; its
+            # HOLD goes out again while its telemetry does not say holding
+            e = core.entries["N172D"]
+            expected_stop = 40.0 + 3.0 ** 2 / (2.0 * core.map.scenario.planner.accel)
+            assert e.status == "stopping"
+            assert np.linalg.norm(np.asarray(e.start) - first.planned.route.point_at(expected_stop)) < 0.05
+            assert await wait_for(lambda: len(_pause(d, 0)) >= holds_before + 2, 5, pump)
+            assert not any(m.get_type() == "MISSION_COUNT" for m in d.got[sent_before:])  # nothing up yet
+            # it stops harder than planned, 41 m along: its clearance is planned from there
+            rest = first.planned.route.point_at(41.0)
+            d.state = 4
+            d.telemetry(float(rest[0]), float(rest[1]))
+            assert await wait_for(lambda: e.status != "stopping", 5, pump)
+            new_id = e.planned.clearance.clearance_id
+            assert new_id != old_id
             assert await wait_for(lambda: any(c.clearance_id == new_id for _, c in d.accepted), 10, pump)
             at, new = next((k, c) for k, c in d.accepted if c.clearance_id == new_id)
             # held before the new clearance went up, resumed (to ask for its approval) once it was in
@@ -112,17 +127,16 @@ async def _reroute_taxiing(tmp_path):
             assert holds and holds[-1] < first_count < at
             assert await wait_for(lambda: any(k >= at for k in _pause(d, 1)), 5, pump)
             # the new mission: a new clearance (not an amendment) along the route found from where
-            # it stands to stand 1's stop point
-            expected = find_route(core._graph, RouteRequest("N172D", (float(along[0]), float(along[1])), "1"))
+            # it stopped to stand 1's stop point
+            expected = find_route(core._graph, RouteRequest("N172D", (float(rest[0]), float(rest[1])), "1"))
             wps = np.array([[w.east, w.north] for w in new.waypoints])
             assert new.amends is None
-            assert np.linalg.norm(wps[0] - along) < 0.05
+            assert np.linalg.norm(wps[0] - rest) < 0.05
             assert np.linalg.norm(wps[-1] - np.asarray(core.map.scenario.airfield.spot("1").position)) < 0.05
             assert max(_off(p, expected.points) for p in wps) < 1.0
             old_goal = np.asarray(first.planned.route.points[-1])
             assert np.linalg.norm(wps[-1] - old_goal) > 50.0  # somewhere else than stand 6
-            e = core.entries["N172D"]
-            assert e is not first and e.status == "pending" and e.rerouted_by == "alice"
+            assert core.entries["N172D"] is e and e.status == "pending" and e.rerouted_by == "alice"
             # approved as a new clearance is: by the operator
             async with op.post(base + "api/aircraft/N172D/approve", json={}) as r:
                 assert r.status == 200, await r.text()
@@ -142,10 +156,13 @@ async def _reroute_taxiing(tmp_path):
         assert rr[0].operator == "alice" and "X9" in rr[0].details["refused"]
         done = rr[-1].details
         assert rr[-1].operator == "alice" and done["old"]["clearance_id"] == old_id and done["old"]["to"] == "6"
-        assert done["new"] == {"clearance_id": new_id, "to": "1", "via": out["via"]}
+        assert done["new"] == {"to": "1", "via": out["via"]}
         assert done["old"]["via"] != done["new"]["via"]
         plan = [r for r in rows if r.kind == "plan" and r.details["clearance_id"] == new_id]
-        assert plan and plan[0].details["reason"] == "reroute" and plan[0].details["operator"] == "alice"
+        assert plan and plan[0].details["reason"] == "reroute: at rest" and plan[0].details["operator"] == "alice"
+        assert abs(plan[0].details["off_expected_m"] - (expected_stop - 41.0)) < 0.05
+        planned = [r for r in rows if r.kind == "plan" and r.details.get("reason") == "reroute"]
+        assert planned and planned[-1].id < plan[0].id and planned[-1].details["clearance_id"] != new_id
         hold = [r for r in rows if r.kind == "command" and r.details.get("command") == "hold"]
         assert hold and hold[-1].operator == "alice" and hold[-1].details["sent"] is True
         up = [r for r in rows if r.kind == "upload" and r.details["clearance_id"] == new_id]
@@ -154,7 +171,7 @@ async def _reroute_taxiing(tmp_path):
         assert resume and resume[-1].details["clearance_id"] == new_id
         dec = [r for r in rows if r.kind == "decision" and r.details.get("clearance_id") == new_id]
         assert dec and dec[0].operator == "alice"
-        order = [r.id for r in (rr[-1], plan[0], hold[-1], up[0], resume[-1], dec[0])]
+        order = [r.id for r in (rr[-1], planned[-1], hold[-1], plan[0], up[0], resume[-1], dec[0])]
         assert order == sorted(order)
         assert any(m.command == CMD_CLEARANCE_REQUEST and m.result == mavlink.MAV_RESULT_ACCEPTED
                    for m in d.of("COMMAND_ACK"))
@@ -189,9 +206,13 @@ async def _upload_refused(tmp_path):
         core.command("alice", "N172D", "approve")
         first = core.entries["N172D"]
         d.receiver.validator = lambda items: (_ for _ in ()).throw(ValueError("refused by the test"))
-        out = core.reroute("alice", "N172D", "1")
+        core.reroute("alice", "N172D", "1")
         e = core.entries["N172D"]
+        d.state = 4  # held, at rest where it stood
+        d.telemetry(*core.map.to_json()["routes"]["N172D"][0])
+        assert await wait_for(lambda: e.status != "stopping", 5, pump)
         assert await wait_for(lambda: e.status == "failed", 10, pump)
+        assert "not at rest" not in e.error
         # held, never resumed, its resume refused; the clearance it holds is the first one
         assert _pause(d, 0) and not _pause(d, 1)
         assert d.clearance.clearance_id == first.planned.clearance.clearance_id
@@ -202,7 +223,7 @@ async def _upload_refused(tmp_path):
             assert exc.status == 409 and "stays held" in str(exc)
         pump()
         assert not _pause(d, 1)
-        up = [r for r in core.audit.rows(kind="upload") if r.details["clearance_id"] == out["clearance_id"]]
+        up = [r for r in core.audit.rows(kind="upload") if r.details["clearance_id"] == e.planned.clearance.clearance_id]
         assert up and up[0].details["ok"] is False
         assert any(r.details.get("kind") == "upload_failed" for r in core.audit.rows(kind="alert"))
     finally:
@@ -268,3 +289,70 @@ async def _no_safe_order(tmp_path):
         for p in peers.values():
             p.close()
         await soc.stop()
+
+
+def test_a_rerouted_aircraft_that_does_not_come_to_rest_is_held_again_and_its_reroute_fails(tmp_path):
+    asyncio.run(_never_at_rest(tmp_path))
+
+
+async def _never_at_rest(tmp_path):
+    """The SOC on its injected clocks: N172D, rerouted while taxiing, never reports holding
+    (its HOLDs lost) and keeps moving. The HOLD goes out again each second; after v / a +
+    ``REST_MARGIN_S`` the reroute fails, no clearance goes up, and its resume is refused."""
+    from safetaxi.clock import ManualClock
+    from soc.operations import REST_MARGIN_S, CommandError, SocCore
+
+    mono, wall = ManualClock(1000.0), ManualClock(1_790_000_000.0)
+    core = SocCore(_config(tmp_path), mono=mono.now, wall=wall.now)
+    await core.endpoint.open()
+    d = FakeCompanion(core.endpoint.port, AIRCRAFT["N172D"])
+
+    def step(dt: float) -> None:
+        mono.advance(dt)
+        wall.advance(dt)
+        core.tick()
+        d.pump()
+
+    try:
+        d.telemetry(*core.map.to_json()["routes"]["N172D"][0])
+        assert await wait_for(lambda: core.fleet.by_id["N172D"].position is not None, 5, lambda: step(0.0))
+        d.request()
+        assert await wait_for(lambda: core.entries.get("N172D") is not None
+                              and core.entries["N172D"].status == "pending", 20, lambda: step(0.02))
+        core.command("alice", "N172D", "approve")
+        route = core.entries["N172D"].planned.route
+        d.state = 3
+        here = route.point_at(40.0)
+        d.telemetry(float(here[0]), float(here[1]), speed=3.0)
+        assert await wait_for(lambda: np.hypot(*(np.asarray(core.fleet.by_id["N172D"].position) - here)) < 0.05,
+                              5, lambda: step(0.0))
+        sent_before = len(d.got)
+        core.reroute("alice", "N172D", "1")
+        e = core.entries["N172D"]
+        assert e.status == "stopping"
+        limit = 3.0 / core.map.scenario.planner.accel + REST_MARGIN_S
+        t0 = mono.now()
+        s = 40.0
+        while e.status == "stopping" and mono.now() - t0 < limit + 1.0:
+            s += 0.3  # 3 m/s, reported at the traffic's period; the SOC takes each before its clock moves
+            p = route.point_at(s)
+            d.telemetry(float(p[0]), float(p[1]), speed=3.0)
+            assert await wait_for(lambda: np.hypot(*(np.asarray(core.fleet.by_id["N172D"].position) - p)) < 0.05,
+                                  5, lambda: step(0.0))
+            step(0.1)
+        assert e.status == "failed" and "not at rest" in e.error, (e.status, e.error)
+        assert limit - 0.2 <= mono.now() - t0 <= limit + 0.2
+        holds = [m for m in d.got[sent_before:] if m.get_type() == "COMMAND_LONG"
+                 and m.command == CMD_PAUSE_CONTINUE and m.param1 == 0]
+        assert len(holds) >= int(limit) - 1, len(holds)  # the first, and once a second after it
+        assert not any(m.get_type() == "MISSION_COUNT" for m in d.got[sent_before:])
+        try:
+            core.command("alice", "N172D", "resume")
+            raise AssertionError("a resume after a failed reroute went out")
+        except CommandError as exc:
+            assert exc.status == 409
+        alerts = [r for r in core.audit.rows(kind="alert") if r.details.get("kind") == "reroute_failed"]
+        assert alerts and alerts[-1].aircraft == "N172D" and "not at rest" in alerts[-1].details["error"]
+    finally:
+        d.close()
+        core.close()

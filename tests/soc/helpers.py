@@ -95,13 +95,16 @@ class FakeCompanion:
     def send(self, msg: Any) -> None:
         self.conn.mav.send(msg)
 
-    def telemetry(self, east: float, north: float, theta: float = 0.0) -> None:
+    def telemetry(self, east: float, north: float, theta: float = 0.0, speed: float = 0.0) -> None:
+        """Its state and pose (ENU m, heading ``theta`` rad CCW from East) moving at ``speed``
+        (m/s) along the heading."""
         lat, lon = GEO.to_geodetic(east, north)
         self.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                                     mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, self.state,
                                                     mavlink.MAV_STATE_STANDBY, 3))
+        vn, ve = (int(round(100.0 * speed * GEO.scale * f(theta))) for f in (math.sin, math.cos))
         self.send(mavlink.MAVLink_global_position_int_message(0, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                                              180000, 0, 0, 0, 0, 9000))
+                                                              180000, 0, vn, ve, 0, 9000))
         self.send(mavlink.MAVLink_attitude_message(0, 0, 0, math.pi / 2 - theta, 0, 0, 0))
         self.send(mavlink.MAVLink_named_value_float_message(0, b"state", float(self.state)))
         self.send(mavlink.MAVLink_named_value_float_message(0, b"solve_ms", 0.5))
