@@ -65,7 +65,7 @@ import numpy as np
 
 from .conflict import resolve
 from .conflicts import SAME_DIRECTION, Conflict, route_conflicts, sample_step
-from .reference import ZoneTiming, timing_knots
+from .reference import ZoneTiming, time_on, timing_knots
 from .route import Route, eta
 
 GEOMETRY, DELTA_T_SAFE = "geometry", "delta_t_safe"
@@ -172,6 +172,7 @@ class CoordinationPlan:
     crossings: list = field(default_factory=list, repr=False, compare=False)  # per intersection: (agent, (s_in, s_out))
     orders: dict[str, list[str]] = field(default_factory=dict, repr=False, compare=False)  # Alg. 1's v*
     _knots: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False, compare=False)
+    _lists: dict[str, tuple[list[float], list[float]]] = field(default_factory=dict, repr=False, compare=False)
 
     def zones(self, who: str) -> list[ZoneTiming]:
         """``who``'s delays as the reference's timing knots take them."""
@@ -187,8 +188,10 @@ class CoordinationPlan:
 
     def time_at(self, who: str, s: float) -> float:
         """When ``who``'s planned reference reaches arc length ``s``."""
-        s_k, t_k = self.knots(who)
-        return float(np.interp(s, s_k, t_k))
+        if who not in self._lists:
+            s_k, t_k = self.knots(who)
+            self._lists[who] = (s_k.tolist(), t_k.tolist())
+        return time_on(*self._lists[who], s)
 
 
 # ----------------------------------------------------------------------- resolution
@@ -636,14 +639,17 @@ def _delays(by_id: Mapping[str, Agent], holds: Mapping[str, list[Hold]], conflic
         g.sort()
     hold_s = {a: [h.s for h in hs] for a, hs in holds.items()}  # sorted: holds are by arc length
     delays: dict[str, list[ZoneTiming]] = {a: [] for a in by_id}
+    as_lists: dict[tuple[str, int], tuple[list[float], list[float]]] = {}
 
     def time_at(who: str, s: float) -> float:
         key = (who, len(delays[who]))  # an aircraft's delays only grow: their count names them
-        if key not in knots:
-            a = by_id[who]
-            knots[key] = timing_knots(a.route, a.speed, a.accel, a.start_time,
-                                      sorted(delays[who], key=lambda z: z.s_in), a.v0)
-        return float(np.interp(s, *knots[key]))
+        if key not in as_lists:
+            if key not in knots:
+                a = by_id[who]
+                knots[key] = timing_knots(a.route, a.speed, a.accel, a.start_time,
+                                          sorted(delays[who], key=lambda z: z.s_in), a.v0)
+            as_lists[key] = (knots[key][0].tolist(), knots[key][1].tolist())
+        return time_on(*as_lists[key], s)
 
     for v in order:
         who, s, kind = nodes[v]
@@ -781,10 +787,13 @@ class _Timing:
     delays: dict[str, list[ZoneTiming]]
     knots: dict[str, tuple[np.ndarray, np.ndarray]]
     shift: dict[str, float]
+    _lists: dict[str, tuple[list[float], list[float]]] = field(default_factory=dict)
 
     def time_at(self, who: str, gate: float) -> float:
         """When re-timed ``who`` reaches ``gate`` (arc length on its route of the plan in force)."""
-        return float(np.interp(gate - self.shift[who], *self.knots[who]))
+        if who not in self._lists:
+            self._lists[who] = (self.knots[who][0].tolist(), self.knots[who][1].tolist())
+        return time_on(*self._lists[who], gate - self.shift[who])
 
 
 def _timing(plan: CoordinationPlan, moved: set[str], on: Mapping[str, list[Hold]],

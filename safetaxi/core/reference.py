@@ -87,6 +87,26 @@ class ZoneTiming:
     ramp_from: float = 0.0
 
 
+def time_on(s_k: list[float], t_k: list[float], s: float) -> float:
+    """``np.interp(s, s_k, t_k)`` for one ``s`` on knots given as lists, to the bit (numpy's
+    formula and its choice of interval among repeated knots), without numpy's per-call cost:
+    the planner's timing passes ask tens of thousands of times."""
+    if s > s_k[-1]:
+        return t_k[-1]
+    if s < s_k[0]:
+        return t_k[0]
+    j = bisect.bisect_right(s_k, s) - 1  # s_k[j] <= s < s_k[j + 1]
+    if j == len(s_k) - 1 or s_k[j] == s:
+        return t_k[j]
+    slope = (t_k[j + 1] - t_k[j]) / (s_k[j + 1] - s_k[j])
+    t = slope * (s - s_k[j]) + t_k[j]
+    if t != t:  # nan one way: numpy tries the other, then a flat interval's value
+        t = slope * (s - s_k[j + 1]) + t_k[j + 1]
+        if t != t and t_k[j] == t_k[j + 1]:
+            t = t_k[j]
+    return t
+
+
 def timing_knots(
     route: Route, speed: float, accel: float, t_start: float, zones: list[ZoneTiming], v0: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -95,21 +95,23 @@ class Route:
         """
         pts = self.points
         out = [pts[0]]
+        xy = pts.tolist()  # the corners' geometry in floats: numpy's per-call cost is most of it
         for k in range(1, len(pts) - 1):
-            a, b, c = pts[k - 1], pts[k], pts[k + 1]
-            u1 = (b - a) / np.linalg.norm(b - a)
-            u2 = (c - b) / np.linalg.norm(c - b)
-            turn = float(np.arctan2(u1[0] * u2[1] - u1[1] * u2[0], float(np.dot(u1, u2))))
+            (ax, ay), (bx, by), (cx, cy) = xy[k - 1], xy[k], xy[k + 1]
+            ex, ey, fx, fy = bx - ax, by - ay, cx - bx, cy - by
+            n1, n2 = math.sqrt(ex * ex + ey * ey), math.sqrt(fx * fx + fy * fy)
+            u1x, u1y, u2x, u2y = ex / n1, ey / n1, fx / n2, fy / n2
+            turn = float(np.arctan2(u1x * u2y - u1y * u2x, u1x * u2x + u1y * u2y))
             if abs(turn) < 1e-6:
-                out.append(b)
+                out.append(pts[k])
                 continue
-            room = 0.5 * min(np.linalg.norm(b - a), np.linalg.norm(c - b))
-            r = min(radius, room / np.tan(abs(turn) / 2))
-            tangent = r * np.tan(abs(turn) / 2)
-            start = b - tangent * u1
-            normal = np.sign(turn) * np.array([-u1[1], u1[0]])
-            centre = start + r * normal
-            n_arc = max(2, int(np.ceil(r * abs(turn) / step)))
+            half = float(np.tan(abs(turn) / 2))
+            r = min(radius, 0.5 * min(n1, n2) / half)
+            tangent = r * half
+            start = np.array([bx - tangent * u1x, by - tangent * u1y])
+            sign = 1.0 if turn > 0 else -1.0
+            centre = start + r * np.array([sign * -u1y, sign * u1x])
+            n_arc = max(2, int(math.ceil(r * abs(turn) / step)))
             ang = np.linspace(0.0, 1.0, n_arc + 1) * turn
             cos, sin = np.cos(ang), np.sin(ang)
             rot = np.stack([np.stack([cos, -sin], axis=-1), np.stack([sin, cos], axis=-1)], axis=1)  # (n, 2, 2)

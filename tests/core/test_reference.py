@@ -1,7 +1,10 @@
 """Conflict-aware references: slots as boundary conditions, rest at the ends, no reversing."""
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from safetaxi.core.planner import plan_intersections, route_of, safetaxi_references
+from safetaxi.core.reference import time_on
 from safetaxi.core.route import Route, eta
 from safetaxi.files.scenario_file import load_scenario
 
@@ -68,3 +71,14 @@ def test_long_knot_intervals_are_cut_evenly_and_timed_by_the_law():
     for k in np.unique(np.searchsorted(base, added)):
         cut = np.concatenate([[base[k - 1]], added[(added > base[k - 1]) & (added < base[k])], [base[k]]])
         np.testing.assert_allclose(np.diff(cut), np.diff(cut)[0], rtol=0, atol=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.sampled_from([0.0, 0.5, 1.0, 1.25, 2.0, 3.5, 7.0]), min_size=1, max_size=9),
+       st.lists(st.floats(-50.0, 50.0), min_size=9, max_size=9), st.floats(-1.0, 8.0))
+def test_time_on_is_numpys_interpolation_to_the_bit(s_k, t_k, s):
+    """Repeated knots (a stop: s stays while t grows), the ends, a knot itself, and beyond."""
+    xs = np.sort(np.array(s_k))
+    ys = np.array(t_k[:len(xs)])
+    for x in (s, *xs.tolist()):
+        assert time_on(xs.tolist(), ys.tolist(), x) == float(np.interp(x, xs, ys))
