@@ -684,7 +684,8 @@ class SocCore:
         sc = self.map.scenario
         for e in [e for e in self.entries.values() if e.status == "stopping"]:
             tr = self.fleet.by_id[e.aircraft]
-            fresh = tr.last_position_at is not None and tr.last_position_at > e.held_at and tr.position is not None
+            fresh = tr.last_position_at is not None and tr.last_position_at > e.held_at and tr.position is not None \
+                and not self._position_distrusted(tr, now)  # never planned from a position it cannot be placed at
             if fresh and tr.state == STATE_HOLDING and tr.speed is not None \
                     and tr.speed ** 2 / (2.0 * sc.planner.accel) <= REST_ROLL_SHARE * sc.goal_tolerance:
                 start = (float(tr.position[0]), float(tr.position[1]))
