@@ -53,7 +53,8 @@ expected to (a harder or softer stop, a HOLD that came late). That clearance
 is uploaded, and it is resumed once that is in (it does not move: it holds a
 clearance not approved, and asks) and approved as a new clearance is. The HOLD
 goes out again every ``RELEASE_RESEND_S`` until then. Refused (nothing
-changed): no route, no safe order, not connected, an upload under way. Not at
+changed): no route, no safe order, not connected, in failsafe (the resume after
+the upload would end it: an operator's resume does), an upload under way. Not at
 rest within ``v / a + REST_MARGIN_S``, no route or no safe order from where it
 stopped, or a failed upload: it stays held, its resume refused.
 """
@@ -85,7 +86,7 @@ from .refusals import CounterWatch, RefusalLog
 log = logging.getLogger("soc")
 
 ACTIVE = ("requested", "stopping", "uploading", "pending", "approved")
-STATE_READY, STATE_CLEARED, STATE_HOLDING, STATE_ARRIVED = 1, 2, 4, 5
+STATE_READY, STATE_CLEARED, STATE_HOLDING, STATE_ARRIVED, STATE_FAILSAFE = 1, 2, 4, 5, 6
 # An aircraft asks for approval as soon as the upload completes, before its telemetry says
 # "cleared": a request this soon after the upload, while it still reports "ready", is that ask.
 TELEMETRY_LAG_S = 1.0
@@ -630,6 +631,9 @@ class SocCore:
         at rest (:meth:`_come_to_rest`). No safe order: refused, the clearance in force stays."""
         if tr.link.address is None:  # nothing could be held or uploaded: nothing is changed
             raise self._refuse_reroute(operator, tr.id, to, f"{tr.id} is not connected: the clearance in force stays")
+        if tr.state == STATE_FAILSAFE:  # the resume that follows the upload must not be what ends it
+            raise self._refuse_reroute(operator, tr.id, to, f"{tr.id} is in failsafe: an operator resumes it first; "
+                                                            "the clearance in force stays")
         wall, now = self.wall(), self.mono()
         old = e.planned.clearance.clearance_id if e.planned is not None else None
         was = self.taxi_routes.get(tr.id)
@@ -705,7 +709,8 @@ class SocCore:
                 self._upload(e, now)
                 self.version += 1
             elif now >= e.rest_by:
-                self._reroute_failed(e, f"not at rest {e.rest_by - e.held_at:.1f} s after its hold")
+                self._reroute_failed(e, f"not holding at rest {e.rest_by - e.held_at:.1f} s after its hold "
+                                        f"(it reports {state_name(tr.state)})")
             elif now >= e.hold_again_at and tr.state != STATE_HOLDING:  # that HOLD lost
                 e.hold_again_at = now + RELEASE_RESEND_S
                 self.fleet.hold(e.aircraft)

@@ -212,7 +212,7 @@ async def _upload_refused(tmp_path):
         d.telemetry(*core.map.to_json()["routes"]["N172D"][0])
         assert await wait_for(lambda: e.status != "stopping", 5, pump)
         assert await wait_for(lambda: e.status == "failed", 10, pump)
-        assert "not at rest" not in e.error
+        assert "not holding at rest" not in e.error
         # held, never resumed, its resume refused; the clearance it holds is the first one
         assert _pause(d, 0) and not _pause(d, 1)
         assert d.clearance.clearance_id == first.planned.clearance.clearance_id
@@ -340,7 +340,7 @@ async def _never_at_rest(tmp_path):
             assert await wait_for(lambda: np.hypot(*(np.asarray(core.fleet.by_id["N172D"].position) - p)) < 0.05,
                                   5, lambda: step(0.0))
             step(0.1)
-        assert e.status == "failed" and "not at rest" in e.error, (e.status, e.error)
+        assert e.status == "failed" and "not holding at rest" in e.error, (e.status, e.error)
         assert limit - 0.2 <= mono.now() - t0 <= limit + 0.2
         holds = [m for m in d.got[sent_before:] if m.get_type() == "COMMAND_LONG"
                  and m.command == CMD_PAUSE_CONTINUE and m.param1 == 0]
@@ -352,7 +352,53 @@ async def _never_at_rest(tmp_path):
         except CommandError as exc:
             assert exc.status == 409
         alerts = [r for r in core.audit.rows(kind="alert") if r.details.get("kind") == "reroute_failed"]
-        assert alerts and alerts[-1].aircraft == "N172D" and "not at rest" in alerts[-1].details["error"]
+        assert alerts and alerts[-1].aircraft == "N172D" and "not holding at rest" in alerts[-1].details["error"]
     finally:
         d.close()
         core.close()
+
+
+def test_a_reroute_of_an_aircraft_in_failsafe_is_refused(tmp_path):
+    asyncio.run(_in_failsafe(tmp_path))
+
+
+async def _in_failsafe(tmp_path):
+    """The SOC resumes a rerouted aircraft once its clearance is in; for one in failsafe that
+    resume would end the failsafe, which only an operator's resume may. Refused (409) with the
+    reason, nothing sent, the clearance in force kept; audited."""
+    from soc.app import Soc
+    from soc.operations import CommandError
+
+    soc = Soc(_config(tmp_path))
+    await soc.start()
+    core = soc.core
+    d = FakeCompanion(soc.mavlink_port, AIRCRAFT["N172D"])
+    try:
+        def pump() -> None:
+            d.pump()
+
+        start = core.map.to_json()["routes"]["N172D"][0]
+        d.telemetry(*start)
+        assert await wait_for(lambda: core.fleet.by_id["N172D"].position is not None, 5, pump)
+        d.request()
+        assert await wait_for(lambda: core.entries.get("N172D") is not None
+                              and core.entries["N172D"].status == "pending", 20, pump)
+        core.command("alice", "N172D", "approve")
+        first = core.entries["N172D"]
+        d.state = 6  # failsafe
+        d.telemetry(*start)
+        assert await wait_for(lambda: core.fleet.by_id["N172D"].state == 6, 5, pump)
+        sent_before = len(d.got)
+        try:
+            core.reroute("alice", "N172D", "1")
+            raise AssertionError("the reroute of an aircraft in failsafe was accepted")
+        except CommandError as exc:
+            assert exc.status == 409 and "in failsafe" in str(exc), exc
+        assert core.entries["N172D"] is first and first.status == "approved"
+        pump()
+        assert not any(m.get_type() in ("COMMAND_LONG", "MISSION_COUNT") for m in d.got[sent_before:])
+        refused = [r for r in core.audit.rows(kind="command") if r.details.get("command") == "reroute"]
+        assert refused and "in failsafe" in refused[-1].details["refused"]
+    finally:
+        d.close()
+        await soc.stop()
