@@ -17,7 +17,9 @@ harness's time (:meth:`ScriptedOperator.step`), never by a wall clock:
 * a new clearance (:meth:`set_clearance`, e.g. wait-and-go's crossing) is
   uploaded at once and approved on the request that follows; an amendment
   (:meth:`amend`, a re-plan of the clearance on board) is uploaded at once and
-  needs no approval; a release (:meth:`release`) of a hold goes out at once;
+  needs no approval (one that fails leaves the aircraft the clearance it has:
+  that one is on board again, and the next amendment waits ``AMEND_RETRY_S``,
+  as the SOC's does); a release (:meth:`release`) of a hold goes out at once;
 * when the aircraft reports ``ready`` or ``waiting_for_mocap`` after it had
   accepted our clearance, that clearance is no longer on board (a restarted
   companion keeps nothing; an abort voids it): the operator asks ``replan``
@@ -32,6 +34,7 @@ It records what it saw: the aircraft's taxi state (NAMED_VALUE_FLOAT
 """
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -50,7 +53,7 @@ from safetaxi.wire.mavlink.url import parse_link_url
 from .emulators.delay_line import DelayLine, send_due
 
 
-
+AMEND_RETRY_S = 2.0  # s: after a failed amendment upload, the next one waits this long (the SOC's)
 _MAX_DATAGRAM = 65535
 #: the companion's telemetry the operator counts but does not read (message id -> name)
 _COUNTED = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "GLOBAL_POSITION_INT",
@@ -116,6 +119,8 @@ class ScriptedOperator:
         self.clearance: Optional[TaxiClearance] = None
         self.uploader: Optional[MissionUploader] = None
         self.on_board = False  # the current clearance (or amendment) was accepted by the aircraft
+        self._kept: Optional[TaxiClearance] = None  # the clearance on board while an amendment of it goes up
+        self.amend_after = -math.inf  # scenario s: no amendment before (one failed)
         self.accepted = False  # a clearance set by set_clearance was (its amendments need no approval)
         self.approved = False  # ... and approved by us
         self.denying = False
@@ -182,14 +187,16 @@ class ScriptedOperator:
 
     def set_clearance(self, c: TaxiClearance) -> None:
         """Make ``c`` the clearance to upload (now, if the aircraft is reachable)."""
-        self.clearance = c
+        self.clearance, self._kept = c, None
         self.on_board = self.approved = self.accepted = False
         self.uploader = None
         self._start_upload()
 
     def amend(self, c: TaxiClearance) -> None:
         """Upload the amendment ``c`` of the clearance on board (now, if reachable); the
-        aircraft takes it without a new approval."""
+        aircraft takes it without a new approval; one that fails leaves it the clearance it has
+        (amended again ``AMEND_RETRY_S`` later, as the SOC does)."""
+        self._kept = self.clearance if self.on_board else self._kept
         self.clearance = c
         self.on_board = False
         self.uploader = None
@@ -285,7 +292,7 @@ class ScriptedOperator:
         if up is None:
             return
         if up.done:
-            self.uploader = None
+            self.uploader, self._kept = None, None
             self.on_board = self.accepted = True
             self.stats.uploads_done += 1
             self._note(f"clearance {self.clearance.clearance_id} accepted on board")
@@ -293,6 +300,9 @@ class ScriptedOperator:
             self.uploader = None
             self.stats.uploads_failed += 1
             self._note(f"upload failed: {up.error}")
+            if self._kept is not None:  # an amendment: the aircraft acts on the clearance it had
+                self.clearance, self.on_board, self._kept = self._kept, True, None
+                self.amend_after = self.t + AMEND_RETRY_S
 
     def _handle(self, m: Any) -> None:
         mtype = m.get_type()

@@ -7,7 +7,8 @@ plant truth: what the SOC sees through the companions' telemetry, without its la
 sends what follows through each aircraft's scripted SOC link: a release command for each hold
 released now, and again every ``RESEND_S`` for each one released and not yet passed (a lost
 command or ACK costs at most that), for the clearance on board; an amendment of a clearance
-on board made from an older plan than the one in force (one at a time). A clearance the
+on board made from an older plan than the one in force (one at a time; after one that failed,
+``AMEND_RETRY_S`` later). A clearance the
 aircraft accepted is the plan it acts on (:meth:`Traffic.take`).
 """
 from __future__ import annotations
@@ -56,7 +57,7 @@ class TrafficSoc:
                     self._release(aid, k)
         for aid, fp in self.traffic.flight_plans.items():
             a = self.aircraft[aid]
-            if aid in self.on_board and a.op.uploader is None and a.op.on_board \
+            if aid in self.on_board and a.op.uploader is None and a.op.on_board and t >= a.op.amend_after \
                     and self.version_of[(aid, self.on_board[aid])] != fp.version:
                 self._amend(aid)
 
