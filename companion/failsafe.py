@@ -15,7 +15,10 @@
   ``soc_lost``       no SOC HEARTBEAT for ``soc_timeout_s`` (3 s)
   ``solver``         ``solver_fail_limit`` consecutive control steps ended in
                      the controller's ``brake`` fallback (no converged or safe
-                     shifted plan)
+                     shifted plan); a brake of an aircraft already at rest on
+                     an infeasible solve does not count (it waits: no motion
+                     keeps it clear of a body the prediction brings near, and
+                     rest is the safe answer)
   ``deadline``       a control step (estimate -> solve -> command) took longer
                      than ``step_deadline_s`` of wall time
   ``actuator``       the actuator backend raised on send
@@ -82,6 +85,7 @@ class FailsafeMonitor:
         self.solver_fail_limit = int(solver_fail_limit)
         self.step_deadline_s = float(step_deadline_s)
         self.consecutive_brakes = 0
+        self.waits = 0  # brakes at rest on an infeasible solve (not counted as failures)
         self.deadline_misses = 0
         self.solver_failures = 0
         self.actuator_failures = 0
@@ -101,11 +105,14 @@ class FailsafeMonitor:
     def soc_heartbeat(self, now: float) -> None:
         self.soc.seen(now)
 
-    def control_step(self, source: str, step_s: float) -> set[str]:
+    def control_step(self, source: str, step_s: float, waits: bool = False) -> set[str]:
         """Report one control step (the controller's ``Command.source`` and its
-        wall duration); returns the event causes it raised."""
+        wall duration; ``waits``: a brake that keeps an aircraft at rest because its solve was
+        infeasible, which neither counts nor resets the count); returns the event causes it raised."""
         raised: set[str] = set()
-        if source == "brake":
+        if source == "brake" and waits:
+            self.waits += 1
+        elif source == "brake":
             self.consecutive_brakes += 1
         else:
             self.consecutive_brakes = 0

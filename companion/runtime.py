@@ -66,6 +66,7 @@ from safetaxi.files.foxglove_scene import horizon_entity, obstacle_entity
 from safetaxi.wire.mavlink.mission_transfer import MissionReceiver
 from safetaxi.wire.mavlink.signing import SigningStateStore, fc_link_whitelist
 from safetaxi.core.controller import MpcController
+from safetaxi.core.mpc import Status
 from safetaxi.core.model import predict_constant_velocity
 from safetaxi.core.order_guard import project_near
 from safetaxi.core.safety_net import Body, SafetyNet
@@ -590,9 +591,12 @@ class Companion:
             cmd = self.controller.control(x, xref, obs, radii, deadline_s=self.cfg.controller.deadline_s)
             u, source, solve_ms = cmd.u, cmd.source, float(cmd.result.solve_ms)
             plan_x = cmd.result.x
+            # at rest (one step's braking stops it) and no motion satisfies the constraints: it waits
+            waits = source == "brake" and cmd.result.status is Status.INFEASIBLE \
+                and float(x[3]) <= self.params.beta_max * self.dt
         except Exception:
             log.exception("controller raised")
-            u, source, solve_ms, plan_x = self.controller.brake(x), "brake", math.nan, None
+            u, source, solve_ms, plan_x, waits = self.controller.brake(x), "brake", math.nan, None, False
         bodies = [Body(o.name, o.position, o.velocity, o.radius, self.params.beta_max if o.name in self.peers else 0.0)
                   for o in obstacles]
         verdict = self.net.check(x, u, bodies)
@@ -623,7 +627,7 @@ class Companion:
         if source != "mpc":
             self.events[f"fallback_{source}"] += 1
         step_s = time.perf_counter() - t0
-        raised = self.monitor.control_step(source, step_s)
+        raised = self.monitor.control_step(source, step_s, waits)
         if actuator_error is not None:  # after control_step, which starts the step's events afresh
             self.monitor.actuator_failed()
             raised.add(ACTUATOR)

@@ -128,7 +128,8 @@ class FailsafeConfig:
         "doc": "safety net: how long after its state a command acts (mocap age, estimator, actuator link, "
                "motor lag); the last command acts meanwhile"})
     solver_fail_limit: int = field(default=3, metadata={"ge": 1, "le": 1000,
-                                                        "doc": "consecutive brake fallbacks -> failsafe"})
+                                                        "doc": "consecutive brake fallbacks -> failsafe "
+                                                               "(not one at rest on an infeasible solve: a wait)"})
     step_deadline_s: float = field(default=0.1, metadata={"gt": 0, "le": 10, "unit": "s",
                                                           "doc": "a control step longer than this -> failsafe"})
     mocap_recover_frames: int = field(default=0, metadata={

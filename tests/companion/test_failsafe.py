@@ -38,6 +38,18 @@ def test_never_heard_links_count_as_lost_after_timeout():
     assert FailsafeMonitor(start=0.0, fc_enabled=False).causes(10.0, 0.0) == {SOC_LOST}
 
 
+def test_a_brake_at_rest_on_an_infeasible_solve_is_a_wait_not_a_solver_failure():
+    m = FailsafeMonitor(start=0.0, solver_fail_limit=3, step_deadline_s=0.1)
+    for _ in range(10):  # waiting at rest: no motion is safe, and rest is the safe answer
+        assert m.control_step("brake", 0.01, waits=True) == set()
+    assert m.waits == 10 and m.solver_failures == 0 and SOLVER not in m.causes(0.0, 0.0)
+    # ... neither does it reset the count of brakes of a moving aircraft
+    m.control_step("brake", 0.01)
+    m.control_step("brake", 0.01, waits=True)
+    m.control_step("brake", 0.01)
+    assert m.control_step("brake", 0.01) == {SOLVER}
+
+
 def test_solver_failures_deadline_and_actuator_events():
     m = FailsafeMonitor(start=0.0, solver_fail_limit=3, step_deadline_s=0.1)
     assert m.control_step("brake", 0.01) == set()

@@ -237,6 +237,34 @@ def test_the_safety_net_brakes_before_a_tracked_body(make_rig):
     assert any(c["source"] == "mpc" for c in braked)  # the MPC would have driven on
 
 
+def test_waiting_at_rest_for_a_body_it_cannot_avoid_is_no_solver_failsafe(make_rig):
+    """The aircraft stands (its mocap pose stays put) while a tracked body (``box``, r = 0.2 m)
+    comes at it head-on at 0.3 m/s and stops 0.8 m off: the constant-velocity prediction brings
+    it inside the D-CBF radius, no input of an aircraft that cannot reverse keeps h, and every
+    solve is infeasible. It brakes at rest, which is the safe answer, so that is no solver
+    failure: no failsafe, and it is still taxiing once the body stops."""
+    rig = make_rig()
+    rig.pose = lambda t: (0.0, 0.0)
+    come: list[float] = []
+
+    def box_x(t: float) -> float:
+        return max(2.0 - 0.3 * (t - come[0]), 0.8) if come else 2.0
+
+    rig.others = lambda t: {"box": ((box_x(t) * 1000, 0.0, 0.0), IDENTITY),
+                            "stranger": ((-5000.0, 0.0, 0.0), IDENTITY)}
+    taxiing(rig)
+    since = len(rig.soc.got)
+    come.append(rig.now())
+    rig.tick(int(6.0 / TICK_S))  # the box comes 1.2 m in 4 s, then stands
+    states = rig.soc.nvf("state", since)
+    assert states and 6.0 not in states, states
+    assert rig.state() == 3.0
+    assert not any("failsafe" in t for t in rig.soc.texts(since)), rig.soc.texts(since)
+    assert rig.stop() == 0
+    waits = [c for c in log_records(rig, "/controller") if c["source"] == "brake"]
+    assert len(waits) >= 3, len(waits)  # enough brakes in a row to trip it, were they failures
+
+
 # ------------------------------------------------------------------ restart
 def test_restart_after_kill_comes_up_holding(make_rig):
     wall0 = time.monotonic()
