@@ -37,6 +37,8 @@ KNOT_SPACING = 0.5  # m between timing knots along a route, at least
 KNOT_SPACING_S = 1.0  # s: ... or as far as the operating speed goes in this long (full-size taxi speeds)
 _SAME = 1e-3  # m: a zone's knot this close to another one is the same knot
 KNOT_MAX_DT = 1.5  # s: the longest time between two timing knots
+RING_TOL_M = 1e-6  # m: a minimum-snap s(t) the clip to its knots moves more than this rings
+RING_SPEED = 1.25  # ... as does one faster than this times its fastest knot interval (or start)
 
 
 @dataclass(frozen=True)
@@ -185,23 +187,52 @@ def _law(s: np.ndarray, length: float, speed: float, accel: float, t_start: floa
     return times + shift
 
 
+def _monotone(s_k: np.ndarray, t_k: np.ndarray, v0: float, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """s(t) and its speed at ``t`` on the monotone cubic Hermite curve through the knots (the
+    Fritsch-Carlson / PCHIP slopes: never backwards, never past a knot's arc length early, a
+    speed at most three secants), from speed ``v0``, at rest at the last knot."""
+    h = np.diff(t_k)
+    sec = np.diff(s_k) / h
+    m = np.zeros(len(s_k))
+    if len(sec) > 1:
+        w1, w2 = 2.0 * h[1:] + h[:-1], h[1:] + 2.0 * h[:-1]
+        both = (sec[:-1] > 0.0) & (sec[1:] > 0.0)
+        m[1:-1] = np.where(both, (w1 + w2) / np.where(both, w1 / np.where(both, sec[:-1], 1.0)
+                                                         + w2 / np.where(both, sec[1:], 1.0), 1.0), 0.0)
+    m[0] = min(v0, 3.0 * sec[0])  # its speed, as far as a monotone curve can start with it
+    j = np.clip(np.searchsorted(t_k, t, side="right") - 1, 0, len(h) - 1)
+    u = (t - t_k[j]) / h[j]
+    h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+    s = h00 * s_k[j] + h10 * h[j] * m[j] + h01 * s_k[j + 1] + h11 * h[j] * m[j + 1]
+    d00, d10, d01, d11 = 6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u
+    v = (d00 * s_k[j] + d01 * s_k[j + 1]) / h[j] + d10 * m[j] + d11 * m[j + 1]
+    return np.maximum.accumulate(s), np.maximum(v, 0.0)
+
+
 def route_reference(route: Route, s_knots: np.ndarray, t_knots: np.ndarray, dt: float,
                     v0: float = 0.0, a0: float = 0.0, s0: float = 0.0) -> Reference:
     """Minimum-snap timing through the knots, sampled every dt on the route: starting at speed
     ``v0`` and acceleration ``a0`` (default: at rest), at rest at the goal. ``s0``: where the
     route starts along a longer one (a re-timed reference's sub-route), for ``Reference.s``."""
     start = np.array([[v0], [a0], [0.0]])
-    poly = min_snap(np.asarray(s_knots, float)[:, None], np.asarray(t_knots, float), start_derivatives=start)
+    s_knots, t_knots = np.asarray(s_knots, float), np.asarray(t_knots, float)
+    poly = min_snap(s_knots[:, None], t_knots, start_derivatives=start)
     n = int(np.ceil((t_knots[-1] - t_knots[0]) / dt - 1e-9)) + 1
     t = np.minimum(t_knots[0] + dt * np.arange(n), t_knots[-1])  # the last sample is the goal, at rest
     raw = poly.evaluate(t)[:, 0]
     # never ahead of the next knot before its time (a hold point is a knot: never early there)
     # and never backwards
-    upper = np.asarray(s_knots, float)[np.clip(np.searchsorted(t_knots, t - 1e-9), 0, len(s_knots) - 1)]
+    upper = s_knots[np.clip(np.searchsorted(t_knots, t - 1e-9), 0, len(s_knots) - 1)]
     s = np.maximum.accumulate(np.clip(np.minimum(raw, upper), 0.0, route.length))
-    # the polynomial's own speed where s is the polynomial; where s was held (a dip the monotone
-    # clip removed) the aircraft stands, so position and speed agree
-    v = np.where(s == raw, np.maximum(poly.evaluate(t, order=1)[:, 0], 0.0), 0.0)
+    v = np.maximum(poly.evaluate(t, order=1)[:, 0], 0.0)
+    fastest = max(float(v0), float(np.max(np.diff(s_knots) / np.diff(t_knots))))
+    if np.any(np.abs(s[:-1] - raw[:-1]) > RING_TOL_M) or np.max(v) > RING_SPEED * fastest:
+        # the polynomial rings (knots of very different durations: a delay, a stop, a start
+        # from speed next to a hold): it runs back or ahead of a knot, and what the clip leaves
+        # of it stands, then leaps; or it races between knots. A monotone cubic through the
+        # same knots instead.
+        s, v = _monotone(s_knots, t_knots, max(float(v0), 0.0), t)
+        s = np.clip(s, 0.0, route.length)
     v[-1] = 0.0
     states = np.column_stack([route.points_at(s), route.headings_at(s), v])
     return Reference(float(t_knots[0]), dt, states, s + s0)

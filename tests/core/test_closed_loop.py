@@ -37,8 +37,8 @@ def test_table_one_figures_are_pinned(results):
     """Table I's figures within a tolerance (the last committed figures, docs/results.md):
     a change that moves them is a change to explain there."""
     st, wg = results["safetaxi"], results["wait-and-go"]
-    assert st.comp_time_s == pytest.approx(29.3, abs=0.3) and st.avg_acc_var == pytest.approx(0.0200, rel=0.12)
-    assert wg.comp_time_s == pytest.approx(35.6, abs=0.5) and wg.avg_acc_var == pytest.approx(0.078, rel=0.12)
+    assert st.comp_time_s == pytest.approx(29.5, abs=0.3) and st.avg_acc_var == pytest.approx(0.0143, rel=0.12)
+    assert wg.comp_time_s == pytest.approx(36.1, abs=0.5) and wg.avg_acc_var == pytest.approx(0.052, rel=0.12)
 
 
 def test_safetaxi_enters_in_the_papers_passing_order(results):

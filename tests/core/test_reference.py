@@ -82,3 +82,32 @@ def test_time_on_is_numpys_interpolation_to_the_bit(s_k, t_k, s):
     ys = np.array(t_k[:len(xs)])
     for x in (s, *xs.tolist()):
         assert time_on(xs.tolist(), ys.tolist(), x) == float(np.interp(x, xs, ys))
+
+
+def test_a_reference_through_knots_that_make_minimum_snap_ring_stays_monotone_and_bounded():
+    """Knots an order guard's re-timing made (in-trail, a hold 1.5 cm ahead of an aircraft at
+    0.46 m/s, then slow): the minimum-snap curve through them runs backwards and leaps (a
+    reference speed of 6.8 m/s for a 0.5 m/s aircraft, found in a campaign). The reference
+    never goes back, meets every knot no earlier than its time, keeps its speed within the
+    bound, and starts at the aircraft's speed."""
+    from safetaxi.core.reference import RING_SPEED, route_reference
+
+    s_k = np.array([0.0, 0.015, 0.215, 0.514, 0.714, 0.864, 1.014, 1.114, 1.214, 1.314, 1.414, 1.514, 1.713,
+                    1.813, 1.913, 2.013, 2.213, 2.5, 3.0, 3.5])
+    t_k = np.array([0.0, 0.069, 1.0, 1.616, 2.026, 3.27, 4.513, 5.94, 7.366, 8.832, 10.09, 11.348, 12.7, 12.912,
+                    13.124, 13.336, 13.934, 14.5, 15.5, 17.0])
+    v0 = 0.458
+    route = Route(np.array([[0.0, 0.0], [4.0, 0.0]]))
+    ref = route_reference(route, s_k, t_k, 0.1, v0=v0)
+    s, v = ref.s, ref.states[:, 3]
+    assert np.all(np.diff(s) >= 0.0)
+    t = ref.t0 + 0.1 * np.arange(len(s))
+    nxt = np.clip(np.searchsorted(t_k, t - 1e-9), 0, len(s_k) - 1)
+    assert np.all(s <= s_k[nxt] + 1e-9)  # never ahead of a knot before its time
+    fastest = max(v0, float(np.max(np.diff(s_k) / np.diff(t_k))))
+    assert v.max() <= 3.0 * fastest and v.max() < 1.0, v.max()  # (min-snap: 6.8 m/s)
+    assert abs(v[0] - min(v0, 3.0 * s_k[1] / t_k[1])) < 1e-9
+    assert np.allclose(np.interp(t_k, t, s), s_k, atol=0.02)  # through the knots (to a sample's step)
+    # knots minimum snap takes well are left to it
+    smooth = route_reference(route, np.array([0.0, 1.0, 2.0, 3.0]), np.array([0.0, 2.5, 4.5, 7.0]), 0.1)
+    assert smooth.states[:, 3].max() <= RING_SPEED * 0.5
