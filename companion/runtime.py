@@ -763,7 +763,7 @@ class Companion:
         for name, v in values.items():
             self._send(self.soc, named_value_float(ms, name, v), now)
         self._log("/status", {**values, "state": self.taxi.state.value, "causes": sorted(self.taxi.active_causes),
-                              "latched": sorted(self.taxi.latched),
+                              "latched": sorted(self.taxi.latched), "waits": self.monitor.waits,
                               "fc_armed": self.fc_status.armed, "fc_mode": self.fc_status.mode,
                               **self._mocap_status(now)}, now)
 

@@ -154,8 +154,8 @@ SAFETAXI_SCHEMAS: dict[str, dict] = {
     "safetaxi.ActuatorCommand": _record("safetaxi.ActuatorCommand", {
         "throttle": {"type": "number"}, "rudder": {"type": "number"}, "safe": {"type": "boolean"}}),
     "safetaxi.CompanionStatus": _record("safetaxi.CompanionStatus", {
-        "state": {"type": "string"}, "causes": _STRS, "latched": _STRS, "fc_armed": {"type": ["boolean", "null"]},
-        "fc_mode": {"type": ["integer", "null"]}}, more=True),
+        "state": {"type": "string"}, "causes": _STRS, "latched": _STRS, "waits": {"type": "integer"},
+        "fc_armed": {"type": ["boolean", "null"]}, "fc_mode": {"type": ["integer", "null"]}}, more=True),
     "safetaxi.Clearance": _record("safetaxi.Clearance", {
         "clearance_id": {"type": "integer"}, "epoch": {"type": "number"}, "amends": {"type": ["integer", "null"]},
         "waypoints": {"type": "array", "items": _NUMS}, "slots": {"type": "array"},

@@ -261,8 +261,9 @@ def test_waiting_at_rest_for_a_body_it_cannot_avoid_is_no_solver_failsafe(make_r
     assert rig.state() == 3.0
     assert not any("failsafe" in t for t in rig.soc.texts(since)), rig.soc.texts(since)
     assert rig.stop() == 0
-    waits = [c for c in log_records(rig, "/controller") if c["source"] == "brake"]
-    assert len(waits) >= 3, len(waits)  # enough brakes in a row to trip it, were they failures
+    brakes = [c for c in log_records(rig, "/controller") if c["source"] == "brake"]
+    assert len(brakes) >= 3, len(brakes)  # enough brakes in a row to trip it, were they failures
+    assert log_records(rig, "/status")[-1]["waits"] >= 3  # counted as waits
 
 
 # ------------------------------------------------------------------ restart
