@@ -118,6 +118,8 @@ class Event:
 LATE_START_S = 0.5
 #: an amendment's waypoints must lie this close to the route held (m)
 AMEND_TOLERANCE_M = 0.05
+#: a timing knot this close to a hold (m) gives way to the hold's own knot
+HOLD_KNOT_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -151,8 +153,8 @@ def clearance_reference(clearance: TaxiClearance, *, length: float, phi_max: flo
     time, so that the knot at each waypoint's arc length falls on its planned
     time (``epoch + t_i``, Unix seconds, minus ``clock_offset`` = Unix time -
     clock time), and each hold's on its planned time too (a hold on an arc is
-    no waypoint); ``reference.route_reference`` fits the minimum-snap timing
-    through them. The slots are not used for timing: the SOC derived the
+    no waypoint), each hold a knot itself; ``reference.route_reference`` fits
+    the minimum-snap timing through them. The slots are not used for timing: the SOC derived the
     planned times from its resolved slots.
     """
     route = clearance_route(clearance, length=length, phi_max=phi_max)
@@ -180,6 +182,17 @@ def clearance_reference(clearance: TaxiClearance, *, length: float, phi_max: flo
     t_k = np.where(t_eta > eta_wp[-1], planned[-1] + (t_eta - eta_wp[-1]), t_k)
     ok = np.concatenate([[True], np.diff(t_k) > 1e-6])
     s_k, t_k = s_k[ok], t_k[ok]
+    # each hold a knot at its planned time: the reference is never early there (between knots
+    # a curve may run ahead of the warp's line)
+    at_holds = [(h.s, h.t_plan) for h in holds if 0.0 < h.s < route.length]
+    if at_holds:
+        s_h, t_h = np.array(at_holds).T
+        near = np.min(np.abs(s_k[:, None] - s_h[None, :]), axis=1) <= HOLD_KNOT_M
+        s_k, t_k = np.concatenate([s_k[~near], s_h]), np.concatenate([t_k[~near], t_h])
+        order = np.argsort(s_k, kind="stable")
+        s_k, t_k = s_k[order], t_k[order]
+        ok = np.concatenate([[True], (np.diff(t_k) > 1e-6) & (np.diff(s_k) > 1e-6)])
+        s_k, t_k = s_k[ok], t_k[ok]
     ref = route_reference(route, s_k, t_k, dt)
     return PlannedRoute(clearance, ref, route, float(t_k[0]), float(ref.t_end), route.points[-1].copy(),
                         tuple(holds), speed, accel)

@@ -62,7 +62,7 @@ def test_paper_clearances_carry_the_core_traffic_plan(kind, path):
                                  accel=0.5, dt=0.1)
         assert [h.index for h in pr.holds] == [h.index for h in c.holds]
         for h in pr.holds:
-            assert time_at(pr.reference, h.s) >= h.t_plan - 0.3
+            assert time_at(pr.reference, h.s) >= h.t_plan - 0.05  # a knot: on time, to a sample
 
 
 def test_a_later_batch_goes_after_the_aircraft_already_cleared():
