@@ -8,41 +8,19 @@ out/screenshots/. Every wait is bounded (Playwright timeouts, the run's own)."""
 from __future__ import annotations
 
 import json
-import os
-import re
-import select
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from safetaxi.files.accounts import add_account
 from tests.browser import chromium, log_in, playwright_or_skip
+from tests.hil.harness_cli import console_url, interrupt
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "fixtures" / "scenarios" / "paper_intersection.toml"
 SHOTS = ROOT / "out" / "screenshots"
 AIRCRAFT = ("nv1", "nv2", "nv3", "nv4")
 PASSWORDS = {"carol": "carol-operator-pw", "dave": "dave-viewer-pw"}
-
-
-def _console_url(proc: subprocess.Popen, timeout_s: float) -> str:
-    """Read the harness's stderr until it prints the console's address."""
-    end, buf = time.monotonic() + timeout_s, b""
-    while time.monotonic() < end:
-        r, _, _ = select.select([proc.stderr], [], [], 1.0)
-        if r:
-            chunk = os.read(proc.stderr.fileno(), 4096)
-            if not chunk:
-                break
-            buf += chunk
-            m = re.search(rb"SOC console: (\S+)", buf)
-            if m:
-                return m.group(1).decode()
-        elif proc.poll() is not None:
-            break
-    raise AssertionError(f"no console address from the harness: {buf.decode(errors='replace')[-2000:]}")
 
 
 def test_operator_approves_a_hil_run_in_chromium(tmp_path):
@@ -56,7 +34,7 @@ def test_operator_approves_a_hil_run_in_chromium(tmp_path):
                              "--soc-accounts", str(accounts), "--speed", "2", "--json"],
                             cwd=str(ROOT), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
-        url = _console_url(proc, 180)
+        url = console_url(proc, 180)
         with chromium(sync_api) as browser:
             page = browser.new_context(viewport={"width": 1500, "height": 1000}).new_page()
             errors: list[str] = []
@@ -93,15 +71,7 @@ def test_operator_approves_a_hil_run_in_chromium(tmp_path):
             assert status == 403
         out, err = proc.communicate(timeout=300)
     finally:
-        if proc.poll() is None:
-            # Ctrl-C: the harness stops every process it started (each in a session of its own,
-            # so a kill of this one would leave them running)
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.communicate(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.communicate(timeout=30)
+        interrupt(proc)
     assert proc.returncode == 0, err.decode(errors="replace")[-3000:]
     result = json.loads(out)
     assert result["outcome"] == "completed" and result["collisions"] == 0

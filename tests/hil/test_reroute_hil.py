@@ -9,16 +9,17 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import aiohttp
 
 from safetaxi.files.accounts import add_account
-from tests.hil.test_console_hil import ROOT, _console_url
+from tests.hil.harness_cli import console_url, interrupt
 
+ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "fixtures" / "scenarios" / "lab_floor.toml"
 PASSWORD = "carol-operator-pw"
 
@@ -70,17 +71,11 @@ def test_a_taxiing_aircraft_rerouted_in_a_hil_run_is_planned_from_where_it_stopp
                              "--soc-accounts", str(accounts), "--json"],
                             cwd=str(ROOT), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
-        url = _console_url(proc, 180)
+        url = console_url(proc, 180)
         seen = asyncio.run(_operate(url, proc))
         out, err = proc.communicate(timeout=300)
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)  # the harness stops every process it started
-            try:
-                proc.communicate(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.communicate(timeout=30)
+        interrupt(proc)
     assert proc.returncode == 0, err.decode(errors="replace")[-3000:]
     a = seen["rerouted"]
     assert a is not None, "no aircraft was seen taxiing at speed"

@@ -48,6 +48,17 @@ async def _seen_at_their_starts(core, peers: dict[str, FakeCompanion], pump) -> 
     assert await wait_for(lambda: all(core.fleet.by_id[a].position is not None for a in peers), 5, pump)
 
 
+async def _approved_at_its_start(core, d: FakeCompanion, pump):
+    """N172D seen at its route's start, its clearance planned, uploaded and approved: the entry."""
+    d.telemetry(*core.map.to_json()["routes"]["N172D"][0])
+    assert await wait_for(lambda: core.fleet.by_id["N172D"].position is not None, 5, pump)
+    d.request()
+    assert await wait_for(lambda: core.entries.get("N172D") is not None
+                          and core.entries["N172D"].status == "pending", 20, pump)
+    core.command("alice", "N172D", "approve")
+    return core.entries["N172D"]
+
+
 def test_reroute_of_a_taxiing_aircraft(tmp_path):
     asyncio.run(_reroute_taxiing(tmp_path))
 
@@ -195,16 +206,8 @@ async def _upload_refused(tmp_path):
     peers = {a: FakeCompanion(soc.mavlink_port, s) for a, s in AIRCRAFT.items() if a == "N172D"}
     d = peers["N172D"]
     try:
-        def pump() -> None:
-            d.pump()
-
-        d.telemetry(*core.map.to_json()["routes"]["N172D"][0])
-        assert await wait_for(lambda: core.fleet.by_id["N172D"].position is not None, 5, pump)
-        d.request()
-        assert await wait_for(lambda: core.entries.get("N172D") is not None
-                              and core.entries["N172D"].status == "pending", 20, pump)
-        core.command("alice", "N172D", "approve")
-        first = core.entries["N172D"]
+        pump = _pump(peers)
+        first = await _approved_at_its_start(core, d, pump)
         d.receiver.validator = lambda items: (_ for _ in ()).throw(ValueError("refused by the test"))
         core.reroute("alice", "N172D", "1")
         e = core.entries["N172D"]
@@ -374,17 +377,9 @@ async def _in_failsafe(tmp_path):
     core = soc.core
     d = FakeCompanion(soc.mavlink_port, AIRCRAFT["N172D"])
     try:
-        def pump() -> None:
-            d.pump()
-
+        pump = _pump({"N172D": d})
+        first = await _approved_at_its_start(core, d, pump)
         start = core.map.to_json()["routes"]["N172D"][0]
-        d.telemetry(*start)
-        assert await wait_for(lambda: core.fleet.by_id["N172D"].position is not None, 5, pump)
-        d.request()
-        assert await wait_for(lambda: core.entries.get("N172D") is not None
-                              and core.entries["N172D"].status == "pending", 20, pump)
-        core.command("alice", "N172D", "approve")
-        first = core.entries["N172D"]
         d.state = 6  # failsafe
         d.telemetry(*start)
         assert await wait_for(lambda: core.fleet.by_id["N172D"].state == 6, 5, pump)
