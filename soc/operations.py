@@ -70,7 +70,7 @@ import numpy as np
 
 from safetaxi.core.coordination import Unresolvable
 from safetaxi.wire.mavlink.clearance import ClearanceCodec, ClearanceError
-from safetaxi.wire.mavlink.dialect import CMD_ARM_DISARM, CMD_PAUSE_CONTINUE, mavlink, state_name
+from safetaxi.wire.mavlink.dialect import CMD_ARM_DISARM, CMD_PAUSE_CONTINUE, TaxiState, mavlink, state_name
 from safetaxi.wire.mavlink.mission_transfer import MissionUploader, result_name
 from safetaxi.wire.mavlink.signing import SigningStateStore
 
@@ -86,7 +86,8 @@ from .refusals import CounterWatch, RefusalLog
 log = logging.getLogger("soc")
 
 ACTIVE = ("requested", "stopping", "uploading", "pending", "approved")
-STATE_READY, STATE_CLEARED, STATE_HOLDING, STATE_ARRIVED, STATE_FAILSAFE = 1, 2, 4, 5, 6
+STATE_READY, STATE_CLEARED, STATE_HOLDING, STATE_ARRIVED, STATE_FAILSAFE = (
+    s.code for s in (TaxiState.READY, TaxiState.CLEARED, TaxiState.HOLDING, TaxiState.ARRIVED, TaxiState.FAILSAFE))
 # An aircraft asks for approval as soon as the upload completes, before its telemetry says
 # "cleared": a request this soon after the upload, while it still reports "ready", is that ask.
 TELEMETRY_LAG_S = 1.0

@@ -193,12 +193,10 @@ def _monotone(s_k: np.ndarray, t_k: np.ndarray, v0: float, t: np.ndarray) -> tup
     speed at most three secants), from speed ``v0``, at rest at the last knot."""
     h = np.diff(t_k)
     sec = np.diff(s_k) / h
-    m = np.zeros(len(s_k))
-    if len(sec) > 1:
-        w1, w2 = 2.0 * h[1:] + h[:-1], h[1:] + 2.0 * h[:-1]
-        both = (sec[:-1] > 0.0) & (sec[1:] > 0.0)
-        m[1:-1] = np.where(both, (w1 + w2) / np.where(both, w1 / np.where(both, sec[:-1], 1.0)
-                                                         + w2 / np.where(both, sec[1:], 1.0), 1.0), 0.0)
+    m = np.zeros(len(s_k))  # 0 at a knot where it stands on either side
+    both = np.flatnonzero((sec[:-1] > 0.0) & (sec[1:] > 0.0))  # interior knots, moving both ways
+    w1, w2 = 2.0 * h[both + 1] + h[both], h[both + 1] + 2.0 * h[both]
+    m[both + 1] = (w1 + w2) / (w1 / sec[both] + w2 / sec[both + 1])
     m[0] = min(v0, 3.0 * sec[0])  # its speed, as far as a monotone curve can start with it
     j = np.clip(np.searchsorted(t_k, t, side="right") - 1, 0, len(h) - 1)
     u = (t - t_k[j]) / h[j]

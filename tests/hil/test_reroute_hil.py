@@ -1,7 +1,8 @@
 """An operator's reroute of a taxiing aircraft during a real HIL run: `safetaxi hil run
 fixtures/scenarios/lab_floor.toml --soc real` (eight companion processes, the emulators, FMU
 plants, the SOC process), driven over the SOC's web API as an operator's console drives it. The
-first aircraft seen taxiing at speed is rerouted to where it is cleared to; the SOC holds it and,
+first aircraft seen taxiing at speed is rerouted to where it is cleared to (the run at wall-clock
+speed, so the API's polls see it brake); the SOC holds it and,
 once the real companion reports it at rest, plans its clearance from where it stopped. It is
 approved again, goes on, and the run completes. Every wait is bounded."""
 from __future__ import annotations
@@ -68,7 +69,7 @@ def test_a_taxiing_aircraft_rerouted_in_a_hil_run_is_planned_from_where_it_stopp
     accounts = tmp_path / "accounts.json"
     add_account(accounts, "carol", "operator", PASSWORD)
     proc = subprocess.Popen([sys.executable, "-m", "safetaxi.cli", "hil", "run", str(SCENARIO), "--soc", "real",
-                             "--soc-accounts", str(accounts), "--json"],
+                             "--soc-accounts", str(accounts), "--speed", "1", "--json"],
                             cwd=str(ROOT), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         url = console_url(proc, 180)

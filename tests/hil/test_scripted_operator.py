@@ -4,6 +4,7 @@ clearance it has -- on board again for the operator, amended again only ``AMEND_
 as the SOC does -- and the next amendment goes up."""
 from __future__ import annotations
 
+import select
 import time
 
 from hil.operator import AMEND_RETRY_S, ScriptedOperator
@@ -32,7 +33,8 @@ def test_a_refused_amendment_leaves_the_clearance_on_board_and_is_tried_again_la
             peer.pump()
             if cond():
                 return True
-            time.sleep(0.002)  # the datagrams' way through the loopback
+            # the clock moves on once what either side sent is in (or none came: a timeout)
+            select.select([op.fileno(), peer.conn.port], [], [], 0.01)
         return False
 
     try:
