@@ -361,6 +361,60 @@ async def _never_at_rest(tmp_path):
         core.close()
 
 
+def test_a_rerouted_aircraft_is_not_planned_from_a_position_its_telemetry_made_distrusted(tmp_path):
+    asyncio.run(_distrusted_at_rest(tmp_path))
+
+
+async def _distrusted_at_rest(tmp_path):
+    """The SOC on its injected clocks: N172D, rerouted, reports a position off the map (refused:
+    implausible), then holding at rest where it stopped. Within ``IMPLAUSIBLE_HOLD_S`` of the
+    refused value it is not planned; after it, it is, from where it stopped."""
+    from safetaxi.clock import ManualClock
+    from soc.operations import IMPLAUSIBLE_HOLD_S, SocCore
+
+    mono, wall = ManualClock(1000.0), ManualClock(1_790_000_000.0)
+    core = SocCore(_config(tmp_path), mono=mono.now, wall=wall.now)
+    await core.endpoint.open()
+    d = FakeCompanion(core.endpoint.port, AIRCRAFT["N172D"])
+
+    def step(dt: float) -> None:
+        mono.advance(dt)
+        wall.advance(dt)
+        core.tick()
+        d.pump()
+
+    try:
+        first = await _approved_at_its_start(core, d, lambda: step(0.02))
+        rest = first.planned.route.point_at(20.0)
+        d.state = 3
+        d.telemetry(float(rest[0]), float(rest[1]))
+        assert await wait_for(lambda: np.hypot(*(np.asarray(core.fleet.by_id["N172D"].position) - rest)) < 0.05,
+                              5, lambda: step(0.0))
+        core.reroute("alice", "N172D", "1")
+        e = core.entries["N172D"]
+        d.telemetry(1e5, 1e5)  # off the map: refused
+        assert await wait_for(lambda: core.fleet.by_id["N172D"].implausible_at is not None, 5, lambda: step(0.0))
+        refused_at = core.fleet.by_id["N172D"].implausible_at
+        d.state = 4
+        tr = core.fleet.by_id["N172D"]
+
+        async def at_rest_report() -> None:
+            """Holding at rest where it stopped, taken in by the SOC, then its clock moves on."""
+            d.telemetry(float(rest[0]), float(rest[1]))
+            assert await wait_for(lambda: tr.last_position_at == mono.now(), 5, lambda: step(0.0))
+            step(0.1)
+
+        while mono.now() < refused_at + IMPLAUSIBLE_HOLD_S - 0.2:
+            await at_rest_report()
+            assert e.status == "stopping", (mono.now() - refused_at, e.status)
+        for _ in range(10):
+            await at_rest_report()
+        assert e.status in ("uploading", "pending") and np.linalg.norm(np.asarray(e.start) - rest) < 0.05
+    finally:
+        d.close()
+        core.close()
+
+
 def test_a_reroute_of_an_aircraft_in_failsafe_is_refused(tmp_path):
     asyncio.run(_in_failsafe(tmp_path))
 
