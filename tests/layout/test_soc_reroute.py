@@ -294,16 +294,11 @@ async def _no_safe_order(tmp_path):
         await soc.stop()
 
 
-def test_a_rerouted_aircraft_that_does_not_come_to_rest_is_held_again_and_its_reroute_fails(tmp_path):
-    asyncio.run(_never_at_rest(tmp_path))
-
-
-async def _never_at_rest(tmp_path):
-    """The SOC on its injected clocks: N172D, rerouted while taxiing, never reports holding
-    (its HOLDs lost) and keeps moving. The HOLD goes out again each second; after v / a +
-    ``REST_MARGIN_S`` the reroute fails, no clearance goes up, and its resume is refused."""
+async def _on_injected_clocks(tmp_path):
+    """The SOC core on clocks the test moves, and N172D's stand-in: (core, stand-in, monotonic
+    clock, ``step(dt)``: the clocks on by dt, one SOC tick, what the stand-in got read)."""
     from safetaxi.clock import ManualClock
-    from soc.operations import REST_MARGIN_S, CommandError, SocCore
+    from soc.operations import SocCore
 
     mono, wall = ManualClock(1000.0), ManualClock(1_790_000_000.0)
     core = SocCore(_config(tmp_path), mono=mono.now, wall=wall.now)
@@ -315,6 +310,21 @@ async def _never_at_rest(tmp_path):
         wall.advance(dt)
         core.tick()
         d.pump()
+
+    return core, d, mono, step
+
+
+def test_a_rerouted_aircraft_that_does_not_come_to_rest_is_held_again_and_its_reroute_fails(tmp_path):
+    asyncio.run(_never_at_rest(tmp_path))
+
+
+async def _never_at_rest(tmp_path):
+    """The SOC on its injected clocks: N172D, rerouted while taxiing, never reports holding
+    (its HOLDs lost) and keeps moving. The HOLD goes out again each second; after v / a +
+    ``REST_MARGIN_S`` the reroute fails, no clearance goes up, and its resume is refused."""
+    from soc.operations import REST_MARGIN_S, CommandError
+
+    core, d, mono, step = await _on_injected_clocks(tmp_path)
 
     try:
         d.telemetry(*core.map.to_json()["routes"]["N172D"][0])
@@ -369,19 +379,9 @@ async def _distrusted_at_rest(tmp_path):
     """The SOC on its injected clocks: N172D, rerouted, reports a position off the map (refused:
     implausible), then holding at rest where it stopped. Within ``IMPLAUSIBLE_HOLD_S`` of the
     refused value it is not planned; after it, it is, from where it stopped."""
-    from safetaxi.clock import ManualClock
-    from soc.operations import IMPLAUSIBLE_HOLD_S, SocCore
+    from soc.operations import IMPLAUSIBLE_HOLD_S
 
-    mono, wall = ManualClock(1000.0), ManualClock(1_790_000_000.0)
-    core = SocCore(_config(tmp_path), mono=mono.now, wall=wall.now)
-    await core.endpoint.open()
-    d = FakeCompanion(core.endpoint.port, AIRCRAFT["N172D"])
-
-    def step(dt: float) -> None:
-        mono.advance(dt)
-        wall.advance(dt)
-        core.tick()
-        d.pump()
+    core, d, mono, step = await _on_injected_clocks(tmp_path)
 
     try:
         first = await _approved_at_its_start(core, d, lambda: step(0.02))
