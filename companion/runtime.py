@@ -53,6 +53,7 @@ from safetaxi.clock import MonotonicClock
 from .config import CompanionConfig
 from .estimator import StateEstimator
 from .failsafe import ACTUATOR, FailsafeMonitor
+from safetaxi.heap import freeze_startup_heap
 from safetaxi.wire.lockstep import LockstepFollower, SimClock
 from .links import FcStatus, MavLink
 from safetaxi.wire.mavlink.telemetry import (StatusText, adsb_vehicle, attitude, command_ack, global_position_int,
@@ -936,6 +937,7 @@ async def run_companion(cfg: CompanionConfig) -> int:
     except BaseException:
         await comp.shutdown()
         raise
+    freeze_startup_heap()
     return await comp.run()
 
 

@@ -18,6 +18,10 @@ HIL_TICK_US = 10_000
 #: twice the harness's, so a process test covers a second in 50 round trips.
 RIG_TICK_US = 20_000
 
+#: The routing modes of :func:`safetaxi.core.taxi_routing.plan_routes`, as a scenario's
+#: ``[scenario] routing`` names them.
+ROUTING_MODES = ("shortest", "conflict_aware")
+
 #: The SOC's MAVLink system id unless configured otherwise (its clearance service is
 #: component 190, MAV_COMP_ID_MISSIONPLANNER): the companion's ``[links] soc_system_id``
 #: and the SOC's ``[soc] system_id`` default to it.

@@ -33,6 +33,7 @@ from aiohttp import web
 
 from .auth import AccountError, Authenticator
 from .config import FormatError, SocConfig, load_config
+from safetaxi.heap import freeze_startup_heap
 from safetaxi.wire.lockstep import LockstepFollower, SimClock
 
 from .operations import SocCore
@@ -183,6 +184,7 @@ async def serve(cfg: SocConfig, *, ready: Any = None) -> int:
         except (NotImplementedError, RuntimeError):
             pass
     await soc.start()
+    freeze_startup_heap()
     print(f"SOC console: {soc.web_url}  MAVLink: udp port {soc.mavlink_port}  audit: {cfg.database}"
           + (f"  Foxglove: {soc.foxglove.view.url}" if soc.foxglove is not None else ""), flush=True)
     if ready is not None:

@@ -13,6 +13,8 @@ that every place is used once; the one from the stand follows the other out and 
 * **route + resolve**: :func:`~safetaxi.core.taxi_routing.plan_routes` (``MODE``) and
   :func:`~safetaxi.core.coordination.coordinate` over the routes (the robust planner: every
   conflict ordered, holds, deadlock freedom, timing), the junctions as its intersections;
+  the same with conflict-aware routes (``AWARE``, no target: its choice of leaders deadlocks
+  and is repaired by the search);
 * **re-plan after a delay**: the traffic (:class:`~safetaxi.core.traffic.Traffic`) of that
   plan, observed 3 s in with every aircraft where its plan has it but one (``a2``, a late
   approval: still at its stand, 3 s behind): the observation whose lateness triggers the
@@ -34,14 +36,15 @@ from safetaxi.core.planner import route_through
 from safetaxi.core.taxi_routing import RouteRequest, junctions_used, plan_routes
 from safetaxi.core.taxiway_graph import TaxiwayGraph
 from safetaxi.core.traffic import Member, Traffic
+from safetaxi.heap import freeze_startup_heap
 
 from .core import machine
 
 RADIUS, SPEED, LENGTH, D_SAFE, ACCEL, PHI_MAX = 0.25, 0.5, 0.5, 0.35, 0.5, np.pi / 6
 TARGET_RESOLVE_MS, TARGET_REPLAN_MS = 100.0, 20.0
-#: shortest routes: with conflict-aware ones on this grid the per-conflict choice of leaders has
-#: a cycle and the coordination's bounded search over the choices takes minutes (results.md)
-MODE = "shortest"
+#: the routes of the target; conflict-aware ones are timed too (``aware_ms``): on this grid their
+#: per-conflict choice of leaders has a cycle, which the coordination's search repairs
+MODE, AWARE = "shortest", "conflict_aware"
 
 
 def grid_layout(cols: int = 6, rows: int = 5, spacing: float = 5.0, width: float = 0.8) -> Airfield:
@@ -102,26 +105,32 @@ def _replan_after_delay(members: list[Member], zones, params: CoordinationParams
     return ms, up.replanned, sum(fp.version == traffic.version for fp in traffic.flight_plans.values())
 
 
+def _route_and_resolve(graph: TaxiwayGraph, reqs: list[RouteRequest], params: CoordinationParams, mode: str):
+    """Routes, junction zones, agents and plan; the ms of routing and of resolving."""
+    t0 = time.perf_counter()
+    routes = plan_routes(graph, reqs, mode)
+    zones = graph.zones(junctions_used(list(routes.values())), RADIUS, params.separation_m(RADIUS, RADIUS))
+    agents = _agents(routes, reqs)
+    t1 = time.perf_counter()
+    plan = coordinate(agents, zones, params)
+    t2 = time.perf_counter()
+    return zones, agents, plan, (t1 - t0) * 1e3, (t2 - t1) * 1e3
+
+
 def run(repeats: int = 3) -> dict[str, Any]:
-    af = grid_layout()
-    graph = TaxiwayGraph(af)
+    graph = TaxiwayGraph(grid_layout())
     reqs = requests()
+    frozen = freeze_startup_heap()  # as the SOC does once it is started
     params = CoordinationParams(d_safe=D_SAFE)
-    sep = params.separation_m(RADIUS, RADIUS)
-    route_ms, resolve_ms, total_ms, replan_ms = [], [], [], []
-    plan = None
+    route_ms, resolve_ms, total_ms, replan_ms, aware_ms = [], [], [], [], []
     for _ in range(repeats + 1):  # the first: warm-up
-        t0 = time.perf_counter()
-        routes = plan_routes(graph, reqs, MODE)
-        zones = graph.zones(junctions_used(list(routes.values())), RADIUS, sep)
-        agents = _agents(routes, reqs)
-        t1 = time.perf_counter()
-        plan = coordinate(agents, zones, params)
-        t2 = time.perf_counter()
-        route_ms.append((t1 - t0) * 1e3)
-        resolve_ms.append((t2 - t1) * 1e3)
-        total_ms.append((t2 - t0) * 1e3)
-    assert plan is not None
+        zones, agents, plan, r_ms, c_ms = _route_and_resolve(graph, reqs, params, MODE)
+        route_ms.append(r_ms)
+        resolve_ms.append(c_ms)
+        total_ms.append(r_ms + c_ms)
+    for _ in range(repeats + 1):
+        *_plan, r_ms, c_ms = _route_and_resolve(graph, reqs, params, AWARE)
+        aware_ms.append(r_ms + c_ms)
     members = [Member(a.id, a.route, a.priority, a.speed, a.accel, a.radius) for a in agents]
     late_one = reqs[1].aircraft
     replanned, retimed = 0, []
@@ -133,10 +142,12 @@ def run(repeats: int = 3) -> dict[str, Any]:
     each = [_replan_after_delay(members, zones, params, r.aircraft) for r in reqs]
     drop = slice(1, None)
     out = {
+        "frozen_objects": frozen,
         "layout": {"junctions": len(graph.junctions), "aircraft": len(reqs), "conflicts": len(plan.conflicts),
                    "holds": sum(len(h) for h in plan.holds.values())},
         "route_ms": _stats(route_ms[drop]), "resolve_ms": _stats(resolve_ms[drop]),
-        "route_and_resolve_ms": _stats(total_ms[drop]), "replan_ms": _stats(replan_ms[drop]),
+        "route_and_resolve_ms": _stats(total_ms[drop]), "aware_ms": _stats(aware_ms[drop]),
+        "replan_ms": _stats(replan_ms[drop]),
         "replans_done": f"{replanned}/{repeats + 1}", "retimed": max(retimed),
         "replan_each_ms": _stats([ms for ms, _d, _n in each]),
         "retimed_each": {"median": float(np.median([n for _ms, _d, n in each])),
@@ -148,17 +159,18 @@ def run(repeats: int = 3) -> dict[str, Any]:
     lay = out["layout"]
     lines = [f"machine: {machine()}",
              f"layout: {lay['junctions']} junctions, {lay['aircraft']} aircraft, {lay['conflicts']} conflicts, "
-             f"{lay['holds']} holds (median / max of {repeats} repeats)"]
+             f"{lay['holds']} holds (median / max of {repeats} repeats; start-up heap frozen: {frozen} objects)"]
     for key, label, target in (("route_ms", f"route ({MODE})", None), ("resolve_ms", "resolve (coordinate)", None),
                                ("route_and_resolve_ms", "route + resolve", TARGET_RESOLVE_MS),
+                               ("aware_ms", f"route + resolve ({AWARE})", None),
                                ("replan_ms", "re-plan after one delay", TARGET_REPLAN_MS)):
         v = out[key]
         tgt = f"  (target <= {target:g} ms: {'ok' if v['median_ms'] <= target else 'MISSED'})" if target else ""
-        lines.append(f"{label:<26} {v['median_ms']:9.2f} ms / {v['max_ms']:9.2f} ms{tgt}")
+        lines.append(f"{label:<34} {v['median_ms']:9.2f} ms / {v['max_ms']:9.2f} ms{tgt}")
     lines.append(f"re-plans that found a plan: {out['replans_done']}, "
                  f"aircraft re-timed: {out['retimed']} of {len(reqs)}")
     e = out["replan_each_ms"]
-    lines.append(f"{'re-plan, each one late':<26} {e['median_ms']:9.2f} ms / {e['max_ms']:9.2f} ms  (each aircraft in "
+    lines.append(f"{'re-plan, each one late':<34} {e['median_ms']:9.2f} ms / {e['max_ms']:9.2f} ms  (each aircraft in "
                  f"turn; re-timed {out['retimed_each']['median']:g} median / {out['retimed_each']['max']} max; "
                  f"found a plan {out['replans_done_each']})")
     out["text"] = "\n".join(lines)

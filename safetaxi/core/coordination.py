@@ -69,7 +69,7 @@ from .reference import ZoneTiming, time_on, timing_knots
 from .route import Route, eta
 
 GEOMETRY, DELTA_T_SAFE = "geometry", "delta_t_safe"
-SEARCH_BUDGET = 4000  # orientations tried by the deadlock-free search before giving up
+SEARCH_BUDGET = 4000  # acyclicity checks the deadlock-free search makes before giving up
 #: a re-timing that pushes aircraft back this many hops on, or more than this share of them,
 #: re-times every aircraft at once (each hop re-times every aircraft pushed so far again)
 RETIME_HOPS, RETIME_ALL_SHARE = 3, 0.25
@@ -442,15 +442,21 @@ class _Blocks:
                     self._busy[who].append((lo - pad, hi + pad, k))
         self._last: tuple[tuple[tuple[int, str], ...], dict[str, list[Hold]]] | None = None
         self._graph: tuple[dict[str, list[Hold]], tuple] | None = None
+        self._index = {a: i for i, a in enumerate(by_id)}
+        self._arrays: dict[tuple[int, str], np.ndarray] = {}  # per choice: its holds' (follower, s, leader, gate)
+
+    def _make(self, key: Sequence[tuple[int, str]]) -> None:
+        """The holds of the choices not made yet, all at once (their points in one lookup)."""
+        missing = [x for x in dict.fromkeys(key) if x not in self._made]
+        if missing:
+            self._made.update(_conflict_holds(missing, self.conflicts, self.by_id, self.params, self._busy))
 
     def holds(self, assign: Iterable[tuple[int, str]]) -> dict[str, list[Hold]]:
         """Per aircraft, by arc length, the holds of the (conflict, leader) choices."""
         key = tuple(assign)
         if self._last is not None and self._last[0] == key:
             return self._last[1]
-        missing = [x for x in dict.fromkeys(key) if x not in self._made]
-        if missing:
-            self._made.update(_conflict_holds(missing, self.conflicts, self.by_id, self.params, self._busy))
+        self._make(key)
         out: dict[str, list[Hold]] = {a: [] for a in self.by_id}
         for k, leader in key:
             for h in self._made[(k, leader)]:
@@ -459,6 +465,45 @@ class _Blocks:
             v.sort(key=lambda h: (h.s, h.gate))
         self._last = (key, out)
         return out
+
+    def acyclic(self, assign: Iterable[tuple[int, str]]) -> bool:
+        """No deadlock under the (conflict, leader) choices: the event graph of their holds
+        (:func:`_event_graph`'s nodes and edges, built in arrays) has no strongly connected
+        component of more than one event. The search asks this of hundreds of choices, so it
+        is built without the holds' objects."""
+        key = tuple(assign)
+        self._make(key)
+        for x in key:
+            if x not in self._arrays:
+                hs = self._made[x]
+                self._arrays[x] = np.array([(self._index[h.aircraft], h.s, self._index[h.leader], h.gate) for h in hs],
+                                           dtype=float).reshape(len(hs), 4)
+        rows = np.concatenate([self._arrays[x] for x in key]) if key else np.empty((0, 4))
+        n = len(rows)
+        if n == 0:
+            return True
+        # the events: each hold (its follower at s, kind 0) and each gate (its leader at gate, kind 1)
+        who = np.concatenate([rows[:, 0], rows[:, 2]])
+        at = np.concatenate([rows[:, 1], rows[:, 3]])
+        kind = np.repeat([0.0, 1.0], n)
+        order = np.lexsort((kind, at, who))
+        w, a, k = who[order], at[order], kind[order]
+        new = np.ones(2 * n, dtype=bool)
+        new[1:] = (w[1:] != w[:-1]) | (a[1:] != a[:-1]) | (k[1:] != k[:-1])
+        node_of_sorted = np.cumsum(new) - 1
+        node = np.empty(2 * n, dtype=np.int64)
+        node[order] = node_of_sorted
+        first = np.flatnonzero(new)
+        nodes = len(first)
+        same = w[first[1:]] == w[first[:-1]]  # consecutive events of one route: route order
+        src = np.concatenate([np.flatnonzero(same), node[n:]])
+        dst = np.concatenate([np.flatnonzero(same) + 1, node[:n]])
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        graph = csr_matrix((np.ones(len(src), dtype=np.int8), (src, dst)), shape=(nodes, nodes))
+        components, _labels = connected_components(graph, directed=True, connection="strong")
+        return int(components) == nodes
 
     def ordered(self, holds: dict[str, list[Hold]]) -> tuple[list[tuple[str, float, int]], list, list[int]]:
         """The event graph of ``holds`` (nodes, successors) and its topological order (every
@@ -529,13 +574,6 @@ def find_cycle(holds: Mapping[str, list[Hold]], by_id: Mapping[str, Agent]) -> l
     return None
 
 
-def _is_acyclic(holds: dict[str, list[Hold]], blocks: _Blocks) -> bool:
-    """No deadlock: a topological order reaches every event (cheaper than :func:`find_cycle`,
-    which names the cycle when there is one)."""
-    nodes, _succ, order = blocks.ordered(holds)
-    return len(order) == len(nodes)
-
-
 def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], by_id: Mapping[str, Agent],
              tie: Mapping[str, float], blocks: _Blocks) -> list[str]:
     """Leaders whose event graph is acyclic: the per-conflict choice if it is; else the nearest
@@ -548,28 +586,48 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
         return blocks.holds(assign.items())
 
     full = dict(enumerate(leaders))
-    if _is_acyclic(holds_of(full), blocks):
+    if blocks.acyclic(full.items()):
         return leaders
     first_cycle = find_cycle(holds_of(full), by_id)
     fixed = {k: leaders[k] for k in range(len(conflicts)) if forced[k]}
-    if _is_acyclic(holds_of(fixed), blocks):
+    if blocks.acyclic(fixed.items()):
         free = sorted((k for k in range(len(conflicts)) if not forced[k]),
                       key=lambda k: min(_entry_eta(conflicts[k], w, by_id[w]) for w in (conflicts[k].a, conflicts[k].b)))
         budget = [SEARCH_BUDGET]
 
+        def acyclic(trial: dict[int, str]) -> bool:
+            budget[0] -= 1
+            return budget[0] >= 0 and blocks.acyclic(trial.items())
+
+        def with_own(assign: dict[int, str], ks: Sequence[int]) -> dict[int, str]:
+            return {**assign, **{k: leaders[k] for k in ks}}
+
         def search(assign: dict[int, str], rest: list[int]) -> dict[int, str] | None:
+            # depth first, each conflict its own choice first; the run of own choices that stays
+            # acyclic is found by bisection (a prefix with a cycle keeps it however it grows),
+            # then the search backs up from where that run ends, as one level at a time would
             if not rest:
                 return assign
-            k, others = rest[0], rest[1:]
-            for lead in (leaders[k], conflicts[k].other(leaders[k])):
-                budget[0] -= 1
+            lo, hi = 0, len(rest)
+            if acyclic(with_own(assign, rest)):
+                return with_own(assign, rest)
+            while hi - lo > 1:  # the first lo own choices are acyclic, the first hi are not
+                mid = (lo + hi) // 2
+                if acyclic(with_own(assign, rest[:mid])):
+                    lo = mid
+                else:
+                    hi = mid
                 if budget[0] < 0:
                     return None
-                trial = {**assign, k: lead}
-                if _is_acyclic(holds_of(trial), blocks):
-                    found = search(trial, others)
+            for i in range(lo, -1, -1):
+                k = rest[i]
+                trial = {**with_own(assign, rest[:i]), k: conflicts[k].other(leaders[k])}
+                if acyclic(trial):
+                    found = search(trial, rest[i + 1:])
                     if found is not None:
                         return found
+                if budget[0] < 0:
+                    return None
             return None
 
         found = search(fixed, free)
@@ -579,7 +637,7 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
         if rank is not None:
             ordered = [lead if forced[k] else min((c.a, c.b), key=rank.__getitem__)
                        for k, (c, lead) in enumerate(zip(conflicts, leaders))]
-            if _is_acyclic(holds_of(dict(enumerate(ordered))), blocks):
+            if blocks.acyclic(enumerate(ordered)):
                 return ordered
     else:
         first_cycle = find_cycle(holds_of(fixed), by_id)

@@ -23,10 +23,11 @@ from typing import Sequence
 import networkx as nx
 import numpy as np
 
+from safetaxi.constants import ROUTING_MODES
+
 from .airfield import HOLDING
 from .taxiway_graph import TaxiwayGraph
 
-MODES = ("shortest", "conflict_aware")
 HEAD_ON_FACTOR = 2.0
 TRAIL_FACTOR = 0.25
 JUNCTION_LOAD_M = 10.0  # full-scale metres; multiplied by the layout's scale
@@ -154,8 +155,8 @@ def _taxi_route(g: TaxiwayGraph, aircraft: str, path: list[int], pts: np.ndarray
 
 def plan_routes(g: TaxiwayGraph, requests: Sequence[RouteRequest], mode: str = "shortest") -> dict[str, TaxiRoute]:
     """Every request's route (module text); :class:`NoRoute` naming the first that has none."""
-    if mode not in MODES:
-        raise ValueError(f"routing mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if mode not in ROUTING_MODES:
+        raise ValueError(f"routing mode must be one of {', '.join(ROUTING_MODES)}, got {mode!r}")
     if mode == "shortest":
         return {r.aircraft: find_route(g, r) for r in requests}
     used: dict[tuple[int, int], int] = {}  # (seg, direction) -> routes using it
@@ -189,4 +190,4 @@ def junctions_used(routes: Sequence[TaxiRoute]) -> list[int]:
     return sorted({n for r in routes for n in r.junctions})
 
 
-__all__ = ["MODES", "RouteRequest", "TaxiRoute", "NoRoute", "find_route", "plan_routes", "junctions_used"]
+__all__ = ["RouteRequest", "TaxiRoute", "NoRoute", "find_route", "plan_routes", "junctions_used"]

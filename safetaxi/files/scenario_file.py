@@ -15,11 +15,11 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
-from safetaxi.constants import MAX_AIRCRAFT, MAX_RUN_WORK
+from safetaxi.constants import MAX_AIRCRAFT, MAX_RUN_WORK, ROUTING_MODES
 from safetaxi.core.mpc import MpcParams
 from safetaxi.core.scenario import AircraftSpec, Intersection, ObstacleSpec, PlannerParams, Scenario
 
-from .scenario_layout import ROUTING_MODES, expand_layout
+from .scenario_layout import expand_layout
 from .toml_schema import Format, FormatError, read_toml
 from .toml_write import dumps_toml
 

@@ -20,11 +20,10 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from safetaxi.core.airfield import Airfield
+from safetaxi.constants import ROUTING_MODES
 from safetaxi.core.coordination import CoordinationParams
 
 from .toml_schema import FormatError, identifier
-
-ROUTING_MODES = ("shortest", "conflict_aware")
 
 
 def _number(v: Any, default: float) -> float:
@@ -121,4 +120,4 @@ def expand_layout(data: Mapping[str, Any], source: str, base: Path
     return doc, airfield, tuple(routes[r.aircraft] for r in requests)
 
 
-__all__ = ["expand_layout", "ROUTING_MODES"]
+__all__ = ["expand_layout"]

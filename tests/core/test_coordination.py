@@ -123,3 +123,77 @@ def test_planned_references_keep_every_pair_apart(agents):
     except Unresolvable:
         return
     assert_references_apart(plan, agents, 0.25 + PARAMS.d_safe)
+
+
+def _grid_traffic(mode):
+    """The bench's 50 aircraft on its 30-junction grid: (agents by id, their conflicts, the
+    junctions, the parameters)."""
+    from safetaxi.bench import layout as bench
+    from safetaxi.core.coordination import _conflicts
+    from safetaxi.core.taxi_routing import junctions_used, plan_routes
+    from safetaxi.core.taxiway_graph import TaxiwayGraph
+
+    graph, reqs = TaxiwayGraph(bench.grid_layout()), bench.requests()
+    routes = plan_routes(graph, reqs, mode)
+    agents = bench._agents(routes, reqs)
+    params = CoordinationParams(d_safe=bench.D_SAFE)
+    junctions = graph.zones(junctions_used(list(routes.values())), bench.RADIUS,
+                            params.separation_m(bench.RADIUS, bench.RADIUS))
+    return {a.id: a for a in agents}, _conflicts(agents, params), junctions, params
+
+
+def test_the_array_acyclicity_check_agrees_with_find_cycle():
+    from safetaxi.core.coordination import _Blocks
+
+    by_id, conflicts, _junctions, params = _grid_traffic("shortest")
+    blocks = _Blocks(conflicts, by_id, params)
+    rng = np.random.default_rng(7)
+    verdicts = []
+    for trial in range(40):
+        # from one conflict to all of them, each leader drawn: most choices of many have a cycle
+        ks = rng.choice(len(conflicts), size=int(rng.integers(1, len(conflicts) + 1)), replace=False)
+        choice = [(int(k), conflicts[k].a if rng.random() < 0.5 else conflicts[k].b) for k in ks]
+        verdicts.append(blocks.acyclic(choice))
+        assert verdicts[-1] == (find_cycle(blocks.holds(choice), by_id) is None), trial
+    assert 5 < sum(verdicts) < 35  # both answers are exercised
+
+
+def test_the_deadlock_free_search_is_the_depth_first_one_level_by_level(monkeypatch):
+    from safetaxi.core import coordination as co
+
+    by_id, _conflicts, junctions, params = _grid_traffic("conflict_aware")
+    calls, checks = [], []
+    search, check = co._acyclic, co._Blocks.acyclic
+
+    def recorded(*args):
+        calls.append(args)
+        return search(*args)
+
+    def counted(self, assign):
+        checks.append(1)
+        return check(self, assign)
+
+    monkeypatch.setattr(co, "_acyclic", recorded)
+    monkeypatch.setattr(co._Blocks, "acyclic", counted)
+    plan = co.coordinate(list(by_id.values()), junctions, params)
+    conflicts, leaders, forced, _by_id, _tie, blocks = calls[0]
+    assert not check(blocks, enumerate(leaders))  # this traffic's own choices deadlock: the search runs
+    free = sorted((k for k in range(len(conflicts)) if not forced[k]),
+                  key=lambda k: min(co._entry_eta(conflicts[k], w, by_id[w]) for w in (conflicts[k].a, conflicts[k].b)))
+
+    def one_level_at_a_time(assign, at):  # the oracle: in order of arrival, each its own choice first
+        if at == len(free):
+            return assign
+        k = free[at]
+        for lead in (leaders[k], conflicts[k].other(leaders[k])):
+            trial = {**assign, k: lead}
+            if check(blocks, trial.items()):
+                out = one_level_at_a_time(trial, at + 1)
+                if out is not None:
+                    return out
+        return None
+
+    expected = one_level_at_a_time({k: leaders[k] for k in range(len(conflicts)) if forced[k]}, 0)
+    assert plan.leaders == [expected[k] for k in range(len(conflicts))]
+    assert sum(x != y for x, y in zip(plan.leaders, leaders)) >= 5
+    assert len(checks) < len(free)  # one level at a time asks at least once per choice
