@@ -760,7 +760,8 @@ class Companion:
         values = {"state": float(self.taxi.state.code), "solve_ms": self.last_solve_ms,
                   "min_h": self.last_min_h, "fallbacks": float(fallbacks),
                   "sig_rej": float(self.rejected_total()), "ra_brakes": float(self.events["ra_brake"]),
-                  "deadlines": float(self.monitor.deadline_misses)}
+                  "deadlines": float(self.monitor.deadline_misses),
+                  "clearance": float(plan.clearance.clearance_id) if (plan := self.taxi.plan) is not None else math.nan}
         for name, v in values.items():
             self._send(self.soc, named_value_float(ms, name, v), now)
         self._log("/status", {**values, "state": self.taxi.state.value, "causes": sorted(self.taxi.active_causes),

@@ -19,7 +19,9 @@ harness's time (:meth:`ScriptedOperator.step`), never by a wall clock:
   (:meth:`amend`, a re-plan of the clearance on board) is uploaded at once and
   needs no approval (one that fails leaves the aircraft the clearance it has:
   that one is on board again, and the next amendment waits ``AMEND_RETRY_S``,
-  as the SOC's does); a release (:meth:`release`) of a hold goes out at once;
+  as the SOC's does; one that timed out after the aircraft asked for every item
+  is taken as on board once the telemetry's ``clearance`` names it, its
+  MISSION_ACKs lost, as the SOC does); a release (:meth:`release`) of a hold goes out at once;
 * when the aircraft reports ``ready`` or ``waiting_for_mocap`` after it had
   accepted our clearance, that clearance is no longer on board (a restarted
   companion keeps nothing; an abort voids it): the operator asks ``replan``
@@ -120,6 +122,7 @@ class ScriptedOperator:
         self.uploader: Optional[MissionUploader] = None
         self.on_board = False  # the current clearance (or amendment) was accepted by the aircraft
         self._kept: Optional[TaxiClearance] = None  # the clearance on board while an amendment of it goes up
+        self._unconfirmed: Optional[TaxiClearance] = None  # an amendment that timed out: maybe on board
         self.amend_after = -math.inf  # scenario s: no amendment before (one failed)
         self.accepted = False  # a clearance set by set_clearance was (its amendments need no approval)
         self.approved = False  # ... and approved by us
@@ -187,7 +190,7 @@ class ScriptedOperator:
 
     def set_clearance(self, c: TaxiClearance) -> None:
         """Make ``c`` the clearance to upload (now, if the aircraft is reachable)."""
-        self.clearance, self._kept = c, None
+        self.clearance, self._kept, self._unconfirmed = c, None, None
         self.on_board = self.approved = self.accepted = False
         self.uploader = None
         self._start_upload()
@@ -292,7 +295,7 @@ class ScriptedOperator:
         if up is None:
             return
         if up.done:
-            self.uploader, self._kept = None, None
+            self.uploader, self._kept, self._unconfirmed = None, None, None
             self.on_board = self.accepted = True
             self.stats.uploads_done += 1
             self._note(f"clearance {self.clearance.clearance_id} accepted on board")
@@ -301,6 +304,8 @@ class ScriptedOperator:
             self.stats.uploads_failed += 1
             self._note(f"upload failed: {up.error}")
             if self._kept is not None:  # an amendment: the aircraft acts on the clearance it had
+                if up.result is None and up.all_requested:
+                    self._unconfirmed = self.clearance
                 self.clearance, self.on_board, self._kept = self._kept, True, None
                 self.amend_after = self.t + AMEND_RETRY_S
 
@@ -313,6 +318,10 @@ class ScriptedOperator:
             name = m.name if isinstance(m.name, str) else m.name.decode(errors="replace")
             name = name.rstrip("\x00")
             self.last_values[name] = float(m.value)
+            if name == "clearance" and self._unconfirmed is not None and self.uploader is None \
+                    and m.value == self._unconfirmed.clearance_id and self.on_board:
+                self.clearance, self._unconfirmed = self._unconfirmed, None
+                self._note(f"clearance {self.clearance.clearance_id} on board (telemetry; its ACKs were lost)")
             if name == "state":
                 code = int(round(m.value))
                 if self.state != code:

@@ -39,7 +39,14 @@ aircraft is, new timing and holds, uploaded and taken by the aircraft without
 a new approval -- the SOC's policy approves amendments (they keep every
 order), audited as a ``plan`` row and a ``decision`` of ``auto``. A release
 goes out only for a clearance of the plan in force; an aircraft whose
-amendment is still on its way waits at its holds meanwhile.
+amendment is still on its way waits at its holds meanwhile. An amendment
+whose upload timed out after the aircraft had asked for every item may have
+been taken with only its MISSION_ACKs lost: the aircraft's telemetry names
+the clearance it holds (``NAMED_VALUE_FLOAT`` ``clearance``), and once that is
+the amendment, the SOC takes it as uploaded (audited, ``confirmed`` by
+telemetry). Without that, every later amendment would amend a clearance the
+aircraft no longer holds, be refused, and its releases would name the wrong
+clearance: it would wait at its next hold for good.
 
 Reroute (an operator's, on a layout): an aircraft not in the traffic, or whose
 clearance is requested or pending, gets the new route and is planned along it
@@ -63,7 +70,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -131,6 +138,9 @@ class ClearanceEntry:
     held_at: float = 0.0  # monotonic s: the reroute's HOLD went out
     rest_by: float = 0.0  # monotonic s: at rest by then, or the reroute fails
     hold_again_at: float = 0.0  # monotonic s: its HOLD goes out again (a lost one), until at rest
+    #: by clearance id: amendments whose upload timed out once every item was asked for (the
+    #: aircraft may hold one: module text), until its telemetry says which or one goes up
+    unconfirmed: dict[int, PlannedClearance] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         c = self.planned.clearance if self.planned else None
@@ -371,6 +381,7 @@ class SocCore:
         if self.planner.traffic is None:
             return
         self._come_to_rest(now, wall)
+        self._confirm_amendments()
         positions = {tr.id: tr.position for tr in self.fleet.tracks.values()
                      if tr.position is not None and not self._position_distrusted(tr, now)}
         waiting = {a for a, e in self.entries.items() if e.status != "approved"}
@@ -435,21 +446,44 @@ class SocCore:
             self.audit.append("upload", aircraft=e.aircraft, details={
                 "clearance_id": pc.clearance.clearance_id, "amends": old, "result": result_name(up.result),
                 "ok": up.done, "error": up.error, "items": len(up.items), "retries": up.retries})
-            if up.done and self.entries.get(e.aircraft) is e and e.planned is not None \
-                    and e.planned.clearance.clearance_id == old:
-                e.planned = pc
-                self._take(e)
-                self.audit.append("decision", operator=AUTO_OPERATOR, aircraft=e.aircraft, details={
-                    "command": "amend", "clearance_id": pc.clearance.clearance_id, "amends": old,
-                    "policy": "an amendment keeps the route and every order: approved"})
-            elif not up.done:
+            if up.done:
+                self._amended(e, pc, "")
+            else:
                 e.amend_after = self.mono() + AMEND_RETRY_S
+                if up.result is None and up.all_requested:
+                    e.unconfirmed[pc.clearance.clearance_id] = pc
             self.version += 1
 
         if self.fleet.upload(e.aircraft, items, now, done):
             e.amending = True
         else:
             e.amend_after = now + AMEND_RETRY_S
+
+    def _amended(self, e: ClearanceEntry, pc: PlannedClearance, confirmed: str) -> None:
+        """The aircraft took the amendment ``pc`` (its upload's ACK, or ``confirmed`` so, e.g.
+        by its telemetry): it acts on that plan now, if the entry still holds what it amends."""
+        if self.entries.get(e.aircraft) is not e or e.planned is None \
+                or e.planned.clearance.clearance_id != pc.clearance.amends:
+            return
+        e.planned = pc
+        e.unconfirmed.clear()
+        self._take(e)
+        self.audit.append("decision", operator=AUTO_OPERATOR, aircraft=e.aircraft, details={
+            "command": "amend", "clearance_id": pc.clearance.clearance_id, "amends": pc.clearance.amends,
+            "policy": "an amendment keeps the route and every order: approved",
+            **({"confirmed": confirmed} if confirmed else {})})
+
+    def _confirm_amendments(self) -> None:
+        """An amendment whose ACKs were lost, taken as uploaded once the aircraft's telemetry
+        names it as the clearance it holds (module text)."""
+        for e in list(self.entries.values()):
+            if not e.unconfirmed:
+                continue
+            tr = self.fleet.by_id.get(e.aircraft)
+            held = tr.values.get("clearance") if tr is not None else None
+            if held is not None and held == int(held) and int(held) in e.unconfirmed:
+                self._amended(e, e.unconfirmed[int(held)], "telemetry")
+                self.version += 1
 
     def _upload(self, e: ClearanceEntry, now: float) -> None:
         assert e.planned is not None

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from safetaxi.wire.mavlink.dialect import mavlink
+from safetaxi.wire.mavlink.telemetry import VALUE_NAMES
 
 #: the messages an aircraft sends the SOC or the SOC an aircraft (what the handlers read)
 MESSAGES = ("HEARTBEAT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "NAMED_VALUE_FLOAT",
@@ -42,7 +43,7 @@ _INT_RANGE = {"int8_t": (-128, 127), "uint8_t": (0, 255), "int16_t": (-2**15, 2*
               "int32_t": (-2**31, 2**31 - 1), "uint32_t": (0, 2**32 - 1), "int64_t": (-2**63, 2**63 - 1),
               "uint64_t": (0, 2**64 - 1)}
 _SPECIAL_FLOATS = (math.nan, math.inf, -math.inf, 1e38, -1e38, 0.0, -0.0, 1e-45, 3.4e38)
-_NAMES = (b"state", b"solve_ms", b"min_h", b"fallbacks", b"sig_rej", b"ra_brakes", b"deadlines")
+_NAMES = tuple(name.encode() for name in VALUE_NAMES)
 
 
 def _class(name: str) -> Any:

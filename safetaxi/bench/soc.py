@@ -21,9 +21,9 @@ Processes:
   the very messages ``companion.runtime.Companion._telemetry`` builds
   (``companion.links`` builders), one message per datagram as the companion
   sends them: at 10 Hz GLOBAL_POSITION_INT, LOCAL_POSITION_NED, ATTITUDE and
-  7 NAMED_VALUE_FLOAT (state, solve_ms, min_h, fallbacks, sig_rej,
-  ra_brakes, deadlines); HEARTBEAT at 1 Hz. 101 messages/s per aircraft,
-  5050/s in all. Aircraft are phase-spread over the 100 ms period and move
+  a NAMED_VALUE_FLOAT of each of ``VALUE_NAMES`` (state, solve_ms, min_h,
+  fallbacks, sig_rej, ra_brakes, deadlines, clearance); HEARTBEAT at 1 Hz:
+  111 messages/s per aircraft, 5550/s in all. Aircraft are phase-spread over the 100 ms period and move
   along their taxiways at 0.5 m/s;
 * this process: a WebSocket client logged in as a viewer (``/api/login``,
   ``/ws``), exactly what the console page opens.
@@ -85,7 +85,6 @@ SPEED = 0.5
 LANE = 4.0
 LENGTH = 100.0
 VIEWER = ("viewer", "bench-viewer-pw")
-NVF_NAMES = ("state", "solve_ms", "min_h", "fallbacks", "sig_rej", "ra_brakes", "deadlines")
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 20.0
 
@@ -171,7 +170,7 @@ def write_setup(tmp: Path) -> tuple[Path, dict[int, str]]:
 
 
 def generate(port: int, keys_file: str, duration: float, out_file: str) -> int:
-    from safetaxi.wire.mavlink.telemetry import (attitude, global_position_int, heartbeat, local_position_ned,
+    from safetaxi.wire.mavlink.telemetry import (VALUE_NAMES, attitude, global_position_int, heartbeat, local_position_ned,
                                                  named_value_float)
     from safetaxi.wire.mavlink.clearance import GeoReference
     from safetaxi.wire.mavlink.dialect import COMP_ONBOARD_COMPUTER, mavlink
@@ -226,9 +225,9 @@ def generate(port: int, keys_file: str, duration: float, out_file: str) -> int:
                 mav.send(global_position_int(ms, geo, x, vel))
                 mav.send(local_position_ned(ms, x, vel))
                 mav.send(attitude(ms, th))
-                for name in NVF_NAMES:
+                for name in VALUE_NAMES:
                     mav.send(named_value_float(ms, name, {"state": float(state_code), "solve_ms": 1.5}.get(name, 0.0)))
-                a["sent"] += 3 + len(NVF_NAMES)
+                a["sent"] += 3 + len(VALUE_NAMES)
             try:  # drain the SOC's heartbeats
                 while True:
                     a["sock"].recv(4096)
@@ -413,9 +412,11 @@ def _report(server: dict[str, Any], g: dict[str, Any], m: dict[str, Any], load_s
     ok_proc = proc["p99"] <= TARGETS["processing_p99_ms"]
     ok_console = rate >= TARGETS["console_hz"]
     loss = (sent - accepted) / sent if sent else math.nan
+    from safetaxi.wire.mavlink.telemetry import VALUE_NAMES
+
     rep: dict[str, Any] = {
         "machine": mach, "load_average_at_start": list(load_start),
-        "aircraft": n, "telemetry_hz": RATE_HZ, "messages_per_s_offered": n * (3 + len(NVF_NAMES)) * RATE_HZ + n * HEARTBEAT_HZ,
+        "aircraft": n, "telemetry_hz": RATE_HZ, "messages_per_s_offered": n * (3 + len(VALUE_NAMES)) * RATE_HZ + n * HEARTBEAT_HZ,
         "window_s": m["window_s"],
         "server_processing_ms": proc, "window_datagrams": w_dgrams,
         "window_datagrams_per_s": w_dgrams / server["window_s"] if server.get("window_s") else math.nan,

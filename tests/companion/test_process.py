@@ -12,6 +12,7 @@ in ``test_process_failsafes.py`` and ``test_process_security.py``).
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import socket
 import subprocess
@@ -73,6 +74,7 @@ def test_companion_process_lockstep(rig: Rig):
     texts = [m.text for m in rig.soc.of("STATUSTEXT")]
     assert any("clearance rejected" in t for t in texts), texts
     assert rig.state() == 1.0
+    assert math.isnan(rig.soc.nvf("clearance")[-1])  # its telemetry names no clearance held
 
     # 3. a valid clearance -> cleared; no motion before approval
     epoch = rig.now()
@@ -82,6 +84,7 @@ def test_companion_process_lockstep(rig: Rig):
     assert up.done, up.error
     rig.tick(10)
     assert rig.state() == 2.0  # cleared, awaiting approval
+    assert rig.soc.nvf("clearance")[-1] == 2.0  # and names the one it holds
     n = len(rig.throttles)
     rig.tick(50)
     assert all(t == 1000 for t in rig.throttles[n:]), "moved before approval"

@@ -1,7 +1,8 @@
 """The scripted operator (the harness's SOC stand-in) against a signed pymavlink peer taking its
 uploads with the real mission receiver over UDP: an amendment the aircraft refuses leaves it the
 clearance it has -- on board again for the operator, amended again only ``AMEND_RETRY_S`` later,
-as the SOC does -- and the next amendment goes up."""
+as the SOC does -- and the next amendment goes up; one whose MISSION_ACKs are all lost is on
+board once the aircraft's telemetry names it."""
 from __future__ import annotations
 
 import select
@@ -19,7 +20,7 @@ def _clearance(cid: int, epoch: float, amends: int | None = None) -> TaxiClearan
                          amends=amends)
 
 
-def test_a_refused_amendment_leaves_the_clearance_on_board_and_is_tried_again_later():
+def _operator_and_peer():
     epoch = time.time()
     op = ScriptedOperator("a7", SYSID, key_of(SYSID), GEO, time_offset=epoch)
     peer = FakeCompanion(op.port, SYSID)
@@ -37,13 +38,19 @@ def test_a_refused_amendment_leaves_the_clearance_on_board_and_is_tried_again_la
             select.select([op.fileno(), peer.conn.port], [], [], 0.01)
         return False
 
+    peer.telemetry(0.0, 0.0)  # the operator learns the aircraft's address
+    assert run_until(lambda: op.heartbeats_seen > 0)
+    first = _clearance(1, epoch)
+    op.set_clearance(first)
+    assert run_until(lambda: op.on_board)
+    assert peer.clearance.clearance_id == 1
+    return op, peer, run_until, epoch
+
+
+def test_a_refused_amendment_leaves_the_clearance_on_board_and_is_tried_again_later():
+    op, peer, run_until, epoch = _operator_and_peer()
+    first = op.clearance
     try:
-        peer.telemetry(0.0, 0.0)  # the operator learns the aircraft's address
-        assert run_until(lambda: op.heartbeats_seen > 0)
-        first = _clearance(1, epoch)
-        op.set_clearance(first)
-        assert run_until(lambda: op.on_board)
-        assert peer.clearance.clearance_id == 1
         refused = []
         peer.receiver.validator = lambda items: refused.append(len(items)) or (_ for _ in ()).throw(
             ValueError("refused by the test"))
@@ -58,6 +65,28 @@ def test_a_refused_amendment_leaves_the_clearance_on_board_and_is_tried_again_la
         op.amend(_clearance(2, epoch, amends=1))
         assert run_until(lambda: op.on_board and op.clearance.clearance_id == 2)
         assert peer.clearance.clearance_id == 2 and peer.clearance.amends == 1
+    finally:
+        peer.close()
+        op.close()
+
+
+def test_an_amendment_whose_acks_are_lost_is_on_board_once_the_telemetry_names_it():
+    op, peer, run_until, epoch = _operator_and_peer()
+    first = op.clearance
+    try:
+        peer.drop_acks = True
+        op.amend(_clearance(2, epoch, amends=1))
+        assert run_until(lambda: op.uploader is None, 15.0)  # its retries time out
+        assert peer.clearance.clearance_id == 2  # taken: only the ACKs were lost
+        assert op.clearance is first and op.stats.uploads_failed == 1
+        peer.telemetry(0.0, 0.0)  # names clearance 2 as the one held
+        assert run_until(lambda: op.clearance.clearance_id == 2)
+        assert op.on_board
+        # the next amendment amends 2, the one on board, and is taken
+        peer.drop_acks = False
+        op.amend(_clearance(3, epoch, amends=2))
+        assert run_until(lambda: op.on_board and op.clearance.clearance_id == 3)
+        assert peer.clearance.amends == 2
     finally:
         peer.close()
         op.close()

@@ -83,6 +83,7 @@ class FakeCompanion:
         self.got: list[Any] = []
         self.accepted: list[tuple[int, Any]] = []  # (index into ``got`` when it came in, clearance)
         self.state = 1
+        self.drop_acks = False  # its MISSION_ACKs are lost on the way (the uploads still land)
 
     def _validate(self, items: list[Any]) -> Any:
         return self.codec.decode(items, expected_aircraft_id=self.sysid)
@@ -108,6 +109,8 @@ class FakeCompanion:
         self.send(mavlink.MAVLink_attitude_message(0, 0, 0, math.pi / 2 - theta, 0, 0, 0))
         self.send(mavlink.MAVLink_named_value_float_message(0, b"state", float(self.state)))
         self.send(mavlink.MAVLink_named_value_float_message(0, b"solve_ms", 0.5))
+        held = float(self.clearance.clearance_id) if self.clearance is not None else math.nan
+        self.send(mavlink.MAVLink_named_value_float_message(0, b"clearance", held))
 
     def obstacle(self, name: str, east: float, north: float, ve: float = 0.0, vn: float = 0.0,
                  age: float = 0.0) -> None:
@@ -128,7 +131,8 @@ class FakeCompanion:
             new.append(m)
             self.got.append(m)
             for out in self.receiver.handle(m, time.monotonic()):
-                self.send(out)
+                if not (self.drop_acks and out.get_type() == "MISSION_ACK"):
+                    self.send(out)
         return new
 
     def of(self, mtype: str) -> list[Any]:

@@ -132,6 +132,11 @@ class MissionUploader:
     def failed(self) -> bool:
         return self.state is TransferState.FAILED
 
+    @property
+    def all_requested(self) -> bool:
+        """The receiver asked for every item: it may have taken the mission even if no ACK came."""
+        return len(self._requested) == len(self.items)
+
     def _count(self) -> Any:
         return mavlink.MAVLink_mission_count_message(*self.target, len(self.items), self.mission_type)
 

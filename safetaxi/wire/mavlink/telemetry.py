@@ -31,8 +31,10 @@ ADSB_CALLSIGN_LEN = 8  # ADSB_VEHICLE.callsign is char[9]: 8 characters and the 
 #: below this speed (m/s, mocap frame) a track's velocity direction is filter noise, so its
 #: course over ground (ADSB_VEHICLE.heading) is not flagged valid
 ADSB_COURSE_MIN_SPEED = 0.05
-#: the companion's NAMED_VALUE_FLOAT telemetry values
-VALUE_NAMES = ("state", "solve_ms", "min_h", "fallbacks", "sig_rej", "ra_brakes", "deadlines")
+#: the companion's NAMED_VALUE_FLOAT telemetry values; ``clearance`` is the id of the clearance
+#: it holds (NaN: none; ids are below 2**24, exact in the float), so a SOC whose upload lost its
+#: MISSION_ACKs learns from the telemetry which clearance the aircraft took
+VALUE_NAMES = ("state", "solve_ms", "min_h", "fallbacks", "sig_rej", "ra_brakes", "deadlines", "clearance")
 
 
 class TrackedBody(Protocol):
