@@ -3,7 +3,7 @@ show. Each family is a function ``(seed) -> scenario document`` (the TOML struct
 scenario file, docs/formats.md), so a generated case can be written out and rerun with
 ``safetaxi simulate`` exactly.
 
-Every family is at Night Vapor scale like the paper scenario (L = 0.5 m, radius 0.25 m,
+Every family but ``small_airfield`` is at Night Vapor scale like the paper scenario (L = 0.5 m, radius 0.25 m,
 0.5 m/s, d_safe 0.35 m, conflict zones of 1.5 m radius) and uses the project's defaults
 otherwise: no tuning per case. Arms of an intersection are straight taxiways from its centre;
 an aircraft *enters* on an arm from 4-5.5 m out and *leaves* on another to 3-3.5 m out (goals
@@ -27,7 +27,11 @@ stay off the entry points), with starts staggered by up to 3 s and priorities 1-
   m/s) and heading crossing the area from random places;
 * ``lab_floor``: a scenario on the lab floor layout (``fixtures/airports/lab_floor.geojson``):
   2-4 aircraft, each from a stand or holding position to another (starts and destinations
-  apart), routed shortest or conflict-aware, the junctions on the routes as the zones.
+  apart), routed shortest or conflict-aware, the junctions on the routes as the zones;
+* ``small_airfield``: the full-scale airfield of ``fixtures/scenarios/small_airfield.toml`` (its
+  layout, aircraft type, controller and planner; the one family not at Night Vapor scale):
+  3-6 aircraft, each from one of its ten stands or three runway holding points to another,
+  starts staggered by up to 10 s, priorities 1-3, routed shortest or conflict-aware.
 
 Every unplanned body (cart, walker) moves at constant velocity for ever; one whose sweep would
 pass over an aircraft's start or goal -- where it stands, and no command of it could keep
@@ -362,6 +366,32 @@ def lab_floor(seed: int) -> dict[str, Any]:
     return doc
 
 
+def small_airfield(seed: int) -> dict[str, Any]:
+    import tomllib
+
+    from safetaxi.paths import FIXTURES
+
+    fixture = FIXTURES / "scenarios" / "small_airfield.toml"
+    base = tomllib.loads(fixture.read_text())
+    rng = np.random.default_rng([9, seed])
+    doc = {key: dict(base[key]) for key in ("scenario", "controller", "planner")}
+    # routes of up to ~700 m at 3 m/s, and a plan may hold one for two minutes while another uses
+    # the parallel taxiway the other way: the fixture's 240 s is its own case's
+    doc["scenario"].update(name=f"small_airfield-{seed}", seed=int(seed), max_time=600.0)
+    doc["scenario"]["layout"] = str((fixture.parent / base["scenario"]["layout"]).resolve())
+    doc["scenario"]["routing"] = str(rng.choice(["shortest", "conflict_aware"]))
+    doc["intersection"], doc["obstacle"] = [], []
+    kind = {k: v for k, v in base["aircraft"][0].items() if k not in ("id", "priority", "from", "to", "start_time")}
+    places = [str(p) for p in rng.permutation(SMALL_AIRFIELD_PLACES)]
+    n = int(rng.integers(3, 7))  # distinct starts and destinations among its 13 places
+    doc["aircraft"] = [{"id": f"a{k + 1}", "priority": int(rng.integers(1, 4)), **kind, "from": places[k],
+                        "to": places[n + k], "start_time": round(float(rng.uniform(0.0, 10.0)), 2)} for k in range(n)]
+    return doc
+
+
+#: the stands and runway holding points of the small airfield layout
+SMALL_AIRFIELD_PLACES = tuple(str(k) for k in range(1, 11)) + ("A1 hold 09", "A5 hold 27", "A3 hold")
+
 
 def _drop_conflicting_starts(doc: dict) -> dict:
     """Drop aircraft that would start in contact with an earlier one (a generated queue or
@@ -378,6 +408,7 @@ def _drop_conflicting_starts(doc: dict) -> dict:
 FAMILIES: dict[str, Callable[[int], dict[str, Any]]] = {
     "single": single, "dense8": dense8, "bidirectional": bidirectional, "chain": chain,
     "intrail": intrail, "late_priority": late_priority, "walkers": walkers, "lab_floor": lab_floor,
+    "small_airfield": small_airfield,
 }
 
 SEPARATIONS = ("geometry", "delta_t_safe")  # the planner's [planner] separation modes

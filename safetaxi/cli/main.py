@@ -136,7 +136,7 @@ def soc_add_user(
 def campaign(
     out: Path = typer.Option(Path("out/campaign"), help="directory for results.jsonl, the report and failing/"),
     families: str = typer.Option("all", help="comma-separated families (single, dense8, bidirectional, chain, "
-                                             "intrail, late_priority, walkers, lab_floor) or all"),
+                                             "intrail, late_priority, walkers, lab_floor, small_airfield) or all"),
     n: int = typer.Option(20, "--n", help="scenarios per family (seeds first_seed .. first_seed + n - 1)"),
     methods: str = typer.Option("safetaxi,wait-and-go", help="comma-separated methods or all"),
     first_seed: int = typer.Option(0, min=0, help="the first seed"),
