@@ -12,7 +12,7 @@ Every control step returns a command that is safe to send:
    its rudder centred stops off its route, pointing the wrong way, and a car-like vehicle
    cannot turn back onto the route from rest without straying from it by a turn's width.
    The safety net (:mod:`safetaxi.core.safety_net`) checks this command as any other; its
-   own backup brakes with the rudder centred.
+   own backup brakes holding the steering of the last command that went out.
 
 Each fallback is counted by cause; the next step tries the solver again. The
 solver is the compiled ``mpc_native.NativeDcbfMpc`` where a C compiler is

@@ -3,8 +3,12 @@ run-time assurance architecture: a complex function, a simple verified backup, a
 switches), the same code in ``simulate`` and on every companion.
 
 The complex function is the D-CBF MPC with its own fallbacks (shifted plan, braking;
-:mod:`safetaxi.core.controller`). The backup is braking at ``beta_max`` with the rudder centred
-(the kinematic model then holds its heading) down to standstill, never below. An aircraft that
+:mod:`safetaxi.core.controller`). The backup is braking at ``beta_max`` with the steering of the
+last command that went out held (the kinematic model then follows that arc) down to
+standstill, never below. Braked in a turn, an aircraft so stops on its turn: with the rudder
+centred it slid on along the tangent, which at full scale (3 m/s into a corner of the
+small-airfield layout) left it metres outside the corner, facing the aircraft that held for it,
+neither able to move without closing on the other. An aircraft that
 cannot brake that hard -- the Night Vapor has no brakes: at idle it coasts to rest on rolling
 friction and drag -- is predicted with what it does achieve, ``brake_decel + brake_drag * v``
 (m/s^2, capped at ``beta_max``), for its own braking and for the step of a command that asks
@@ -97,10 +101,11 @@ class SafetyNet:
         self.short = max(1, int(math.ceil(horizon_s / dt - 1e-9)))
         self.steps = max(self.short, int(math.ceil(rest_horizon_s / dt - 1e-9)))
         self.interventions = 0
+        self.phi = 0.0  # the steering of the last command that went out: the backup holds it
 
     def brake(self, x: Sequence[float]) -> np.ndarray:
         v = max(float(x[3]), 0.0)
-        return np.array([0.0, -min(self.beta_max, v / self.dt)])
+        return np.array([self.phi, -min(self.beta_max, v / self.dt)])
 
     def _advance(self, px: float, py: float, th: float, v: float, phi: float, beta: float,
                  dt: float) -> tuple[float, float, float, float]:
@@ -134,7 +139,7 @@ class SafetyNet:
         for k in range(self.steps):
             px, py, th, v = self._advance(px, py, th, v, phi, beta, dt)
             out[k + 1] = px, py
-            phi, beta = 0.0, -min(beta_max, v / dt)
+            beta = -min(beta_max, v / dt)
         return out
 
     def _predictions(self, b: Body) -> list[np.ndarray]:
@@ -157,6 +162,7 @@ class SafetyNet:
         """The verdict on ``u`` from state ``x``; what it returns to send is what acts over the
         next check's latency."""
         verdict = self._verdict(x, u, bodies)
+        self.phi = float(verdict.u[0])
         if self.sent:
             self.sent = [*self.sent[1:], np.asarray(verdict.u, float)]
         return verdict
