@@ -380,7 +380,7 @@ def small_airfield(seed: int) -> dict[str, Any]:
     doc["scenario"].update(name=f"small_airfield-{seed}", seed=int(seed), max_time=600.0)
     doc["scenario"]["layout"] = str((fixture.parent / base["scenario"]["layout"]).resolve())
     doc["scenario"]["routing"] = str(rng.choice(["shortest", "conflict_aware"]))
-    doc["intersection"], doc["obstacle"] = [], []
+    doc["obstacle"] = []  # (no [[intersection]]: the junctions on the routes become the zones)
     kind = {k: v for k, v in base["aircraft"][0].items() if k not in ("id", "priority", "from", "to", "start_time")}
     places = [str(p) for p in rng.permutation(SMALL_AIRFIELD_PLACES)]
     n = int(rng.integers(3, 7))  # distinct starts and destinations among its 13 places

@@ -1,4 +1,6 @@
-"""Closed loop on the paper scenario: Table I's findings, and outcome detection."""
+"""Closed loop on the paper scenario: Table I's findings, and outcome detection; a corner stand-off at
+full scale that the safety net's backup must not cause."""
+import dataclasses
 import json
 import subprocess
 import sys
@@ -130,3 +132,15 @@ def test_cli_plots(tmp_path):
     names = {p.name for p in tmp_path.glob("*.png")}
     assert {"trajectories.png", "slots.png", "graphs.png", "profiles_safetaxi.png", "min_distance.png"} <= names
     assert all(p.stat().st_size > 10_000 for p in tmp_path.glob("*.png"))
+
+
+def test_an_aircraft_braked_in_its_turn_does_not_stand_off_with_the_one_holding_for_it():
+    # fixtures/scenarios/small_airfield_corner.toml says what happened: the first 90 s of it
+    path = PAPER.parent / "small_airfield_corner.toml"
+    sc = load_scenario(path)
+    r = simulate(dataclasses.replace(sc, max_time=90.0), "safetaxi")
+    turning, holding = r.traces["a4"], r.traces["a3"]
+    apart = [float(np.hypot(*(a[:2] - b[:2]))) for a, b in zip(turning.x, holding.x)]
+    assert turning.arrival_s is not None  # north past its corner, to its holding point
+    assert min(apart) > 14.0  # never near the D-CBF's 12.5 m (radius + d_safe)
+    assert holding.x[-1][0] > 0.0  # and the one that held went on past the corner
