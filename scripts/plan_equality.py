@@ -1,6 +1,6 @@
 """Are two versions' plans the same? ``write OUT [SEEDS]`` stores every plan the checkout on
 ``sys.path`` makes (run it with PYTHONPATH set to the checkout); ``compare A B`` lists what
-differs between two stored sets.
+differs between two stored sets (in the cases both hold).
 
 The plans: the fixture scenarios (fixtures/scenarios/*.toml), the campaign families (SEEDS seeds
 each, default 35, the first 5 also with the delta_t_safe separation) and ``safetaxi bench
@@ -134,8 +134,13 @@ def compare(path_a: str, path_b: str) -> int:
         elif x != y:
             structure.append((where, x, y))
 
-    walk(a, b, (), "")
-    print(f"{len(a)} cases, {sum(len(v) for v in a.values())} plans and re-plans; "
+    both = [k for k in a if k in b]  # a case only one set has (a new family, a new fixture) is listed
+    for k in both:
+        walk(a[k], b[k], (k,), "")
+    for name, only in (("A", [k for k in a if k not in b]), ("B", [k for k in b if k not in a])):
+        if only:
+            print(f"only in {name}: {len(only)} cases ({', '.join(map(str, only[:5]))}{', ...' if len(only) > 5 else ''})")
+    print(f"{len(both)} cases in both, {sum(len(a[k]) for k in both)} plans and re-plans; "
           f"differences of structure: {len(structure)}")
     for s in structure[:20]:
         print("  ", s)

@@ -228,7 +228,7 @@ def coordinate(agents: Sequence[Agent], intersections: Sequence[Intersection] = 
     if params.separation == DELTA_T_SAFE:
         delays = _slot_delays(by_id, intersections, crossings, params)
     else:
-        delays = _delays(by_id, holds, conflicts, params, blocks.ordered(holds), knots)
+        delays = _delays(by_id, holds, conflicts, params, _ordered(holds, by_id), knots)
     plan = CoordinationPlan(by_id, conflicts, leaders, holds, delays, {}, forced, crossings, orders)
     for a, zs in delays.items():
         # the timing already made the knots of an aircraft's final delays when it asked for its
@@ -424,10 +424,9 @@ def _holding_spot(agent: Agent, s: float, reach: float, k: int, busy: Sequence[t
 
 
 class _Blocks:
-    """The holds of each conflict under each choice of its leader, made once: the search for a
-    deadlock-free choice and the plan ask for the same ones again and again. The holds of the
-    last choice asked for and the event graph of the last holds are kept too: the plan's own
-    choice is the one the search checked last, and the timing walks the same graph."""
+    """The holds of each conflict under each choice of its leader, made once (with their rows
+    for :meth:`acyclic`): the search for a deadlock-free choice and the plan ask for the same
+    ones again and again."""
 
     def __init__(self, conflicts: list[Conflict], by_id: Mapping[str, Agent], params: CoordinationParams) -> None:
         self.conflicts, self.by_id, self.params = conflicts, by_id, params
@@ -440,8 +439,6 @@ class _Blocks:
                 if who in self._busy:
                     lo, hi = c.range_of(who)
                     self._busy[who].append((lo - pad, hi + pad, k))
-        self._last: tuple[tuple[tuple[int, str], ...], dict[str, list[Hold]]] | None = None
-        self._graph: tuple[dict[str, list[Hold]], tuple] | None = None
         self._index = {a: i for i, a in enumerate(by_id)}
         self._arrays: dict[tuple[int, str], np.ndarray] = {}  # per choice: its holds' (follower, s, leader, gate)
 
@@ -454,8 +451,6 @@ class _Blocks:
     def holds(self, assign: Iterable[tuple[int, str]]) -> dict[str, list[Hold]]:
         """Per aircraft, by arc length, the holds of the (conflict, leader) choices."""
         key = tuple(assign)
-        if self._last is not None and self._last[0] == key:
-            return self._last[1]
         self._make(key)
         out: dict[str, list[Hold]] = {a: [] for a in self.by_id}
         for k, leader in key:
@@ -463,7 +458,6 @@ class _Blocks:
                 out[h.aircraft].append(h)
         for v in out.values():
             v.sort(key=lambda h: (h.s, h.gate))
-        self._last = (key, out)
         return out
 
     def acyclic(self, assign: Iterable[tuple[int, str]]) -> bool:
@@ -504,13 +498,6 @@ class _Blocks:
         graph = csr_matrix((np.ones(len(src), dtype=np.int8), (src, dst)), shape=(nodes, nodes))
         components, _labels = connected_components(graph, directed=True, connection="strong")
         return int(components) == nodes
-
-    def ordered(self, holds: dict[str, list[Hold]]) -> tuple[list[tuple[str, float, int]], list, list[int]]:
-        """The event graph of ``holds`` (nodes, successors) and its topological order (every
-        node when it is acyclic)."""
-        if self._graph is None or self._graph[0] is not holds:
-            self._graph = (holds, _ordered(holds, self.by_id))
-        return self._graph[1]
 
 
 # ------------------------------------------------------------------ deadlock freedom
@@ -609,8 +596,9 @@ def _acyclic(conflicts: list[Conflict], leaders: list[str], forced: list[str], b
             if not rest:
                 return assign
             lo, hi = 0, len(rest)
-            if acyclic(with_own(assign, rest)):
-                return with_own(assign, rest)
+            whole = with_own(assign, rest)
+            if acyclic(whole):
+                return whole
             while hi - lo > 1:  # the first lo own choices are acyclic, the first hi are not
                 mid = (lo + hi) // 2
                 if acyclic(with_own(assign, rest[:mid])):
