@@ -6,6 +6,7 @@ learns from its telemetry that it took the amendment."""
 from __future__ import annotations
 
 import asyncio
+import itertools
 
 import numpy as np
 
@@ -97,7 +98,7 @@ async def _replan(tmp_path, lose_acks: bool):
         # no ACK reaches the SOC: its upload times out (the retries cover ~6 s), then the telemetry,
         # which names the clearance the aircraft holds, makes it take the amendment as uploaded
         held = entry.planned.clearance.clearance_id
-        reports = iter(range(10 ** 6))
+        reports = itertools.count()
 
         def step_reporting() -> None:
             step(0.02)
