@@ -367,12 +367,11 @@ def lab_floor(seed: int) -> dict[str, Any]:
 
 
 def small_airfield(seed: int) -> dict[str, Any]:
-    import tomllib
-
+    from safetaxi.files.toml_schema import read_toml
     from safetaxi.paths import FIXTURES
 
     fixture = FIXTURES / "scenarios" / "small_airfield.toml"
-    base = tomllib.loads(fixture.read_text())
+    base = read_toml(fixture)
     rng = np.random.default_rng([9, seed])
     doc = {key: dict(base[key]) for key in ("scenario", "controller", "planner")}
     # routes of up to ~700 m at 3 m/s, and a plan may hold one for two minutes while another uses

@@ -126,26 +126,22 @@ def test_planned_references_keep_every_pair_apart(agents):
 
 
 def _grid_traffic(mode):
-    """The bench's 50 aircraft on its 30-junction grid: (agents by id, their conflicts, the
-    junctions, the parameters)."""
+    """The bench's 50 aircraft on its 30-junction grid, routed and resolved as the bench does:
+    (agents by id, the junctions, the parameters, the plan)."""
     from safetaxi.bench import layout as bench
-    from safetaxi.core.coordination import _conflicts
-    from safetaxi.core.taxi_routing import junctions_used, plan_routes
     from safetaxi.core.taxiway_graph import TaxiwayGraph
 
-    graph, reqs = TaxiwayGraph(bench.grid_layout()), bench.requests()
-    routes = plan_routes(graph, reqs, mode)
-    agents = bench._agents(routes, reqs)
     params = CoordinationParams(d_safe=bench.D_SAFE)
-    junctions = graph.zones(junctions_used(list(routes.values())), bench.RADIUS,
-                            params.separation_m(bench.RADIUS, bench.RADIUS))
-    return {a.id: a for a in agents}, _conflicts(agents, params), junctions, params
+    junctions, agents, plan, _route_ms, _resolve_ms = bench._route_and_resolve(
+        TaxiwayGraph(bench.grid_layout()), bench.requests(), params, mode)
+    return {a.id: a for a in agents}, junctions, params, plan
 
 
 def test_the_array_acyclicity_check_agrees_with_find_cycle():
     from safetaxi.core.coordination import _Blocks
 
-    by_id, conflicts, _junctions, params = _grid_traffic("shortest")
+    by_id, _junctions, params, plan = _grid_traffic("shortest")
+    conflicts = plan.conflicts
     blocks = _Blocks(conflicts, by_id, params)
     rng = np.random.default_rng(7)
     verdicts = []
@@ -161,7 +157,6 @@ def test_the_array_acyclicity_check_agrees_with_find_cycle():
 def test_the_deadlock_free_search_is_the_depth_first_one_level_by_level(monkeypatch):
     from safetaxi.core import coordination as co
 
-    by_id, _conflicts, junctions, params = _grid_traffic("conflict_aware")
     calls, checks = [], []
     search, check = co._acyclic, co._Blocks.acyclic
 
@@ -175,7 +170,7 @@ def test_the_deadlock_free_search_is_the_depth_first_one_level_by_level(monkeypa
 
     monkeypatch.setattr(co, "_acyclic", recorded)
     monkeypatch.setattr(co._Blocks, "acyclic", counted)
-    plan = co.coordinate(list(by_id.values()), junctions, params)
+    by_id, _junctions, _params, plan = _grid_traffic("conflict_aware")
     conflicts, leaders, forced, _by_id, _tie, blocks = calls[0]
     assert not check(blocks, enumerate(leaders))  # this traffic's own choices deadlock: the search runs
     free = sorted((k for k in range(len(conflicts)) if not forced[k]),
